@@ -1,0 +1,1 @@
+"""Closed-loop driving on highway-env."""
