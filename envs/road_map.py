@@ -70,7 +70,12 @@ class Raster:
 class RoadMap:
     """Drivable area, lane ids, junction cells and lane markings of a road network."""
 
-    def __init__(self, network: RoadNetwork, resolution: float = 0.2, margin: float = 10.0):
+    def __init__(self, network: RoadNetwork, resolution: float = 0.2, margin: float = 10.0, gap_fill: float = 1.0,
+                 apron: float = 1.0, shoulder: float = 0.4):
+        """``gap_fill`` [m]: notches narrower than twice this between lanes (where a ramp meets its
+        road at an angle) count as drivable, as the paved junction they are.  ``apron`` [m]: how much
+        wider than the lanes a jump between lanes is paved (see ``_jumps``).  ``shoulder`` [m]: paved
+        margin beyond the outer lane edges (a box corner may cross the edge line by this much)."""
         self.network = network
         self.lane_indices: list[LaneIndex] = [
             (a, b, i) for a, tos in network.graph.items() for b, lanes in tos.items() for i in range(len(lanes))
@@ -113,6 +118,45 @@ class RoadMap:
             edge_of_cell[i[unclaimed], j[unclaimed]] = edge_id[index[:2]]
             marking |= self._rasterize_markings(self.lanes[lane_number], step)
         self.marking = marking
+        radius = int(round(gap_fill / resolution))
+        if radius > 0:
+            disk = np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius
+            self.drivable = ndimage.binary_closing(self.drivable, structure=disk)
+        for end, start, half_width in self._jumps():
+            self._pave(end, start, half_width + apron)
+        shoulder_cells = int(round(shoulder / resolution))
+        if shoulder_cells > 0:
+            self.drivable = ndimage.binary_dilation(self.drivable, iterations=shoulder_cells)
+
+    def _jumps(self):
+        """Joints where highway-env's next lane starts metres away from, and at an angle to, the end of
+        the lane before it (every roundabout entry and exit): a car following the route there swings its
+        corners past both lanes, where a real road is paved.  Only the nearest lane of each road is
+        joined; U-turns and plain lane shifts (the merge ramp's end) are not joints."""
+        best: dict = {}
+        for index, lane in zip(self.lane_indices, self.lanes):
+            end_xy, end_h = lane_centerline(lane, np.array([lane.length]))
+            for next_to in self.network.graph.get(index[1], {}):
+                next_id, _ = self.network.next_lane_given_next_road(*index, next_to, None, end_xy[0])
+                following = self.network.get_lane((index[1], next_to, next_id))
+                start_xy, start_h = lane_centerline(following, np.array([0.0]))
+                gap = float(np.linalg.norm(start_xy[0] - end_xy[0]))
+                kink = abs((start_h[0] - end_h[0] + np.pi) % (2 * np.pi) - np.pi)
+                key = (index[:2], next_to)
+                if gap > 0.5 and np.radians(5) < kink < np.radians(90) and gap < best.get(key, (np.inf,))[0]:
+                    best[key] = (gap, (end_xy[0], end_h[0]), (start_xy[0], start_h[0]), lane.width_at(lane.length) / 2)
+        return [(end, start, half) for _, end, start, half in best.values()]
+
+    def _pave(self, end: tuple, start: tuple, half_width: float) -> None:
+        """Mark drivable the band swept from one lane cross-section to another."""
+        step = self.grid.resolution / 2
+        (a_xy, a_h), (b_xy, b_h) = end, start
+        lateral = np.arange(-half_width, half_width + 1e-9, step)
+        a = a_xy + lateral[:, None] * _lane_normal(np.array(a_h))
+        b = b_xy + lateral[:, None] * _lane_normal(np.array(b_h))
+        u = np.linspace(0.0, 1.0, int(np.linalg.norm(b_xy - a_xy) / step) + 2)
+        i, j, inside = self.grid.cells((1 - u)[:, None, None] * a[None] + u[:, None, None] * b[None])
+        self.drivable[i[inside], j[inside]] = True
 
     @staticmethod
     def _sample_lane(lane: AbstractLane, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -182,10 +226,15 @@ class Route:
         self.length = float(self.s[-1])
 
     @classmethod
-    def through_lanes(cls, network: RoadNetwork, lanes: list[LaneIndex], start_s: float, length: float,
+    def through_lanes(cls, network: RoadNetwork, lanes: list[LaneIndex], start_s: float, length: float | None = None,
                       step: float = 1.0) -> "Route":
-        """The centerline of consecutive lanes, from ``start_s`` on the first for ``length`` metres."""
+        """The centerline of consecutive lanes, from ``start_s`` on the first, ``length`` metres long.
+
+        ``length=None`` runs to the end of the last lane.
+        """
         pieces, limits = [], []
+        if length is None:
+            length = sum(network.get_lane(index).length for index in lanes) - start_s
         remaining = length + start_s
         for k, index in enumerate(lanes):
             lane = network.get_lane(index)
@@ -205,18 +254,33 @@ class Route:
             )
         return cls(np.concatenate(pieces), np.concatenate(limits))
 
-    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length along the route and unsigned distance to it, for points (..., 2)."""
+    def project(self, xy: np.ndarray, near_s: float | None = None, window: tuple[float, float] = (-30.0, 200.0)
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length along the route and unsigned distance to it, for points (..., 2).
+
+        With ``near_s`` only the stretch [near_s + window[0], near_s + window[1]]
+        is searched, so a route that passes near itself (a roundabout) cannot
+        make progress jump.
+        """
         pts = np.asarray(xy, dtype=np.float64)
         flat = pts.reshape(-1, 2)
         rel = flat[:, None, :] - self.xy[None, :-1, :]
         t = np.clip(np.einsum("nsk,sk->ns", rel, self.seg_dir), 0.0, self.seg_len[None, :])
         foot = self.xy[None, :-1, :] + t[..., None] * self.seg_dir[None]
         dist = np.linalg.norm(flat[:, None, :] - foot, axis=-1)
+        if near_s is not None:
+            outside = (self.s[1:] < near_s + window[0]) | (self.s[:-1] > near_s + window[1])
+            dist = np.where(outside[None, :], np.inf, dist)
         k = np.argmin(dist, axis=1)
         n = np.arange(len(flat))
         s = self.s[k] + t[n, k]
         return s.reshape(pts.shape[:-1]), dist[n, k].reshape(pts.shape[:-1])
+
+    def heading_change(self, s: float, ahead: float) -> float:
+        """Signed heading change (world frame) between s and s + ahead."""
+        _, h0 = self.pose_at(s)
+        _, h1 = self.pose_at(s + ahead)
+        return float((h1 - h0 + np.pi) % (2 * np.pi) - np.pi)
 
     def pose_at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
@@ -227,3 +291,53 @@ class Route:
     def speed_limit_at(self, s: np.ndarray) -> np.ndarray:
         k = np.clip(np.searchsorted(self.s, np.asarray(s), side="right") - 1, 0, len(self.speed_limit) - 1)
         return self.speed_limit[k]
+
+
+def lanes_to(network: RoadNetwork, start: LaneIndex, destination: str | None) -> list[LaneIndex]:
+    """The lanes a vehicle on ``start`` follows to the node ``destination``, as highway-env would pick them."""
+    lanes = [start]
+    if destination is None or start[1] == destination:
+        return lanes
+    path = network.shortest_path(start[1], destination)
+    if not path:
+        raise ValueError(f"no road leads from lane {start} to node '{destination}'")
+    plan = [start] + [(a, b, None) for a, b in zip(path[:-1], path[1:])]
+    current = start
+    while current[1] != destination:
+        end = network.get_lane(current).position(network.get_lane(current).length, 0.0)
+        current = network.next_lane(current, route=plan, position=end)
+        lanes.append(current)
+    return lanes
+
+
+def lane_path(network: RoadNetwork, lane_index: LaneIndex, start_s: float, length: float,
+              route: list | None = None, step: float = 1.0) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Centerline (N, 2), headings (N,) from ``start_s`` on a lane, continued as highway-env's next_lane would.
+
+    ``route`` (a highway-env route: lane indices, ids may be None) steers the
+    choice at forks; it is not modified.  The flag says whether the lanes ran
+    out before ``length``.
+    """
+    pieces, heads = [], []
+    remaining = length
+    index, s0 = lane_index, max(start_s, 0.0)
+    plan = list(route) if route else None
+    while True:
+        lane = network.get_lane(index)
+        s = np.arange(s0, lane.length, step)
+        if len(s):
+            xy, h = lane_centerline(lane, s)
+            pieces.append(xy)
+            heads.append(h)
+            remaining -= lane.length - s0
+        if remaining <= 0:
+            return np.concatenate(pieces), np.concatenate(heads), False
+        following = network.next_lane(index, route=plan, position=lane.position(lane.length, 0.0))
+        if following == index:
+            # the lane's last metre, so that even a vehicle past its end has a path to project on
+            tail = np.array([max(lane.length - step, 0.0), lane.length])
+            end_xy, end_h = lane_centerline(lane, tail)
+            pieces.append(end_xy)
+            heads.append(end_h)
+            return np.concatenate(pieces), np.concatenate(heads), True
+        index, s0 = following, 0.0

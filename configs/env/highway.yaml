@@ -1,0 +1,8 @@
+# veteranad/highway-v0: dense multi-lane highway, route straight ahead.
+lanes_count: 4
+vehicles_count: 30
+vehicles_density: 1.5
+route_length: 700             # [m]
+duration: 40                  # [s]
+ego_speed: 25.0               # [m/s] at reset
+speed_limit: 30.0             # [m/s]

@@ -1,0 +1,429 @@
+"""Trajectory-action driving on highway-env: episode logic, observations, labels, reward.
+
+``TrajectoryDrivingEnv`` is a mixin put in front of one of highway-env's scenario
+classes (see ``envs.scenarios``): it keeps highway-env's road networks and
+IDM/MOBIL traffic and replaces its actions, observations and rewards.
+
+One ``step`` = one plan: an (8, 3) ego-frame trajectory (x, y, heading at
+0.5 .. 4.0 s) that the ego tracks at 10 Hz for 0.5 s, after which the executed
+segment is scored with the PDM sub-metrics and the step reward is formed
+(DESIGN.md section 5).  At-fault collisions and leaving the drivable area
+terminate; the time limit and route completion truncate.  A collision the ego
+is not at fault for also terminates (highway-env disables a crashed vehicle),
+but with NC = 1 and no penalty.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
+
+from envs import pdms
+from envs.config import ConfigError, load_yaml, merge
+from envs.frames import box_corners, vector_world_to_ego, world_to_ego, ego_to_world
+from envs.road_map import RoadMap, Route, lanes_to
+from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
+
+EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
+AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "valid")
+BEV_CLASSES = ("background", "drivable", "lane_marking", "vehicle")
+
+
+class InvalidPlanError(ValueError):
+    """A plan the simulator must not receive; the message says what is wrong and how to fix it."""
+
+
+class PlanFollowingVehicle(Vehicle):
+    """The ego: highway-env's bicycle, steered by the tracker along the current plan."""
+
+    def __init__(self, road, position, heading: float = 0.0, speed: float = 0.0, tracker: TrackerConfig | None = None):
+        super().__init__(road, position, heading, speed)
+        self.tracker = tracker or TrackerConfig()
+        self._targets = None
+        self._plan_step = 0
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.array([self.position[0], self.position[1], self.heading, self.speed])
+
+    def follow(self, plan_world_xy: np.ndarray, steps: int) -> None:
+        self._targets = Reference(self.state[None], plan_world_xy[None]).targets(steps, self.tracker)
+        self._plan_step = 0
+
+    def act(self, action: dict | None = None) -> None:
+        if self._targets is None or self._plan_step >= self._targets.position.shape[1]:
+            self.action = {"steering": 0.0, "acceleration": 0.0}
+            return
+        acceleration, steering = control(self.state[None], self._targets, self._plan_step, self.tracker)
+        self.action = {"steering": float(steering[0]), "acceleration": float(acceleration[0])}
+        self._plan_step += 1
+
+
+_ROAD_MAPS: dict[str, RoadMap] = {}
+
+
+def _road_map_for(key: str, network) -> RoadMap:
+    """Road networks are fixed per scenario and config: rasterize each once per process."""
+    if key not in _ROAD_MAPS:
+        _ROAD_MAPS[key] = RoadMap(network)
+    return _ROAD_MAPS[key]
+
+
+class TrajectoryDrivingEnv(AbstractEnv):
+    """Episode logic shared by the veteranad/* scenarios.
+
+    Scenario hooks: ``_make_road()`` builds ``self.road``; ``_make_vehicles()``
+    adds traffic and the ego (``self._spawn_ego``) and returns the route as
+    (lanes, length or None); ``_after_step()`` runs after each plan (spawning).
+    """
+
+    SCENARIO = ""  # configs/env/<SCENARIO>.yaml
+
+    # ------------------------------------------------------------ configuration
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(load_yaml("env/common.yaml"))
+        return merge(config, load_yaml(f"env/{cls.SCENARIO}.yaml"), strict=False)
+
+    def configure(self, config: dict | None) -> None:
+        if config:
+            self.config = merge(self.config, config, strict=True)
+        if self.config.get("offscreen_rendering") is None:
+            self.config["offscreen_rendering"] = True
+
+    def define_spaces(self) -> None:
+        plan = self.config["plan"]
+        low = np.tile(np.array([-plan["max_backward"], -plan["max_lateral"], -np.pi], dtype=np.float32), (PLAN_STEPS, 1))
+        high = np.tile(
+            np.array([plan["max_speed"] * PLAN_DT * PLAN_STEPS, plan["max_lateral"], np.pi], dtype=np.float32),
+            (PLAN_STEPS, 1),
+        )
+        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
+        n = self.config["agents_max"]
+        self.observation_space = gym.spaces.Dict(
+            {
+                "ego_status": gym.spaces.Box(-np.inf, np.inf, (len(EGO_STATUS_FIELDS),), np.float32),
+                "agents": gym.spaces.Box(-np.inf, np.inf, (n, len(AGENT_FIELDS)), np.float32),
+            }
+        )
+        self.observation_type = self.action_type = None
+
+    @property
+    def substeps(self) -> int:
+        return int(self.config["simulation_frequency"] // self.config["policy_frequency"])
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.config["simulation_frequency"]
+
+    # ----------------------------------------------------------------- episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        gym.Env.reset(self, seed=seed)
+        if options and "config" in options:
+            self.configure(options["config"])
+        if self.config["simulation_frequency"] % self.config["policy_frequency"]:
+            raise ConfigError("simulation_frequency must be a multiple of policy_frequency")
+        self.define_spaces()
+        self.time = self.steps = 0
+        self.done = False
+        self.pdm_config = pdms.PDMConfig(dt=self.dt)
+        self.tracker_config = TrackerConfig(dt=self.dt)
+        self._make_road()
+        lanes, length = self._make_vehicles()
+        network = self.road.network
+        self.road_map = _road_map_for(self._road_key(), network)
+        start_s = network.get_lane(lanes[0]).local_coordinates(self.vehicle.position)[0]
+        self.route_lanes = lanes
+        self.route = Route.through_lanes(network, lanes, start_s=max(start_s, 0.0), length=length)
+        self.route_s = 0.0
+        self.ego_history = [self.vehicle.state]
+        self.last_acceleration = 0.0
+        self.last_yaw_rate = 0.0
+        obs = self._observe()
+        return obs, self._labels()
+
+    def _road_key(self) -> str:
+        """What the road network depends on; scenarios whose road depends on config extend it."""
+        return type(self).__name__
+
+    def _spawn_ego(self, lane_index, longitudinal: float, speed: float) -> PlanFollowingVehicle:
+        lane = self.road.network.get_lane(lane_index)
+        ego = PlanFollowingVehicle(
+            self.road, lane.position(longitudinal, 0.0), lane.heading_at(longitudinal), speed, TrackerConfig(dt=self.dt)
+        )
+        self.road.vehicles.insert(0, ego)
+        self.vehicle = ego
+        return ego
+
+    def _route_to(self, lane_index, destination: str | None):
+        return lanes_to(self.road.network, lane_index, destination)
+
+    def _after_step(self) -> None:
+        """Scenario hook, after each plan."""
+
+    def _others_check_collisions(self) -> None:
+        if not self.config["other_vehicles_check_collisions"]:
+            for vehicle in self.road.vehicles:
+                if vehicle is not self.vehicle:
+                    vehicle.check_collisions = False
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        plan = self.validate_plan(action)
+        ego = self.vehicle
+        world_xy, _ = ego_to_world(plan[:, :2], None, ego.position, ego.heading)
+        ego.follow(world_xy, self.substeps)
+
+        tracked = self._nearby_objects()
+        ego_states = [ego.state]
+        agent_states = [self._object_states(tracked)]
+        for _ in range(self.substeps):
+            self.road.act()
+            self.road.step(self.dt)
+            self.steps += 1
+            ego_states.append(ego.state)
+            agent_states.append(self._object_states(tracked))
+            if ego.crashed:
+                break
+        self.time += self.dt * (len(ego_states) - 1)
+        segment = np.array(ego_states)[None]
+        self.ego_history = (self.ego_history + ego_states[1:])[-self.config["reward"]["comfort_window"]:]
+        self.last_acceleration = (segment[0, -1, 3] - segment[0, -2, 3]) / self.dt
+        self.last_yaw_rate = -(segment[0, -1, 2] - segment[0, -2, 2]) / self.dt
+        scores = self._score_segment(segment, tracked, np.array(agent_states))
+        self._after_step()
+
+        terminated = bool(scores["collision"] or scores["dac"] == 0.0)
+        route_completed = self.route_s >= self.route.length - 1.0
+        truncated = bool(not terminated and (route_completed or self.time >= self.config["duration"] - 1e-9))
+        info = {**scores, "route_completed": route_completed, **self._labels()}
+        return self._observe(), float(scores["reward"]), terminated, truncated, info
+
+    def validate_plan(self, action: Any) -> np.ndarray:
+        """The plan as float64 (8, 3), or InvalidPlanError; absurd plans are clipped if the config says so."""
+        plan = np.asarray(action, dtype=np.float64)
+        if plan.shape != (PLAN_STEPS, 3):
+            raise InvalidPlanError(
+                f"a plan must be {PLAN_STEPS} ego-frame poses (x, y, heading) at {PLAN_DT} s spacing, "
+                f"shape ({PLAN_STEPS}, 3); got shape {plan.shape}"
+            )
+        if not np.all(np.isfinite(plan)):
+            bad = sorted({int(i) for i in np.argwhere(~np.isfinite(plan))[:, 0]})
+            raise InvalidPlanError(f"the plan has non-finite values at poses {bad}; the policy produced NaN/inf")
+        limits = self.config["plan"]
+        knots = np.concatenate([np.zeros((1, 2)), plan[:, :2]])
+        speed = np.linalg.norm(np.diff(knots, axis=0), axis=1) / PLAN_DT
+        problems = []
+        if speed.max() > limits["max_speed"]:
+            problems.append(f"implied speed {speed.max():.1f} m/s exceeds plan.max_speed={limits['max_speed']}")
+        if np.abs(plan[:, 1]).max() > limits["max_lateral"]:
+            problems.append(f"|y| {np.abs(plan[:, 1]).max():.1f} m exceeds plan.max_lateral={limits['max_lateral']}")
+        if plan[:, 0].min() < -limits["max_backward"]:
+            problems.append(f"x {plan[:, 0].min():.1f} m reverses beyond plan.max_backward={limits['max_backward']}")
+        if not problems:
+            return plan
+        if limits["invalid"] != "clip":
+            raise InvalidPlanError(
+                "physically absurd plan: " + "; ".join(problems) + " (set plan.invalid=clip to clip such plans instead)"
+            )
+        return self._clip_plan(plan)
+
+    def _clip_plan(self, plan: np.ndarray) -> np.ndarray:
+        limits = self.config["plan"]
+        out = plan.copy()
+        out[:, 0] = np.maximum(out[:, 0], -limits["max_backward"])
+        out[:, 1] = np.clip(out[:, 1], -limits["max_lateral"], limits["max_lateral"])
+        previous = np.zeros(2)
+        for k in range(PLAN_STEPS):  # shorten each step to the speed limit, keeping its direction
+            step = out[k, :2] - previous
+            length = np.linalg.norm(step)
+            cap = limits["max_speed"] * PLAN_DT
+            if length > cap:
+                out[k, :2] = previous + step * (cap / length)
+            previous = out[k, :2]
+        return out
+
+    # ---------------------------------------------------------------- scoring
+    def _nearby_objects(self) -> list:
+        ego = self.vehicle
+        reach = self.config["perception_range"]
+        return [
+            o
+            for o in self.road.vehicles + self.road.objects
+            if o is not ego and not isinstance(o, Landmark) and np.linalg.norm(o.position - ego.position) < reach
+        ]
+
+    @staticmethod
+    def _object_states(objects: list) -> np.ndarray:
+        if not objects:
+            return np.zeros((0, 4))
+        return np.array([[o.position[0], o.position[1], o.heading, o.speed] for o in objects])
+
+    def _agent_tracks(self, objects: list, states: np.ndarray) -> pdms.AgentTracks:
+        steps = states.shape[0]
+        return pdms.AgentTracks(
+            xy=states[..., :2].reshape(steps, len(objects), 2),
+            heading=states[..., 2].reshape(steps, len(objects)),
+            speed=states[..., 3].reshape(steps, len(objects)),
+            length=np.array([o.LENGTH for o in objects], dtype=np.float64),
+            width=np.array([o.WIDTH for o in objects], dtype=np.float64),
+            valid=np.ones((steps, len(objects)), dtype=bool),
+            static=np.array([not isinstance(o, Vehicle) for o in objects], dtype=bool),
+        )
+
+    def _score_segment(self, segment: np.ndarray, objects: list, states: np.ndarray) -> dict:
+        """PDM sub-scores of the executed segment and the step reward.
+
+        Comfort is judged on the last ``reward.comfort_window`` ego states (a
+        0.5 s segment is too short for Savitzky-Golay derivatives); the 5 m
+        "nobody moved" EP threshold is for a 4 s horizon and is scaled to the
+        segment's duration.
+        """
+        cfg = self.pdm_config
+        duration = (segment.shape[1] - 1) * self.dt
+        segment_cfg = dataclasses.replace(cfg, progress_threshold=cfg.progress_threshold * duration / 4.0)
+        reference = self._reference_progress(duration)
+        result = pdms.pdm_score(segment, self._agent_tracks(objects, states), self.road_map, self.route, reference,
+                                segment_cfg)
+        comfort = float(pdms.comfort(np.array(self.ego_history)[None], cfg)[0])
+        new_s, _ = self.route.project(segment[0, -1, :2], near_s=self.route_s)
+        progress = max(float(new_s) - self.route_s, 0.0)
+        self.route_s = max(self.route_s, float(new_s))
+        nc, dac_, ep, ttc = (float(x[0]) for x in (result.nc, result.dac, result.ep, result.ttc))
+        weights = cfg.weight_progress + cfg.weight_ttc + cfg.weight_comfort
+        step_pdms = nc * dac_ * (cfg.weight_progress * ep + cfg.weight_ttc * ttc + cfg.weight_comfort * comfort) / weights
+        collisions = result.collisions
+        reward_cfg = self.config["reward"]
+        if reward_cfg["form"] == "pdms":
+            reward = step_pdms
+        elif reward_cfg["form"] == "progress":
+            reward = (
+                ep * nc * dac_
+                * (1.0 - reward_cfg["ttc_penalty"] * (1.0 - ttc))
+                * (1.0 - reward_cfg["comfort_penalty"] * (1.0 - comfort))
+            )
+        else:
+            raise ConfigError(f"reward.form must be 'pdms' or 'progress', got '{reward_cfg['form']}'")
+        at_fault = bool(collisions.at_fault[0])
+        if at_fault or dac_ == 0.0:
+            reward -= reward_cfg["terminal_penalty"]
+        collided = bool(collisions.any_collision[0] or self.vehicle.crashed)
+        static_hit = bool(at_fault and nc == 0.5)
+        return {
+            "reward": reward,
+            "pdms": step_pdms,
+            "nc": nc,
+            "dac": dac_,
+            "ep": ep,
+            "ttc": ttc,
+            "comfort": comfort,
+            "progress": progress,
+            "route_progress": min(self.route_s / self.route.length, 1.0),
+            "collision": collided,
+            "at_fault_collision": at_fault,
+            "static_collision": static_hit,
+            "off_road": dac_ == 0.0,
+            "speed": float(self.vehicle.speed),
+            "distance": float(np.sum(np.linalg.norm(np.diff(segment[0, :, :2], axis=0), axis=1))),
+        }
+
+    def _reference_progress(self, duration: float) -> float:
+        mode = self.config["reward"]["progress_reference"]
+        if mode == "speed_limit":
+            return float(self.route.speed_limit_at(self.route_s)) * duration
+        if mode == "pdm_closed":
+            from envs.pdm_closed import PDMClosedPlanner
+
+            return PDMClosedPlanner.for_env(self).reference_progress(self, duration)
+        raise ConfigError(f"reward.progress_reference must be 'speed_limit' or 'pdm_closed', got '{mode}'")
+
+    # ------------------------------------------------------- observations
+    def driving_command(self) -> int:
+        """0 left, 1 straight, 2 right, from the route's heading change ahead."""
+        change = self.route.heading_change(self.route_s, self.config["command_lookahead"])
+        threshold = self.config["command_turn_threshold"]
+        # world headings grow clockwise (to the right of travel)
+        return 2 if change > threshold else 0 if change < -threshold else 1
+
+    def _observe(self) -> dict:
+        ego = self.vehicle
+        command = np.zeros(3, dtype=np.float32)
+        command[self.driving_command()] = 1.0
+        status = np.concatenate([[ego.speed, self.last_acceleration, self.last_yaw_rate], command]).astype(np.float32)
+        return {"ego_status": status, "agents": self.agent_rows(self.config["perception_range"])}
+
+    def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
+        """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""
+        ego = self.vehicle
+        objects = self._nearby_objects()
+        rows = np.zeros((self.config["agents_max"], len(AGENT_FIELDS)), dtype=np.float32)
+        if not objects:
+            return rows
+        xy_world = np.array([o.position for o in objects])
+        heading_world = np.array([o.heading for o in objects])
+        xy, heading = world_to_ego(xy_world, heading_world, ego.position, ego.heading)
+        velocity = vector_world_to_ego(np.array([o.velocity for o in objects]), ego.heading)
+        distance = np.linalg.norm(xy, axis=1)
+        keep = distance < reach
+        if region is not None:
+            x_min, x_max, y_min, y_max = region
+            keep &= (xy[:, 0] >= x_min) & (xy[:, 0] < x_max) & (xy[:, 1] >= y_min) & (xy[:, 1] < y_max)
+        order = [k for k in np.argsort(distance) if keep[k]][: len(rows)]
+        for row, k in enumerate(order):
+            rows[row] = [xy[k, 0], xy[k, 1], heading[k], objects[k].LENGTH, objects[k].WIDTH, *velocity[k], 1.0]
+        return rows
+
+    # ----------------------------------------------------------------- labels
+    def bev_grid(self) -> np.ndarray:
+        """Ego-frame centres (H, W, 2) of the BEV label cells."""
+        bev = self.config["bev"]
+        res = bev["resolution"]
+        xs = np.arange(bev["x_min"], bev["x_max"], res) + res / 2
+        ys = np.arange(bev["y_min"], bev["y_max"], res) + res / 2
+        return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
+
+    def bev_semantics(self) -> np.ndarray:
+        """(H, W) uint8: 0 background, 1 drivable, 2 lane marking, 3 vehicle."""
+        ego = self.vehicle
+        cells = self.bev_grid()
+        world, _ = ego_to_world(cells, None, ego.position, ego.heading)
+        res = self.config["bev"]["resolution"]
+        dilation = max(int(round(res / 2 / self.road_map.grid.resolution)), 0)
+        labels = np.where(self.road_map.is_drivable(world), 1, 0).astype(np.uint8)
+        labels[self.road_map.marking_at(world, dilation)] = 2
+        rows = self.agent_rows(np.inf, self._bev_region())
+        rows = rows[rows[:, 7] > 0]
+        if len(rows):
+            corners = box_corners(rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4])  # (A, 4, 2) ego frame
+            inside = _points_in_boxes(cells.reshape(-1, 2), corners).any(axis=0)
+            labels.reshape(-1)[inside] = 3
+        return labels
+
+    def _bev_region(self) -> tuple[float, float, float, float]:
+        bev = self.config["bev"]
+        return bev["x_min"], bev["x_max"], bev["y_min"], bev["y_max"]
+
+    def _labels(self) -> dict:
+        if not self.config["compute_labels"]:
+            return {}
+        return {
+            "bev_semantics": self.bev_semantics(),
+            "agent_boxes": self.agent_rows(np.inf, self._bev_region()),
+        }
+
+
+def _points_in_boxes(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(A, N) whether each point lies inside each box given by its 4 ordered corners."""
+    origin = corners[:, 3]  # rear-left: edges to front-left and rear-right span the box
+    u = corners[:, 0] - origin
+    v = corners[:, 2] - origin
+    d = points[None, :, :] - origin[:, None, :]
+    pu = np.einsum("anK,aK->an", d, u) / np.sum(u * u, axis=1)[:, None]
+    pv = np.einsum("anK,aK->an", d, v) / np.sum(v * v, axis=1)[:, None]
+    return (pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)

@@ -1,0 +1,302 @@
+"""PDM-Closed-style privileged planner: the demonstrator and the EP reference.
+
+As in nuPlan's PDM-Closed (Dauner et al., 2023): IDM proposals along the
+centerlines of the current and adjacent lanes (each followed along the route),
+at several target speeds, each tracked with the same controller the ego uses and
+scored by the PDM scorer against forecasts of the other vehicles; the best score
+wins.  Adaptations to highway-env, each chosen for closed-loop safety:
+
+- forecasts follow each vehicle's own lane/route at constant speed
+  (highway-env's ``predict_trajectory_constant_speed``) instead of a straight
+  constant-velocity line, which is wrong on roundabout arcs;
+- a proposal leaving its lane for an adjacent one blends the lateral offset out
+  over ``lateral_blend_time`` instead of jumping onto the target centerline, so
+  lane changes stay within the comfort bounds;
+- a full-stop proposal (speed fraction 0) is offered, so yielding is always
+  possible at intersections;
+- a lane that ends (the merge ramp) puts a stopped virtual leader at its end.
+
+It lives in ``envs`` (not ``policies``) because the environment needs it to
+normalize ego progress; ``policies.experts`` exposes it as a driving policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from highway_env.vehicle.kinematics import Vehicle
+
+from envs import pdms
+from envs.frames import world_to_ego
+from envs.road_map import lane_path
+from envs.tracker import PLAN_DT, PLAN_STEPS, TrackerConfig, rollout
+
+
+@dataclass(frozen=True)
+class PDMClosedConfig:
+    speed_fractions: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)  # of the lane's speed limit
+    adjacent_lanes: bool = True  # also propose the lanes left and right of the current one
+    path_length: float = 200.0  # [m] of centerline per proposal
+    path_step: float = 1.0  # [m] centerline sampling
+    path_smoothing: float = 2.0  # [m] Gaussian smoothing of the centerline
+    lateral_blend_time: float = 1.5  # [s] to remove the offset from a proposal's centerline
+    idm_max_acceleration: float = 1.5  # [m/s^2] nuPlan PDM-Closed IDM
+    idm_comfortable_deceleration: float = 3.0  # [m/s^2]
+    idm_max_deceleration: float = 8.0  # [m/s^2] the tracker's braking limit
+    idm_min_gap: float = 2.0  # [m] bumper to bumper at standstill
+    idm_headway: float = 1.5  # [s]
+    idm_exponent: float = 4.0
+    max_lateral_acceleration: float = 3.0  # [m/s^2] curves cap the target speed (highway-env's limits ignore curvature)
+    curve_deceleration: float = 2.0  # [m/s^2] braking assumed when slowing ahead of a curve
+    corridor_margin: float = 0.5  # [m] beyond the half widths: an agent this close to the path is in the way
+    forecast_range: float = 80.0  # [m]
+
+
+@dataclass
+class PlanResult:
+    plan: np.ndarray  # (8, 3) ego frame, the chosen proposal
+    proposals: np.ndarray  # (P, 8, 3) ego frame
+    scores: pdms.PDMResult
+    best: int
+    rollouts: np.ndarray  # (P, T+1, 4) world-frame tracked states
+
+
+class PDMClosedPlanner:
+    def __init__(self, config: PDMClosedConfig | None = None):
+        self.config = config or PDMClosedConfig()
+
+    @classmethod
+    def for_env(cls, env) -> "PDMClosedPlanner":
+        planner = getattr(env, "_pdm_closed_planner", None)
+        if planner is None:
+            planner = env._pdm_closed_planner = cls()
+        return planner
+
+    # ------------------------------------------------------------------ plan
+    def plan(self, env) -> PlanResult:
+        ego = env.vehicle
+        cfg = self.config
+        dt = env.dt
+        steps = int(round(PLAN_STEPS * PLAN_DT / dt))
+        times = np.arange(steps + 1) * dt
+        agents, objects = self.forecast(env, times)
+        paths = self._candidate_paths(env)
+        proposals_world, headings = [], []
+        blend = 1.0 - _smoothstep(times / cfg.lateral_blend_time)
+        for path_xy, speed_limit, dead_end in paths:
+            s, offset0 = _project(path_xy, ego.position)
+            s_t = self._idm_profiles(ego.speed, s, path_xy, speed_limit, dead_end, agents, times)
+            for s_profile in s_t:
+                xy, heading = _along(path_xy, s_profile, offset0 * blend)
+                proposals_world.append(xy)
+                headings.append(heading)
+        proposals_world = np.array(proposals_world)  # (P, T+1, 2)
+        headings = np.array(headings)
+        every = int(round(PLAN_DT / dt))
+        plan_xy = proposals_world[:, every::every][:, :PLAN_STEPS]
+        tracker = TrackerConfig(dt=dt, vehicle_length=ego.LENGTH)
+        start = np.repeat(ego.state[None] if hasattr(ego, "state") else _state(ego)[None], len(plan_xy), axis=0)
+        rolled = rollout(start, plan_xy, steps, tracker)
+        scores = pdms.pdm_score(rolled, agents, env.road_map, env.route, None, env.pdm_config)
+        best = int(np.argmax(scores.score))
+        xy_ego, h_ego = world_to_ego(plan_xy, headings[:, every::every][:, :PLAN_STEPS], ego.position, ego.heading)
+        proposals = np.concatenate([xy_ego, h_ego[..., None]], axis=-1).astype(np.float32)
+        return PlanResult(proposals[best], proposals, scores, best, rolled)
+
+    def reference_progress(self, env, duration: float) -> float:
+        """Route progress [m] the chosen PDM-Closed proposal makes in its first ``duration`` seconds."""
+        result = self.plan(env)
+        k = int(round(duration / env.dt))
+        s, _ = env.route.project(result.rollouts[result.best, k, :2], near_s=env.route_s)
+        return max(float(s) - env.route_s, 0.0)
+
+    # ------------------------------------------------------------- forecasts
+    def forecast(self, env, times: np.ndarray) -> tuple[pdms.AgentTracks, list]:
+        """Constant-speed forecasts along each vehicle's (target) lane and route."""
+        ego = env.vehicle
+        network = env.road.network
+        objects = [
+            o for o in env._nearby_objects() if np.linalg.norm(o.position - ego.position) < self.config.forecast_range
+        ]
+        xy = np.zeros((len(times), len(objects), 2))
+        heading = np.zeros((len(times), len(objects)))
+        speed = np.zeros((len(times), len(objects)))
+        blend = 1.0 - _smoothstep(times / self.config.lateral_blend_time)
+        for k, o in enumerate(objects):
+            moving = isinstance(o, Vehicle) and not o.crashed and o.speed > 0.1
+            speed[:, k] = o.speed if moving else 0.0
+            if not moving:
+                xy[:, k], heading[:, k] = o.position, o.heading
+                continue
+            lane_index = getattr(o, "target_lane_index", None) or o.lane_index
+            lane = network.get_lane(lane_index)
+            s0, _ = lane.local_coordinates(o.position)
+            path_xy, _, _ = lane_path(network, lane_index, s0 - 5.0, o.speed * times[-1] + 10.0, getattr(o, "route", None))
+            s, offset = _project(path_xy, o.position)
+            xy[:, k], heading[:, k] = _along(path_xy, s + o.speed * times, offset * blend)
+        tracks = pdms.AgentTracks(
+            xy=xy, heading=heading, speed=speed,
+            length=np.array([o.LENGTH for o in objects], dtype=np.float64),
+            width=np.array([o.WIDTH for o in objects], dtype=np.float64),
+            valid=np.ones((len(times), len(objects)), dtype=bool),
+            static=np.array([not isinstance(o, Vehicle) for o in objects], dtype=bool),
+        )
+        return tracks, objects
+
+    # ----------------------------------------------------------------- paths
+    def _candidate_paths(self, env) -> list[tuple[np.ndarray, float, bool]]:
+        """(centerline xy, speed limit, dead end) per candidate lane."""
+        network = env.road.network
+        current = self._route_lane(env)
+        lanes = [current]
+        if self.config.adjacent_lanes:
+            lanes += [
+                side for side in network.side_lanes(current)
+                if not network.get_lane(side).forbidden and network.get_lane(side).is_reachable_from(env.vehicle.position)
+            ]
+        return [self._path_from(env, lane_index) for lane_index in lanes]
+
+    @staticmethod
+    def _route_lane(env):
+        """The ego's lane if it lies on the route's roads, else the route lane it is closest to."""
+        ego_lane = env.vehicle.lane_index
+        route_edges = [lane[:2] for lane in env.route_lanes]
+        if ego_lane[:2] in route_edges:
+            return ego_lane
+        network = env.road.network
+        return min(env.route_lanes, key=lambda lane: network.get_lane(lane).distance(env.vehicle.position))
+
+    def _path_from(self, env, lane_index) -> tuple[np.ndarray, float, bool]:
+        """Centerline from 10 m behind the ego along the lane and the route, its speed limit, and whether it
+        ends before the route does (a lane that merges away)."""
+        network = env.road.network
+        route_edges = [lane[:2] for lane in env.route_lanes]
+        start = network.get_lane(lane_index).local_coordinates(env.vehicle.position)[0] - 10.0
+        later = route_edges[route_edges.index(lane_index[:2]) + 1:] if lane_index[:2] in route_edges else []
+        route = [lane_index] + [(a, b, None) for a, b in later]
+        xy, _, ran_out = lane_path(network, lane_index, start, self.config.path_length, route, self.config.path_step)
+        # highway-env joins lanes with heading kinks (roundabout entries); a tracked car overshoots a kink
+        xy = ndimage.gaussian_filter1d(xy, self.config.path_smoothing / self.config.path_step, axis=0, mode="nearest")
+        if ran_out:
+            last = network.get_closest_lane_index(xy[-1])
+            ran_out = last[:2] != route_edges[-1]
+        limit = network.get_lane(lane_index).speed_limit or 30.0
+        return xy, float(limit), ran_out
+
+    # ------------------------------------------------------------------- IDM
+    def _idm_profiles(self, speed0, s0, path_xy, speed_limit, dead_end, agents: pdms.AgentTracks, times) -> np.ndarray:
+        """Arc length along the path (V, T+1) for each target speed, IDM behind the forecast leaders."""
+        cfg = self.config
+        dt = times[1] - times[0]
+        targets = np.array(cfg.speed_fractions) * speed_limit
+        path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
+        curve_speed = self._curve_speed(path_xy, path_s)
+        ego_length, ego_width = 5.0, 2.0
+        if agents.xy.shape[1]:
+            agent_s, agent_d = _project_many(path_xy, path_s, agents.xy)  # (T+1, A)
+            in_way = agent_d < (ego_width + agents.width[None]) / 2 + cfg.corridor_margin
+            rear_of_agent = agent_s - agents.length[None] / 2
+        else:
+            in_way = np.zeros((len(times), 0), dtype=bool)
+            rear_of_agent = np.zeros((len(times), 0))
+        s = np.full(len(targets), s0)
+        v = np.full(len(targets), speed0)
+        out = np.empty((len(targets), len(times)))
+        out[:, 0] = s
+        for k in range(1, len(times)):
+            front = s + ego_length / 2
+            gaps = rear_of_agent[k - 1][None, :] - front[:, None]  # (V, A)
+            candidate = in_way[k - 1][None, :] & (rear_of_agent[k - 1][None, :] > s[:, None] - ego_length / 2)
+            gaps = np.where(candidate, gaps, np.inf)
+            leader_speed = np.zeros_like(gaps)
+            if gaps.shape[1]:
+                leader_speed = np.broadcast_to(agents.speed[k - 1][None, :], gaps.shape)
+            if dead_end:
+                gaps = np.concatenate([gaps, (path_s[-1] - front)[:, None]], axis=1)
+                leader_speed = np.concatenate([leader_speed, np.zeros((len(s), 1))], axis=1)
+            if gaps.shape[1]:
+                lead = np.argmin(gaps, axis=1)
+                gap = np.maximum(gaps[np.arange(len(s)), lead], 0.05)
+                dv = v - leader_speed[np.arange(len(s)), lead]
+            else:
+                gap = np.full(len(s), np.inf)
+                dv = np.zeros(len(s))
+            target = np.minimum(targets, np.interp(s, path_s, curve_speed))
+            acceleration = self._idm(v, target, gap, dv)
+            v_next = np.maximum(v + acceleration * dt, 0.0)
+            s = s + 0.5 * (v + v_next) * dt
+            v = v_next
+            out[:, k] = s
+        return out
+
+    def _curve_speed(self, path_xy: np.ndarray, path_s: np.ndarray) -> np.ndarray:
+        """Highest speed at each path point that keeps lateral acceleration bounded here and, braking at
+        ``curve_deceleration``, at every curve ahead."""
+        cfg = self.config
+        heading = np.unwrap(np.arctan2(*np.diff(path_xy, axis=0).T[::-1]))
+        curvature = np.abs(np.gradient(heading, path_s[:-1])) if len(heading) > 1 else np.zeros(1)
+        curvature = np.append(curvature, curvature[-1])
+        local = np.sqrt(cfg.max_lateral_acceleration / np.maximum(curvature, 1e-6))
+        ahead = path_s[None, :] - path_s[:, None]
+        reachable = np.sqrt(local[None, :] ** 2 + 2.0 * cfg.curve_deceleration * np.maximum(ahead, 0.0))
+        return np.min(np.where(ahead >= 0, reachable, np.inf), axis=1)
+
+    def _idm(self, v, target, gap, dv) -> np.ndarray:
+        cfg = self.config
+        free = 1.0 - np.power(np.clip(v / np.maximum(target, 1e-3), 0.0, None), cfg.idm_exponent)
+        free = np.where(target <= 1e-3, -v / 0.5 / cfg.idm_max_acceleration, free)  # stop proposals brake to 0
+        desired = cfg.idm_min_gap + np.maximum(
+            0.0, v * cfg.idm_headway + v * dv / (2.0 * np.sqrt(cfg.idm_max_acceleration * cfg.idm_comfortable_deceleration))
+        )
+        interaction = np.where(np.isfinite(gap), (desired / gap) ** 2, 0.0)
+        acceleration = cfg.idm_max_acceleration * (free - interaction)
+        return np.clip(acceleration, -cfg.idm_max_deceleration, cfg.idm_max_acceleration)
+
+
+def _state(vehicle) -> np.ndarray:
+    return np.array([vehicle.position[0], vehicle.position[1], vehicle.heading, vehicle.speed])
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * x * (10 - 15 * x + 6 * x * x)
+
+
+def _project(path_xy: np.ndarray, point: np.ndarray) -> tuple[float, float]:
+    """Arc length of the foot of ``point`` on the path and its signed offset (highway-env lateral)."""
+    path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
+    s, _ = _project_many(path_xy, path_s, point[None, None, :])
+    xy, heading = _along(path_xy, s[0], 0.0)
+    normal = np.array([-np.sin(heading[0]), np.cos(heading[0])])
+    return float(s[0, 0]), float(np.dot(point - xy[0], normal))
+
+
+def _project_many(path_xy: np.ndarray, path_s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length and distance of points (..., 2) projected on the polyline."""
+    seg = np.diff(path_xy, axis=0)
+    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    direction = seg / length[:, None]
+    flat = points.reshape(-1, 2)
+    rel = flat[:, None, :] - path_xy[None, :-1]
+    t = np.clip(np.einsum("nsk,sk->ns", rel, direction), 0.0, length[None])
+    foot = path_xy[None, :-1] + t[..., None] * direction[None]
+    dist = np.linalg.norm(flat[:, None] - foot, axis=-1)
+    k = np.argmin(dist, axis=1)
+    n = np.arange(len(flat))
+    return (path_s[k] + t[n, k]).reshape(points.shape[:-1]), dist[n, k].reshape(points.shape[:-1])
+
+
+def _along(path_xy, s, lateral) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and headings at arc lengths ``s`` with a lateral offset (highway-env's lateral axis)."""
+    path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
+    s = np.clip(np.asarray(s, dtype=np.float64), 0.0, path_s[-1])
+    k = np.clip(np.searchsorted(path_s, s, side="right") - 1, 0, len(path_s) - 2)
+    seg = path_xy[k + 1] - path_xy[k]
+    seg_len = np.maximum(np.linalg.norm(seg, axis=-1), 1e-9)
+    direction = seg / seg_len[..., None]
+    xy = path_xy[k] + (s - path_s[k])[..., None] * direction
+    heading = np.arctan2(direction[..., 1], direction[..., 0])
+    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+    return xy + np.asarray(lateral)[..., None] * normal, heading
