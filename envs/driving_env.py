@@ -33,6 +33,13 @@ from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
 EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
 AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "valid")
 BEV_CLASSES = ("background", "drivable", "lane_marking", "vehicle")
+# per-step scores in ``info``: name -> dtype (all scalars)
+STEP_INFO_FIELDS = {
+    "pdms": np.float32, "nc": np.float32, "dac": np.float32, "ep": np.float32,
+    "ttc": np.float32, "comfort": np.float32, "progress": np.float32, "route_progress": np.float32,
+    "speed": np.float32, "distance": np.float32, "collision": np.bool_, "at_fault_collision": np.bool_,
+    "static_collision": np.bool_, "off_road": np.bool_, "route_completed": np.bool_,
+}
 
 
 class InvalidPlanError(ValueError):
@@ -202,7 +209,10 @@ class TrajectoryDrivingEnv(AbstractEnv):
         terminated = bool(scores["collision"] or scores["dac"] == 0.0)
         route_completed = self.route_s >= self.route.length - 1.0
         truncated = bool(not terminated and (route_completed or self.time >= self.config["duration"] - 1e-9))
-        info = {**scores, "route_completed": route_completed, **self._labels()}
+        # numpy scalars, not Python ones: torchrl's info readers need a dtype
+        scores["route_completed"] = route_completed
+        info = {name: np.asarray(scores[name], dtype=dtype) for name, dtype in STEP_INFO_FIELDS.items()}
+        info.update(self._labels())
         return self._observe(), float(scores["reward"]), terminated, truncated, info
 
     def validate_plan(self, action: Any) -> np.ndarray:
@@ -408,6 +418,20 @@ class TrajectoryDrivingEnv(AbstractEnv):
     def _bev_region(self) -> tuple[float, float, float, float]:
         bev = self.config["bev"]
         return bev["x_min"], bev["x_max"], bev["y_min"], bev["y_max"]
+
+    def label_shapes(self) -> dict[str, tuple[tuple[int, ...], type]]:
+        """Shape and dtype of each label in ``info`` (empty when labels are off)."""
+        if not self.config["compute_labels"]:
+            return {}
+        bev = self.config["bev"]
+        size = (
+            int(round((bev["x_max"] - bev["x_min"]) / bev["resolution"])),
+            int(round((bev["y_max"] - bev["y_min"]) / bev["resolution"])),
+        )
+        return {
+            "bev_semantics": (size, np.uint8),
+            "agent_boxes": ((self.config["agents_max"], len(AGENT_FIELDS)), np.float32),
+        }
 
     def _labels(self) -> dict:
         if not self.config["compute_labels"]:
