@@ -153,8 +153,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self.ego_history = [self.vehicle.state]
         self.last_acceleration = 0.0
         self.last_yaw_rate = 0.0
-        obs = self._observe()
-        return obs, self._labels()
+        self._plan_reference()
+        return self._observe(), self._labels()
 
     def _road_key(self) -> str:
         """What the road network depends on; scenarios whose road depends on config extend it."""
@@ -205,6 +205,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self.last_yaw_rate = -(segment[0, -1, 2] - segment[0, -2, 2]) / self.dt
         scores = self._score_segment(segment, tracked, np.array(agent_states))
         self._after_step()
+        self._plan_reference()
 
         terminated = bool(scores["collision"] or scores["dac"] == 0.0)
         route_completed = self.route_s >= self.route.length - 1.0
@@ -343,14 +344,29 @@ class TrajectoryDrivingEnv(AbstractEnv):
             "distance": float(np.sum(np.linalg.norm(np.diff(segment[0, :, :2], axis=0), axis=1))),
         }
 
+    def _needs_reference_plan(self) -> bool:
+        return self.config["expert_plan_label"] or self.config["reward"]["progress_reference"] == "pdm_closed"
+
+    def _plan_reference(self) -> None:
+        """The PDM-Closed plan from the current state, when a label or the reward needs it (one plan serves both)."""
+        self._reference_plan = None
+        if self._needs_reference_plan():
+            from envs.pdm_closed import PDMClosedPlanner  # the planner imports this module
+
+            self._reference_plan = PDMClosedPlanner.for_env(self).plan(self)
+
     def _reference_progress(self, duration: float) -> float:
+        """Route progress [m] the reference makes over ``duration`` seconds from the segment's start."""
         mode = self.config["reward"]["progress_reference"]
         if mode == "speed_limit":
             return float(self.route.speed_limit_at(self.route_s)) * duration
         if mode == "pdm_closed":
-            from envs.pdm_closed import PDMClosedPlanner
-
-            return PDMClosedPlanner.for_env(self).reference_progress(self, duration)
+            plan = self._reference_plan
+            k = int(round(duration / self.dt))
+            s, _ = self.route.project(plan.rollouts[plan.best, k, :2], near_s=self.route_s)
+            # as NAVSIM, the reference's progress counts only if it is itself collision-free and on-road
+            valid = plan.scores.nc[plan.best] * plan.scores.dac[plan.best]
+            return max(float(s) - self.route_s, 0.0) * float(valid)
         raise ConfigError(f"reward.progress_reference must be 'speed_limit' or 'pdm_closed', got '{mode}'")
 
     # ------------------------------------------------------- observations
@@ -421,22 +437,26 @@ class TrajectoryDrivingEnv(AbstractEnv):
 
     def label_shapes(self) -> dict[str, tuple[tuple[int, ...], type]]:
         """Shape and dtype of each label in ``info`` (empty when labels are off)."""
+        shapes = {"expert_plan": ((PLAN_STEPS, 3), np.float32)} if self.config["expert_plan_label"] else {}
         if not self.config["compute_labels"]:
-            return {}
+            return shapes
         bev = self.config["bev"]
         size = (
             int(round((bev["x_max"] - bev["x_min"]) / bev["resolution"])),
             int(round((bev["y_max"] - bev["y_min"]) / bev["resolution"])),
         )
         return {
+            **shapes,
             "bev_semantics": (size, np.uint8),
             "agent_boxes": ((self.config["agents_max"], len(AGENT_FIELDS)), np.float32),
         }
 
     def _labels(self) -> dict:
+        labels = {"expert_plan": self._reference_plan.plan} if self.config["expert_plan_label"] else {}
         if not self.config["compute_labels"]:
-            return {}
+            return labels
         return {
+            **labels,
             "bev_semantics": self.bev_semantics(),
             "agent_boxes": self.agent_rows(np.inf, self._bev_region()),
         }

@@ -44,6 +44,7 @@ class IDMPolicy:
         for k in range(PLAN_STEPS * every):
             clone.act()
             clone.step(dt)
+            clone.speed = max(clone.speed, 0.0)  # highway-env's IDM brakes into reverse when stopped too close
             if (k + 1) % every == 0:
                 poses.append((clone.position.copy(), clone.heading))
         xy, heading = world_to_ego(np.array([p for p, _ in poses]), np.array([h for _, h in poses]),

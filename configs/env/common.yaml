@@ -15,6 +15,7 @@ bev:                          # ego-frame BEV label grid; cell (i, j) centre: x 
   y_max: 32.0                 # [m] left
   resolution: 1.0             # [m]
 compute_labels: true          # bev_semantics / agent_boxes in info (off for pure RL throughput)
+expert_plan_label: false      # info["expert_plan"]: the PDM-Closed plan from the observed state (costs one plan per step)
 plan:
   invalid: raise              # raise | clip: what to do with a physically absurd plan (non-finite always raises)
   max_speed: 45.0             # [m/s] implied by consecutive poses
