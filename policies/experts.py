@@ -23,9 +23,9 @@ class IDMPolicy:
 
     def reset(self, env) -> None:
         ego = env.vehicle
+        # as highway-env's own vehicles, the desired speed is the speed at the start
         self.shadow = IDMVehicle(env.road, ego.position, ego.heading, ego.speed, target_speed=ego.speed,
                                  route=list(env.route_lanes))
-        self.shadow.target_speed = env.route.speed_limit_at(0.0)
 
     def act(self, observation: dict, env) -> np.ndarray:
         ego = env.vehicle
