@@ -39,7 +39,7 @@ class PDMClosedConfig:
     speed_fractions: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)  # of the lane's speed limit
     adjacent_lanes: bool = True  # also propose the lanes left and right of the current one
     path_length: float = 200.0  # [m] of centerline per proposal
-    path_step: float = 1.0  # [m] centerline sampling
+    path_step: float = 2.0  # [m] centerline sampling
     path_smoothing: float = 2.0  # [m] Gaussian smoothing of the centerline
     lateral_blend_time: float = 1.5  # [s] to remove the offset from a proposal's centerline
     idm_max_acceleration: float = 1.5  # [m/s^2] nuPlan PDM-Closed IDM
@@ -238,10 +238,11 @@ class PDMClosedPlanner:
         heading = np.unwrap(np.arctan2(*np.diff(path_xy, axis=0).T[::-1]))
         curvature = np.abs(np.gradient(heading, path_s[:-1])) if len(heading) > 1 else np.zeros(1)
         curvature = np.append(curvature, curvature[-1])
-        local = np.sqrt(cfg.max_lateral_acceleration / np.maximum(curvature, 1e-6))
-        ahead = path_s[None, :] - path_s[:, None]
-        reachable = np.sqrt(local[None, :] ** 2 + 2.0 * cfg.curve_deceleration * np.maximum(ahead, 0.0))
-        return np.min(np.where(ahead >= 0, reachable, np.inf), axis=1)
+        local_squared = cfg.max_lateral_acceleration / np.maximum(curvature, 1e-6)
+        # v(s_i)^2 = min_{j >= i} v_j^2 + 2 b (s_j - s_i): a reversed running minimum
+        budget = local_squared + 2.0 * cfg.curve_deceleration * path_s
+        ahead_min = np.minimum.accumulate(budget[::-1])[::-1]
+        return np.sqrt(np.maximum(ahead_min - 2.0 * cfg.curve_deceleration * path_s, 0.0))
 
     def _idm(self, v, target, gap, dv) -> np.ndarray:
         cfg = self.config
