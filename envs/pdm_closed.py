@@ -81,13 +81,15 @@ class PDMClosedPlanner:
         dt = env.dt
         steps = int(round(PLAN_STEPS * PLAN_DT / dt))
         times = np.arange(steps + 1) * dt
-        agents, objects = self.forecast(env, times)
+        # forecasts run past the horizon by the longest TTC look-ahead, as NAVSIM's do
+        beyond = int(np.ceil(max(env.pdm_config.ttc_horizons) / dt))
+        agents = self.forecast(env, np.arange(steps + beyond + 1) * dt)
         paths = self._candidate_paths(env)
         proposals_world, headings = [], []
         blend = 1.0 - _smoothstep(times / cfg.lateral_blend_time)
         for path_xy, speed_limit, dead_end in paths:
             s, offset0 = _project(path_xy, ego.position)
-            s_t = self._idm_profiles(ego.speed, s, path_xy, speed_limit, dead_end, agents, times)
+            s_t = self._idm_profiles(ego.speed, s, path_xy, speed_limit, dead_end, agents, times, env.pdm_config)
             for s_profile in s_t:
                 xy, heading = _along(path_xy, s_profile, offset0 * blend)
                 proposals_world.append(xy)
@@ -97,7 +99,7 @@ class PDMClosedPlanner:
         every = int(round(PLAN_DT / dt))
         plan_xy = proposals_world[:, every::every][:, :PLAN_STEPS]
         tracker = TrackerConfig(dt=dt, vehicle_length=ego.LENGTH)
-        start = np.repeat(ego.state[None] if hasattr(ego, "state") else _state(ego)[None], len(plan_xy), axis=0)
+        start = np.repeat(ego.state[None], len(plan_xy), axis=0)
         rolled = rollout(start, plan_xy, steps, tracker)
         scores = pdms.pdm_score(rolled, agents, env.road_map, env.route, None, env.pdm_config)
         best = int(np.argmax(scores.score))
@@ -113,7 +115,7 @@ class PDMClosedPlanner:
         return max(float(s) - env.route_s, 0.0)
 
     # ------------------------------------------------------------- forecasts
-    def forecast(self, env, times: np.ndarray) -> tuple[pdms.AgentTracks, list]:
+    def forecast(self, env, times: np.ndarray) -> pdms.AgentTracks:
         """Constant-speed forecasts along each vehicle's (target) lane and route."""
         ego = env.vehicle
         network = env.road.network
@@ -136,14 +138,13 @@ class PDMClosedPlanner:
             path_xy, _, _ = lane_path(network, lane_index, s0 - 5.0, o.speed * times[-1] + 10.0, getattr(o, "route", None))
             s, offset = _project(path_xy, o.position)
             xy[:, k], heading[:, k] = _along(path_xy, s + o.speed * times, offset * blend)
-        tracks = pdms.AgentTracks(
+        return pdms.AgentTracks(
             xy=xy, heading=heading, speed=speed,
             length=np.array([o.LENGTH for o in objects], dtype=np.float64),
             width=np.array([o.WIDTH for o in objects], dtype=np.float64),
             valid=np.ones((len(times), len(objects)), dtype=bool),
             static=np.array([not isinstance(o, Vehicle) for o in objects], dtype=bool),
         )
-        return tracks, objects
 
     # ----------------------------------------------------------------- paths
     def _candidate_paths(self, env) -> list[tuple[np.ndarray, float, bool]]:
@@ -186,14 +187,15 @@ class PDMClosedPlanner:
         return xy, float(limit), ran_out
 
     # ------------------------------------------------------------------- IDM
-    def _idm_profiles(self, speed0, s0, path_xy, speed_limit, dead_end, agents: pdms.AgentTracks, times) -> np.ndarray:
+    def _idm_profiles(self, speed0, s0, path_xy, speed_limit, dead_end, agents: pdms.AgentTracks, times,
+                      pdm_config: pdms.PDMConfig) -> np.ndarray:
         """Arc length along the path (V, T+1) for each target speed, IDM behind the forecast leaders."""
         cfg = self.config
         dt = times[1] - times[0]
         targets = np.array(cfg.speed_fractions) * speed_limit
         path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
         curve_speed = self._curve_speed(path_xy, path_s)
-        ego_length, ego_width = 5.0, 2.0
+        ego_length, ego_width = pdm_config.ego_length, pdm_config.ego_width
         if agents.xy.shape[1]:
             agent_s, agent_d = _project_many(path_xy, path_s, agents.xy)  # (T+1, A)
             in_way = agent_d < (ego_width + agents.width[None]) / 2 + cfg.corridor_margin
@@ -254,10 +256,6 @@ class PDMClosedPlanner:
         interaction = np.where(np.isfinite(gap), (desired / gap) ** 2, 0.0)
         acceleration = cfg.idm_max_acceleration * (free - interaction)
         return np.clip(acceleration, -cfg.idm_max_deceleration, cfg.idm_max_acceleration)
-
-
-def _state(vehicle) -> np.ndarray:
-    return np.array([vehicle.position[0], vehicle.position[1], vehicle.heading, vehicle.speed])
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
