@@ -33,6 +33,7 @@ from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
 EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
 AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "valid")
 BEV_CLASSES = ("background", "drivable", "lane_marking", "vehicle")
+ROUTE_END_TOLERANCE = 1.0  # [m]
 # per-step scores in ``info``: name -> dtype (all scalars)
 STEP_INFO_FIELDS = {
     "pdms": np.float32, "nc": np.float32, "dac": np.float32, "ep": np.float32,
@@ -208,10 +209,9 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self._plan_reference()
 
         terminated = bool(scores["collision"] or scores["dac"] == 0.0)
-        route_completed = self.route_s >= self.route.length - 1.0
+        route_completed = bool(scores["route_completed"])
         truncated = bool(not terminated and (route_completed or self.time >= self.config["duration"] - 1e-9))
         # numpy scalars, not Python ones: torchrl's info readers need a dtype
-        scores["route_completed"] = route_completed
         info = {name: np.asarray(scores[name], dtype=dtype) for name, dtype in STEP_INFO_FIELDS.items()}
         info.update(self._labels())
         return self._observe(), float(scores["reward"]), terminated, truncated, info
@@ -254,16 +254,17 @@ class TrajectoryDrivingEnv(AbstractEnv):
         for k in range(PLAN_STEPS):  # shorten each step to the speed limit, keeping its direction
             step = out[k, :2] - previous
             length = np.linalg.norm(step)
-            cap = limits["max_speed"] * PLAN_DT
+            cap = limits["max_speed"] * PLAN_DT * (1.0 - 1e-9)  # strictly inside, so the clipped plan validates
             if length > cap:
                 out[k, :2] = previous + step * (cap / length)
             previous = out[k, :2]
         return out
 
     # ---------------------------------------------------------------- scoring
-    def _nearby_objects(self) -> list:
+    def _nearby_objects(self, reach: float | None = None) -> list:
+        """Other vehicles and obstacles within ``reach`` (default: the perception range)."""
         ego = self.vehicle
-        reach = self.config["perception_range"]
+        reach = self.config["perception_range"] if reach is None else reach
         return [
             o
             for o in self.road.vehicles + self.road.objects
@@ -335,7 +336,9 @@ class TrajectoryDrivingEnv(AbstractEnv):
             "ttc": ttc,
             "comfort": comfort,
             "progress": progress,
-            "route_progress": min(self.route_s / self.route.length, 1.0),
+            # a route counts as done within ROUTE_END_TOLERANCE of its end
+            "route_progress": min(self.route_s / (self.route.length - ROUTE_END_TOLERANCE), 1.0),
+            "route_completed": self.route_s >= self.route.length - ROUTE_END_TOLERANCE,
             "collision": collided,
             "at_fault_collision": at_fault,
             "static_collision": static_hit,
@@ -387,7 +390,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
     def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""
         ego = self.vehicle
-        objects = self._nearby_objects()
+        objects = self._nearby_objects(reach)
         rows = np.zeros((self.config["agents_max"], len(AGENT_FIELDS)), dtype=np.float32)
         if not objects:
             return rows

@@ -36,6 +36,7 @@ class TrackerConfig:
     lookahead_time: float = 0.6  # [s] pure-pursuit target point ahead on the reference
     min_lookahead: float = 2.0  # [m] keeps pure pursuit well-posed at low speed
     k_position: float = 1.0  # [1/s] longitudinal position error -> speed correction
+    max_speed: float = 40.0  # [m/s] highway-env's Vehicle.MAX_SPEED
     max_steering: float = np.pi / 3  # [rad] highway-env's ControlledVehicle.MAX_STEERING_ANGLE
     min_acceleration: float = -8.0  # [m/s^2]
     max_acceleration: float = 5.0  # [m/s^2]
@@ -136,6 +137,8 @@ def slip_angle(steering: np.ndarray) -> np.ndarray:
 def bicycle_step(state: np.ndarray, acceleration: np.ndarray, steering: np.ndarray, config: TrackerConfig) -> np.ndarray:
     """highway-env's kinematic bicycle (Vehicle.step), batched."""
     x, y, heading, speed = state.T
+    # Vehicle.clip_actions: above MAX_SPEED the acceleration is pulled back towards it
+    acceleration = np.where(speed > config.max_speed, np.minimum(acceleration, config.max_speed - speed), acceleration)
     beta = slip_angle(steering)
     dt = config.dt
     out = np.empty_like(state)
