@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 
+from envs.driving_env import ROUTE_END_TOLERANCE
 from envs import metrics
 from envs.evaluate import EpisodeTask, build_policy, episode_tasks, main, resolve_env_configs, run_episodes
 from envs.metrics import EpisodeRecord, episode_record, summarize
@@ -123,7 +124,7 @@ def test_same_seeds_give_identical_records():
     assert timing_free[0] == timing_free[1]
     first = runs[0][0]
     assert (first.steps, first.duration, first.distance) == (6, pytest.approx(3.0), pytest.approx(60.0))
-    assert first.route_completion == pytest.approx(60.0 / 390.0, rel=1e-3)
+    assert first.route_completion == pytest.approx(60.0 / (390.0 - ROUTE_END_TOLERANCE), rel=1e-3)
     assert first.timed_out and not first.completed and first.failure is None
 
 
@@ -156,7 +157,7 @@ def test_failing_policies_fail_their_episodes_and_the_run_goes_on(broken_policie
     raised, nan, fine = run_episodes(merge_tasks("raises", 1) + merge_tasks("nan", 1)
                                      + merge_tasks("constant-velocity", 1), SHORT, workers=1)
     assert raised.failure == "step 2: RaisesAtStepTwo.act raised RuntimeError: planner blew up"
-    assert raised.steps == 2 and raised.route_completion == pytest.approx(20.0 / 390.0, rel=1e-3)
+    assert raised.steps == 2 and raised.route_completion == pytest.approx(20.0 / (390.0 - ROUTE_END_TOLERANCE), rel=1e-3)
     assert "non-finite" in nan.failure and nan.failure.startswith("step 0:")
     assert nan.steps == 0 and nan.pdms is None and nan.route_completion == 0.0
     assert fine.failure is None and fine.steps == 6
@@ -207,7 +208,7 @@ def test_cli_writes_metrics_report_and_episode_rows(tmp_path, capsys):
     assert saved["command"][-5:] == ["duration=3", "--workers", "2", "--out", str(tmp_path)]
     assert saved["git_revision"]
     merge = saved["aggregates"]["constant-velocity"]["merge"]
-    assert merge["rc"] == pytest.approx(60.0 / 390.0, rel=1e-3) and merge["episodes"] == 1
+    assert merge["rc"] == pytest.approx(60.0 / (390.0 - ROUTE_END_TOLERANCE), rel=1e-3) and merge["episodes"] == 1
 
     with open(run_dir / "episodes.csv") as f:
         rows = list(csv.DictReader(f))
