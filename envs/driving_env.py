@@ -467,7 +467,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
 
 def _points_in_boxes(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
     """(A, N) whether each point lies inside each box given by its 4 ordered corners."""
-    origin = corners[:, 3]  # rear-left: edges to front-left and rear-right span the box
+    origin = corners[:, 3]  # the corner whose edges to corners 0 and 2 span the box
     u = corners[:, 0] - origin
     v = corners[:, 2] - origin
     d = points[None, :, :] - origin[:, None, :]

@@ -1,5 +1,5 @@
 # veteranad/intersection-v0: unsignalized four-way crossing, the ego comes from the south.
-destinations: [o1, o2, o3]    # right, straight, left; one per seed
+destinations: [o1, o2, o3]    # left, straight, right; one per seed
 initial_vehicle_count: 10
 spawn_probability: 0.6        # per 0.5 s step, a new vehicle at an entry
 duration: 20                  # [s]
