@@ -28,6 +28,7 @@ from envs import pdms
 from envs.config import ConfigError, load_yaml, merge
 from envs.frames import box_corners, vector_world_to_ego, world_to_ego, ego_to_world
 from envs.road_map import RoadMap, Route, lanes_to
+from envs.sensors import load_rig
 from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
 
 EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
@@ -115,12 +116,17 @@ class TrajectoryDrivingEnv(AbstractEnv):
         )
         self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
         n = self.config["agents_max"]
-        self.observation_space = gym.spaces.Dict(
-            {
-                "ego_status": gym.spaces.Box(-np.inf, np.inf, (len(EGO_STATUS_FIELDS),), np.float32),
-                "agents": gym.spaces.Box(-np.inf, np.inf, (n, len(AGENT_FIELDS)), np.float32),
-            }
-        )
+        spaces = {
+            "ego_status": gym.spaces.Box(-np.inf, np.inf, (len(EGO_STATUS_FIELDS),), np.float32),
+            "agents": gym.spaces.Box(-np.inf, np.inf, (n, len(AGENT_FIELDS)), np.float32),
+        }
+        cameras = self.config["cameras"]
+        if not hasattr(self, "rig") or self._rig_config != cameras:  # a rig precomputes its rays: build it once
+            self.rig = load_rig(cameras) if cameras else None
+            self._rig_config = cameras
+        if self.rig is not None:
+            spaces.update(self.rig.observation_spaces())
+        self.observation_space = gym.spaces.Dict(spaces)
         self.observation_type = self.action_type = None
 
     @property
@@ -154,6 +160,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self.ego_history = [self.vehicle.state]
         self.last_acceleration = 0.0
         self.last_yaw_rate = 0.0
+        self._object_ids: dict[int, int] = {}  # stable per-episode ids, so each car keeps its colour
         self._plan_reference()
         return self._observe(), self._labels()
 
@@ -385,28 +392,51 @@ class TrajectoryDrivingEnv(AbstractEnv):
         command = np.zeros(3, dtype=np.float32)
         command[self.driving_command()] = 1.0
         status = np.concatenate([[ego.speed, self.last_acceleration, self.last_yaw_rate], command]).astype(np.float32)
-        return {"ego_status": status, "agents": self.agent_rows(self.config["perception_range"])}
+        observation = {"ego_status": status, "agents": self.agent_rows(self.config["perception_range"])}
+        if self.rig is not None:
+            observation.update(self._camera_observation())
+        return observation
 
     def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""
+        rows = np.zeros((self.config["agents_max"], len(AGENT_FIELDS)), dtype=np.float32)
+        boxes, _ = self._object_boxes(reach, region)
+        rows[: len(boxes)] = boxes[: len(rows)]
+        return rows
+
+    def _object_boxes(self, reach: float, region: tuple[float, float, float, float] | None = None
+                      ) -> tuple[np.ndarray, list]:
+        """Ego-frame rows (N, 8) of all objects within ``reach`` (and region), nearest first, and the objects."""
         ego = self.vehicle
         objects = self._nearby_objects(reach)
-        rows = np.zeros((self.config["agents_max"], len(AGENT_FIELDS)), dtype=np.float32)
         if not objects:
-            return rows
-        xy_world = np.array([o.position for o in objects])
-        heading_world = np.array([o.heading for o in objects])
-        xy, heading = world_to_ego(xy_world, heading_world, ego.position, ego.heading)
+            return np.zeros((0, len(AGENT_FIELDS)), dtype=np.float32), []
+        xy, heading = world_to_ego(np.array([o.position for o in objects]), np.array([o.heading for o in objects]),
+                                   ego.position, ego.heading)
         velocity = vector_world_to_ego(np.array([o.velocity for o in objects]), ego.heading)
         distance = np.linalg.norm(xy, axis=1)
         keep = distance < reach
         if region is not None:
             x_min, x_max, y_min, y_max = region
             keep &= (xy[:, 0] >= x_min) & (xy[:, 0] < x_max) & (xy[:, 1] >= y_min) & (xy[:, 1] < y_max)
-        order = [k for k in np.argsort(distance) if keep[k]][: len(rows)]
-        for row, k in enumerate(order):
-            rows[row] = [xy[k, 0], xy[k, 1], heading[k], objects[k].LENGTH, objects[k].WIDTH, *velocity[k], 1.0]
-        return rows
+        order = [k for k in np.argsort(distance) if keep[k]]
+        rows = np.array(
+            [[xy[k, 0], xy[k, 1], heading[k], objects[k].LENGTH, objects[k].WIDTH, *velocity[k], 1.0] for k in order],
+            dtype=np.float32,
+        ).reshape(-1, len(AGENT_FIELDS))
+        return rows, [objects[k] for k in order]
+
+    # ----------------------------------------------------------------- cameras
+    def _camera_observation(self) -> dict:
+        """Images of every object in perception range (not only the agents_max nearest), each in its own colour."""
+        boxes, objects = self._object_boxes(self.config["perception_range"])
+        ids = np.array([self._object_ids.setdefault(id(o), len(self._object_ids)) for o in objects], dtype=np.int64)
+        ego = self.vehicle
+        return {
+            "images": self.rig.render(self.road_map, ego.position, ego.heading, boxes, ids=ids),
+            "camera_intrinsics": self.rig.intrinsics(),
+            "camera_to_ego": self.rig.camera_to_ego(),
+        }
 
     # ----------------------------------------------------------------- labels
     def bev_grid(self) -> np.ndarray:

@@ -177,12 +177,15 @@ class PDMClosedPlanner:
         start = network.get_lane(lane_index).local_coordinates(env.vehicle.position)[0] - 10.0
         later = route_edges[route_edges.index(lane_index[:2]) + 1:] if lane_index[:2] in route_edges else []
         route = [lane_index] + [(a, b, None) for a, b in later]
-        xy, _, ran_out = lane_path(network, lane_index, start, self.config.path_length, route, self.config.path_step)
+        xy, heading, ran_out = lane_path(network, lane_index, start, self.config.path_length, route,
+                                         self.config.path_step)
+        if ran_out and network.get_closest_lane_index(xy[-1])[:2] == route_edges[-1]:
+            # the road ends where the route does: drive on through the end instead of stopping at it
+            extra = np.arange(1, int(self.config.path_length / self.config.path_step) + 1) * self.config.path_step
+            xy = np.concatenate([xy, xy[-1] + extra[:, None] * np.array([np.cos(heading[-1]), np.sin(heading[-1])])])
+            ran_out = False
         # highway-env joins lanes with heading kinks (roundabout entries); a tracked car overshoots a kink
         xy = ndimage.gaussian_filter1d(xy, self.config.path_smoothing / self.config.path_step, axis=0, mode="nearest")
-        if ran_out:
-            last = network.get_closest_lane_index(xy[-1])
-            ran_out = last[:2] != route_edges[-1]
         limit = network.get_lane(lane_index).speed_limit or 30.0
         return xy, float(limit), ran_out
 

@@ -40,6 +40,15 @@ def scenario_seeds(config: dict, split: str, count: int) -> list[int]:
     return list(range(start, start + count))
 
 
+class TrafficVehicle(IDMVehicle):
+    """highway-env's IDM+MOBIL vehicle that never reverses: stopped close behind a yielding car, its IDM
+    deceleration drives the speed negative and the car backs into whoever is behind it."""
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.speed = max(self.speed, 0.0)
+
+
 def _clear_of(road: Road, position: np.ndarray, gap: float) -> bool:
     return all(np.linalg.norm(v.position - position) >= gap for v in road.vehicles)
 
@@ -136,7 +145,7 @@ class RoundaboutScenario(TrajectoryDrivingEnv, RoundaboutEnv):
         return lanes, length
 
 
-class IntersectionIDMVehicle(IDMVehicle):
+class IntersectionIDMVehicle(TrafficVehicle):
     """highway-env's intersection overrides IDM constants on the class it is given; give it its own."""
 
 

@@ -5,6 +5,7 @@ policy_frequency: 2           # [Hz] one plan every 0.5 s
 duration: 40                  # [s] time limit of an episode (truncation)
 route_length: 600             # [m] the episode's route, from the ego's start
 vehicles_count: 20            # other vehicles at reset
+other_vehicles_type: envs.scenarios.TrafficVehicle   # highway-env's IDMVehicle, kept from reversing
 other_vehicles_check_collisions: false   # as highway-fast: only the ego checks collisions (O(N) not O(N^2))
 perception_range: 80.0        # [m] agents farther than this are not observed nor scored
 agents_max: 16                # rows of `agents` / `agent_boxes`
@@ -14,6 +15,7 @@ bev:                          # ego-frame BEV label grid; cell (i, j) centre: x 
   y_min: -32.0                # [m] right
   y_max: 32.0                 # [m] left
   resolution: 1.0             # [m]
+cameras: tiny                 # camera rig (configs/env/cameras/<name>.yaml), or null for no images
 compute_labels: true          # bev_semantics / agent_boxes in info (off for pure RL throughput)
 expert_plan_label: false      # info["expert_plan"]: the PDM-Closed plan from the observed state (costs one plan per step)
 plan:

@@ -3,6 +3,6 @@ lanes_count: 4
 vehicles_count: 30
 vehicles_density: 1.5
 route_length: 700             # [m]
-duration: 40                  # [s]
+duration: 45                  # [s]
 ego_speed: 25.0               # [m/s] at reset
 speed_limit: 30.0             # [m/s]

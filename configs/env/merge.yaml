@@ -2,5 +2,5 @@
 highway_vehicles: 6           # vehicles on the main road at reset
 ramp_vehicles: 2              # vehicles on the access ramp at reset
 route_length: 390             # [m] to the end of the road
-duration: 25                  # [s]
+duration: 30                  # [s]
 ego_speed: 20.0               # [m/s] highway-env merge lanes are limited to 20 m/s
