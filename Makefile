@@ -23,6 +23,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) benchmarks/env_throughput.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/render_cost.py
 
 clean-venv:
 	rm -rf $(VENV)
