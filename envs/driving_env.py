@@ -171,7 +171,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
     def _spawn_ego(self, lane_index, longitudinal: float, speed: float) -> PlanFollowingVehicle:
         lane = self.road.network.get_lane(lane_index)
         ego = PlanFollowingVehicle(
-            self.road, lane.position(longitudinal, 0.0), lane.heading_at(longitudinal), speed, TrackerConfig(dt=self.dt)
+            self.road, lane.position(longitudinal, 0.0), lane.heading_at(longitudinal), speed, self.tracker_config
         )
         self.road.vehicles.insert(0, ego)
         self.vehicle = ego
