@@ -2,13 +2,13 @@
 
 One table, all rows measured in this run (timings are ratios, never asserts):
 
-- ``veteranad/highway-v0`` driven by the constant-velocity policy, with labels
-  (BEV semantics + agent boxes in ``info``) and without;
+- each ``veteranad/*`` scenario driven by the constant-velocity policy: bare,
+  with labels (BEV semantics + agent boxes in ``info``), and with labels and
+  the tiny camera rig (the default); highway rows also as a ratio to raw;
 - raw highway-env ``highway-fast-v0`` configured with the same lanes, vehicles,
   density, ego spacing, duration and 10 Hz simulation, ``policy_frequency=2`` so
   one step covers the same 0.5 s, ``ContinuousAction`` and its default
   Kinematics observation, driven by zero actions;
-- the other scenarios (ours only).
 
 Each row: a warm-up, then a fixed number of policy steps, resets (when an
 episode ends) included in the timed loop.  Usage::
@@ -63,8 +63,16 @@ def time_env(env: gym.Env, act: Callable, reset_hook: Callable, steps: int, warm
     return {"steps_per_s": steps / wall, "resets": resets, "wall": wall}
 
 
-def ours(scenario: str, compute_labels: bool):
-    env = gym.make(env_id(scenario), config={"compute_labels": compute_labels})
+# what each row of ours turns on: no extras, labels, labels + the tiny camera rig (the default)
+VARIANTS = {
+    "bare": {"compute_labels": False, "cameras": None},
+    "labels": {"compute_labels": True, "cameras": None},
+    "labels+cameras": {"compute_labels": True, "cameras": "tiny"},
+}
+
+
+def ours(scenario: str, overrides: dict):
+    env = gym.make(env_id(scenario), config=overrides)
     policy = make_policy("constant-velocity")
     return env, (lambda obs, e: policy.act(obs, e.unwrapped)), (lambda e: policy.reset(e.unwrapped))
 
@@ -103,16 +111,11 @@ def main() -> None:
     rows = []
     raw = time_env(*raw_highway(), args.steps, args.warmup, args.seed)
     rows.append(("highway-env highway-fast-v0 (same traffic, zero action)", raw, None))
-    for labels in (True, False):
-        r = time_env(*ours("highway", labels), args.steps, args.warmup, args.seed)
-        rows.append((f"veteranad/highway-v0 constant-velocity labels={str(labels).lower()}", r,
-                     r["steps_per_s"] / raw["steps_per_s"]))
     for scenario in SCENARIOS:
-        if scenario == "highway":
-            continue
-        for labels in (True, False):
-            r = time_env(*ours(scenario, labels), args.steps, args.warmup, args.seed)
-            rows.append((f"veteranad/{scenario}-v0 constant-velocity labels={str(labels).lower()}", r, None))
+        for variant, overrides in VARIANTS.items():
+            r = time_env(*ours(scenario, overrides), args.steps, args.warmup, args.seed)
+            ratio = r["steps_per_s"] / raw["steps_per_s"] if scenario == "highway" else None
+            rows.append((f"veteranad/{scenario}-v0 constant-velocity {variant}", r, ratio))
 
     width = max(len(name) for name, _, _ in rows)
     print(f"env throughput: {args.steps} timed steps per row after {args.warmup} warm-up steps, "
