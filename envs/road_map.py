@@ -131,19 +131,21 @@ class RoadMap:
     def _jumps(self):
         """Joints where highway-env's next lane starts metres away from, and at an angle to, the end of
         the lane before it (every roundabout entry and exit): a car following the route there swings its
-        corners past both lanes, where a real road is paved.  U-turns and plain lane shifts (the merge
-        ramp's end) are not joints."""
-        jumps = []
+        corners past both lanes, where a real road is paved.  Only the nearest lane of each road is
+        joined; U-turns and plain lane shifts (the merge ramp's end) are not joints."""
+        best: dict = {}
         for index, lane in zip(self.lane_indices, self.lanes):
             end_xy, end_h = lane_centerline(lane, np.array([lane.length]))
             for next_to in self.network.graph.get(index[1], {}):
                 next_id, _ = self.network.next_lane_given_next_road(*index, next_to, None, end_xy[0])
-                start_xy, start_h = lane_centerline(self.network.get_lane((index[1], next_to, next_id)), np.array([0.0]))
+                following = self.network.get_lane((index[1], next_to, next_id))
+                start_xy, start_h = lane_centerline(following, np.array([0.0]))
                 gap = float(np.linalg.norm(start_xy[0] - end_xy[0]))
                 kink = abs((start_h[0] - end_h[0] + np.pi) % (2 * np.pi) - np.pi)
-                if gap > 0.5 and np.radians(5) < kink < np.radians(90):
-                    jumps.append(((end_xy[0], end_h[0]), (start_xy[0], start_h[0]), lane.width_at(lane.length) / 2))
-        return jumps
+                key = (index[:2], next_to)
+                if gap > 0.5 and np.radians(5) < kink < np.radians(90) and gap < best.get(key, (np.inf,))[0]:
+                    best[key] = (gap, (end_xy[0], end_h[0]), (start_xy[0], start_h[0]), lane.width_at(lane.length) / 2)
+        return [(end, start, half) for _, end, start, half in best.values()]
 
     def _pave(self, end: tuple, start: tuple, half_width: float) -> None:
         """Mark drivable the band swept from one lane cross-section to another."""
