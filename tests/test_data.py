@@ -1,0 +1,332 @@
+"""Demonstration storage (rl_veteranad.data): bit-exact shards, resumable collection, corruption detection,
+the future-plan target, config refusal and batched reading.
+
+Collections are tiny: two scenarios, three 6 s episodes each (12 plan steps, so 5 frames an episode),
+two episodes per shard, in-process unless a test says otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import envs  # noqa: F401  (registers the scenarios)
+from envs.scenarios import SCENARIOS, env_id
+from policies import make_policy
+from rl_veteranad import data
+from rl_veteranad.data import (
+    DatasetError,
+    collect,
+    env_config_hash,
+    kept_frames,
+    load_dataset,
+    load_shard,
+    write_shard,
+)
+
+ENV = {"duration": 6}
+RUN = {"env_overrides": ENV, "scenarios": ["highway", "merge"], "seeds_per_scenario": 3, "split": "train",
+       "workers": 1, "shard_size": 2, "progress": False}
+FRAMES_PER_EPISODE = 12 - 7  # 6 s = 12 plan steps; the last 4 s (8 steps) have no full future: 12 - 8 + 1
+
+
+def all_frames(dataset):
+    return dataset.get_batch(torch.arange(len(dataset)))
+
+
+def assert_same_frames(a, b):
+    assert len(a) == len(b)
+    fa, fb = all_frames(a), all_frames(b)
+    assert sorted(fa.keys()) == sorted(fb.keys())
+    for key in fa.keys():  # noqa: SIM118 (iterating a TensorDict walks its batch, not its keys)
+        assert torch.equal(fa[key], fb[key]), key
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    """An uninterrupted collection: the reference the other runs must reproduce."""
+    root = tmp_path_factory.mktemp("clean")
+    summary = collect(root, **RUN)
+    return root, summary
+
+
+def copy_dataset(root, tmp_path):
+    target = tmp_path / "copy"
+    shutil.copytree(root, target)
+    return target
+
+
+# --------------------------------------------------------------------- shards
+def test_shard_round_trips_bit_exactly(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    frames = {
+        "images": torch.randint(0, 256, (7, 3, 3, 9, 16), dtype=torch.uint8, generator=g),
+        "future_plan": torch.randn(7, 8, 3, generator=g),
+        "ego_pose": torch.randn(7, 3, generator=g, dtype=torch.float64) * 1e3,
+        "seed": torch.arange(7, dtype=torch.int64) + 10**6,
+        "bev_semantics": torch.randint(0, 4, (7, 128, 64), dtype=torch.uint8, generator=g),
+    }
+    marker = write_shard(tmp_path / "s", frames, {"name": "s", "split": "train", "scenario": "merge", "seeds": [1]})
+    assert marker["frames"] == 7 and not (tmp_path / "s.tmp").exists()
+    loaded = load_shard(tmp_path / "s", checksums=True)
+    assert loaded.batch_size == torch.Size([7]) and sorted(loaded.keys()) == sorted(frames)
+    for key, value in frames.items():
+        assert loaded[key].dtype == value.dtype and torch.equal(loaded[key].as_subclass(torch.Tensor), value), key
+
+
+def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean):
+    root, summary = clean
+    assert (summary.shards_collected, summary.episodes_collected) == (4, 6)
+    assert summary.frames_total == summary.frames_collected == 6 * FRAMES_PER_EPISODE
+    dataset = load_dataset(root, "train")
+    assert len(dataset) == 30 and dataset.scenarios == ["highway", "merge"]
+    frame = dataset[0]
+    shapes = {k: tuple(frame[k].shape) for k in frame.keys()}  # noqa: SIM118
+    assert shapes == {
+        "images": (3, 3, 72, 128), "camera_intrinsics": (3, 3, 3), "camera_to_ego": (3, 4, 4), "ego_status": (6,),
+        "agents": (16, 8), "bev_semantics": (128, 64), "agent_boxes": (16, 8), "future_plan": (8, 3),
+        "expert_plan": (8, 3), "ego_pose": (3,), "scenario": (), "seed": (), "step": (),
+    }
+    assert frame["images"].dtype == torch.uint8 and frame["bev_semantics"].dtype == torch.uint8
+    everything = all_frames(dataset)
+    # ordered by scenario, seed, step; steps 0..4 of each episode (12 steps, the last 8 have no 4 s future)
+    expected = [(SCENARIOS.index(s), seed, step) for s in ("highway", "merge") for seed in range(3)
+                for step in range(FRAMES_PER_EPISODE)]
+    got = list(zip(everything["scenario"].tolist(), everything["seed"].tolist(), everything["step"].tolist()))
+    assert got == expected
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["format_version"] == data.FORMAT_VERSION and manifest["expert"] == "pdm-closed"
+    assert sorted(manifest["shards"]) == ["train-highway-0000000-0000001", "train-highway-0000002-0000002",
+                                          "train-merge-0000000-0000001", "train-merge-0000002-0000002"]
+    record = manifest["shards"]["train-merge-0000000-0000001"]
+    assert (record["scenario"], record["split"], record["seeds"], record["frames"], record["expert"]) == (
+        "merge", "train", [0, 1], 10, "pdm-closed")
+
+
+def test_a_step_cut_short_by_a_crash_drops_its_frames():
+    assert kept_frames([0.5] * 12) == [0, 1, 2, 3, 4]
+    assert kept_frames([0.5] * 7) == []
+    # a collision 0.3 s into step 12: the frame whose future ends with it has no pose at +4 s
+    assert kept_frames([0.5] * 11 + [0.3]) == [0, 1, 2, 3]
+
+
+def test_future_plan_is_what_the_expert_drove_in_the_frames_ego_frame(clean):
+    """Re-drive highway seed 1 here, log the world poses, and rotate them by hand (no envs.frames)."""
+    root, _ = clean
+    env = gym.make(env_id("highway"), config=ENV)
+    observation, info = env.reset(seed=1)
+    base, expert = env.unwrapped, make_policy("pdm-closed")
+    expert.reset(base)
+    poses, observations, infos, plans = [], [observation], [info], []
+    done = False
+    while not done:
+        poses.append((*base.vehicle.position, base.vehicle.heading))
+        plans.append(expert.act(observation, base))
+        observation, _, terminated, truncated, info = env.step(plans[-1])
+        observations.append(observation)
+        infos.append(info)
+        done = terminated or truncated
+    poses.append((*base.vehicle.position, base.vehicle.heading))
+    poses = np.array(poses)
+    env.close()
+
+    dataset = load_dataset(root, "train", scenarios=["highway"])
+    frames = all_frames(dataset)
+    rows = torch.nonzero(frames["seed"] == 1).reshape(-1)
+    assert frames["step"][rows].tolist() == list(range(FRAMES_PER_EPISODE))
+    for row in rows.tolist():
+        t = int(frames["step"][row])
+        x0, y0, h0 = poses[t]
+        future = poses[t + 1: t + 9]
+        dx, dy = future[:, 0] - x0, future[:, 1] - y0
+        # highway-env's world y points to the right of travel: ego left = -(world lateral)
+        forward = np.cos(h0) * dx + np.sin(h0) * dy
+        left = np.sin(h0) * dx - np.cos(h0) * dy
+        heading = np.angle(np.exp(-1j * (future[:, 2] - h0)))  # counter-clockwise, wrapped
+        expected = np.stack([forward, left, heading], axis=1)
+        np.testing.assert_allclose(frames["future_plan"][row].numpy(), expected, atol=2e-5, rtol=1e-6)
+        np.testing.assert_array_equal(frames["expert_plan"][row].numpy(), plans[t])
+        np.testing.assert_array_equal(frames["ego_pose"][row].numpy(), poses[t])
+        for key in ("images", "ego_status", "agents", "camera_intrinsics", "camera_to_ego"):
+            np.testing.assert_array_equal(frames[key][row].numpy(), observations[t][key], err_msg=key)
+        for key in ("bev_semantics", "agent_boxes"):
+            np.testing.assert_array_equal(frames[key][row].numpy(), infos[t][key], err_msg=key)
+    # the ego starts at 25 m/s on a straight highway: 4 s ahead lies far forward, nearly straight
+    final = frames["future_plan"][rows[0], -1]
+    assert 50 < float(final[0]) < 120 and abs(float(final[1])) < 5
+
+
+# --------------------------------------------------------------- resumption
+def test_interrupted_collection_resumes_to_the_same_frames(clean, tmp_path):
+    clean_root, _ = clean
+    root = tmp_path / "resumed"
+
+    def interrupt(record):
+        raise KeyboardInterrupt  # as Ctrl-C right after the first shard was recorded
+
+    with pytest.raises(KeyboardInterrupt):
+        collect(root, **RUN, on_shard=interrupt)
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert len(manifest["shards"]) == 1
+    first = next(iter(manifest["shards"]))
+    # what a kill leaves behind: a half-written shard, and a complete shard that the manifest does not list
+    # (killed between the rename and the manifest update)
+    unrecorded = "train-merge-0000000-0000001" if first != "train-merge-0000000-0000001" else \
+        "train-highway-0000000-0000001"
+    shutil.copytree(clean_root / "shards" / unrecorded, root / "shards" / unrecorded)
+    half = root / "shards" / "train-merge-0000002-0000002.tmp"
+    shutil.copytree(clean_root / "shards" / "train-merge-0000002-0000002", half)
+    (half / "shard.json").unlink()
+    os.truncate(half / "images.memmap", 1000)
+
+    summary = collect(root, **RUN)
+    assert summary.shards_skipped == 2 and summary.shards_collected == 2  # the recorded one and the adopted one
+    assert any("adopting" in note for note in summary.notes)
+    assert any("half-written" in note for note in summary.notes)
+    assert not list((root / "shards").glob("*.tmp"))
+    assert summary.frames_total == 30
+    assert_same_frames(load_dataset(root, "train"), load_dataset(clean_root, "train"))
+    again = collect(root, **RUN)  # complete: nothing to do
+    assert (again.shards_collected, again.shards_skipped, again.frames_total) == (0, 4, 30)
+
+
+def _truncate(shard):
+    os.truncate(shard / "images.memmap", (shard / "images.memmap").stat().st_size // 2)
+
+
+def _delete(shard):
+    (shard / "future_plan.memmap").unlink()
+
+
+def _unmark(shard):
+    (shard / "shard.json").unlink()
+
+
+def _miscount(shard):
+    manifest_path = shard.parents[1] / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["shards"][shard.name]["frames"] += 1
+    manifest_path.write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("damage, message", [
+    (_truncate, r"truncated: file images\.memmap has \d+ bytes, \d+ were written"),
+    (_delete, r"truncated: file future_plan\.memmap is missing"),
+    (_unmark, r"incomplete: its completion marker shard\.json is missing"),
+    (_miscount, r"the manifest says frames=11, the shard's marker says 10"),
+])
+def test_a_damaged_shard_is_refused_on_load_and_redone_on_resume(clean, tmp_path, damage, message):
+    clean_root, _ = clean
+    root = copy_dataset(clean_root, tmp_path)
+    damage(root / "shards" / "train-highway-0000000-0000001")
+    with pytest.raises(DatasetError, match="shard train-highway-0000000-0000001.*" + message):
+        load_dataset(root, "train")
+    summary = collect(root, **RUN)
+    assert summary.shards_collected == 1 and any("redoing train-highway-0000000-0000001" in n for n in summary.notes)
+    assert_same_frames(load_dataset(root, "train"), load_dataset(clean_root, "train"))
+
+
+def test_changed_content_is_caught_by_checksums(clean, tmp_path):
+    root = copy_dataset(clean[0], tmp_path)
+    path = root / "shards" / "train-merge-0000002-0000002" / "future_plan.memmap"
+    content = bytearray(path.read_bytes())
+    content[0] ^= 0xFF
+    path.write_bytes(bytes(content))
+    load_dataset(root, "train")  # sizes are intact: the fast check passes
+    with pytest.raises(DatasetError, match="corrupt: the content of future_plan.memmap changed"):
+        load_dataset(root, "train", checksums=True)
+
+
+def test_missing_or_corrupt_manifest_and_missing_split_are_clear_errors(clean, tmp_path):
+    with pytest.raises(DatasetError, match="no demonstrations at .*manifest.json is missing"):
+        load_dataset(tmp_path / "nothing")
+    with pytest.raises(DatasetError, match="no complete 'val' shards"):
+        load_dataset(clean[0], "val")
+    root = copy_dataset(clean[0], tmp_path)
+    (root / "manifest.json").write_text('{"format_version": 1, "shards": {')
+    with pytest.raises(DatasetError, match="manifest .* is corrupt"):
+        load_dataset(root)
+    with pytest.raises(DatasetError, match="manifest .* is corrupt"):
+        collect(root, **RUN)
+
+
+# ------------------------------------------------------------- config identity
+@pytest.mark.parametrize("override, difference", [
+    ({"cameras": None}, r"cameras: rig tiny -> None"),
+    ({"bev": {"resolution": 0.5}}, r"bev\.resolution: 1\.0 -> 0\.5"),
+])
+def test_a_dataset_from_another_env_or_rig_config_is_refused_by_name(clean, override, difference):
+    root, _ = clean
+    before = (root / "manifest.json").read_bytes()
+    manifest = json.loads(before)
+    run = {**RUN, "env_overrides": {**ENV, **override}}
+    with pytest.raises(DatasetError) as error:
+        collect(root, **run)
+    text = str(error.value)
+    assert f"dataset at {root} was collected with env config hash {manifest['env_config_hashes']['highway']}" in text
+    assert "this run uses" in text and "use a new --data dir" in text
+    assert len(__import__("re").findall(difference, text)) == 1
+    assert (root / "manifest.json").read_bytes() == before  # refused before anything was written
+
+
+def test_other_scenarios_experts_and_reader_configs_are_refused(clean):
+    root, _ = clean
+    with pytest.raises(DatasetError, match=r"collected for scenarios \['highway', 'merge'\], this run also asks "
+                                           r"for \['roundabout'\]"):
+        collect(root, **{**RUN, "scenarios": ["merge", "roundabout"]})
+    with pytest.raises(DatasetError, match="collected with expert 'pdm-closed', this run uses 'idm'"):
+        collect(root, **RUN, expert="idm")
+    other = gym.make(env_id("merge"), config={**ENV, "cameras": None}).unwrapped.config
+    with pytest.raises(DatasetError, match="cameras=tiny.*cameras=None"):
+        load_dataset(root, "train", env_configs={"merge": other})
+    same = gym.make(env_id("merge"), config=ENV).unwrapped.config
+    assert len(load_dataset(root, "train", env_configs={"merge": same})) == 30
+
+
+def test_env_config_hash_covers_the_rig_content_and_ignores_display_keys():
+    config = gym.make(env_id("merge")).unwrapped.config
+    base = env_config_hash(config)
+    assert env_config_hash({**config, "screen_width": 1234, "offscreen_rendering": False}) == base
+    assert env_config_hash({**config, "duration": 7}) != base
+    rig = data.resolved_rig_config("tiny")["config"]
+    inline = json.loads(json.dumps(rig))
+    assert env_config_hash({**config, "cameras": inline}) != base  # the rig's name is part of its identity too
+    wider = json.loads(json.dumps(rig))
+    wider["cameras"][0]["width"] = 256
+    assert env_config_hash({**config, "cameras": wider}) != env_config_hash({**config, "cameras": inline})
+    diffs = data.config_differences(data.resolved_env_config({**config, "cameras": inline}),
+                                    data.resolved_env_config({**config, "cameras": wider}))
+    assert diffs == ["cameras.config.cameras[0].width: 128 -> 256"]
+
+
+# ---------------------------------------------------------------- reading
+def test_batched_access_matches_single_frames_across_shards(clean):
+    dataset = load_dataset(clean[0], "train")
+    index = torch.tensor([29, 0, 9, 10, 10, -1, 17])
+    batch = dataset.get_batch(index)
+    assert batch.batch_size == torch.Size([7])
+    for i, j in enumerate(index.tolist()):
+        single = dataset[j]
+        for key in batch.keys():  # noqa: SIM118
+            assert torch.equal(batch[key][i], single[key].as_subclass(torch.Tensor)), (key, j)
+    assert dataset[-1]["seed"] == 2 and dataset[-1]["scenario"] == SCENARIOS.index("merge")
+    with pytest.raises(IndexError):
+        dataset.get_batch([30])
+    loader = torch.utils.data.DataLoader(dataset, batch_size=8, shuffle=False, collate_fn=lambda b: b)
+    batches = list(loader)
+    assert [len(b) for b in batches] == [8, 8, 8, 6]
+    assert torch.equal(torch.cat([b["step"] for b in batches]), all_frames(dataset)["step"])
+    plans = dataset.column("future_plan")
+    assert plans.shape == (30, 8, 3) and torch.equal(plans, all_frames(dataset)["future_plan"])
+
+
+def test_parallel_workers_write_the_same_dataset(clean, tmp_path):
+    summary = collect(tmp_path / "parallel", **{**RUN, "workers": 2})
+    assert summary.shards_collected == 4
+    assert_same_frames(load_dataset(tmp_path / "parallel", "train"), load_dataset(clean[0], "train"))
