@@ -1,5 +1,8 @@
 # python -m rl_veteranad.pretrain: expert demonstrations -> K-means anchors -> imitation (DESIGN.md sections 6, 8).
 
+run_dir: runs/pretrain        # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, anchor plot
+model: tiny                   # configs/model/<name>.yaml (paper: the GPU config)
+
 data:                         # rl_veteranad/data.py: collection into memory-mapped TensorDict shards (resumable)
   root: data/demos            # dataset directory; one dataset per env config (another config is refused)
   expert: pdm-closed          # the demonstrator, a built-in policy
@@ -14,3 +17,13 @@ anchors:                      # rl_veteranad/anchors.py: K-means over the train 
   num_anchors: 20             # M, the paper's 20 anchored trajectories
   seed: 0                     # KMeans random_state
   n_init: 10                  # KMeans restarts; the best inertia wins
+
+training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, batch 32, 16 epochs (on GPUs)
+  epochs: 8
+  batch_size: 16
+  lr: 2.0e-4                  # AdamW, cosine-annealed to 0 over the run
+  weight_decay: 1.0e-4
+  grad_clip: 1.0              # max gradient norm
+  seed: 0                     # model init and the per-epoch shuffles
+  threads: 2                  # torch CPU threads
+  log_every: 10               # optimizer steps between training-loss log lines

@@ -2,7 +2,8 @@
 
 Every knob lives in ``configs/``; a run overrides it from the command line.  An
 override that names a key the config does not have is refused (a typo must not
-silently do nothing), and values are parsed as YAML so ``x=3``, ``x=0.5``,
+silently do nothing) — except inside a mapping that is empty in the file, which
+is open by design (a section of overrides for another config) — and values are parsed as YAML so ``x=3``, ``x=0.5``,
 ``x=true`` and ``x=[1,2]`` have their natural types.
 """
 
@@ -27,7 +28,8 @@ def load_yaml(name: str | Path) -> dict[str, Any]:
     if not path.is_absolute() and not path.exists():
         path = CONFIG_DIR / path
     if not path.exists():
-        raise ConfigError(f"config file {path} does not exist; available: {sorted(p.name for p in path.parent.glob('*.yaml'))}")
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise ConfigError(f"config file {path} does not exist; known configs in {path.parent}: {known}")
     with open(path) as f:
         data = yaml.safe_load(f) or {}
     if not isinstance(data, dict):
@@ -45,7 +47,8 @@ def merge(base: dict[str, Any], update: dict[str, Any], *, strict: bool = True, 
                 raise ConfigError(f"unknown config key '{path}'; known keys here: {sorted(out)}")
             out[key] = copy.deepcopy(value)
         elif isinstance(out[key], dict) and isinstance(value, dict):
-            out[key] = merge(out[key], value, strict=strict, where=f"{path}.")
+            # an empty mapping in the base is an open one (e.g. env overrides): any key may go in
+            out[key] = merge(out[key], value, strict=strict and bool(out[key]), where=f"{path}.")
         else:
             out[key] = copy.deepcopy(value)
     return out

@@ -1,0 +1,54 @@
+# VeteranAD as in the paper (Implementation details): ResNet-34, three 768x432 images, M = 20 modes, C = 256.
+# A GPU config.  The paper trains it with AdamW, lr 2e-4, weight decay 1e-4, batch 32, 16 epochs: those
+# knobs belong to the training config (configs/pretrain.yaml), not here.
+# Every knob of rl_veteranad/model/config.py; a key it does not know is refused.
+cameras:                      # configs/env/cameras/paper.yaml: front-left, front, front-right at 768x432
+  num: 3
+  height: 432
+  width: 768
+encoder:
+  depth: 34                   # ResNet-34, blocks per stage (3, 4, 6, 3)
+  base_channels: 64           # the original widths 64, 128, 256, 512
+  num_stages: 4               # F_img at stride 16 (27x48 per camera): neck of stages 3 and 4, as LSS
+bev:                          # the env's label grid (configs/env/common.yaml bev)
+  x_min: -32.0
+  x_max: 96.0
+  y_min: -32.0
+  y_max: 32.0
+  resolution: 1.0             # [m] F_BEV 128 x 64 cells, the label's own resolution
+  label_resolution: 1.0
+  classes: 4                  # background, drivable, lane marking, vehicle
+lss:
+  depth_min: 2.0              # [m] depth bin centres every 2 m up to the BEV's far edge
+  depth_max: 96.0
+  depth_bins: 48
+  z_min: -1.0
+  z_max: 3.0
+  context_channels: 64        # as LSS
+  blocks: 2
+agents:
+  queries: 16                 # the env's agents_max rows
+  blocks: 3
+planning:
+  modes: 20                   # M = 20 as in the paper
+  steps: 8                    # T: 4 s at 0.5 s (NAVSIM)
+  decoding: ar
+  position_guided_perception: true
+  position_guided_planning: true
+  image_attention: true
+  bev_attention: true
+  agent_attention: true
+  sampling_points: 8
+  reference_height: 0.75
+loss:                         # paper: lambda_1..4 = 10 on NAVSIM, 1 on Bench2Drive (a closed-loop simulator, like ours)
+  lambda_bev: 1.0
+  lambda_agent: 1.0
+  lambda_reg: 1.0
+  lambda_cls: 1.0
+  focal_alpha: 0.25
+  focal_gamma: 2.0
+channels: 256                 # C
+heads: 8
+ffn_channels: 1024
+position_scale: 32.0
+speed_scale: 10.0

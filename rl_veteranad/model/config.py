@@ -1,0 +1,168 @@
+"""VeteranAD's knobs (configs/model/*.yaml), one dataclass per paper section.
+
+Every field must be given in the YAML (no defaults hide here), so a config file
+is the whole description of a model and a checkpoint's ``config`` rebuilds it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from rl_veteranad.config import ConfigError, from_dict, load_yaml
+
+PLAN_FIELDS = 3  # a plan pose is (x, y, heading) in the ego frame
+EGO_STATUS_FIELDS = 6  # speed, acceleration, yaw rate, command one-hot left / straight / right
+BOX_FIELDS = 8  # x, y, heading, length, width, vx, vy, valid: the rows of the env's agent_boxes
+
+
+@dataclass(frozen=True)
+class CamerasConfig:
+    """The rig the model is built for; every batch is checked against it."""
+
+    num: int
+    height: int
+    width: int
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """ResNet image encoder."""
+
+    depth: Literal[18, 34]
+    base_channels: int  # stage widths are base, 2 base, 4 base, 8 base (64 in the original ResNet)
+    num_stages: Literal[2, 3, 4]  # F_img comes at the stride of the second-to-last stage used
+
+
+@dataclass(frozen=True)
+class BEVConfig:
+    """The model's BEV grid and the label grid the segmentation is scored on (same extent)."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    resolution: float  # [m] of F_BEV cells
+    label_resolution: float  # [m] of the bev_semantics label; bev_logits are upsampled to it
+    classes: int
+
+
+@dataclass(frozen=True)
+class LSSConfig:
+    """Lift-splat image-to-BEV."""
+
+    depth_min: float  # [m] along the optical axis, first depth bin centre
+    depth_max: float  # [m] last depth bin centre
+    depth_bins: int
+    z_min: float  # [m] frustum points outside [z_min, z_max) above the ground are not splatted
+    z_max: float
+    context_channels: int
+    blocks: int  # residual blocks on F_BEV after the splat
+
+
+@dataclass(frozen=True)
+class AgentsConfig:
+    """Agent queries decoded from F_BEV by Transformer blocks."""
+
+    queries: int
+    blocks: int
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    """Planning-aware holistic perception + localized autoregressive trajectory planning, and their ablations."""
+
+    modes: int  # M
+    steps: int  # T
+    decoding: Literal["ar", "nar"]
+    position_guided_perception: bool
+    position_guided_planning: bool
+    image_attention: bool
+    bev_attention: bool
+    agent_attention: bool
+    sampling_points: int  # deformable samples around each guiding point
+    reference_height: float  # [m] z at which the guiding points (x, y on the ground plan) are projected
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """L_total = lambda_bev L_BEV + lambda_agent L_agent + lambda_reg L_reg + lambda_cls L_cls (paper lambda_1..4)."""
+
+    lambda_bev: float
+    lambda_agent: float
+    lambda_reg: float
+    lambda_cls: float
+    focal_alpha: float
+    focal_gamma: float
+
+
+@dataclass(frozen=True)
+class VeteranADConfig:
+    cameras: CamerasConfig
+    encoder: EncoderConfig
+    bev: BEVConfig
+    lss: LSSConfig
+    agents: AgentsConfig
+    planning: PlanningConfig
+    loss: LossConfig
+    channels: int  # C
+    heads: int
+    ffn_channels: int
+    position_scale: float  # [m] positions enter and leave the MLPs divided by this, so they work at O(1)
+    speed_scale: float  # [m/s] likewise for speeds
+
+    def __post_init__(self):
+        positive = {
+            "cameras.num": self.cameras.num, "cameras.height": self.cameras.height,
+            "cameras.width": self.cameras.width, "encoder.base_channels": self.encoder.base_channels,
+            "bev.resolution": self.bev.resolution, "bev.label_resolution": self.bev.label_resolution,
+            "bev.classes": self.bev.classes, "lss.depth_bins": self.lss.depth_bins,
+            "lss.context_channels": self.lss.context_channels, "agents.queries": self.agents.queries,
+            "planning.modes": self.planning.modes, "planning.steps": self.planning.steps,
+            "planning.sampling_points": self.planning.sampling_points, "channels": self.channels,
+            "heads": self.heads, "ffn_channels": self.ffn_channels, "position_scale": self.position_scale,
+            "speed_scale": self.speed_scale, "lss.depth_min": self.lss.depth_min,
+        }
+        for key, value in positive.items():
+            if value <= 0:
+                raise ConfigError(f"config key '{key}' must be > 0, got {value}")
+        if self.channels % self.heads:
+            raise ConfigError(f"channels ({self.channels}) must be divisible by heads ({self.heads})")
+        if self.lss.depth_max <= self.lss.depth_min or self.lss.z_max <= self.lss.z_min:
+            raise ConfigError("lss needs depth_min < depth_max and z_min < z_max")
+        bev = self.bev
+        for lo, hi, axis in ((bev.x_min, bev.x_max, "x"), (bev.y_min, bev.y_max, "y")):
+            for res, key in ((bev.resolution, "resolution"), (bev.label_resolution, "label_resolution")):
+                cells = (hi - lo) / res
+                if hi <= lo or abs(cells - round(cells)) > 1e-6:
+                    raise ConfigError(f"bev {axis} extent [{lo}, {hi}] must be a positive whole number of "
+                                      f"bev.{key} = {res} m cells")
+        factor = bev.resolution / bev.label_resolution
+        if factor < 1 or abs(factor - round(factor)) > 1e-6:
+            raise ConfigError(f"bev.resolution ({bev.resolution} m) must be a whole multiple of bev.label_resolution "
+                              f"({bev.label_resolution} m): the logits are upsampled to the labels")
+
+    @property
+    def bev_shape(self) -> tuple[int, int]:
+        """(X, Y) cells of F_BEV; the first axis runs along ego x, as the bev_semantics label."""
+        b = self.bev
+        return round((b.x_max - b.x_min) / b.resolution), round((b.y_max - b.y_min) / b.resolution)
+
+    @property
+    def label_shape(self) -> tuple[int, int]:
+        b = self.bev
+        return round((b.x_max - b.x_min) / b.label_resolution), round((b.y_max - b.y_min) / b.label_resolution)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def load_model_config(config: str | Path | dict | VeteranADConfig) -> VeteranADConfig:
+    """A model config from a name under configs/model ("tiny", "paper"), a YAML path, or a plain mapping."""
+    if isinstance(config, VeteranADConfig):
+        return config
+    if isinstance(config, (str, Path)):
+        config = load_yaml(config, "model")
+    return from_dict(VeteranADConfig, config, "model")

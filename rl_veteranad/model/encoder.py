@@ -1,0 +1,187 @@
+"""Image encoding (paper Sec. "Image encoding").
+
+    F_img   = ImageEncoder(I)                                 ResNet + neck
+    F_BEV   = ImageToBEV(F_img)                               LSS with the rig's calibration
+    F_agent = Transformer(Q = F_agent, K, V = F_BEV)          agent queries over BEV tokens
+
+Normalization is GroupNorm, not ResNet's BatchNorm: the model is fine-tuned by
+PPO, where the same weights must give the same output in the rollout and in
+the update whatever the batch is (batch statistics would make the importance
+ratio differ from 1 before any update).  Nothing is pretrained (no torchvision).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rl_veteranad.model.config import VeteranADConfig
+from rl_veteranad.model.heads import BoxHead
+
+STAGE_BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
+
+
+def norm(channels: int) -> nn.GroupNorm:
+    # groups of 4 channels for narrow layers, 32 groups (GroupNorm's default) once wide enough
+    return nn.GroupNorm(min(32, max(1, channels // 4)), channels)
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, c_in: int, c_out: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.norm1 = norm(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.norm2 = norm(c_out)
+        self.shortcut = (nn.Identity() if stride == 1 and c_in == c_out else
+                         nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), norm(c_out)))
+
+    def forward(self, x):
+        y = F.relu(self.norm1(self.conv1(x)))
+        return F.relu(self.norm2(self.conv2(y)) + self.shortcut(x))
+
+
+class ImageEncoder(nn.Module):
+    """ResNet-18/34 stages, then an LSS-style neck that upsamples the last stage onto the one before it."""
+
+    def __init__(self, config: VeteranADConfig):
+        super().__init__()
+        c = config.encoder.base_channels
+        self.stem = nn.Sequential(nn.Conv2d(3, c, 7, 2, 3, bias=False), norm(c), nn.ReLU(), nn.MaxPool2d(3, 2, 1))
+        widths = [c * 2 ** k for k in range(config.encoder.num_stages)]
+        stages, c_in = [], c
+        for k, (width, blocks) in enumerate(zip(widths, STAGE_BLOCKS[config.encoder.depth])):
+            stride = 1 if k == 0 else 2
+            stages.append(nn.Sequential(*[BasicBlock(c_in if b == 0 else width, width, stride if b == 0 else 1)
+                                          for b in range(blocks)]))
+            c_in = width
+        self.stages = nn.ModuleList(stages)
+        self.neck = nn.Sequential(nn.Conv2d(widths[-2] + widths[-1], config.channels, 1, bias=False),
+                                  norm(config.channels), nn.ReLU())
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, N, 3, H, W) in [0, 255] -> F_img (B, N, C, h, w)."""
+        B, N = images.shape[:2]
+        # centred on mid-grey so that the stem sees O(1) inputs; channels-last runs the CPU convolutions
+        # and max pooling markedly faster (and suits GPU tensor cores)
+        x = (images.flatten(0, 1).float() / 255.0 - 0.5).contiguous(memory_format=torch.channels_last)
+        x = self.stem(x)
+        features = []
+        for stage in self.stages:
+            x = stage(x)
+            features.append(x)
+        coarse, fine = features[-1], features[-2]
+        coarse = F.interpolate(coarse, size=fine.shape[-2:], mode="bilinear", align_corners=False)
+        F_img = self.neck(torch.cat([fine, coarse], dim=1))
+        return F_img.unflatten(0, (B, N))
+
+
+def pixel_rays(intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, h: int, w: int, image_hw: tuple[int, int]
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rays through the centres of an (h, w) feature grid laid over (H, W) images.
+
+    intrinsics (..., 3, 3), camera_to_ego (..., 4, 4) -> camera origins (..., 3) and ray directions
+    (..., h, w, 3) in the ego frame, scaled so that a ray reaches depth d (along the optical axis) at
+    origin + d * ray.  Pixel centres follow OpenCV: feature cell (i, j) covers image pixels whose
+    centre is at u = (j + 0.5) W / w - 0.5, v = (i + 0.5) H / h - 0.5.
+    """
+    H, W = image_hw
+    device, dtype = intrinsics.device, intrinsics.dtype
+    v = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (H / h) - 0.5
+    u = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (W / w) - 0.5
+    uv1 = torch.stack([*torch.meshgrid(u, v, indexing="xy"), torch.ones(h, w, device=device, dtype=dtype)], -1)
+    rays_cam = uv1 @ torch.linalg.inv(intrinsics).unsqueeze(-3).transpose(-1, -2)  # (..., h, w, 3), z_cam = 1
+    rotation = camera_to_ego[..., :3, :3].unsqueeze(-3)
+    return camera_to_ego[..., :3, 3], rays_cam @ rotation.transpose(-1, -2)
+
+
+class ImageToBEV(nn.Module):
+    """Lift-Splat-Shoot: a depth distribution per pixel times its context feature, summed into BEV cells.
+
+    Which BEV cell each (camera, depth bin, pixel) frustum point falls into depends only on the
+    calibration, so it is computed once per rig and cached, keyed by the calibration tensors.
+    """
+
+    def __init__(self, config: VeteranADConfig):
+        super().__init__()
+        lss, bev = config.lss, config.bev
+        self.bev, self.lss = bev, lss
+        self.X, self.Y = config.bev_shape
+        self.D, self.C_ctx = lss.depth_bins, lss.context_channels
+        self.register_buffer("depths", torch.linspace(lss.depth_min, lss.depth_max, lss.depth_bins), persistent=False)
+        self.depth_net = nn.Conv2d(config.channels, self.D + self.C_ctx, 1)
+        self.bev_encoder = nn.Sequential(
+            nn.Conv2d(self.C_ctx, config.channels, 1, bias=False), norm(config.channels), nn.ReLU(),
+            *[BasicBlock(config.channels, config.channels) for _ in range(lss.blocks)])
+        # learned cell positions: cells no camera sees (behind the ego) would otherwise all look alike, and the
+        # attentions that read F_BEV as a set of tokens need to know where each token lies
+        self.bev_pos = nn.Parameter(torch.randn(config.channels, self.X, self.Y) * 0.02)
+        self._cache: tuple | None = None
+
+    def forward(self, F_img: torch.Tensor, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor,
+                image_hw: tuple[int, int]) -> torch.Tensor:
+        """F_img (B, N, C, h, w) -> F_BEV (B, C, X, Y); X runs along ego x, Y along ego y."""
+        out = self.depth_net(F_img.flatten(0, 1)).unflatten(0, F_img.shape[:2])
+        depth = out[:, :, : self.D].softmax(dim=2)
+        context = out[:, :, self.D:]
+        return self.bev_encoder(self.splat(depth, context, intrinsics, camera_to_ego, image_hw)) + self.bev_pos
+
+    def splat(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor,
+              camera_to_ego: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+        """depth (B, N, D, h, w) probabilities, context (B, N, C_ctx, h, w) -> (B, C_ctx, X, Y) cell sums."""
+        B, h, w = depth.shape[0], *depth.shape[-2:]
+        cells = self.frustum_cells(intrinsics, camera_to_ego, h, w, image_hw)  # (B, N D h w)
+        # the outer product depth x context, one row per frustum point (camera, depth bin, pixel)
+        points = (depth.unsqueeze(3) * context.unsqueeze(2)).permute(0, 1, 2, 4, 5, 3).reshape(B, -1, context.shape[2])
+        # points outside the grid go to one spare cell per sample that is dropped afterwards
+        index = (cells + torch.arange(B, device=cells.device)[:, None] * (self.X * self.Y + 1)).reshape(-1)
+        bev = points.new_zeros(B * (self.X * self.Y + 1), points.shape[-1]).index_add_(0, index, points.flatten(0, 1))
+        bev = bev.view(B, self.X * self.Y + 1, -1)[:, :-1]
+        return bev.transpose(1, 2).reshape(B, -1, self.X, self.Y)
+
+    def frustum_cells(self, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, h: int, w: int,
+                      image_hw: tuple[int, int]) -> torch.Tensor:
+        """(B, N D h w) long: the flat BEV cell of every frustum point, X Y where it falls outside the grid."""
+        B = intrinsics.shape[0]
+        if not ((intrinsics == intrinsics[:1]).all() and (camera_to_ego == camera_to_ego[:1]).all()):
+            return self._frustum_cells(intrinsics, camera_to_ego, h, w, image_hw)  # a batch mixing rigs
+        # one rig for the whole batch (the rule): cached by its calibration, whatever the batch size
+        K, E = intrinsics[0], camera_to_ego[0]
+        key = (h, w, tuple(image_hw), K.device)
+        cache = self._cache
+        if cache is None or cache[0] != key or not (torch.equal(cache[1], K) and torch.equal(cache[2], E)):
+            self._cache = cache = (key, K.clone(), E.clone(), self._frustum_cells(K, E, h, w, image_hw))
+        return cache[3].expand(B, -1)
+
+    def _frustum_cells(self, intrinsics, camera_to_ego, h, w, image_hw) -> torch.Tensor:
+        """intrinsics (..., N, 3, 3), camera_to_ego (..., N, 4, 4) -> (..., N D h w) cells."""
+        origins, rays = pixel_rays(intrinsics.float(), camera_to_ego.float(), h, w, image_hw)
+        points = origins[..., None, None, None, :] + self.depths[:, None, None, None] * rays[..., None, :, :, :]
+        bev, lss = self.bev, self.lss
+        ix = torch.floor((points[..., 0] - bev.x_min) / bev.resolution).long()
+        iy = torch.floor((points[..., 1] - bev.y_min) / bev.resolution).long()
+        z = points[..., 2]
+        inside = (ix >= 0) & (ix < self.X) & (iy >= 0) & (iy < self.Y) & (z >= lss.z_min) & (z < lss.z_max)
+        return torch.where(inside, ix * self.Y + iy, self.X * self.Y).flatten(-4)
+
+
+class AgentDecoder(nn.Module):
+    """Agent queries attend to the BEV tokens through Transformer blocks -> F_agent, decoded into boxes."""
+
+    def __init__(self, config: VeteranADConfig):
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(config.agents.queries, config.channels))  # N(0, 1) as nn.Embedding
+        # dropout 0: PPO needs a deterministic policy given its weights
+        self.blocks = nn.ModuleList([
+            nn.TransformerDecoderLayer(config.channels, config.heads, config.ffn_channels, dropout=0.0,
+                                       batch_first=True) for _ in range(config.agents.blocks)])
+        self.box_head = BoxHead(config)
+
+    def forward(self, bev_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """bev_tokens (B, X Y, C) -> F_agent (B, Q, C), boxes (B, Q, 8), logits (B, Q)."""
+        F_agent = self.queries.expand(bev_tokens.shape[0], -1, -1)
+        for block in self.blocks:
+            F_agent = block(F_agent, bev_tokens)
+        boxes, logits = self.box_head(F_agent)
+        return F_agent, boxes, logits

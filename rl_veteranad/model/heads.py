@@ -1,0 +1,56 @@
+"""The MLP decoders: BEV segmentation, agent boxes; the planner's offset and score heads are plain MLPs."""
+
+from __future__ import annotations
+
+from itertools import pairwise
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rl_veteranad.model.config import BOX_FIELDS, VeteranADConfig
+
+
+class MLP(nn.Sequential):
+    """Linear layers of the given widths with ReLU between them (none after the last)."""
+
+    def __init__(self, *widths: int):
+        layers = []
+        for k, (a, b) in enumerate(pairwise(widths)):
+            layers += [nn.Linear(a, b)] + ([nn.ReLU()] if k < len(widths) - 2 else [])
+        super().__init__(*layers)
+
+
+class BEVSegmentationHead(nn.Module):
+    """Per-cell MLP on F_BEV; logits upsampled to the label grid when F_BEV is coarser."""
+
+    def __init__(self, config: VeteranADConfig):
+        super().__init__()
+        self.mlp = MLP(config.channels, config.channels, config.bev.classes)
+        self.label_shape = config.label_shape
+
+    def forward(self, F_BEV: torch.Tensor) -> torch.Tensor:
+        """F_BEV (B, C, X, Y) -> logits (B, classes, X_label, Y_label)."""
+        logits = self.mlp(F_BEV.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        if logits.shape[-2:] != self.label_shape:
+            logits = F.interpolate(logits, size=self.label_shape, mode="bilinear", align_corners=False)
+        return logits
+
+
+class BoxHead(nn.Module):
+    """F_agent -> boxes laid out as the env's agent_boxes rows, and a validity logit per query.
+
+    Rows: x, y, heading, length, width, vx, vy (ego frame, m, rad, m/s), then the validity probability.
+    """
+
+    def __init__(self, config: VeteranADConfig):
+        super().__init__()
+        self.mlp = MLP(config.channels, config.channels, BOX_FIELDS)
+        p, v = config.position_scale, config.speed_scale
+        self.register_buffer("scale", torch.tensor([p, p, 1.0, 1.0, 1.0, v, v]), persistent=False)
+
+    def forward(self, F_agent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.mlp(F_agent)
+        logits = out[..., -1]
+        boxes = torch.cat([out[..., :-1] * self.scale, torch.sigmoid(logits)[..., None]], dim=-1)
+        return boxes, logits

@@ -1,0 +1,96 @@
+"""End-to-end learning (paper Sec. "End-to-end learning").
+
+    L_total = lambda_1 L_BEV + lambda_2 L_agent + lambda_3 L_reg + lambda_4 L_cls
+
+L_BEV: cross-entropy on the BEV segmentation.  L_agent: L1 on the boxes
+matched to the valid ground-truth rows by the Hungarian algorithm, plus
+binary cross-entropy on every query's validity (1 for matched queries).
+L_reg: L1 between the expert plan and the mode closest to it (winner takes
+all: the closest *predicted* trajectory, so that the score learns which
+executed plan is best).  L_cls: sigmoid focal loss on S_f with the closest
+mode as the positive.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+from rl_veteranad.model.config import LossConfig
+
+BOX_REGRESSION = slice(0, 7)  # x, y, heading, length, width, vx, vy of an agent_boxes row
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def box_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean L1 over the last axis of (..., 7) boxes (broadcast), the heading difference wrapped to [-pi, pi)."""
+    diff = pred - target
+    diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:3]), diff[..., 3:]], dim=-1)
+    return diff.abs().mean(-1)
+
+
+def match_agents(boxes: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hungarian matching of one sample: boxes (Q, 8), logits (Q,), valid targets (G, 8) -> query, target indices."""
+    cost = box_l1(boxes[:, None, BOX_REGRESSION], targets[None, :, BOX_REGRESSION]) - torch.sigmoid(logits)[:, None]
+    rows, cols = linear_sum_assignment(cost.detach().cpu().numpy())
+    return torch.as_tensor(rows, device=boxes.device), torch.as_tensor(cols, device=boxes.device)
+
+
+def agent_loss(boxes: torch.Tensor, logits: torch.Tensor, agent_boxes: torch.Tensor) -> torch.Tensor:
+    """boxes (B, Q, 8), logits (B, Q), agent_boxes (B, N_max, 8) labels whose last column marks valid rows."""
+    l1, matched, label = boxes.new_zeros(()), 0, torch.zeros_like(logits)
+    for b in range(boxes.shape[0]):
+        targets = agent_boxes[b][agent_boxes[b, :, 7] > 0.5]
+        query, target = match_agents(boxes[b], logits[b], targets)
+        l1 = l1 + box_l1(boxes[b, query, BOX_REGRESSION], targets[target, BOX_REGRESSION]).sum()
+        matched += len(query)
+        label[b, query] = 1.0
+    return l1 / max(matched, 1) + F.binary_cross_entropy_with_logits(logits, label)
+
+
+def closest_mode(trajectories: torch.Tensor, expert_plan: torch.Tensor) -> torch.Tensor:
+    """(B, M, T, 3), (B, T, 3) -> (B,) the mode whose points are nearest the expert's (mean L2 over x, y)."""
+    distance = (trajectories[..., :2] - expert_plan[:, None, :, :2]).norm(dim=-1).mean(-1)
+    return distance.detach().argmin(dim=1)
+
+
+def focal_loss(logits: torch.Tensor, positive: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Sigmoid focal loss of (B, M) logits, one positive mode per sample, normalized by the positives."""
+    target = F.one_hot(positive, logits.shape[1]).to(logits.dtype)
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    p_t = p * target + (1 - p) * (1 - target)
+    alpha_t = alpha * target + (1 - alpha) * (1 - target)
+    return (alpha_t * (1 - p_t) ** gamma * ce).sum() / logits.shape[0]
+
+
+def veteranad_loss(output: dict, targets: dict, config: LossConfig) -> dict[str, torch.Tensor]:
+    """output of VeteranAD.forward; targets with bev_semantics (B, X, Y), agent_boxes (B, N_max, 8), expert_plan
+    (B, T, 3) -> {bev, agent, reg, cls, total}."""
+    missing = [k for k in ("bev_semantics", "agent_boxes", "expert_plan") if k not in targets]
+    if missing:
+        raise KeyError(f"veteranad_loss: targets lack {missing}; collect demonstrations with labels on "
+                       "(env compute_labels: true, expert_plan_label: true)")
+    if targets["bev_semantics"].shape[-2:] != output["bev_logits"].shape[-2:]:
+        raise ValueError(f"bev_semantics has shape {tuple(targets['bev_semantics'].shape)} but the model predicts "
+                         f"{tuple(output['bev_logits'].shape[-2:])} cells; set the model's bev grid "
+                         "(x/y extent, label_resolution) to the env's bev config")
+    P_f, S_f = output["trajectories"], output["scores"]
+    expert_plan = targets["expert_plan"].to(P_f.dtype)
+    best = closest_mode(P_f, expert_plan)
+    losses = {
+        "bev": F.cross_entropy(output["bev_logits"], targets["bev_semantics"].long()),
+        "agent": agent_loss(output["agent_boxes"], output["agent_logits"], targets["agent_boxes"].to(P_f.dtype)),
+        "reg": (P_f[torch.arange(len(best)), best] - expert_plan).abs().mean(),
+        "cls": focal_loss(S_f, best, config.focal_alpha, config.focal_gamma),
+    }
+    losses["total"] = (config.lambda_bev * losses["bev"] + config.lambda_agent * losses["agent"]
+                       + config.lambda_reg * losses["reg"] + config.lambda_cls * losses["cls"])
+    return losses

@@ -1,0 +1,121 @@
+"""VeteranAD ("Perception in Plan"): camera images -> BEV map, agent boxes, M planned trajectories and scores.
+
+    F_img            = ImageEncoder(I)                         encoder.py
+    F_BEV            = ImageToBEV(F_img | calibration)         encoder.py (LSS)
+    bev_logits       = MLP(F_BEV)                              heads.py
+    F_agent, boxes   = AgentDecoder(F_BEV)                     encoder.py
+    P_f, S_f, Q_traj = TrajectoryPlanner(anchors, ego status,  planning.py, with the
+                                         scene)                planning-aware perception of perception.py
+
+The anchors (M, T, 3), K-means centres of expert plans, are a buffer given at
+construction, so a checkpoint carries the anchors its planner was trained with.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from rl_veteranad.model.config import EGO_STATUS_FIELDS, PLAN_FIELDS, VeteranADConfig, load_model_config
+from rl_veteranad.model.encoder import AgentDecoder, ImageEncoder, ImageToBEV
+from rl_veteranad.model.heads import BEVSegmentationHead
+from rl_veteranad.model.perception import Scene, camera_projection
+from rl_veteranad.model.planning import TrajectoryPlanner
+
+
+class ModelInputError(ValueError):
+    """A batch or an anchor set the model cannot take; the message says what is wrong and how to fix it."""
+
+
+class VeteranAD(nn.Module):
+    def __init__(self, config: VeteranADConfig, anchors: torch.Tensor):
+        super().__init__()
+        self.cfg = config
+        self.config = config.to_dict()  # plain data, for checkpoints
+        self.register_buffer("anchors", check_anchors(anchors, config))
+        self.image_encoder = ImageEncoder(config)
+        self.image_to_bev = ImageToBEV(config)
+        self.bev_head = BEVSegmentationHead(config)
+        self.agent_decoder = AgentDecoder(config)
+        self.planning = TrajectoryPlanner(config)
+
+    @classmethod
+    def from_config(cls, model_cfg: str | Path | dict | VeteranADConfig, anchors: torch.Tensor) -> VeteranAD:
+        """model_cfg: a name under configs/model ("tiny", "paper"), a YAML path, a plain mapping or a config."""
+        return cls(load_model_config(model_cfg), anchors)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """batch: images (B, N, 3, H, W) uint8, or float on the same 0..255 scale; camera_intrinsics (B, N, 3, 3);
+        camera_to_ego (B, N, 4, 4); ego_status (B, 6).  Returns
+
+            bev_logits     (B, classes, X_label, Y_label)  on the label grid (first axis along ego x)
+            agent_boxes    (B, Q, 8)  x, y, heading, length, width, vx, vy, validity probability
+            agent_logits   (B, Q)     validity logits
+            trajectories   (B, M, T, 3)  P_f, ego-frame poses (x, y, heading) at 0.5 s spacing
+            scores         (B, M)     S_f logits
+            features       (B, M, C)  Q_traj after the last planning step
+            scene_feature  (B, C)     Q_traj averaged over the modes: the whole scene, ego status included
+        """
+        self.check_batch(batch)
+        images = batch["images"]
+        intrinsics, camera_to_ego = batch["camera_intrinsics"].float(), batch["camera_to_ego"].float()
+        image_hw = tuple(images.shape[-2:])
+        F_img = self.image_encoder(images)
+        F_BEV = self.image_to_bev(F_img, intrinsics, camera_to_ego, image_hw)
+        bev_tokens = F_BEV.flatten(2).transpose(1, 2)  # (B, X Y, C), positions included
+        F_agent, agent_boxes, agent_logits = self.agent_decoder(bev_tokens)
+        # the planner reads where the agents are; it must not move the boxes to suit its plan
+        scene = Scene(F_img, F_BEV, bev_tokens, F_agent, agent_boxes[..., :2].detach(), intrinsics, camera_to_ego,
+                      camera_projection(intrinsics, camera_to_ego), image_hw)
+        P_f, S_f, Q_traj = self.planning(self.anchors, batch["ego_status"].float(), scene)
+        return {
+            "bev_logits": self.bev_head(F_BEV),
+            "agent_boxes": agent_boxes,
+            "agent_logits": agent_logits,
+            "trajectories": P_f,
+            "scores": S_f,
+            "features": Q_traj,
+            "scene_feature": Q_traj.mean(dim=1),
+        }
+
+    def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        cams = self.cfg.cameras
+        N, H, W = cams.num, cams.height, cams.width
+        rig = f"this model is built for {N} cameras of {W}x{H} (model config cameras: num, width, height)"
+        missing = [k for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status") if k not in batch]
+        if missing:
+            raise ModelInputError(f"batch lacks {missing}; forward() needs images, camera_intrinsics, camera_to_ego "
+                                  "and ego_status, each with a leading batch dimension")
+        images = batch["images"]
+        if images.ndim == 4:
+            raise ModelInputError(f"images has shape {tuple(images.shape)}, one observation without a batch "
+                                  "dimension; add one (images[None], and the same for the other keys)")
+        B = images.shape[0]
+        expected = {"images": (B, N, 3, H, W), "camera_intrinsics": (B, N, 3, 3), "camera_to_ego": (B, N, 4, 4),
+                    "ego_status": (B, EGO_STATUS_FIELDS)}
+        for key, shape in expected.items():
+            if tuple(batch[key].shape) != shape:
+                raise ModelInputError(f"{key} has shape {tuple(batch[key].shape)}, expected {shape}: {rig}; render "
+                                      "with the matching camera rig (configs/env/cameras) or build the model "
+                                      "with a config whose cameras match the observation")
+        if not (images.dtype == torch.uint8 or images.is_floating_point()):
+            raise ModelInputError(f"images has dtype {images.dtype}; pass uint8 or float pixels on the 0..255 scale")
+        for key in ("ego_status", "camera_intrinsics", "camera_to_ego") + (("images",) if images.is_floating_point()
+                                                                           else ()):
+            if not torch.isfinite(batch[key]).all():
+                raise ModelInputError(f"{key} holds NaN or infinite values; fix the observation (the env always "
+                                      f"gives finite {key}) or drop the sample")
+
+
+def check_anchors(anchors: torch.Tensor, config: VeteranADConfig) -> torch.Tensor:
+    shape = (config.planning.modes, config.planning.steps, PLAN_FIELDS)
+    if not isinstance(anchors, torch.Tensor) or tuple(anchors.shape) != shape:
+        got = tuple(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
+        raise ModelInputError(f"anchors have shape {got}, expected (modes, steps, 3) = {shape} from the model "
+                              "config (planning.modes, planning.steps); cluster the anchors with the same modes "
+                              "and steps, or set planning.modes / planning.steps to the anchor file's")
+    if not torch.isfinite(anchors).all():
+        raise ModelInputError("anchors hold NaN or infinite values; recompute the anchor file")
+    return anchors.detach().float().clone()

@@ -1,0 +1,224 @@
+"""python -m rl_veteranad.pretrain: expert demonstrations -> K-means anchors -> VeteranAD by imitation.
+
+    python -m rl_veteranad.pretrain                          # tiny defaults, writes runs/pretrain/
+    python -m rl_veteranad.pretrain training.epochs=2 data.train_seeds=8
+    python -m rl_veteranad.pretrain --resume                 # continue runs/pretrain/last.pt
+
+Three stages, each reusing what exists: collection (resumable shards,
+``rl_veteranad.data``), anchors (``rl_veteranad.anchors``, refitted only when the
+data changed), training: AdamW on the four losses of the paper's "End-to-end
+learning" (BEV cross-entropy, agent L1 + BCE with Hungarian matching, planning
+L1 on the closest mode, focal classification), a cosine learning-rate schedule,
+validation with the open-loop metrics every epoch, ``last.pt`` and ``best.pt``
+(lowest val average L2) written atomically.  Ctrl-C saves ``last.pt`` at the
+current batch and exits; ``--resume`` continues the same schedule from there
+(each epoch's shuffle is seeded by the epoch, so a resumed epoch sees the same
+batches).  The imitation target is the future the expert actually drove
+(``future_plan``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+import yaml
+from torchrl.record.loggers import CSVLogger, TensorboardLogger
+from tqdm import tqdm
+
+from envs.config import ConfigError, load_yaml, merge, parse_overrides
+from rl_veteranad.anchors import build_anchors
+from rl_veteranad.checkpoint import check_matches, load_checkpoint, save_checkpoint
+from rl_veteranad.data import collect_from_config, load_dataset
+from rl_veteranad.model import VeteranAD
+from rl_veteranad.model.config import load_model_config
+from rl_veteranad.model.losses import veteranad_loss
+from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
+
+MODEL_INPUTS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
+
+
+def load_config(path: str, overrides: list[str]) -> dict:
+    return merge(load_yaml(path), parse_overrides(overrides), strict=True)
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def model_inputs(batch) -> dict[str, torch.Tensor]:
+    return {k: batch[k] for k in MODEL_INPUTS}
+
+
+def targets(batch) -> dict[str, torch.Tensor]:
+    # the imitation target is what the expert drove, not what it planned
+    return {"bev_semantics": batch["bev_semantics"], "agent_boxes": batch["agent_boxes"],
+            "expert_plan": batch["future_plan"]}
+
+
+@torch.no_grad()
+def validate(model: VeteranAD, dataset, batch_size: int, loss_config) -> dict[str, float]:
+    model.eval()
+    metrics = OpenLoopAccumulator()
+    loss_sums: dict[str, float] = {}
+    for start in range(0, len(dataset), batch_size):
+        batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset))))
+        output = model(model_inputs(batch))
+        for name, value in veteranad_loss(output, targets(batch), loss_config).items():
+            loss_sums[name] = loss_sums.get(name, 0.0) + float(value) * len(batch)
+        metrics.add(output, batch)
+    model.train()
+    return {**{f"loss_{k}": v / len(dataset) for k, v in loss_sums.items()}, **metrics.result()}
+
+
+class StopRequest:
+    """While active, SIGINT sets a flag; the loop saves at the next batch boundary and exits."""
+
+    def __enter__(self):
+        self.requested = False
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum, frame):
+        if self.requested:  # a second Ctrl-C: give up on saving
+            raise KeyboardInterrupt
+        self.requested = True
+        tqdm.write("interrupt: saving last.pt at the end of this batch (Ctrl-C again to abort)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m rl_veteranad.pretrain", description=__doc__.split("\n")[0],
+        epilog="key.sub=value overrides any key of the config file, e.g. training.epochs=2 data.train_seeds=8 "
+               "model=paper; an unknown key is refused.")
+    parser.add_argument("--config", default="pretrain.yaml", help="config file under configs/ (default: %(default)s)")
+    parser.add_argument("--resume", action="store_true", help="continue from <run_dir>/last.pt")
+    parser.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as error:
+        parser.error(str(error))
+    train_cfg = cfg["training"]
+    run_dir = Path(cfg["run_dir"])
+    torch.manual_seed(train_cfg["seed"])
+    torch.set_num_threads(train_cfg["threads"])
+
+    # ---------------------------------------------------------------- stage 1: demonstrations
+    t0 = time.perf_counter()
+    collection = collect_from_config(cfg["data"])
+    timings = {"collection_s": time.perf_counter() - t0}
+    train_set = load_dataset(cfg["data"]["root"], "train")
+    val_set = load_dataset(cfg["data"]["root"], "val")
+
+    # ---------------------------------------------------------------- stage 2: anchors
+    t0 = time.perf_counter()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    anchors = build_anchors(cfg["data"]["root"], cfg["anchors"], run_dir)["anchors"]
+    timings["anchors_s"] = time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- stage 3: imitation
+    model_cfg = load_model_config(cfg["model"])
+    model = VeteranAD(model_cfg, anchors)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
+    steps_per_epoch = max(len(train_set) // train_cfg["batch_size"], 1)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=train_cfg["epochs"] * steps_per_epoch)
+    epoch, batch_in_epoch, global_step, best = 0, 0, 0, float("inf")
+    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    if args.resume:
+        checkpoint = load_checkpoint(last_path, kind="pretrain")
+        check_matches(checkpoint, model.config, anchors, str(last_path))
+        model.load_state_dict(checkpoint["model_state"])
+        optimizer.load_state_dict(checkpoint["optimizer_state"])
+        scheduler.load_state_dict(checkpoint["scheduler_state"])
+        epoch, batch_in_epoch = checkpoint["epoch"], checkpoint["batch_in_epoch"]
+        global_step, best = checkpoint["global_step"], checkpoint["best_val_l2"]
+        print(f"resuming {last_path}: epoch {epoch}, batch {batch_in_epoch}, step {global_step}")
+    elif last_path.exists():
+        parser.error(f"{run_dir} already holds a run (last.pt); pass --resume to continue it, or run_dir=... "
+                     "for a new one")
+
+    with open(run_dir / "config.yaml", "w") as f:
+        yaml.safe_dump(cfg, f, sort_keys=False)
+    with open(run_dir / "run.json", "w") as f:
+        json.dump({"command": ["python", "-m", "rl_veteranad.pretrain", *(sys.argv[1:] if argv is None else argv)],
+                   "git_revision": git_revision(), "train_frames": len(train_set), "val_frames": len(val_set),
+                   "collection": {split: dataclasses.asdict(s) for split, s in collection.items()}},
+                  f, indent=2, default=str)
+    loggers = [CSVLogger("logs", log_dir=str(run_dir)), TensorboardLogger("tensorboard", log_dir=str(run_dir))]
+
+    def log(values: dict[str, float], step: int) -> None:
+        for logger in loggers:
+            for name, value in values.items():
+                logger.log_scalar(name, value, step=step)
+
+    def checkpoint_now() -> dict:
+        return {"kind": "pretrain", "model_config": model.config, "model_state": model.state_dict(),
+                "anchors": model.anchors.clone(), "optimizer_state": optimizer.state_dict(),
+                "scheduler_state": scheduler.state_dict(), "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+                "global_step": global_step, "best_val_l2": best, "config": cfg}
+
+    val: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model.train()
+    with StopRequest() as stop:
+        while epoch < train_cfg["epochs"]:
+            shuffle = torch.Generator().manual_seed(train_cfg["seed"] + epoch)
+            order = torch.randperm(len(train_set), generator=shuffle)
+            bar = tqdm(range(batch_in_epoch, steps_per_epoch), desc=f"epoch {epoch + 1}/{train_cfg['epochs']}",
+                       initial=batch_in_epoch, total=steps_per_epoch)
+            for batch_in_epoch in bar:
+                if stop.requested:
+                    save_checkpoint(last_path, checkpoint_now())
+                    print(f"saved {last_path} at epoch {epoch}, batch {batch_in_epoch}; continue with --resume")
+                    return 130
+                size = train_cfg["batch_size"]
+                batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size])
+                losses = veteranad_loss(model(model_inputs(batch)), targets(batch), model_cfg.loss)
+                optimizer.zero_grad(set_to_none=True)
+                losses["total"].backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg["grad_clip"])
+                optimizer.step()
+                scheduler.step()
+                global_step += 1
+                bar.set_postfix(loss=f"{losses['total'].item():.3f}")
+                if global_step % train_cfg["log_every"] == 0:
+                    log({f"train/{k}": v.item() for k, v in losses.items()}
+                        | {"train/lr": scheduler.get_last_lr()[0]}, global_step)
+            epoch, batch_in_epoch = epoch + 1, 0
+            val = validate(model, val_set, train_cfg["batch_size"], model_cfg.loss)
+            log({f"val/{k}": v for k, v in val.items()}, global_step)
+            improved = val["l2_avg"] < best
+            best = min(best, val["l2_avg"])
+            save_checkpoint(last_path, checkpoint_now())
+            if improved:
+                save_checkpoint(best_path, checkpoint_now() | {"val_metrics": val})
+            tqdm.write(f"epoch {epoch}: val L2 1/2/3/4 s {val['l2_1s']:.2f}/{val['l2_2s']:.2f}/"
+                       f"{val['l2_3s']:.2f}/{val['l2_4s']:.2f} m, minADE {val['min_ade']:.2f} m, "
+                       f"BEV IoU vehicle {val['iou_vehicle']:.2f}, detection P/R "
+                       f"{val['detection_precision']:.2f}/{val['detection_recall']:.2f}{' (best)' if improved else ''}")
+    timings["training_s"] = time.perf_counter() - t0
+    summary = {"timings": timings, "train_frames": len(train_set), "val_frames": len(val_set),
+               "best_val_l2_avg": best, "final_val": val}
+    with open(run_dir / "metrics.json", "w") as f:
+        json.dump(summary, f, indent=2)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,308 @@
+"""VeteranAD (rl_veteranad.model): the paper's modules, their contracts and the properties that make them right.
+
+Inputs are synthetic but have the env's real shapes and the tiny rig's real calibration (envs.sensors).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from envs.sensors import load_rig
+from rl_veteranad.config import ConfigError, load_yaml
+from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
+from rl_veteranad.model.encoder import ImageToBEV
+from rl_veteranad.model.losses import agent_loss, match_agents
+from rl_veteranad.model.perception import camera_projection, project_to_cameras
+
+torch.set_num_threads(1)
+RIG = load_rig("tiny")
+
+
+# ------------------------------------------------------------------ helpers
+def plausible_anchors(modes: int = 20, steps: int = 8, seed: int = 0) -> torch.Tensor:
+    """TEST ONLY (real anchors are K-means centres of expert plans): constant speed-and-yaw-rate arcs,
+    (modes, steps, 3) ego-frame poses at 0.5 s."""
+    g = torch.Generator().manual_seed(seed)
+    speed = torch.rand(modes, 1, generator=g) * 25.0
+    yaw_rate = (torch.rand(modes, 1, generator=g) - 0.5) * 0.4 + 1e-3
+    t = torch.arange(1, steps + 1) * 0.5
+    heading = yaw_rate * t
+    x = speed * torch.sin(heading) / yaw_rate
+    y = speed * (1 - torch.cos(heading)) / yaw_rate
+    return torch.stack([x, y, heading], dim=-1)
+
+
+def tiny_config(**planning) -> dict:
+    cfg = load_yaml("tiny", "model")
+    cfg["planning"].update(planning)
+    return cfg
+
+
+def make_model(seed: int = 0, config: dict | None = None) -> VeteranAD:
+    torch.manual_seed(seed)
+    return VeteranAD.from_config(config or tiny_config(), plausible_anchors())
+
+
+def make_batch(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    N, _, H, W = RIG.image_shape
+    return {
+        "images": torch.randint(0, 256, (B, N, 3, H, W), dtype=torch.uint8, generator=g),
+        "camera_intrinsics": torch.from_numpy(RIG.intrinsics()).expand(B, -1, -1, -1).clone(),
+        "camera_to_ego": torch.from_numpy(RIG.camera_to_ego()).expand(B, -1, -1, -1).clone(),
+        "ego_status": torch.cat([torch.rand(B, 1, generator=g) * 25, torch.randn(B, 2, generator=g) * 0.3,
+                                 torch.eye(3)[torch.randint(0, 3, (B,), generator=g)]], dim=1),
+    }
+
+
+def make_targets(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Labels with the env's shapes: a road with edge markings and vehicles ahead on it (on the tiny model's
+    2 m cells, as a road behind the ego, which no camera sees, is the same in every sample), their boxes, an
+    expert arc."""
+    g = torch.Generator().manual_seed(seed)
+    bev = torch.zeros(B, 64, 32, dtype=torch.uint8)  # upsampled to the 1 m label grid below
+    boxes = torch.zeros(B, 16, 8)
+    bev[:, :, 13:19] = 1
+    bev[:, :, [12, 19]] = 2
+    for b in range(B):
+        for k in range(3):
+            i, j = int(torch.randint(20, 60, (1,), generator=g)), 14 + 2 * k
+            bev[b, i - 1: i + 2, j] = 3
+            boxes[b, k] = torch.tensor([2.0 * i - 31.0, 2.0 * j - 31.0, 0.05 * k, 5.0, 2.0, 20.0 + k, 0.0, 1.0])
+    bev = bev.repeat_interleave(2, dim=1).repeat_interleave(2, dim=2)
+    return {"bev_semantics": bev, "agent_boxes": boxes, "expert_plan": plausible_anchors(modes=B, seed=seed + 100)}
+
+
+def copy_shared_weights(source: torch.nn.Module, target: torch.nn.Module) -> None:
+    """Load every parameter the two models share by name and shape, so that only the switch differs."""
+    own = target.state_dict()
+    target.load_state_dict({k: v for k, v in source.state_dict().items() if k in own and own[k].shape == v.shape},
+                           strict=False)
+
+
+# ---------------------------------------------------------------- contract
+def test_forward_contract_on_the_tiny_rig():
+    model = make_model().eval()
+    batch = make_batch(B=2)
+    with torch.no_grad():
+        out = model(batch)
+        out_float = model({**batch, "images": batch["images"].float()})
+    assert out["bev_logits"].shape == (2, 4, 128, 64)
+    assert out["agent_boxes"].shape == (2, 16, 8) and out["agent_logits"].shape == (2, 16)
+    assert out["trajectories"].shape == (2, 20, 8, 3) and out["scores"].shape == (2, 20)
+    assert out["features"].shape == (2, 20, 64) and out["scene_feature"].shape == (2, 64)
+    torch.testing.assert_close(out["agent_boxes"][..., 7], torch.sigmoid(out["agent_logits"]))
+    torch.testing.assert_close(out["scene_feature"], out["features"].mean(1))
+    for key, value in out.items():  # float pixels on the 0..255 scale are the same input as uint8
+        torch.testing.assert_close(out_float[key], value, msg=key)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    # a checkpoint can rebuild the model from its plain-dict config
+    rebuilt = VeteranAD.from_config(copy.deepcopy(model.config), model.anchors)
+    rebuilt.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(rebuilt.eval()(batch)["trajectories"], out["trajectories"])
+
+
+def test_both_config_files_load():
+    tiny, paper = load_model_config("tiny"), load_model_config("paper")
+    assert (tiny.bev_shape, tiny.label_shape) == ((64, 32), (128, 64))
+    assert paper.encoder.depth == 34 and paper.channels == 256 and paper.planning.modes == 20
+    assert (paper.cameras.num, paper.cameras.width, paper.cameras.height) == (3, 768, 432)
+    assert paper.label_shape == (128, 64)
+
+
+# ------------------------------------------------------------------- learning
+def test_gradients_reach_every_parameter():
+    model = make_model()
+    out = model(make_batch(B=2))
+    veteranad_loss(out, make_targets(B=2), model.cfg.loss)["total"].backward()
+    dead = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not dead, f"no gradient reaches {dead}"
+
+
+def test_overfits_a_batch_of_eight():
+    model = make_model(seed=1)
+    batch, targets = make_batch(B=8, seed=1), make_targets(B=8, seed=1)
+    steps = 120
+    optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3, weight_decay=0.0)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=5e-3, total_steps=steps, pct_start=0.2)
+    history = []
+    for _ in range(steps):
+        loss = veteranad_loss(model(batch), targets, model.cfg.loss)
+        optimizer.zero_grad()
+        loss["total"].backward()
+        optimizer.step()
+        schedule.step()
+        history.append({k: v.item() for k, v in loss.items()})
+    first, last = history[0]["total"], min(h["total"] for h in history[-10:])
+    assert last < first / 10, f"total loss {first:.3f} -> {last:.3f}; last losses {history[-1]}"
+
+
+# ------------------------------------------------------------------ planning
+@pytest.mark.parametrize("decoding", ["ar", "nar"])
+def test_zero_offset_head_gives_the_anchors_exactly(decoding):
+    model = make_model(config=tiny_config(decoding=decoding)).eval()
+    last = model.planning.offset_head[-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    with torch.no_grad():
+        P_f = model(make_batch(B=2))["trajectories"]
+    assert torch.equal(P_f, model.anchors.expand_as(P_f))
+
+
+@pytest.mark.parametrize("t", [0, 3, 6])
+def test_autoregressive_causality(t):
+    """Perturbing the perception of step t+1 (0-based: call t+1) moves P_f at steps >= t+1 only."""
+    model = make_model().eval()
+    batch = make_batch(B=2)
+    with torch.no_grad():
+        reference = model(batch)["trajectories"]
+    calls = []
+
+    def perturb(module, inputs, output):
+        calls.append(len(calls))
+        return output + 0.5 if len(calls) - 1 == t + 1 else output
+
+    hook = model.planning.perception.register_forward_hook(perturb)
+    with torch.no_grad():
+        perturbed = model(batch)["trajectories"]
+    hook.remove()
+    assert len(calls) == 8  # one perception per planning step
+    assert torch.equal(perturbed[:, :, : t + 1], reference[:, :, : t + 1])
+    change = (perturbed - reference).abs().amax(dim=(0, 1, 3))
+    assert (change[t + 1:] > 0).all(), change
+
+
+# ------------------------------------------------------------------ geometry
+def test_lss_splat_puts_a_pixel_at_known_depth_on_the_calibrated_cell():
+    cfg = load_model_config("tiny")
+    lss = ImageToBEV(cfg)
+    N, h, w, D, C = 3, 9, 16, cfg.lss.depth_bins, cfg.lss.context_channels
+    K = torch.from_numpy(RIG.intrinsics())[None]
+    E = torch.from_numpy(RIG.camera_to_ego())[None]
+    H, W = RIG.image_shape[-2:]
+    for camera, (i, j), bin_ in [(1, (4, 8), 3), (0, (5, 2), 1), (2, (5, 13), 2)]:
+        # the ego point the env's camera model puts at this pixel's centre and this depth
+        u, v = (j + 0.5) * W / w - 0.5, (i + 0.5) * H / h - 0.5
+        spec, depth = RIG.cameras[camera], float(lss.depths[bin_])
+        ray = spec.rotation @ np.linalg.inv(spec.intrinsics) @ np.array([u, v, 1.0])
+        point = np.array(spec.position) + depth * ray
+        pixels, visible = RIG.project(point[None])
+        assert visible[camera, 0] and np.allclose(pixels[camera, 0], [u, v], atol=1e-6)
+        cell = (int((point[0] - cfg.bev.x_min) // cfg.bev.resolution),
+                int((point[1] - cfg.bev.y_min) // cfg.bev.resolution))
+        assert cfg.lss.z_min <= point[2] < cfg.lss.z_max
+        depth_probs = torch.zeros(1, N, D, h, w)
+        depth_probs[0, camera, bin_, i, j] = 1.0
+        context = torch.zeros(1, N, C, h, w)
+        context[0, camera, :, i, j] = torch.arange(1.0, C + 1)
+        bev = lss.splat(depth_probs, context, K, E, (H, W))[0]
+        assert bev.shape == (C, 64, 32)
+        nonzero = (bev.abs().sum(0) > 0).nonzero().tolist()
+        assert nonzero == [list(cell)], (nonzero, cell)
+        torch.testing.assert_close(bev[:, cell[0], cell[1]], torch.arange(1.0, C + 1))
+    # a new calibration (the rig moved 4 m forward) is not served from the cache; a batch may mix rigs
+    E_moved = E.clone()
+    E_moved[..., 0, 3] += 4.0
+    moved = lss.splat(depth_probs, context, K, E_moved, (H, W))[0]
+    assert (moved.abs().sum(0) > 0).nonzero().tolist() == [[cell[0] + 2, cell[1]]]
+    mixed = lss.splat(depth_probs.expand(2, -1, -1, -1, -1), context.expand(2, -1, -1, -1, -1),
+                      K.expand(2, -1, -1, -1), torch.cat([E, E_moved]), (H, W))
+    torch.testing.assert_close(mixed, torch.stack([bev, moved]))
+
+
+def test_guiding_points_project_where_the_env_camera_sees_them():
+    points = np.array([[20.0, 0.0, 0.75], [12.0, 9.0, 0.75], [10.0, -10.0, 0.0], [-5.0, 0.0, 0.75]])
+    pixels, visible = RIG.project(points)
+    H, W = RIG.image_shape[-2:]
+    K = torch.from_numpy(RIG.intrinsics())[None]
+    E = torch.from_numpy(RIG.camera_to_ego())[None]
+    grid, seen = project_to_cameras(torch.from_numpy(points).float()[None], camera_projection(K, E), (H, W))
+    assert seen[0].numpy().tolist() == visible.tolist()
+    assert visible.any(axis=0)[:3].all() and not visible[:, 3].any()  # behind the ego: in no camera
+    expected = (torch.from_numpy(pixels).float() + 0.5) / torch.tensor([W, H]) * 2 - 1
+    torch.testing.assert_close(grid[0][seen[0]], expected[seen[0]], atol=1e-4, rtol=0)
+
+
+# -------------------------------------------------------------------- losses
+def test_hungarian_matching_undoes_a_permutation():
+    targets = torch.zeros(1, 16, 8)
+    targets[0, :5] = torch.tensor([[10.0, 2.0, 0.1, 4.5, 1.9, 20.0, 0.5, 1.0],
+                                   [35.0, -3.5, -0.2, 5.0, 2.0, 25.0, -0.3, 1.0],
+                                   [-12.0, 3.5, 3.0, 4.0, 1.8, 15.0, 0.0, 1.0],
+                                   [60.0, 0.0, 0.0, 12.0, 2.5, 18.0, 0.0, 1.0],
+                                   [5.0, -7.0, 1.5, 4.2, 1.9, 0.0, 2.0, 1.0]])
+    order = torch.tensor([3, 0, 4, 1, 2])  # query k predicts target order[k]
+    boxes = torch.zeros(1, 8, 8)
+    boxes[0, :5] = targets[0, order]
+    boxes[0, 5:, :7] = torch.randn(3, 7) * 10
+    logits = torch.full((1, 8), -100.0)
+    logits[0, :5] = 100.0
+    query, target = match_agents(boxes[0], logits[0], targets[0, :5])
+    assert dict(zip(query.tolist(), target.tolist())) == dict(enumerate(order.tolist()))
+    assert float(agent_loss(boxes, logits, targets)) < 1e-6
+    # a heading off by 2 pi is the same box
+    boxes[0, 0, 2] += 2 * math.pi
+    assert float(agent_loss(boxes, logits, targets)) < 1e-5
+
+
+def test_winner_takes_all_trains_the_closest_mode_only():
+    model = make_model().eval()
+    out = model(make_batch(B=2))
+    targets = make_targets(B=2)
+    targets["expert_plan"] = out["trajectories"][:, 7].detach() + 0.1  # mode 7 is the closest
+    losses = veteranad_loss(out, targets, model.cfg.loss)
+    torch.testing.assert_close(losses["reg"], torch.tensor(0.1))
+    grad, = torch.autograd.grad(losses["reg"], out["trajectories"])
+    assert grad[:, 7].abs().sum() > 0 and grad[:, :7].abs().sum() == 0 and grad[:, 8:].abs().sum() == 0
+    assert set(losses) == {"bev", "agent", "reg", "cls", "total"}
+
+
+# ----------------------------------------------------------------- ablations
+@pytest.mark.parametrize("switch", [{"decoding": "nar"}, {"position_guided_perception": False},
+                                    {"position_guided_planning": False}, {"image_attention": False},
+                                    {"bev_attention": False}, {"agent_attention": False}],
+                         ids=lambda s: "-".join(f"{k}={v}" for k, v in s.items()))
+def test_every_ablation_switch_builds_runs_and_changes_the_output(switch):
+    full = make_model().eval()
+    ablated = make_model(config=tiny_config(**switch)).eval()
+    copy_shared_weights(full, ablated)
+    batch = make_batch(B=2)
+    with torch.no_grad():
+        a, b = full(batch), ablated(batch)
+    assert b["trajectories"].shape == (2, 20, 8, 3) and torch.isfinite(b["trajectories"]).all()
+    assert not torch.allclose(a["trajectories"], b["trajectories"])
+    assert not torch.allclose(a["scores"], b["scores"])
+    torch.testing.assert_close(a["bev_logits"], b["bev_logits"])  # the switch acts on planning alone
+    loss = veteranad_loss(ablated(batch), make_targets(B=2), ablated.cfg.loss)["total"]
+    assert torch.isfinite(loss)
+
+
+# ---------------------------------------------------------------- bad inputs
+def test_bad_inputs_get_one_clear_error():
+    model = make_model().eval()
+    batch = make_batch(B=1)
+    with pytest.raises(ModelInputError, match=r"images has shape \(1, 3, 3, 36, 64\).*expected \(1, 3, 3, 72, 128\)"):
+        model({**batch, "images": batch["images"][..., ::2, ::2]})
+    with pytest.raises(ModelInputError, match="without a batch dimension.*images\\[None\\]"):
+        model({**batch, "images": batch["images"][0]})
+    nan_status = batch["ego_status"].clone()
+    nan_status[0, 0] = float("nan")
+    with pytest.raises(ModelInputError, match="ego_status holds NaN"):
+        model({**batch, "ego_status": nan_status})
+    with pytest.raises(ModelInputError, match=r"anchors have shape \(16, 8, 3\), expected .* \(20, 8, 3\)"):
+        VeteranAD.from_config("tiny", plausible_anchors(modes=16))
+    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['model.planning.decodng'\]"):
+        VeteranAD.from_config({**tiny_config(), "planning": {**tiny_config()["planning"], "decodng": "ar"}},
+                              plausible_anchors())
+    with pytest.raises(ConfigError, match=r"model.planning.decoding must be one of \['ar', 'nar'\]"):
+        VeteranAD.from_config(tiny_config(decoding="autoregressive"), plausible_anchors())
+    broken = tiny_config()
+    del broken["heads"]
+    with pytest.raises(ConfigError, match="missing config key 'model.heads'"):
+        load_model_config(broken)

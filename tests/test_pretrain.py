@@ -1,0 +1,130 @@
+"""python -m rl_veteranad.pretrain end to end on a tiny dataset: train, interrupt, resume, refuse bad checkpoints."""
+
+from __future__ import annotations
+
+import json
+import signal
+
+import pytest
+import torch
+
+from rl_veteranad import pretrain
+from rl_veteranad.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
+
+# two short expert episodes per split and scenario: about 150 train frames, collected once per module
+DATA_OVERRIDES = ["data.train_seeds=2", "data.val_seeds=1", "data.workers=1", "data.shard_size=2",
+                  "data.env={duration: 20}", "data.scenarios=[merge,highway]", "anchors.n_init=2",
+                  "training.threads=1", "training.batch_size=8", "training.log_every=2"]
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("demos")
+
+
+def run(data_root, run_dir, *extra, resume=False) -> int:
+    argv = (["--resume"] if resume else []) + [f"data.root={data_root}", f"run_dir={run_dir}", *DATA_OVERRIDES, *extra]
+    return pretrain.main(argv)
+
+
+def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
+    assert run(data_root, tmp_path / "run", "training.epochs=2") == 0
+    summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert summary["train_frames"] > 100 and summary["val_frames"] > 0
+    for name in ("l2_1s", "l2_4s", "min_ade", "iou_drivable", "detection_recall"):
+        assert name in summary["final_val"]
+    assert summary["final_val"]["l2_1s"] < summary["final_val"]["l2_4s"]  # errors grow with the horizon
+    best = load_checkpoint(tmp_path / "run" / "best.pt", kind="pretrain")
+    last = load_checkpoint(tmp_path / "run" / "last.pt", kind="pretrain")
+    assert last["epoch"] == 2 and last["batch_in_epoch"] == 0
+    assert best["val_metrics"]["l2_avg"] == pytest.approx(summary["best_val_l2_avg"])
+    assert (tmp_path / "run" / "anchors.png").stat().st_size > 0
+    assert list((tmp_path / "run" / "logs").rglob("*.csv")) and list((tmp_path / "run" / "tensorboard").rglob("*"))
+    run_info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.pretrain"] and run_info["git_revision"]
+
+
+def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, monkeypatch):
+    assert run(data_root, tmp_path / "straight", "training.epochs=2") == 0
+    straight = load_checkpoint(tmp_path / "straight" / "last.pt")
+
+    calls = {"n": 0}
+    loss = pretrain.veteranad_loss
+
+    def interrupting_loss(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:  # Ctrl-C during the 5th training batch of epoch 1
+            signal.raise_signal(signal.SIGINT)
+        return loss(*args, **kwargs)
+
+    monkeypatch.setattr(pretrain, "veteranad_loss", interrupting_loss)
+    assert run(data_root, tmp_path / "cut", "training.epochs=2") == 130
+    cut = load_checkpoint(tmp_path / "cut" / "last.pt")
+    assert (cut["epoch"], cut["batch_in_epoch"], cut["global_step"]) == (0, 5, 5)
+    monkeypatch.setattr(pretrain, "veteranad_loss", loss)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run put Ctrl-C back as it was
+
+    assert run(data_root, tmp_path / "cut", "training.epochs=2", resume=True) == 0
+    resumed = load_checkpoint(tmp_path / "cut" / "last.pt")
+    assert resumed["global_step"] == straight["global_step"]
+    assert resumed["scheduler_state"]["last_epoch"] == straight["scheduler_state"]["last_epoch"]
+    # same batches in the same order from the same state: the same weights and optimizer moments
+    for key, value in straight["model_state"].items():
+        torch.testing.assert_close(resumed["model_state"][key], value, rtol=1e-4, atol=1e-5)
+    exp_avg = [s["exp_avg"] for s in straight["optimizer_state"]["state"].values()]
+    resumed_avg = [s["exp_avg"] for s in resumed["optimizer_state"]["state"].values()]
+    for a, b in zip(exp_avg, resumed_avg):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
+
+
+def test_a_second_run_into_the_same_directory_is_refused(data_root, tmp_path):
+    assert run(data_root, tmp_path / "run", "training.epochs=1") == 0
+    with pytest.raises(SystemExit):
+        run(data_root, tmp_path / "run", "training.epochs=1")
+
+
+def test_corrupt_missing_and_mismatched_checkpoints_are_refused(data_root, tmp_path):
+    assert run(data_root, tmp_path / "run", "training.epochs=1") == 0
+    good = load_checkpoint(tmp_path / "run" / "last.pt")
+
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes((tmp_path / "run" / "last.pt").read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="cannot be read.*truncated, corrupt"):
+        load_checkpoint(truncated)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nope.pt")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError, match="not a rl-veteranad checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(CheckpointError, match="is a 'pretrain' checkpoint, expected 'ppo'"):
+        load_checkpoint(tmp_path / "run" / "last.pt", kind="ppo")
+
+    other_config = json.loads(json.dumps(good["model_config"]))
+    other_config["channels"] = 32
+    with pytest.raises(CheckpointError, match="channels: checkpoint 64, run 32"):
+        check_matches(good, other_config, good["anchors"], "last.pt")
+    with pytest.raises(CheckpointError, match="other anchors"):
+        check_matches(good, good["model_config"], good["anchors"] + 0.5, "last.pt")
+
+
+def test_an_interrupted_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "last.pt"
+    first = {"kind": "pretrain", "model_config": {}, "model_state": {"w": torch.ones(2)}, "anchors": torch.zeros(1)}
+    save_checkpoint(path, first)
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {**first, "model_state": {"w": torch.zeros(2)}})
+    monkeypatch.undo()
+    assert torch.equal(load_checkpoint(path)["model_state"]["w"], torch.ones(2))
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]  # no temporary left behind
+
+
+def test_unknown_override_is_one_clear_error(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        pretrain.main([f"run_dir={tmp_path}", "training.epoch=3"])
+    assert "unknown config key 'training.epoch'" in capsys.readouterr().err
