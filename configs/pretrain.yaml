@@ -26,4 +26,5 @@ training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, bat
   grad_clip: 1.0              # max gradient norm
   seed: 0                     # model init and the per-epoch shuffles
   threads: 2                  # torch CPU threads
+  device: auto                # auto (cuda when visible) | cpu | cuda
   log_every: 10               # optimizer steps between training-loss log lines

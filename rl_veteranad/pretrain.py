@@ -67,13 +67,21 @@ def targets(batch) -> dict[str, torch.Tensor]:
             "expert_plan": batch["future_plan"]}
 
 
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"training.device={name} but no CUDA device is visible; use training.device=cpu or auto")
+    return torch.device(name)
+
+
 @torch.no_grad()
-def validate(model: VeteranAD, dataset, batch_size: int, loss_config) -> dict[str, float]:
+def validate(model: VeteranAD, dataset, batch_size: int, loss_config, device: torch.device) -> dict[str, float]:
     model.eval()
     metrics = OpenLoopAccumulator()
     loss_sums: dict[str, float] = {}
     for start in range(0, len(dataset), batch_size):
-        batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset))))
+        batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset)))).to(device)
         output = model(model_inputs(batch))
         for name, value in veteranad_loss(output, targets(batch), loss_config).items():
             loss_sums[name] = loss_sums.get(name, 0.0) + float(value) * len(batch)
@@ -133,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- stage 3: imitation
     model_cfg = load_model_config(cfg["model"])
-    model = VeteranAD(model_cfg, anchors)
+    device = resolve_device(train_cfg["device"])
+    model = VeteranAD(model_cfg, anchors).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
     steps_per_epoch = max(len(train_set) // train_cfg["batch_size"], 1)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=train_cfg["epochs"] * steps_per_epoch)
@@ -143,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint = load_checkpoint(last_path, kind="pretrain")
         check_matches(checkpoint, model.config, anchors, str(last_path))
         model.load_state_dict(checkpoint["model_state"])
-        optimizer.load_state_dict(checkpoint["optimizer_state"])
+        optimizer.load_state_dict(checkpoint["optimizer_state"])  # onto the parameters' device
         scheduler.load_state_dict(checkpoint["scheduler_state"])
         epoch, batch_in_epoch = checkpoint["epoch"], checkpoint["batch_in_epoch"]
         global_step, best = checkpoint["global_step"], checkpoint["best_val_l2"]
@@ -167,8 +176,9 @@ def main(argv: list[str] | None = None) -> int:
                 logger.log_scalar(name, value, step=step)
 
     def checkpoint_now() -> dict:
-        return {"kind": "pretrain", "model_config": model.config, "model_state": model.state_dict(),
-                "anchors": model.anchors.clone(), "optimizer_state": optimizer.state_dict(),
+        return {"kind": "pretrain", "model_config": model.config,
+                "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
+                "anchors": model.anchors.cpu().clone(), "optimizer_state": optimizer.state_dict(),
                 "scheduler_state": scheduler.state_dict(), "epoch": epoch, "batch_in_epoch": batch_in_epoch,
                 "global_step": global_step, "best_val_l2": best, "config": cfg}
 
@@ -187,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"saved {last_path} at epoch {epoch}, batch {batch_in_epoch}; continue with --resume")
                     return 130
                 size = train_cfg["batch_size"]
-                batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size])
+                batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size]).to(device)
                 losses = veteranad_loss(model(model_inputs(batch)), targets(batch), model_cfg.loss)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
@@ -200,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
                     log({f"train/{k}": v.item() for k, v in losses.items()}
                         | {"train/lr": scheduler.get_last_lr()[0]}, global_step)
             epoch, batch_in_epoch = epoch + 1, 0
-            val = validate(model, val_set, train_cfg["batch_size"], model_cfg.loss)
+            val = validate(model, val_set, train_cfg["batch_size"], model_cfg.loss, device)
             log({f"val/{k}": v for k, v in val.items()}, global_step)
             improved = val["l2_avg"] < best
             best = min(best, val["l2_avg"])
