@@ -7,7 +7,7 @@
 drives the first ``seeds_per_scenario`` seeds of a split of every scenario.
 Episodes are grouped into shards of ``shard_size`` seeds; each shard is one task
 of a spawn pool (one thread per worker, ``OMP_NUM_THREADS=1``), run in-process
-when ``workers == 1``.  A worker keeps a shard's frames in memory (about 93 KB a
+when ``workers == 1``.  A worker keeps a shard's frames in memory (about 135 KB a
 frame with the tiny rig) and writes them once.
 
 **A frame** is the state at one plan step ``t`` of an episode:
@@ -24,7 +24,27 @@ frame with the tiny rig) and writes them once.
 - ``expert_plan`` (8, 3) float32: what the expert planned at the frame;
 - ``ego_pose`` (3,) float64: the ego's world pose (x, y, heading, highway-env's
   frame) at the frame; ``scenario`` (index into ``envs.scenarios.SCENARIOS``),
-  ``seed``, ``step`` (plan-step index in the episode) int64.
+  ``seed``, ``step`` (plan-step index in the episode) int64;
+- what open-loop scoring needs (``envs.open_loop``, the navtest analogue; all
+  world frame, float64):
+
+  - ``ego_state`` (4,): x, y, heading, speed at the frame;
+  - ``agent_futures`` (N_fut, A_fut, 4): x, y, heading, speed of the
+    ``future_agents`` (A_fut, default 24) objects nearest the ego among those
+    within ``perception_range`` at the frame (the set the env scores against),
+    nearest first, at every simulation step from the frame to 4.9 s after it
+    (4 s of plan + the 0.9 s TTC look-ahead: N_fut = 50 at 10 Hz), as the
+    simulator logged them (the logged, non-reactive futures);
+    ``agent_valid`` (N_fut, A_fut) bool: the object exists then (padding
+    slots never; an object the scenario removes, e.g. cleared past the
+    intersection, and states after the episode ended are invalid from then
+    on; invalid entries hold zeros); ``agent_size`` (A_fut, 2): length, width
+    (zeros for padding); ``agent_static`` (A_fut,) bool: an obstacle, not a
+    vehicle;
+  - ``route_xy`` (K, 2) and ``route_speed_limit`` (K,): the route centerline
+    from ``ROUTE_BEHIND`` m behind the ego's route progress (or the route's
+    start) on, ``ROUTE_SPACING`` m apart, ``ROUTE_AHEAD + ROUTE_BEHIND`` m
+    long (K = 111), the last point repeated past the route's end.
 
 A frame is kept only if the episode ran 8 more *complete* 0.5 s plan steps after
 it, so the last 4 s of every episode are dropped, whether it ended by the time
@@ -86,6 +106,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from highway_env.vehicle.kinematics import Vehicle
 from tensordict import TensorDict
 from tqdm import tqdm
 
@@ -95,11 +116,21 @@ from envs.config import ConfigError, load_yaml, merge, parse_overrides
 from envs.driving_env import InvalidPlanError
 from envs.evaluate import resolve_env_configs, write_atomic
 from envs.frames import world_to_ego
+from envs.pdms import DEFAULT_CONFIG as PDM_DEFAULTS
 from envs.scenarios import SCENARIOS, env_id, scenario_seeds
 from envs.tracker import PLAN_DT, PLAN_STEPS
 from policies import make_policy
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the open-loop scoring fields (ego_state, agent_*, route_*)
+FORMAT_CHANGES = {2: "version 2 added the fields open-loop PDMS scoring needs (ego_state, agent_futures, agent_valid, "
+                     "agent_size, agent_static, route_xy, route_speed_limit)"}
+FUTURE_AGENTS = 24  # objects per frame whose logged futures are kept (nearest first)
+# agent futures span the 4 s plan and the longest TTC look-ahead past its end, as NAVSIM's 5 s agent futures do
+FUTURE_HORIZON = PLAN_STEPS * PLAN_DT + max(PDM_DEFAULTS.ttc_horizons)  # [s] 4.9
+ROUTE_BEHIND = 20.0  # [m] of route kept behind the ego's progress
+ROUTE_AHEAD = 200.0  # [m] ahead of it
+ROUTE_SPACING = 2.0  # [m]
+ROUTE_POINTS = int(round((ROUTE_BEHIND + ROUTE_AHEAD) / ROUTE_SPACING)) + 1  # K = 111
 MANIFEST = "manifest.json"
 MARKER = "shard.json"
 SHARDS = "shards"
@@ -240,7 +271,7 @@ def check_env_configs(data_dir: str | Path, manifest: dict, env_configs: dict[st
 
 
 # ------------------------------------------------------------------ manifest
-def _new_manifest(env_configs: dict[str, dict], expert: str) -> dict:
+def _new_manifest(env_configs: dict[str, dict], expert: str, future_agents: int = FUTURE_AGENTS) -> dict:
     resolved = {s: resolved_env_config(c) for s, c in env_configs.items()}
     hashes = {s: _hash(c) for s, c in resolved.items()}
     rigs = {rig_config_hash(c) for c in env_configs.values()}
@@ -256,6 +287,9 @@ def _new_manifest(env_configs: dict[str, dict], expert: str) -> dict:
         "code_hash": code_hash(),  # of envs/ and policies/ when the dataset was created (not enforced)
         "plan_dt": PLAN_DT,
         "plan_steps": PLAN_STEPS,
+        "future_agents": future_agents,
+        "future_horizon": FUTURE_HORIZON,
+        "route": {"behind": ROUTE_BEHIND, "ahead": ROUTE_AHEAD, "spacing": ROUTE_SPACING, "points": ROUTE_POINTS},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "shards": {},
     }
@@ -277,8 +311,12 @@ def read_manifest(data_dir: str | Path) -> dict:
     except ValueError as error:
         raise DatasetError(f"manifest {path} is corrupt ({error}): delete {data_dir} and collect again") from error
     if manifest["format_version"] != FORMAT_VERSION:
-        raise DatasetError(f"dataset at {data_dir} has format version {manifest['format_version']}, this code reads "
-                           f"version {FORMAT_VERSION}: collect it again into a new --data dir")
+        version = manifest["format_version"]
+        changes = "; ".join(FORMAT_CHANGES[v] for v in sorted(FORMAT_CHANGES)
+                            if isinstance(version, int) and version < v <= FORMAT_VERSION)
+        raise DatasetError(f"dataset at {data_dir} has format version {version}, this code reads "
+                           f"version {FORMAT_VERSION}{f' ({changes})' if changes else ''}: collect it again into a "
+                           f"new --data dir")
     return manifest
 
 
@@ -411,6 +449,7 @@ class ShardTask:
     shard_dir: str
     env_config_hash: str = ""
     code_hash: str = ""
+    future_agents: int = FUTURE_AGENTS
 
 
 def _pose(env) -> np.ndarray:
@@ -434,14 +473,114 @@ def kept_frames(step_durations: Sequence[float]) -> list[int]:
     return [t for t in range(len(complete) - PLAN_STEPS + 1) if complete[t: t + PLAN_STEPS].all()]
 
 
-def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int) -> tuple[dict[str, np.ndarray], dict]:
+class TrafficLog:
+    """Every other object's world state (x, y, heading, speed) after each simulation step of one episode.
+
+    The env steps the road ``substeps`` times inside one ``step``; the log wraps this episode's
+    ``road.step`` (an instance attribute shadowing the method, removed by ``close``) so that it sees
+    every one of them.  ``states[k]`` maps ``id(object)`` to its state after simulation step k
+    (``states[0]``: at reset), exactly the ``env.steps`` count; ``objects`` holds every object seen,
+    which keeps the ids unique for the episode.  ``refresh`` (at each plan step) adds what the scenario
+    spawned after the road's last step (``_after_step``) to that step's snapshot; an object the scenario
+    removed there stays in it, as it was at that instant.
+    """
+
+    def __init__(self, base):
+        self.base = base
+        self.road = base.road
+        self.objects: dict[int, Any] = {}
+        self.states: list[dict[int, tuple[float, float, float, float]]] = []
+        self._record()
+        step = self.road.step
+
+        def logged_step(dt: float) -> None:
+            step(dt)
+            self._record()
+
+        self.road.step = logged_step
+
+    def _snapshot(self) -> dict[int, tuple[float, float, float, float]]:
+        snapshot = {}
+        for o in self.base._nearby_objects(np.inf):  # everything but the ego and landmarks
+            self.objects[id(o)] = o
+            snapshot[id(o)] = (float(o.position[0]), float(o.position[1]), float(o.heading), float(o.speed))
+        return snapshot
+
+    def _record(self) -> None:
+        self.states.append(self._snapshot())
+
+    def refresh(self) -> None:
+        self.states[-1].update(self._snapshot())
+
+    def check(self) -> None:
+        if len(self.states) - 1 != self.base.steps:
+            raise RuntimeError(f"the traffic log holds {len(self.states) - 1} simulation steps, the env ran "
+                               f"{self.base.steps}: something stepped the road outside env.step")
+
+    def close(self) -> None:
+        self.road.__dict__.pop("step", None)
+
+    def futures(self, start: int, ids: Sequence[int], num_states: int) -> tuple[np.ndarray, np.ndarray]:
+        """States (num_states, len(ids), 4) from simulation step ``start`` on, and whether each exists (bool).
+
+        An object absent once stays invalid (it left the scene); steps past the episode's end are invalid.
+        """
+        states = np.zeros((num_states, len(ids), 4), dtype=np.float64)
+        valid = np.zeros((num_states, len(ids)), dtype=bool)
+        for k in range(min(num_states, len(self.states) - start)):
+            snapshot = self.states[start + k]
+            for a, key in enumerate(ids):
+                if key in snapshot:
+                    states[k, a] = snapshot[key]
+                    valid[k, a] = True
+        valid = np.logical_and.accumulate(valid, axis=0)
+        states[~valid] = 0.0
+        return states, valid
+
+
+def nearest(base, objects: list, count: int) -> list:
+    """The ``count`` of ``objects`` nearest the ego, nearest first (the frame's: those within perception range,
+    which the env scores against)."""
+    distance = [float(np.linalg.norm(o.position - base.vehicle.position)) for o in objects]
+    return [objects[k] for k in np.argsort(distance, kind="stable")[:count]]
+
+
+def route_window(route, route_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The route's centerline (ROUTE_POINTS, 2) from ROUTE_BEHIND m behind ``route_s`` (or its start), every
+    ROUTE_SPACING m, the end point repeated past the route's end; and the speed limit there (ROUTE_POINTS,)."""
+    s = np.minimum(max(route_s - ROUTE_BEHIND, 0.0) + ROUTE_SPACING * np.arange(ROUTE_POINTS), route.length)
+    xy, _ = route.pose_at(s)
+    return np.asarray(xy, dtype=np.float64), np.asarray(route.speed_limit_at(s), dtype=np.float64)
+
+
+def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int, future_agents: int = FUTURE_AGENTS
+                       ) -> tuple[dict[str, np.ndarray], dict]:
     """Drive one episode with the expert; the kept frames (key -> stacked array) and the episode's summary."""
     base = env.unwrapped
     observation, info = env.reset(seed=seed)
+    log = TrafficLog(base)
+    try:
+        return _drive(env, base, log, observation, info, policy, scenario, seed, future_agents)
+    finally:
+        log.close()
+
+
+def _drive(env, base, log: TrafficLog, observation, info, policy, scenario: str, seed: int, future_agents: int
+           ) -> tuple[dict[str, np.ndarray], dict]:
     label_keys = [k for k in base.label_shapes() if k != "expert_plan"]
     policy.reset(base)
     observations, labels, plans = [observation], [{k: info[k] for k in label_keys}], []
     poses, times = [_pose(base)], [base.time]
+    # per plan step: (simulation step, ego state, agents, route xy, route speed limit, objects in range)
+    scene = []
+
+    def log_scene() -> None:
+        log.refresh()
+        in_range = base._nearby_objects()
+        scene.append((base.steps, base.vehicle.state.astype(np.float64), nearest(base, in_range, future_agents),
+                      *route_window(base.route, base.route_s), len(in_range)))
+
+    log_scene()
     done, failure, info = False, None, {}
     while not done:
         plan = np.asarray(policy.act(observation, base), dtype=np.float32)
@@ -450,11 +589,13 @@ def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int) -> tuple[
         except InvalidPlanError as error:  # the env was left as it was; the episode ends here
             failure = f"step {len(plans)}: {error}"
             break
+        log.check()
         plans.append(plan)
         observations.append(observation)
         labels.append({k: info[k] for k in label_keys})
         poses.append(_pose(base))
         times.append(base.time)
+        log_scene()
         done = terminated or truncated
     steps = len(plans)
     keep = kept_frames(np.diff(times))
@@ -470,12 +611,42 @@ def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int) -> tuple[
     frames["scenario"] = np.full(len(keep), SCENARIOS.index(scenario), dtype=np.int64)
     frames["seed"] = np.full(len(keep), seed, dtype=np.int64)
     frames["step"] = np.array(keep, dtype=np.int64)
+    kept = [scene[t] for t in keep]
+    frames.update(_open_loop_fields(base, log, kept, future_agents))
     summary = {
         "seed": seed, "steps": steps, "frames": len(keep), "duration": float(base.time),
         "collision": bool(info.get("collision", False)), "off_road": bool(info.get("off_road", False)),
         "route_completed": bool(info.get("route_completed", False)), "failure": failure,
+        # the most objects in perception range at one frame: more than future_agents means some were left out
+        "max_agents_in_range": max((count for *_, count in kept), default=0),
     }
     return frames, summary
+
+
+def future_states(dt: float) -> int:
+    """Agent states per frame: from the frame to FUTURE_HORIZON after it, ``dt`` apart (50 at 10 Hz)."""
+    return round(FUTURE_HORIZON / dt) + 1
+
+
+def _open_loop_fields(base, log: TrafficLog, scenes: list, future_agents: int) -> dict[str, np.ndarray]:
+    n, a, k = future_states(base.dt), future_agents, ROUTE_POINTS
+    out = {
+        "ego_state": np.zeros((len(scenes), 4)), "agent_futures": np.zeros((len(scenes), n, a, 4)),
+        "agent_valid": np.zeros((len(scenes), n, a), dtype=bool), "agent_size": np.zeros((len(scenes), a, 2)),
+        "agent_static": np.zeros((len(scenes), a), dtype=bool), "route_xy": np.zeros((len(scenes), k, 2)),
+        "route_speed_limit": np.zeros((len(scenes), k)),
+    }
+    for f, (sim_step, ego_state, agents, route_xy, route_limit, _) in enumerate(scenes):
+        count = len(agents)
+        states, valid = log.futures(sim_step, [id(o) for o in agents], n)
+        out["ego_state"][f] = ego_state
+        out["agent_futures"][f, :, :count] = states
+        out["agent_valid"][f, :, :count] = valid
+        out["agent_size"][f, :count] = [(o.LENGTH, o.WIDTH) for o in agents]
+        out["agent_static"][f, :count] = [not isinstance(o, Vehicle) for o in agents]
+        out["route_xy"][f] = route_xy
+        out["route_speed_limit"][f] = route_limit
+    return out
 
 
 _ENVS: dict[tuple[str, str], gym.Env] = {}  # per process: building an env costs more than a short episode
@@ -495,7 +666,7 @@ def collect_shard(task: ShardTask) -> dict:
     parts, episodes = [], []
     for seed in task.seeds:
         try:
-            frames, summary = run_expert_episode(env, policy, task.scenario, seed)
+            frames, summary = run_expert_episode(env, policy, task.scenario, seed, task.future_agents)
         except Exception as error:  # name the episode; the shards already complete stay complete
             raise RuntimeError(f"collecting shard {task.name}: {task.scenario} seed {seed} failed with "
                                f"{type(error).__name__}: {error}") from error
@@ -504,7 +675,7 @@ def collect_shard(task: ShardTask) -> dict:
     frames = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in parts[0]}
     marker = {"name": task.name, "split": task.split, "scenario": task.scenario, "seeds": list(task.seeds),
               "expert": task.expert, "env_config_hash": task.env_config_hash, "code_hash": task.code_hash,
-              "episodes": episodes}
+              "future_agents": task.future_agents, "episodes": episodes}
     return write_shard(task.shard_dir, frames, marker)
 
 
@@ -550,6 +721,8 @@ def _reconcile(data_dir: Path, manifest: dict) -> list[str]:
             fits = (marker.get("scenario") in manifest["env_config_hashes"]
                     and marker.get("env_config_hash") == manifest["env_config_hashes"][marker["scenario"]]
                     and marker.get("expert") == manifest["expert"] and marker.get("name") == path.name
+                    and marker.get("format_version") == FORMAT_VERSION
+                    and marker.get("future_agents") == manifest.get("future_agents")
                     and not any((marker["split"], marker["scenario"], s) in covered for s in marker["seeds"]))
         except DatasetError:
             fits = False
@@ -564,7 +737,8 @@ def _reconcile(data_dir: Path, manifest: dict) -> list[str]:
 
 
 def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], env_overrides: dict, split: str,
-                seeds_per_scenario: int, shard_size: int, expert: str) -> tuple[list[ShardTask], int]:
+                seeds_per_scenario: int, shard_size: int, expert: str, future_agents: int = FUTURE_AGENTS
+                ) -> tuple[list[ShardTask], int]:
     """Shards for the seeds no complete shard holds, interleaved across scenarios; and how many seeds are done."""
     per_scenario, done = [], 0
     for scenario, config in env_configs.items():
@@ -576,7 +750,8 @@ def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], en
         chunks = [tuple(remaining[i: i + shard_size]) for i in range(0, len(remaining), shard_size)]
         per_scenario.append([
             ShardTask(shard_name(split, scenario, c), split, scenario, c, expert, env_overrides,
-                      str(data_dir / SHARDS / shard_name(split, scenario, c)), manifest["env_config_hashes"][scenario])
+                      str(data_dir / SHARDS / shard_name(split, scenario, c)), manifest["env_config_hashes"][scenario],
+                      future_agents=future_agents)
             for c in chunks
         ])
     # round robin: long (highway) and short (roundabout) episodes share the workers evenly
@@ -613,18 +788,19 @@ def collect(
     expert: str = DEFAULT_EXPERT,
     progress: bool = True,
     on_shard: Callable[[dict], None] | None = None,
+    future_agents: int = FUTURE_AGENTS,
 ) -> CollectionSummary:
     """Collect (or finish collecting) the expert's demonstrations of ``split`` into ``data_dir``.
 
     Resumable: complete shards are skipped, half-written ones redone.  ``on_shard(record)`` is called after
     each shard is recorded in the manifest.  Refuses (DatasetError) a ``data_dir`` collected with another
-    env config, rig, expert or scenario set.
+    env config, rig, expert, scenario set or ``future_agents`` (objects whose logged futures each frame keeps).
     """
     start = time.perf_counter()
     data_dir = Path(data_dir)
-    if seeds_per_scenario < 0 or shard_size < 1 or workers < 1:
-        raise ConfigError(f"need seeds_per_scenario >= 0, shard_size >= 1 and workers >= 1; got "
-                          f"{seeds_per_scenario}, {shard_size}, {workers}")
+    if seeds_per_scenario < 0 or shard_size < 1 or workers < 1 or future_agents < 1:
+        raise ConfigError(f"need seeds_per_scenario >= 0, shard_size >= 1, workers >= 1 and future_agents >= 1; got "
+                          f"{seeds_per_scenario}, {shard_size}, {workers}, {future_agents}")
     env_overrides = dict(env_overrides or {})
     scenarios = list(dict.fromkeys(scenarios))
     make_policy(expert)  # an unknown expert fails here, before any work
@@ -641,8 +817,12 @@ def collect(
         if (data_dir / MANIFEST).exists():
             manifest = read_manifest(data_dir)
             check_env_configs(data_dir, manifest, env_configs, expert)
+            if manifest.get("future_agents") != future_agents:
+                raise DatasetError(f"dataset at {data_dir} keeps the logged futures of {manifest.get('future_agents')} "
+                                   f"agents a frame, this run asks for {future_agents}: use a new --data dir, or "
+                                   f"rerun with future_agents={manifest.get('future_agents')}")
         else:
-            manifest = _new_manifest(env_configs, expert)
+            manifest = _new_manifest(env_configs, expert, future_agents)
             _write_manifest(data_dir, manifest)
         notes = _reconcile(data_dir, manifest)
         current_code = code_hash()
@@ -655,7 +835,7 @@ def collect(
             print(f"[data] {note}", file=sys.stderr)
         _write_manifest(data_dir, manifest)
         tasks, _ = _plan_tasks(data_dir, manifest, env_configs, env_overrides, split, seeds_per_scenario,
-                               shard_size, expert)
+                               shard_size, expert, future_agents)
         for task in tasks:
             task.code_hash = current_code
         skipped = sum(1 for r in manifest["shards"].values() if r["split"] == split and r["scenario"] in env_configs)
@@ -708,6 +888,7 @@ def collect_from_config(data_config: dict, progress: bool = True) -> dict[str, C
             data_config["root"], env_overrides=data_config.get("env") or {}, scenarios=data_config["scenarios"],
             seeds_per_scenario=count, split=split, workers=data_config["workers"],
             shard_size=data_config["shard_size"], expert=data_config.get("expert", DEFAULT_EXPERT), progress=progress,
+            future_agents=data_config.get("future_agents", FUTURE_AGENTS),
         )
     return out
 
@@ -843,17 +1024,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--shard-size", type=int, default=defaults["shard_size"], help="episodes per shard")
     parser.add_argument("--workers", type=int, default=defaults["workers"])
     parser.add_argument("--expert", default=defaults.get("expert", DEFAULT_EXPERT))
+    parser.add_argument("--future-agents", type=int, default=defaults.get("future_agents", FUTURE_AGENTS),
+                        help="objects per frame whose logged futures are kept, for open-loop scoring")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value", help="env-config overrides")
     args = parser.parse_intermixed_args(argv)
     config = {**defaults, "root": args.data, "scenarios": args.scenarios, "train_seeds": args.train_seeds,
               "val_seeds": args.val_seeds, "shard_size": args.shard_size, "workers": args.workers,
-              "expert": args.expert}
+              "expert": args.expert, "future_agents": args.future_agents}
     try:
         config["env"] = merge(defaults.get("env") or {}, parse_overrides(args.overrides), strict=False)
         splits = ("train", "val") if args.split == "both" else (args.split,)
         for split in splits:
             summary = collect(config["root"], config["env"], config["scenarios"], config[f"{split}_seeds"], split,
-                              config["workers"], config["shard_size"], config["expert"])
+                              config["workers"], config["shard_size"], config["expert"],
+                              future_agents=config["future_agents"])
             print(f"{split}: {summary.frames_total} frames in {args.data} ({summary.shards_collected} shards "
                   f"collected, {summary.shards_skipped} already complete; {summary.frames_collected} frames in "
                   f"{summary.seconds:.1f} s = {summary.frames_per_second:.1f} frames/s)")

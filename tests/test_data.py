@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from highway_env.road.road import Road
 
 import envs  # noqa: F401  (registers the scenarios)
 from envs.scenarios import SCENARIOS, env_id
@@ -92,7 +93,12 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
         "images": (3, 3, 72, 128), "camera_intrinsics": (3, 3, 3), "camera_to_ego": (3, 4, 4), "ego_status": (6,),
         "agents": (16, 8), "bev_semantics": (128, 64), "agent_boxes": (16, 8), "future_plan": (8, 3),
         "expert_plan": (8, 3), "ego_pose": (3,), "scenario": (), "seed": (), "step": (),
+        "ego_state": (4,), "agent_futures": (50, 24, 4), "agent_valid": (50, 24), "agent_size": (24, 2),
+        "agent_static": (24,), "route_xy": (111, 2), "route_speed_limit": (111,),
     }
+    assert {k for k in shapes if frame[k].dtype == torch.float64} == {
+        "ego_pose", "ego_state", "agent_futures", "agent_size", "route_xy", "route_speed_limit"}
+    assert frame["agent_valid"].dtype == torch.bool and frame["agent_static"].dtype == torch.bool
     assert frame["images"].dtype == torch.uint8 and frame["bev_semantics"].dtype == torch.uint8
     everything = all_frames(dataset)
     # ordered by scenario, seed, step; steps 0..4 of each episode (12 steps, the last 8 have no 4 s future)
@@ -101,7 +107,8 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
     got = list(zip(everything["scenario"].tolist(), everything["seed"].tolist(), everything["step"].tolist()))
     assert got == expected
     manifest = json.loads((root / "manifest.json").read_text())
-    assert manifest["format_version"] == data.FORMAT_VERSION and manifest["expert"] == "pdm-closed"
+    assert manifest["format_version"] == data.FORMAT_VERSION == 2 and manifest["expert"] == "pdm-closed"
+    assert manifest["future_agents"] == 24 and manifest["future_horizon"] == pytest.approx(4.9)
     assert sorted(manifest["shards"]) == ["train-highway-0000000-0000001", "train-highway-0000002-0000002",
                                           "train-merge-0000000-0000001", "train-merge-0000002-0000002"]
     record = manifest["shards"]["train-merge-0000000-0000001"]
@@ -160,6 +167,101 @@ def test_future_plan_is_what_the_expert_drove_in_the_frames_ego_frame(clean):
     # the ego starts at 25 m/s on a straight highway: 4 s ahead lies far forward, nearly straight
     final = frames["future_plan"][rows[0], -1]
     assert 50 < float(final[0]) < 120 and abs(float(final[1])) < 5
+
+
+def test_agent_futures_and_route_are_the_logged_simulator_states(clean, monkeypatch):
+    """Re-drive highway seed 1 logging every object after every simulation step (a class-level hook on
+    highway-env's Road.step, checked against direct reads at plan steps), pick each frame's 24 nearest objects
+    in perception range by hand, and compare with the stored open-loop fields."""
+    root, _ = clean
+    log = []  # per simulation step: {id: (object, x, y, heading, speed)} of every object but the ego
+
+    def snapshot(road, ego):
+        return {id(o): (o, *o.position, o.heading, o.speed) for o in road.vehicles + road.objects if o is not ego}
+
+    env = gym.make(env_id("highway"), config=ENV)
+    observation, _ = env.reset(seed=1)
+    base, expert = env.unwrapped, make_policy("pdm-closed")
+    original = Road.step
+
+    def logged(road, dt):
+        original(road, dt)
+        log.append(snapshot(road, base.vehicle))
+
+    monkeypatch.setattr(Road, "step", logged)
+    expert.reset(base)
+    log.append(snapshot(base.road, base.vehicle))
+    egos, routes, done = [base.vehicle.state], [(base.route, base.route_s)], False
+    while not done:
+        observation, _, terminated, truncated, _ = env.step(expert.act(observation, base))
+        done = terminated or truncated
+        assert len(log) - 1 == base.steps == 5 * (len(egos))
+        direct = snapshot(base.road, base.vehicle)  # no hook: the objects as they are after the plan step
+        assert {k: v[1:] for k, v in direct.items()} == {k: v[1:] for k, v in log[-1].items()}
+        egos.append(base.vehicle.state)
+        routes.append((base.route, base.route_s))
+    monkeypatch.undo()
+    env.close()
+
+    frames = all_frames(load_dataset(root, "train", scenarios=["highway"]))
+    rows = torch.nonzero(frames["seed"] == 1).reshape(-1).tolist()
+    for row in rows:
+        t = int(frames["step"][row])
+        ego = egos[t]
+        np.testing.assert_array_equal(frames["ego_state"][row].numpy(), ego)
+        np.testing.assert_array_equal(frames["ego_state"][row, :3].numpy(), frames["ego_pose"][row].numpy())
+        start = 5 * t
+        distance = {k: np.hypot(v[1] - ego[0], v[2] - ego[1]) for k, v in log[start].items()}
+        chosen = sorted((k for k in distance if distance[k] < 80.0), key=distance.get)[:24]
+        assert 0 < len(chosen)
+        expected = np.zeros((50, 24, 4))
+        valid = np.zeros((50, 24), dtype=bool)
+        for k in range(50):
+            if start + k < len(log):
+                for a, key in enumerate(chosen):
+                    if key in log[start + k]:
+                        expected[k, a] = log[start + k][key][1:]
+                        valid[k, a] = True
+        np.testing.assert_array_equal(frames["agent_valid"][row].numpy(), valid)
+        np.testing.assert_array_equal(frames["agent_futures"][row].numpy(), expected)
+        sizes = np.zeros((24, 2))
+        sizes[: len(chosen)] = [(log[start][key][0].LENGTH, log[start][key][0].WIDTH) for key in chosen]
+        np.testing.assert_array_equal(frames["agent_size"][row].numpy(), sizes)
+        assert not frames["agent_static"][row].any()  # highway-env's highway has no obstacles
+        # the episode (12 plan steps = 60 simulation steps) ends 4 s after the last frame: its 4.0-4.9 s tail is
+        # invalid; earlier frames see every chosen car throughout (nothing leaves a highway)
+        tail = start + 49 > 60
+        assert frames["agent_valid"][row, :, : len(chosen)].all().item() is not tail
+        assert frames["agent_valid"][row, : 61 - start, : len(chosen)].all()
+        route, route_s = routes[t]
+        first = max(route_s - 20.0, 0.0)
+        np.testing.assert_allclose(frames["route_xy"][row].numpy(),
+                                   np.stack([route.pose_at(first + 2.0 * k)[0] for k in range(111)]), atol=1e-9)
+        np.testing.assert_allclose(np.diff(frames["route_xy"][row, :, 0].numpy()), 2.0, atol=1e-9)  # straight road
+        np.testing.assert_array_equal(frames["route_speed_limit"][row].numpy(), np.full(111, 30.0))
+
+
+def test_an_object_that_leaves_stays_invalid_and_the_episode_end_is_invalid():
+    log = object.__new__(data.TrafficLog)  # only the states: no env needed
+    present = (1.0, 2.0, 0.1, 5.0)
+    log.states = [{7: present, 8: present}, {7: present}, {7: present, 8: present}]
+    states, valid = log.futures(0, [8, 7], 5)
+    assert valid.tolist() == [[True, True], [False, True], [False, True], [False, False], [False, False]]
+    assert (states[~valid] == 0).all() and (states[valid] == present).all()
+
+
+def test_an_older_format_or_other_future_agents_is_refused(clean, tmp_path):
+    root = copy_dataset(clean[0], tmp_path)
+    manifest = json.loads((root / "manifest.json").read_text())
+    with pytest.raises(DatasetError, match=r"keeps the logged futures of 24 agents a frame, this run asks for 8"):
+        collect(root, **RUN, future_agents=8)
+    (root / "manifest.json").write_text(json.dumps({**manifest, "format_version": 1}))
+    message = (r"has format version 1, this code reads version 2 \(version 2 added the fields open-loop PDMS "
+               r"scoring needs .*agent_futures.*\): collect it again into a new --data dir")
+    with pytest.raises(DatasetError, match=message):
+        load_dataset(root, "train")
+    with pytest.raises(DatasetError, match=message):
+        collect(root, **RUN)
 
 
 # --------------------------------------------------------------- resumption
