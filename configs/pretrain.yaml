@@ -9,7 +9,7 @@ data:                         # rl_veteranad/data.py: collection into memory-map
   scenarios: [highway, merge, roundabout, intersection]
   train_seeds: 24             # episodes per scenario, the first seeds of the train split
   val_seeds: 4                # episodes per scenario, the first seeds of the val split
-  shard_size: 4               # episodes per shard (one worker task, held in memory: ~93 KB a frame)
+  shard_size: 4               # episodes per shard (one worker task, held in memory: ~135 KB a frame)
   workers: 2                  # collection worker processes; 1 runs in-process
   env: {}                     # env-config overrides for collection (e.g. cameras: paper); part of the dataset's identity
 

@@ -28,19 +28,22 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
 from envs.config import ConfigError, load_yaml, merge, parse_overrides
+from envs.open_loop import score_dataset
+from policies.baselines import ConstantVelocityPolicy
 from rl_veteranad.anchors import build_anchors
 from rl_veteranad.checkpoint import check_matches, load_checkpoint, save_checkpoint
 from rl_veteranad.data import collect_from_config, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss
-from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
+from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan
 
 MODEL_INPUTS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
 
@@ -77,17 +80,34 @@ def resolve_device(name: str) -> torch.device:
 
 @torch.no_grad()
 def validate(model: VeteranAD, dataset, batch_size: int, loss_config, device: torch.device) -> dict[str, float]:
+    """Val losses, the open-loop metrics, and the open-loop PDMS of the best-scored mode (NAVSIM's way: simulated
+    non-reactively against the logged futures, EP normalized by the frame's PDM-Closed plan)."""
     model.eval()
     metrics = OpenLoopAccumulator()
     loss_sums: dict[str, float] = {}
+    chosen = []
     for start in range(0, len(dataset), batch_size):
         batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset)))).to(device)
         output = model(model_inputs(batch))
         for name, value in veteranad_loss(output, targets(batch), loss_config).items():
             loss_sums[name] = loss_sums.get(name, 0.0) + float(value) * len(batch)
         metrics.add(output, batch)
+        chosen.append(chosen_plan(output["trajectories"], output["scores"]).cpu())
     model.train()
-    return {**{f"loss_{k}": v / len(dataset) for k, v in loss_sums.items()}, **metrics.result()}
+    pdms = score_dataset(dataset, torch.cat(chosen).numpy()).means()
+    return {**{f"loss_{k}": v / len(dataset) for k, v in loss_sums.items()}, **metrics.result(),
+            **{f"open_loop_{k.lower()}": v for k, v in pdms.items() if k in ("NC", "DAC", "TTC", "C", "EP", "PDMS")}}
+
+
+def baseline_scores(dataset) -> dict[str, dict[str, float]]:
+    """Open-loop scores of the expert's own plans and of constant velocity on the same val frames, for scale."""
+    frames = dataset.get_batch(torch.arange(len(dataset)))
+    constant_velocity = ConstantVelocityPolicy()
+    plans = {
+        "pdm-closed": frames["expert_plan"].numpy(),
+        "constant-velocity": np.stack([constant_velocity.act({"ego_status": s}) for s in frames["ego_status"].numpy()]),
+    }
+    return {name: score_dataset(dataset, p).means() for name, p in plans.items()}
 
 
 class StopRequest:
@@ -220,10 +240,11 @@ def main(argv: list[str] | None = None) -> int:
             tqdm.write(f"epoch {epoch}: val L2 1/2/3/4 s {val['l2_1s']:.2f}/{val['l2_2s']:.2f}/"
                        f"{val['l2_3s']:.2f}/{val['l2_4s']:.2f} m, minADE {val['min_ade']:.2f} m, "
                        f"BEV IoU vehicle {val['iou_vehicle']:.2f}, detection P/R "
-                       f"{val['detection_precision']:.2f}/{val['detection_recall']:.2f}{' (best)' if improved else ''}")
+                       f"{val['detection_precision']:.2f}/{val['detection_recall']:.2f}, open-loop PDMS "
+                       f"{val['open_loop_pdms']:.3f}{' (best)' if improved else ''}")
     timings["training_s"] = time.perf_counter() - t0
     summary = {"timings": timings, "train_frames": len(train_set), "val_frames": len(val_set),
-               "best_val_l2_avg": best, "final_val": val}
+               "best_val_l2_avg": best, "final_val": val, "val_baselines": baseline_scores(val_set)}
     with open(run_dir / "metrics.json", "w") as f:
         json.dump(summary, f, indent=2)
     print(json.dumps(summary, indent=2))

@@ -31,8 +31,11 @@ def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
     assert run(data_root, tmp_path / "run", "training.epochs=2") == 0
     summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert summary["train_frames"] > 100 and summary["val_frames"] > 0
-    for name in ("l2_1s", "l2_4s", "min_ade", "iou_drivable", "detection_recall"):
+    for name in ("l2_1s", "l2_4s", "min_ade", "iou_drivable", "detection_recall", "open_loop_nc"):
         assert name in summary["final_val"]
+    assert 0.0 <= summary["final_val"]["open_loop_pdms"] <= 1.0
+    baselines = summary["val_baselines"]
+    assert baselines["pdm-closed"]["PDMS"] > baselines["constant-velocity"]["PDMS"]
     assert summary["final_val"]["l2_1s"] < summary["final_val"]["l2_4s"]  # errors grow with the horizon
     best = load_checkpoint(tmp_path / "run" / "best.pt", kind="pretrain")
     last = load_checkpoint(tmp_path / "run" / "last.pt", kind="pretrain")
