@@ -637,15 +637,17 @@ def _open_loop_fields(base, log: TrafficLog, scenes: list, future_agents: int) -
         "route_speed_limit": np.zeros((len(scenes), k)),
     }
     for f, (sim_step, ego_state, agents, route_xy, route_limit, _) in enumerate(scenes):
+        out["ego_state"][f] = ego_state
+        out["route_xy"][f] = route_xy
+        out["route_speed_limit"][f] = route_limit
+        if not agents:  # nobody in range: the padding says so
+            continue
         count = len(agents)
         states, valid = log.futures(sim_step, [id(o) for o in agents], n)
-        out["ego_state"][f] = ego_state
         out["agent_futures"][f, :, :count] = states
         out["agent_valid"][f, :, :count] = valid
         out["agent_size"][f, :count] = [(o.LENGTH, o.WIDTH) for o in agents]
         out["agent_static"][f, :count] = [not isinstance(o, Vehicle) for o in agents]
-        out["route_xy"][f] = route_xy
-        out["route_speed_limit"][f] = route_limit
     return out
 
 

@@ -432,3 +432,11 @@ def test_parallel_workers_write_the_same_dataset(clean, tmp_path):
     summary = collect(tmp_path / "parallel", **{**RUN, "workers": 2})
     assert summary.shards_collected == 4
     assert_same_frames(load_dataset(tmp_path / "parallel", "train"), load_dataset(clean[0], "train"))
+
+
+def test_frames_with_nobody_in_range_are_kept_with_empty_agent_futures():
+    env = gym.make("veteranad/roundabout-v0", config={"vehicles_count": 0, "duration": 6})
+    frames, summary = data.run_expert_episode(env, make_policy("pdm-closed"), "roundabout", 0)
+    assert summary["max_agents_in_range"] == 0 and summary["frames"] == len(frames["ego_state"]) > 0
+    assert not frames["agent_valid"].any() and not frames["agent_futures"].any()
+    assert np.isfinite(frames["route_xy"]).all() and (frames["route_speed_limit"] > 0).all()
