@@ -1,0 +1,330 @@
+"""The VeteranAD RL policy (DESIGN.md section 7): one distribution over a packed (mode, refinement) action.
+
+Action semantics.  VeteranAD gives M refined trajectories P_f (B, M, T, 3) and their logits S_f (B, M).  The
+actor samples
+
+    k     ~ Categorical(logits = S_f / temperature)
+    u     ~ Normal(mu_k, sigma)                     mu = RefinementHead(Q_traj), zero at initialization
+    delta = delta_max * tanh(u)                     bounded, per waypoint coordinate (x, y, heading)
+    plan  = P_f[k] + delta                          the env's "action", ego frame (T, 3)
+
+and stores the PACKED sample ``packed_action`` (..., 1 + T*3) = [k, delta.flatten()].  The distribution
+``AnchoredModeRefinement`` evaluates
+
+    log_prob(packed) = log Categorical(k) + sum log N(atanh(delta / delta_max) | mu_k, sigma) - log|d delta / d u|
+
+on the STORED mode k: PPO's re-evaluation never re-samples the mode, so the importance ratio is exactly 1
+before any update (chaining two probabilistic modules re-samples the mode; DESIGN.md measured ratio 0.73).
+
+torchrl wiring (``make_actor``): a ``ProbabilisticActor`` with out_keys ``["packed_action", "action"]``.  The
+distribution is built with ``with_plan=True``, so its sample / mode / deterministic_sample return the pair
+(packed, plan) that fills both keys, and ``log_prob(packed, plan=None)`` ignores the plan.  The log-prob is
+written to ``"sample_log_prob"``.  ClipPPOLoss picks the first sample key, ``packed_action``, as its action key
+(``actor.dist_sample_keys[0]``), so the loss evaluates the stored (mode, delta).
+
+Critic (``make_critic``): a ``ValueOperator`` over the observation keys that runs the SAME VeteranAD instance as
+the actor and puts a value MLP on ``scene_feature``.  ``critic.detach_trunk`` (default true) runs the trunk under
+``torch.no_grad``: critic gradients reach only the value head, never the planner.  The trunk is re-run for the
+critic (a second forward) rather than reading a stored ``scene_feature``, because GAE needs values of the "next"
+observations, which the collector never ran the actor on.
+
+For the PPO loop: VeteranAD's input checks are data-dependent, so torch.vmap cannot run the critic; build the
+advantage with ``GAE(..., value_network=critic, deactivate_vmap=True)`` (ClipPPOLoss's default estimator uses
+vmap).  Pass ``auto_register_policy_transforms=False`` to torchrl's Collector (the actor needs no InitTracker).
+Re-evaluating a batch of B frames reproduces the collected (B=1) log-probs to float rounding (~1e-6 in the log
+ratio); frame by frame it is bit-exact (tests/test_veteranad_actor.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from tensordict.nn import InteractionType, TensorDictModule
+from torch import nn
+from torch.distributions import Categorical, Distribution, constraints
+from torchrl.modules import ProbabilisticActor, ValueOperator
+
+from rl_veteranad.model.veteranad import VeteranAD
+
+OBSERVATION_KEYS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
+PACKED_KEY = "packed_action"
+ACTION_KEY = "action"
+LOG_PROB_KEY = "sample_log_prob"
+VALUE_KEY = "state_value"
+DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
+_EDGE = 1e-6  # samples are kept |delta| <= (1 - _EDGE) delta_max so atanh stays finite
+
+
+class ActionError(ValueError):
+    """A packed action the distribution cannot evaluate; the message says what is wrong."""
+
+
+# ------------------------------------------------------------------ config
+@dataclass
+class ActorConfig:
+    temperature: float = 1.0                 # mode logits are S_f / temperature
+    init_sigma: float = 0.3                  # initial std of u (pre-tanh, in units of delta_max)
+    delta_max: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] bound on x, y, heading
+    refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
+
+    def __post_init__(self):
+        if not self.temperature > 0:
+            raise ValueError(f"actor.temperature must be > 0, got {self.temperature}")
+        if not self.init_sigma > 0:
+            raise ValueError(f"actor.init_sigma must be > 0, got {self.init_sigma}")
+        if isinstance(self.delta_max, (int, float)):
+            self.delta_max = [float(self.delta_max)] * 3
+        if len(self.delta_max) != 3 or not all(d > 0 for d in self.delta_max):
+            raise ValueError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
+        if self.refinement_hidden < 0:
+            raise ValueError(f"actor.refinement_hidden must be >= 0, got {self.refinement_hidden}")
+
+
+@dataclass
+class CriticConfig:
+    hidden: int = 64                         # value MLP hidden width
+    detach_trunk: bool = True                # critic gradients do not move the planner
+
+    def __post_init__(self):
+        if self.hidden <= 0:
+            raise ValueError(f"critic.hidden must be > 0, got {self.hidden}")
+
+
+def load_policy_config(config: str | Path | dict | None = None) -> tuple[ActorConfig, CriticConfig]:
+    """The ``actor:`` and ``critic:`` sections of configs/ppo.yaml (a path, a mapping, or None for defaults)."""
+    if config is None:
+        data: dict[str, Any] = {}
+    elif isinstance(config, dict):
+        data = config
+    else:
+        from envs import config as envs_config
+
+        data = envs_config.load_yaml(Path(config))
+    actor, critic = dict(data.get("actor") or {}), dict(data.get("critic") or {})
+    for name, section, cls in (("actor", actor, ActorConfig), ("critic", critic, CriticConfig)):
+        unknown = sorted(set(section) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown {name} keys {unknown}; known: {sorted(cls.__dataclass_fields__)}")
+    return ActorConfig(**actor), CriticConfig(**critic)
+
+
+# ------------------------------------------------------------------ the distribution
+class AnchoredModeRefinement(Distribution):
+    """Mode k ~ Categorical(mode_logits), delta = delta_max tanh(u), u ~ N(delta_loc[k], delta_scale).
+
+    mode_logits (..., M); mode_plans P_f (..., M, T, 3); delta_loc mu (..., M, T, 3) in pre-tanh units;
+    delta_scale sigma (..., T, 3) or broadcastable; delta_max (3,) or (T, 3).  The event is the packed action
+    (1 + T*3,) = [k, delta.flatten()].  With ``with_plan`` the sampling methods return (packed, plan) with
+    plan = P_f[k] + delta (..., T, 3), for a torchrl module with two out_keys.
+    """
+
+    arg_constraints: ClassVar[dict] = {}
+    has_rsample = False
+
+    def __init__(self, mode_logits: torch.Tensor, mode_plans: torch.Tensor, delta_loc: torch.Tensor,
+                 delta_scale: torch.Tensor, delta_max: torch.Tensor | list | float = 1.0, with_plan: bool = False,
+                 validate_args: bool | None = None):
+        M = mode_logits.shape[-1]
+        if mode_plans.shape[-3] != M or delta_loc.shape != mode_plans.shape:
+            raise ActionError(f"mode_plans {tuple(mode_plans.shape)} and delta_loc {tuple(delta_loc.shape)} must "
+                              f"both be (..., M={M}, T, 3) for mode_logits {tuple(mode_logits.shape)}")
+        self.mode_logits, self.mode_plans, self.delta_loc = mode_logits, mode_plans, delta_loc
+        self.T, self.F = mode_plans.shape[-2:]
+        self.delta_scale = delta_scale.expand(mode_logits.shape[:-1] + (self.T, self.F))
+        self.delta_max = torch.as_tensor(delta_max, dtype=mode_plans.dtype, device=mode_plans.device).expand(
+            self.T, self.F)
+        self.with_plan = with_plan
+        self.categorical = Categorical(logits=mode_logits)
+        super().__init__(batch_shape=mode_logits.shape[:-1], event_shape=torch.Size([1 + self.T * self.F]),
+                         validate_args=False)
+
+    @property
+    def support(self):
+        return constraints.real_vector
+
+    # --- packing
+    def pack(self, mode: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        return torch.cat([mode.to(delta.dtype)[..., None], delta.flatten(-2)], dim=-1)
+
+    def unpack(self, packed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """packed (..., 1 + T*3) -> mode (...) long, delta (..., T, 3); refuses a wrong shape, mode or bound."""
+        n = 1 + self.T * self.F
+        if not isinstance(packed, torch.Tensor) or packed.shape[-1:] != (n,):
+            got = tuple(packed.shape) if isinstance(packed, torch.Tensor) else type(packed).__name__
+            raise ActionError(f"packed action has shape {got}, expected (..., {n}) = [mode, delta (T={self.T}, "
+                              f"{self.F}) flattened]; pass the stored '{PACKED_KEY}', not the executed plan")
+        raw_mode, delta = packed[..., 0], packed[..., 1:].unflatten(-1, (self.T, self.F))
+        mode = raw_mode.round().long()
+        M = self.mode_logits.shape[-1]
+        if not torch.equal(mode.to(raw_mode.dtype), raw_mode) or (mode < 0).any() or (mode >= M).any():
+            raise ActionError(f"packed action mode index must be an integer in [0, {M}), got values "
+                              f"{raw_mode.flatten()[:8].tolist()}")
+        if not torch.isfinite(delta).all() or (delta.abs() > self.delta_max).any():
+            worst = (delta.abs() / self.delta_max).nan_to_num(float("inf")).max().item()
+            raise ActionError(f"packed action delta lies outside the bound +-delta_max={self.delta_max[0].tolist()} "
+                              f"(largest |delta| / delta_max = {worst:.3g}); it cannot come from this policy")
+        return mode, delta
+
+    def _gather(self, x: torch.Tensor, mode: torch.Tensor) -> torch.Tensor:
+        """x (..., M, T, 3), mode (...) -> (..., T, 3)."""
+        index = mode[..., None, None, None].expand(mode.shape + (1, self.T, self.F))
+        return x.expand(mode.shape + x.shape[-3:]).gather(-3, index).squeeze(-3)
+
+    def _output(self, mode: torch.Tensor, delta: torch.Tensor):
+        packed = self.pack(mode, delta)
+        if not self.with_plan:
+            return packed
+        return packed, self._gather(self.mode_plans, mode) + delta
+
+    # --- sampling
+    def _squash(self, u: torch.Tensor) -> torch.Tensor:
+        return self.delta_max * torch.tanh(u).clamp(-1 + _EDGE, 1 - _EDGE)
+
+    @torch.no_grad()
+    def sample(self, sample_shape: torch.Size | tuple = ()):
+        sample_shape = torch.Size(sample_shape)
+        mode = self.categorical.sample(sample_shape)
+        loc, scale = self._gather(self.delta_loc, mode), self.delta_scale.expand(mode.shape + (self.T, self.F))
+        u = loc + scale * torch.randn_like(loc)
+        return self._output(mode, self._squash(u))
+
+    @property
+    def deterministic_sample(self):
+        """The argmax mode with the mean refinement (delta_max tanh(mu_k))."""
+        mode = self.mode_logits.argmax(-1)
+        return self._output(mode, self._squash(self._gather(self.delta_loc, mode)).detach())
+
+    @property
+    def mode(self):
+        return self.deterministic_sample
+
+    @property
+    def mean(self):
+        return self.deterministic_sample
+
+    # --- densities
+    def log_prob(self, value: torch.Tensor, plan: torch.Tensor | None = None) -> torch.Tensor:
+        """log p(k) + log p(delta | k) of the STORED packed action; ``plan`` (the executed plan) is ignored."""
+        mode, delta = self.unpack(value)
+        ratio = (delta / self.delta_max).clamp(-1 + _EDGE, 1 - _EDGE)
+        u = torch.atanh(ratio)
+        loc = self._gather(self.delta_loc, mode)
+        scale = self.delta_scale.expand(mode.shape + (self.T, self.F))
+        gaussian = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - 0.5 * math.log(2 * math.pi)
+        log_det = torch.log(self.delta_max) + torch.log1p(-ratio**2)  # d delta / du = delta_max (1 - tanh^2)
+        return self.categorical.log_prob(mode) + (gaussian - log_det).sum((-2, -1))
+
+    def entropy(self) -> torch.Tensor:
+        """H(k) + E_k[H(delta | k)]; the squash term E[log|d delta/du|] is taken at u = mu_k (an estimate)."""
+        gaussian = (self.delta_scale.log() + 0.5 * math.log(2 * math.pi * math.e)).sum((-2, -1))
+        tanh_mu = torch.tanh(self.delta_loc)
+        log_det = (torch.log(self.delta_max) + torch.log1p(-(tanh_mu**2).clamp(max=1 - _EDGE))).sum((-2, -1))
+        return self.categorical.entropy() + gaussian + (self.categorical.probs * log_det).sum(-1)
+
+
+# ------------------------------------------------------------------ modules
+class RefinementHead(nn.Module):
+    """Q_traj (..., M, C) -> mu (..., M, T, 3), pre-tanh; the last layer is zero, so mu == 0 at initialization."""
+
+    def __init__(self, channels: int, steps: int, hidden: int):
+        super().__init__()
+        self.steps = steps
+        layers: list[nn.Module] = [nn.Linear(channels, hidden), nn.GELU()] if hidden else []
+        self.out = nn.Linear(hidden or channels, steps * 3)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.net = nn.Sequential(*layers, self.out)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features).unflatten(-1, (self.steps, 3))
+
+
+def run_veteranad(model: VeteranAD, images, camera_intrinsics, camera_to_ego, ego_status) -> dict[str, torch.Tensor]:
+    """VeteranAD on observations with any leading batch shape (none, (B,), (B, T), ...)."""
+    lead = images.shape[:-4]
+    flat = lambda x, n: x.reshape((-1,) + x.shape[x.ndim - n:])
+    out = model({"images": flat(images, 4), "camera_intrinsics": flat(camera_intrinsics, 3),
+                 "camera_to_ego": flat(camera_to_ego, 3), "ego_status": flat(ego_status, 1)})
+    return {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
+
+
+class ActorParams(nn.Module):
+    """Observations -> the distribution params: mode logits S_f / temperature, P_f, mu, sigma."""
+
+    def __init__(self, model: VeteranAD, config: ActorConfig):
+        super().__init__()
+        self.model = model
+        self.temperature = config.temperature
+        self.refinement = RefinementHead(model.cfg.channels, model.cfg.planning.steps, config.refinement_hidden)
+        self.log_std = nn.Parameter(torch.full((model.cfg.planning.steps, 3), math.log(config.init_sigma)))
+
+    def forward(self, images, camera_intrinsics, camera_to_ego, ego_status):
+        out = run_veteranad(self.model, images, camera_intrinsics, camera_to_ego, ego_status)
+        scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
+        return out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale
+
+
+class CriticValue(nn.Module):
+    """Observations -> V(s): a value MLP on VeteranAD's scene_feature; the trunk under no_grad if detached."""
+
+    def __init__(self, model: VeteranAD, config: CriticConfig):
+        super().__init__()
+        self.model = model
+        self.detach_trunk = config.detach_trunk
+        C = model.cfg.channels
+        self.head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, config.hidden), nn.GELU(), nn.Linear(config.hidden, 1))
+
+    def forward(self, images, camera_intrinsics, camera_to_ego, ego_status):
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.detach_trunk):
+            feature = run_veteranad(self.model, images, camera_intrinsics, camera_to_ego, ego_status)["scene_feature"]
+        return self.head(feature.detach() if self.detach_trunk else feature)
+
+
+def make_actor(model: VeteranAD, config: ActorConfig | None = None) -> ProbabilisticActor:
+    """The ProbabilisticActor: observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
+    plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
+    the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement."""
+    config = config or ActorConfig()
+    params = TensorDictModule(ActorParams(model, config), in_keys=list(OBSERVATION_KEYS), out_keys=list(DIST_KEYS))
+    return ProbabilisticActor(
+        params,
+        in_keys=list(DIST_KEYS),
+        out_keys=[PACKED_KEY, ACTION_KEY],
+        distribution_class=AnchoredModeRefinement,
+        distribution_kwargs={"delta_max": torch.tensor(config.delta_max), "with_plan": True},
+        return_log_prob=True,
+        log_prob_keys=[LOG_PROB_KEY],
+        default_interaction_type=InteractionType.DETERMINISTIC,
+    )
+
+
+def make_critic(model: VeteranAD, config: CriticConfig | None = None) -> ValueOperator:
+    """The critic: a ValueOperator on the observation keys writing ``state_value`` (…, 1)."""
+    return ValueOperator(CriticValue(model, config or CriticConfig()), in_keys=list(OBSERVATION_KEYS),
+                         out_keys=[VALUE_KEY])
+
+
+def actor_params(actor: ProbabilisticActor) -> ActorParams:
+    """The ActorParams module inside a make_actor actor (refinement head, log_std, the VeteranAD model)."""
+    return actor.module[0].module
+
+
+def make_actor_critic(model: VeteranAD, config: str | Path | dict | None = None
+                      ) -> tuple[ProbabilisticActor, ValueOperator]:
+    """Actor and critic sharing ``model``, from configs/ppo.yaml's actor/critic sections."""
+    actor_cfg, critic_cfg = load_policy_config(config)
+    return make_actor(model, actor_cfg), make_critic(model, critic_cfg)
+
+
+def model_from_checkpoint(path: str | Path, kind: str | None = "pretrain") -> VeteranAD:
+    """The VeteranAD of a checkpoint (rl_veteranad.checkpoint): its config, anchors and weights."""
+    from rl_veteranad.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(path, kind=kind)
+    model = VeteranAD.from_config(checkpoint["model_config"], checkpoint["anchors"])
+    model.load_state_dict(checkpoint["model_state"])
+    return model

@@ -1,0 +1,270 @@
+"""The VeteranAD PPO actor/critic (policies/veteranad_actor.py): one packed distribution, ratio 1 at the first step.
+
+A tiny model with random weights and test-only anchors (never runs/pretrain/best.pt); the PPO batch is collected
+from the real merge env.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import distributions as D
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+import envs  # noqa: F401
+from envs.sensors import load_rig
+from envs.torchrl_env import make_torchrl_env
+from policies.veteranad_actor import (
+    ACTION_KEY,
+    LOG_PROB_KEY,
+    PACKED_KEY,
+    ActionError,
+    ActorConfig,
+    AnchoredModeRefinement,
+    CriticConfig,
+    actor_params,
+    load_policy_config,
+    make_actor,
+    make_actor_critic,
+    make_critic,
+    run_veteranad,
+)
+from rl_veteranad.config import load_yaml
+from rl_veteranad.model import VeteranAD
+
+torch.set_num_threads(1)
+RIG = load_rig("tiny")
+T, M = 8, 20
+
+
+# ------------------------------------------------------------------ helpers
+def plausible_anchors(modes: int = M, steps: int = T, seed: int = 0) -> torch.Tensor:
+    """TEST ONLY: constant speed-and-yaw-rate arcs, (modes, steps, 3) ego-frame poses at 0.5 s."""
+    g = torch.Generator().manual_seed(seed)
+    speed = torch.rand(modes, 1, generator=g) * 25.0
+    yaw_rate = (torch.rand(modes, 1, generator=g) - 0.5) * 0.4 + 1e-3
+    t = torch.arange(1, steps + 1) * 0.5
+    heading = yaw_rate * t
+    return torch.stack([speed * torch.sin(heading) / yaw_rate, speed * (1 - torch.cos(heading)) / yaw_rate,
+                        heading], dim=-1)
+
+
+def make_model(seed: int = 0) -> VeteranAD:
+    torch.manual_seed(seed)
+    return VeteranAD.from_config(load_yaml("tiny", "model"), plausible_anchors())
+
+
+def make_obs(B: int = 3, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    N, _, H, W = RIG.image_shape
+    return TensorDict({
+        "images": torch.randint(0, 256, (B, N, 3, H, W), dtype=torch.uint8, generator=g),
+        "camera_intrinsics": torch.from_numpy(RIG.intrinsics()).expand(B, -1, -1, -1).clone(),
+        "camera_to_ego": torch.from_numpy(RIG.camera_to_ego()).expand(B, -1, -1, -1).clone(),
+        "ego_status": torch.cat([torch.rand(B, 1, generator=g) * 25, torch.randn(B, 2, generator=g) * 0.3,
+                                 torch.eye(3)[torch.randint(0, 3, (B,), generator=g)]], dim=1),
+    }, batch_size=[B])
+
+
+def sample(actor, td: TensorDict, seed: int) -> TensorDict:
+    torch.manual_seed(seed)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        return actor(td.clone())
+
+
+def stored_log_prob(actor, td: TensorDict) -> torch.Tensor:
+    """The loss's path: rebuild the distribution from the observations, evaluate the stored packed action."""
+    with torch.no_grad():
+        return actor.get_dist(td.clone()).log_prob(td[PACKED_KEY])
+
+
+@pytest.fixture(scope="module")
+def ppo_setup():
+    model = make_model()
+    actor, critic = make_actor_critic(model, "configs/ppo.yaml")
+    env = make_torchrl_env("merge", {"plan": {"invalid": "clip"}})
+    env.set_seed(0)
+    collector = Collector(env, actor, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.RANDOM,
+                          auto_register_policy_transforms=False)
+    batch = next(iter(collector))
+    collector.shutdown()
+    env.close()
+    gae = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False, deactivate_vmap=True)
+    with torch.no_grad():
+        gae(batch)
+    return model, actor, critic, batch
+
+
+# ------------------------------------------------------------------ PPO: ratio 1 at the first step
+def test_first_ppo_step_has_ratio_one_on_a_real_batch(ppo_setup):
+    _, actor, critic, batch = ppo_setup
+    assert batch.batch_size == (8,)
+    assert batch[ACTION_KEY].shape == (8, T, 3) and batch[PACKED_KEY].shape == (8, 1 + 3 * T)
+    assert not batch[LOG_PROB_KEY].requires_grad
+    # the executed plan is P_f[k] + delta of the stored mode and delta
+    mode, delta = batch[PACKED_KEY][:, 0].long(), batch[PACKED_KEY][:, 1:].view(8, T, 3)
+    torch.testing.assert_close(batch[ACTION_KEY], batch["mode_plans"][torch.arange(8), mode] + delta)
+    # exploration really sampled: random refinements, not the deterministic zero
+    assert (delta.abs() > 0).any()
+
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01)
+    assert loss.tensor_keys.action == PACKED_KEY and loss.tensor_keys.sample_log_prob == LOG_PROB_KEY
+    out = loss(batch.clone())
+    assert out["clip_fraction"].item() == 0.0
+    assert abs(out["kl_approx"].item()) < 1e-6
+    # the importance ratio itself, on the loss's own path
+    log_weight, _, _, _ = loss._log_weight(batch.clone(), adv_shape=batch["advantage"].shape[:-1])
+    torch.testing.assert_close(log_weight.exp(), torch.ones_like(log_weight), atol=1e-5, rtol=0)
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        assert torch.isfinite(out[key]), key
+    # the loss's log-prob path twice, under different RNG states: bit-identical (nothing is re-sampled)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        lp1, _, _ = loss._get_cur_log_prob(batch.clone())
+        torch.manual_seed(2)
+        lp2, _, _ = loss._get_cur_log_prob(batch.clone())
+    assert torch.equal(lp1, lp2)
+    # evaluated one frame at a time, as the collector ran it, the stored log-prob is reproduced EXACTLY; the
+    # ~1e-6 left above is only the float rounding of a batched (B=8) vs single (B=1) VeteranAD forward
+    for i in range(8):
+        assert torch.equal(stored_log_prob(actor, batch[i]), batch[LOG_PROB_KEY][i]), i
+
+
+def test_gradients_reach_logits_refinement_log_std_and_critic(ppo_setup):
+    model, actor, critic, batch = ppo_setup
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01, functional=False)
+    params = actor_params(actor)
+    value_head = critic.module.head
+    for p in list(actor.parameters()) + list(critic.parameters()):
+        p.grad = None
+    out = loss(batch.clone())
+    (out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]).backward()
+    nonzero = lambda module: any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+    assert nonzero(model.planning.score_head)          # mode logits S_f: used only by the Categorical
+    assert params.refinement.out.weight.grad.abs().sum() > 0  # the zero-initialized output layer learns
+    assert params.log_std.grad.abs().sum() > 0
+    assert nonzero(value_head)
+
+    # the critic alone moves its head only (detach_trunk, the default) ...
+    for p in list(actor.parameters()) + list(critic.parameters()):
+        p.grad = None
+    loss(batch.clone())["loss_critic"].backward()
+    assert nonzero(value_head) and not nonzero(model)
+    # ... or the trunk too when detach_trunk is false
+    attached = make_critic(model, CriticConfig(detach_trunk=False))
+    attached(batch.select(*attached.in_keys).clone())["state_value"].sum().backward()
+    assert nonzero(model.planning)
+
+
+# ------------------------------------------------------------------ no re-sampling of the stored mode
+def test_log_prob_of_stored_action_is_unchanged_by_resampling():
+    actor = make_actor(make_model(1), ActorConfig(temperature=1.0, init_sigma=0.5))
+    obs = make_obs(3)
+    stored = sample(actor, obs, seed=0)
+    first = stored_log_prob(actor, stored)
+    torch.testing.assert_close(first, stored[LOG_PROB_KEY].detach())
+    modes = set()
+    for seed in range(1, 8):
+        again = sample(actor, stored, seed=seed)  # re-samples mode and delta on a copy
+        modes.update(again[PACKED_KEY][:, 0].tolist())
+        assert torch.equal(stored_log_prob(actor, stored), first)
+    assert len(modes) > 1  # the re-samples did pick other modes
+    # the stored sample itself was left alone
+    assert torch.equal(stored_log_prob(actor, stored), first)
+
+
+def test_log_prob_matches_categorical_plus_tanh_normal():
+    g = torch.Generator().manual_seed(0)
+    B, dmax = 4, torch.tensor([1.0, 0.5, 0.05])
+    logits, plans = torch.randn(B, M, generator=g), torch.randn(B, M, T, 3, generator=g)
+    loc, scale = torch.randn(B, M, T, 3, generator=g) * 0.3, torch.rand(B, T, 3, generator=g) + 0.2
+    dist = AnchoredModeRefinement(logits, plans, loc, scale, delta_max=dmax)
+    packed = dist.sample()
+    mode, delta = packed[:, 0].long(), packed[:, 1:].view(B, T, 3)
+    reference = D.TransformedDistribution(D.Normal(loc[torch.arange(B), mode], scale),
+                                          [D.TanhTransform(), D.AffineTransform(0.0, dmax)])
+    expected = D.Categorical(logits=logits).log_prob(mode) + reference.log_prob(delta).sum((-2, -1))
+    torch.testing.assert_close(dist.log_prob(packed), expected, atol=1e-3, rtol=1e-4)
+    assert dist.log_prob(packed).shape == (B,) and dist.entropy().shape == (B,)
+    assert torch.isfinite(dist.entropy()).all()
+
+
+# ------------------------------------------------------------------ the untrained actor is the pretrained planner
+def test_low_noise_actor_executes_the_pretrained_argmax_plan():
+    model = make_model(2)
+    obs = make_obs(3, seed=2)
+    with torch.no_grad():
+        out = run_veteranad(model, *(obs[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
+                                                      "ego_status")))
+    argmax_plan = out["trajectories"][torch.arange(3), out["scores"].argmax(-1)]
+
+    cold = make_actor(model, ActorConfig(temperature=1e-6, init_sigma=1e-6))
+    for seed in range(3):
+        torch.testing.assert_close(sample(cold, obs, seed)[ACTION_KEY], argmax_plan, atol=1e-4, rtol=0)
+    for actor in (cold, make_actor(model, ActorConfig())):  # the deterministic mode is exact at any noise
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            det = actor(obs.clone())
+        assert torch.equal(det[ACTION_KEY], argmax_plan)
+        assert torch.equal(det[PACKED_KEY][:, 0].long(), out["scores"].argmax(-1))
+        assert torch.equal(det[PACKED_KEY][:, 1:], torch.zeros(3, 3 * T))
+    # unbatched observations (one env, as a collector gives them) work too
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        single = cold(obs[0].clone())
+    assert single[ACTION_KEY].shape == (T, 3)
+    torch.testing.assert_close(single[ACTION_KEY], argmax_plan[0], atol=1e-4, rtol=1e-4)
+
+
+# ------------------------------------------------------------------ errors and config
+def test_bad_packed_actions_are_refused_with_a_clear_error():
+    actor = make_actor(make_model(3), ActorConfig(delta_max=[1.0, 0.5, 0.05]))
+    stored = sample(actor, make_obs(2), seed=0)
+    dist = actor.get_dist(stored.clone())
+    good = stored[PACKED_KEY]
+    with pytest.raises(ActionError, match="shape"):
+        dist.log_prob(stored[ACTION_KEY])  # the executed plan, not the packed action
+    with pytest.raises(ActionError, match="shape"):
+        dist.log_prob(good[:, :-1])
+    outside = good.clone()
+    outside[0, 3] = 0.06  # heading delta beyond 0.05 rad
+    with pytest.raises(ActionError, match="outside the bound"):
+        dist.log_prob(outside)
+    for bad_mode in (M, -1, 1.5):
+        wrong = good.clone()
+        wrong[0, 0] = bad_mode
+        with pytest.raises(ActionError, match="mode index"):
+            dist.log_prob(wrong)
+
+
+def test_config_file_and_refusals():
+    actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
+    assert actor_cfg.temperature > 0 and actor_cfg.init_sigma > 0 and len(actor_cfg.delta_max) == 3
+    assert critic_cfg.detach_trunk is True
+    with pytest.raises(ValueError, match="unknown actor keys"):
+        load_policy_config({"actor": {"sigma": 0.1}})
+    with pytest.raises(ValueError, match="temperature"):
+        ActorConfig(temperature=0.0)
+    with pytest.raises(ValueError, match="delta_max"):
+        ActorConfig(delta_max=[1.0, -1.0, 0.1])
+    # log_std starts at the configured sigma; the refinement head's output starts at zero
+    params = actor_params(make_actor(make_model(), ActorConfig(init_sigma=0.25)))
+    torch.testing.assert_close(params.log_std.exp(), torch.full((T, 3), 0.25))
+    assert params.refinement.out.weight.abs().sum() == 0 and params.refinement.out.bias.abs().sum() == 0
+    assert copy.deepcopy(params) is not None
+
+
+def test_model_from_checkpoint_round_trip(tmp_path):
+    from policies.veteranad_actor import model_from_checkpoint
+    from rl_veteranad.checkpoint import save_checkpoint
+
+    model = make_model(4)
+    save_checkpoint(tmp_path / "tiny.pt", {"kind": "pretrain", "model_config": model.config,
+                                           "model_state": model.state_dict(), "anchors": model.anchors})
+    loaded = model_from_checkpoint(tmp_path / "tiny.pt")
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), name
