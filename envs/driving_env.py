@@ -392,15 +392,19 @@ class TrajectoryDrivingEnv(AbstractEnv):
         command = np.zeros(3, dtype=np.float32)
         command[self.driving_command()] = 1.0
         status = np.concatenate([[ego.speed, self.last_acceleration, self.last_yaw_rate], command]).astype(np.float32)
-        observation = {"ego_status": status, "agents": self.agent_rows(self.config["perception_range"])}
+        boxes, objects = self._object_boxes(self.config["perception_range"])
+        observation = {"ego_status": status, "agents": self._agent_table(boxes)}
         if self.rig is not None:
-            observation.update(self._camera_observation())
+            observation.update(self._camera_observation(boxes, objects))
         return observation
 
     def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""
+        return self._agent_table(self._object_boxes(reach, region)[0])
+
+    def _agent_table(self, boxes: np.ndarray) -> np.ndarray:
+        """The nearest ``agents_max`` rows, zero-padded (valid = 0)."""
         rows = np.zeros((self.config["agents_max"], len(AGENT_FIELDS)), dtype=np.float32)
-        boxes, _ = self._object_boxes(reach, region)
         rows[: len(boxes)] = boxes[: len(rows)]
         return rows
 
@@ -427,9 +431,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
         return rows, [objects[k] for k in order]
 
     # ----------------------------------------------------------------- cameras
-    def _camera_observation(self) -> dict:
+    def _camera_observation(self, boxes: np.ndarray, objects: list) -> dict:
         """Images of every object in perception range (not only the agents_max nearest), each in its own colour."""
-        boxes, objects = self._object_boxes(self.config["perception_range"])
         ids = np.array([self._object_ids.setdefault(id(o), len(self._object_ids)) for o in objects], dtype=np.int64)
         ego = self.vehicle
         return {
