@@ -10,3 +10,48 @@ actor:                        # packed action (mode k, refinement delta): plan =
 critic:                       # ValueOperator: value MLP on VeteranAD's scene_feature (the actor's model, shared)
   hidden: 64                  # value MLP hidden width
   detach_trunk: true          # true: critic gradients reach only the value head, never the planner
+
+# ---------------------------------------------------------------- the PPO loop (python -m rl_veteranad.ppo)
+run_dir: runs/ppo             # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, learning curve
+model: tiny                   # configs/model/<name>.yaml; the --init checkpoint must have been trained with it
+anchors: null                 # null: the --init checkpoint's anchors; or a file (data/demos/anchors.pt) they must equal
+scenarios: [highway, merge, roundabout, intersection]   # the training mix, round-robin over the workers
+reward_form: pdms             # env reward.form: pdms | progress
+plan_invalid: clip            # env plan.invalid: clip absurd exploratory plans instead of raising (raise | clip)
+env: {}                       # any other env-config overrides (configs/env/*.yaml keys, e.g. {duration: 20}), for
+                              # training and evaluation; compute_labels is false unless set here (no aux losses yet)
+iterations: 100               # collect -> GAE -> update cycles
+seed: 0                       # torch seed and env seeds, re-derived every iteration (resume reproduces them)
+threads: 2                    # torch CPU threads of the learner
+
+collector:
+  backend: local              # local | ray (ray: torchrl's Collector(backend="ray"); needs `pip install ray`)
+  workers: 1                  # 1: in-process; >1: MultiSyncCollector over worker processes (OMP_NUM_THREADS=1)
+  frames_per_batch: 256       # frames per iteration, over all workers and scenarios
+  reset_every_iteration: true # every iteration starts fresh episodes from seeds seed + 1000 * iteration
+
+loss:                         # torchrl ClipPPOLoss + GAE (normalize_advantage on)
+  gamma: 0.99
+  lmbda: 0.95
+  clip_epsilon: 0.2
+  entropy_coef: 0.0           # the refinement is a Gaussian: entropy bonus off by default
+  critic_coef: 0.5
+
+optim:
+  lr: 3.0e-5                  # Adam; small: the planner is pretrained
+  lr_schedule: linear         # linear | constant; linear decays to lr * lr_final_fraction over all updates
+  lr_final_fraction: 0.0
+  epochs: 4                   # passes over each batch
+  minibatch_size: 64
+  max_grad_norm: 0.5
+  critic_warmup_iterations: 2 # the first N iterations update only the critic (value head, with detach_trunk)
+  freeze_encoder: false       # true: no gradients for the image encoder and the lift-splat image-to-BEV
+
+regularization:               # toward the frozen pretrained policy (a frozen copy of the initial actor)
+  kind: kl                    # kl: KL(current || frozen) on the batch's packed actions | bc: L1 of deterministic plans | none
+  coef: 0.1
+
+eval:
+  every: 5                    # iterations between closed-loop evaluations (and at the last iteration)
+  episodes: 2                 # val-seed episodes per scenario, deterministic actor
+  env: {}                     # extra env overrides for evaluation only

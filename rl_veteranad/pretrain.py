@@ -19,11 +19,8 @@ batches).  The imitation target is the future the expert actually drove
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,11 +31,12 @@ import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from envs.config import ConfigError, load_yaml, merge, parse_overrides
+from envs.config import ConfigError
 from envs.open_loop import score_dataset
 from policies.baselines import ConstantVelocityPolicy
 from rl_veteranad.anchors import build_anchors
 from rl_veteranad.checkpoint import check_matches, load_checkpoint, save_checkpoint
+from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
 from rl_veteranad.data import collect_from_config, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
@@ -46,18 +44,6 @@ from rl_veteranad.model.losses import veteranad_loss
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan
 
 MODEL_INPUTS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
-
-
-def load_config(path: str, overrides: list[str]) -> dict:
-    return merge(load_yaml(path), parse_overrides(overrides), strict=True)
-
-
-def git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def model_inputs(batch) -> dict[str, torch.Tensor]:
@@ -110,37 +96,10 @@ def baseline_scores(dataset) -> dict[str, dict[str, float]]:
     return {name: score_dataset(dataset, p).means() for name, p in plans.items()}
 
 
-class StopRequest:
-    """While active, SIGINT sets a flag; the loop saves at the next batch boundary and exits."""
-
-    def __enter__(self):
-        self.requested = False
-        self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._previous)
-
-    def _handle(self, signum, frame):
-        if self.requested:  # a second Ctrl-C: give up on saving
-            raise KeyboardInterrupt
-        self.requested = True
-        tqdm.write("interrupt: saving last.pt at the end of this batch (Ctrl-C again to abort)")
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m rl_veteranad.pretrain", description=__doc__.split("\n")[0],
-        epilog="key.sub=value overrides any key of the config file, e.g. training.epochs=2 data.train_seeds=8 "
-               "model=paper; an unknown key is refused.")
-    parser.add_argument("--config", default="pretrain.yaml", help="config file under configs/ (default: %(default)s)")
-    parser.add_argument("--resume", action="store_true", help="continue from <run_dir>/last.pt")
-    parser.add_argument("overrides", nargs="*", metavar="key.sub=value")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as error:
-        parser.error(str(error))
+    parser = config_parser("python -m rl_veteranad.pretrain", __doc__.split("\n")[0], "pretrain.yaml",
+                           "training.epochs=2 data.train_seeds=8 model=paper")
+    args, cfg = parse_config(parser, argv)
     train_cfg = cfg["training"]
     run_dir = Path(cfg["run_dir"])
     torch.manual_seed(train_cfg["seed"])

@@ -1,0 +1,342 @@
+"""Construction helpers for python -m rl_veteranad.ppo (the loop itself lives in rl_veteranad/ppo.py).
+
+Each helper builds one part from the config (configs/ppo.yaml): the training envs and the collector, the policy
+from an --init checkpoint (refusing a mismatched one), the frozen reference policy, the loss / GAE / optimizer /
+schedule, the regularization toward the frozen policy, the PPO update, the batch statistics and the closed-loop
+evaluation of the deterministic actor.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import RewardSum, SerialEnv, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+import envs  # noqa: F401  (registers the veteranad/* scenarios)
+from envs.config import ConfigError, merge
+from envs.evaluate import EpisodeRunner, EpisodeTask, resolve_env_configs
+from envs.metrics import STEP_SCORES, aggregate, mean_step_score
+from envs.scenarios import SCENARIOS, scenario_seeds
+from envs.torchrl_env import make_torchrl_env
+from policies.veteranad_actor import (
+    ACTION_KEY,
+    OBSERVATION_KEYS,
+    PACKED_KEY,
+    actor_params,
+    make_actor_critic,
+)
+from rl_veteranad.checkpoint import CheckpointError, check_matches, load_checkpoint
+from rl_veteranad.model import VeteranAD
+from rl_veteranad.model.config import load_model_config
+
+# per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
+INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
+
+
+# ------------------------------------------------------------------ envs and collector
+def env_overrides(cfg: dict) -> dict:
+    """The training env config: ``env`` overrides with the reward form (and the labels only if needed)."""
+    base = {"reward": {"form": cfg["reward_form"]}, "plan": {"invalid": cfg["plan_invalid"]}, "compute_labels": False}
+    return merge(base, cfg["env"], strict=False)
+
+
+def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str]):
+    """One worker's envs: its scenarios side by side (a SerialEnv for several), with the episode return."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
+    if len(scenarios) == 1:
+        env = make_torchrl_env(scenarios[0], overrides, info_keys)
+    else:
+        env = SerialEnv(len(scenarios), [functools.partial(make_torchrl_env, s, overrides, info_keys)
+                                         for s in scenarios])
+    return TransformedEnv(env, RewardSum())
+
+
+def worker_scenarios(scenarios: list[str], workers: int) -> list[list[str]]:
+    """Round-robin scenarios over the workers; every worker gets at least one."""
+    if workers < 1:
+        raise ConfigError(f"collector.workers must be >= 1, got {workers}")
+    if workers > len(scenarios):
+        scenarios = [scenarios[i % len(scenarios)] for i in range(workers)]
+    return [scenarios[i::workers] for i in range(workers)]
+
+
+def make_collector(cfg: dict, actor) -> Collector | MultiSyncCollector:
+    """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several."""
+    ccfg = cfg["collector"]
+    unknown = sorted(set(cfg["scenarios"]) - set(SCENARIOS))
+    if unknown or not cfg["scenarios"]:
+        raise ConfigError(f"scenarios must be a non-empty list from {list(SCENARIOS)}, got {cfg['scenarios']}")
+    if ccfg["backend"] == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ConfigError("collector.backend=ray needs the ray package, which is not installed: "
+                              "pip install ray / collector.backend=local") from None
+    elif ccfg["backend"] != "local":
+        raise ConfigError(f"collector.backend must be local or ray, got {ccfg['backend']!r}")
+    overrides = env_overrides(cfg)
+    resolve_env_configs(cfg["scenarios"], overrides)  # a bad env override fails here, with the scenario named
+    fns = [functools.partial(make_worker_env, group, overrides, INFO_KEYS)
+           for group in worker_scenarios(list(cfg["scenarios"]), ccfg["workers"])]
+    common = {"frames_per_batch": ccfg["frames_per_batch"], "total_frames": -1,
+              "exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
+    if ccfg["backend"] == "ray":
+        return Collector(fns, actor, backend="ray", num_collectors=len(fns), sync=True, **common)
+    if len(fns) == 1:
+        return Collector(fns[0], actor, **common)
+    return MultiSyncCollector(fns, actor, **common)
+
+
+# ------------------------------------------------------------------ policy
+def load_anchors_file(path: str | Path) -> torch.Tensor:
+    """Anchors from a file: an rl_veteranad.anchors record, a checkpoint, or a bare (M, T, 3) tensor."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"anchors file {path} does not exist (anchors=null takes the --init checkpoint's)")
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    return (data["anchors"] if isinstance(data, dict) else data).float()
+
+
+def build_policy_from_init(cfg: dict, init: str | Path):
+    """VeteranAD from the --init checkpoint (kind "pretrain" or "ppo"), refused if its model config or anchors
+    differ from the run's (``model``, ``anchors``); returns (model, actor, critic, init checkpoint)."""
+    checkpoint = load_checkpoint(init)
+    if checkpoint["kind"] not in ("pretrain", "ppo"):
+        raise CheckpointError(f"--init {init} is a '{checkpoint['kind']}' checkpoint; expected a pretrain or ppo one")
+    anchors = checkpoint["anchors"] if cfg["anchors"] is None else load_anchors_file(cfg["anchors"])
+    model = VeteranAD(load_model_config(cfg["model"]), anchors)
+    check_matches(checkpoint, model.config, model.anchors, f"--init {init}")
+    model.load_state_dict(checkpoint["model_state"])
+    actor, critic = make_actor_critic(model, cfg)
+    if checkpoint["kind"] == "ppo":  # a fine-tuned policy: its refinement head, log_std and value head too
+        load_policy_state(actor, critic, checkpoint)
+    return model, actor, critic, checkpoint
+
+
+def build_policy_for_resume(cfg: dict, checkpoint: dict):
+    model = VeteranAD.from_config(checkpoint["model_config"], checkpoint["anchors"])
+    model.load_state_dict(checkpoint["model_state"])
+    actor, critic = make_actor_critic(model, cfg)
+    load_policy_state(actor, critic, checkpoint)
+    return model, actor, critic
+
+
+def heads_state(module: nn.Module) -> dict:
+    """A state dict without the shared VeteranAD (``model.*``): refinement head + log_std, or the value head."""
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items() if not k.startswith("model.")}
+
+
+def policy_state(actor, critic) -> dict:
+    return {"actor_state": heads_state(actor_params(actor)), "critic_state": heads_state(critic.module)}
+
+
+def load_policy_state(actor, critic, checkpoint: dict) -> None:
+    for module, key in ((actor_params(actor), "actor_state"), (critic.module, "critic_state")):
+        missing, unexpected = module.load_state_dict(checkpoint[key], strict=False)
+        missing = [k for k in missing if not k.startswith("model.")]
+        if missing or unexpected:
+            raise CheckpointError(f"{key} of the checkpoint does not fit the configured actor/critic "
+                                  f"(missing {missing}, unexpected {unexpected}); use the same actor/critic config")
+
+
+def frozen_copy(actor):
+    """The frozen reference policy: a deep copy of the initial actor (its own VeteranAD), no gradients."""
+    frozen = copy.deepcopy(actor)
+    for p in frozen.parameters():
+        p.requires_grad_(False)
+    return frozen.eval()
+
+
+def freeze_encoder(model: VeteranAD) -> None:
+    """No gradients for the image encoder and the lift-splat image-to-BEV."""
+    for module in (model.image_encoder, model.image_to_bev):
+        for p in module.parameters():
+            p.requires_grad_(False)
+
+
+def unique_trainable(*modules: nn.Module) -> list[nn.Parameter]:
+    seen, out = set(), []
+    for module in modules:
+        for p in module.parameters():
+            if p.requires_grad and id(p) not in seen:
+                seen.add(id(p))
+                out.append(p)
+    return out
+
+
+# ------------------------------------------------------------------ loss, advantage, optimizer
+def make_loss(cfg: dict, actor, critic) -> tuple[RegularizedClipPPOLoss, GAE]:
+    lcfg = cfg["loss"]
+    loss = RegularizedClipPPOLoss(actor, critic, clip_epsilon=lcfg["clip_epsilon"], entropy_coeff=lcfg["entropy_coef"],
+                       critic_coeff=lcfg["critic_coef"], normalize_advantage=True, functional=False)
+    # torchrl's GAE bootstraps through ("next", "terminated") only: a truncated step keeps V(next)
+    gae = GAE(gamma=lcfg["gamma"], lmbda=lcfg["lmbda"], value_network=critic, average_gae=False,
+              deactivate_vmap=True)
+    return loss, gae
+
+
+def updates_per_iteration(cfg: dict) -> int:
+    frames, minibatch = cfg["collector"]["frames_per_batch"], cfg["optim"]["minibatch_size"]
+    return cfg["optim"]["epochs"] * max(frames // minibatch, 1)
+
+
+def make_optimizer(cfg: dict, params: list[nn.Parameter]):
+    ocfg = cfg["optim"]
+    optimizer = torch.optim.Adam(params, lr=ocfg["lr"], eps=1e-5)
+    total = max(cfg["iterations"] * updates_per_iteration(cfg), 1)
+    floor = ocfg["lr_final_fraction"]
+    schedule = (lambda step: max(1.0 - step / total, floor)) if ocfg["lr_schedule"] == "linear" else (lambda step: 1.0)
+    if ocfg["lr_schedule"] not in ("linear", "constant"):
+        raise ConfigError(f"optim.lr_schedule must be linear or constant, got {ocfg['lr_schedule']!r}")
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+
+class RegularizedClipPPOLoss(ClipPPOLoss):
+    """ClipPPOLoss that keeps the current distribution and log-prob of the stored packed actions it computed,
+    so the regularization toward the frozen policy needs no second forward of the actor."""
+
+    def _get_cur_log_prob(self, tensordict):
+        log_prob, dist, is_composite = super()._get_cur_log_prob(tensordict)
+        self.last_log_prob, self.last_dist = log_prob, dist
+        return log_prob, dist, is_composite
+
+
+@torch.no_grad()
+def add_frozen_targets(kind: str, frozen, batch: TensorDictBase, chunk: int = 64) -> None:
+    """Once per batch: the frozen policy's log-prob of each stored packed action (kl) or its deterministic plan
+    (bc), written to ``frozen_log_prob`` / ``frozen_plan``."""
+    if kind not in ("kl", "bc", "none"):
+        raise ConfigError(f"regularization.kind must be kl, bc or none, got {kind!r}")
+    if kind == "none":
+        return
+    flat = batch.reshape(-1)
+    out = []
+    for start in range(0, flat.numel(), chunk):
+        part = flat[start:start + chunk]
+        dist = frozen.get_dist(part.select(*OBSERVATION_KEYS).clone())
+        out.append(dist.log_prob(part[PACKED_KEY]) if kind == "kl" else dist.deterministic_sample[1])
+    values = torch.cat(out).reshape(batch.shape + out[0].shape[1:])
+    batch.set("frozen_log_prob" if kind == "kl" else "frozen_plan", values)
+
+
+def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDictBase) -> torch.Tensor:
+    """The regularization toward the frozen pretrained policy on a minibatch, after ``loss(minibatch)``.
+
+    kl: KL(current || frozen) by the k3 estimator on the stored packed actions (log-prob differences):
+        r = p_frozen / p_current, KL ~ mean(r - 1 - log r) >= 0.
+    bc: L1 of the current deterministic plan (argmax mode + mean refinement; differentiable in P_f and mu) to
+        the frozen policy's deterministic plan.
+    """
+    if kind == "kl":
+        current = loss.last_log_prob
+        log_r = minibatch["frozen_log_prob"].reshape(current.shape) - current
+        return (log_r.exp() - 1 - log_r).mean()
+    dist = loss.last_dist
+    mode = dist.mode_logits.argmax(-1)
+    plan = dist._gather(dist.mode_plans + dist.delta_max * torch.tanh(dist.delta_loc), mode)
+    return (plan - minibatch["frozen_plan"]).abs().mean()
+
+
+def ppo_update(cfg: dict, batch: TensorDictBase, loss: RegularizedClipPPOLoss, optimizer, scheduler,
+               params: list[nn.Parameter], critic_only: bool) -> dict[str, float]:
+    """Minibatch epochs over the flattened batch (it already holds the GAE advantage and value target, and the
+    frozen policy's targets of ``add_frozen_targets``)."""
+    ocfg, rcfg = cfg["optim"], cfg["regularization"]
+    flat = batch.reshape(-1)
+    n, size = flat.numel(), min(cfg["optim"]["minibatch_size"], flat.numel())
+    sums: dict[str, float] = {}
+    count = 0
+    for _ in range(ocfg["epochs"]):
+        order = torch.randperm(n)
+        for start in range(0, n - size + 1, size):
+            minibatch = flat[order[start:start + size]].clone()
+            reg = torch.zeros(())
+            if critic_only:  # critic warm-up: the value loss alone, without running the actor
+                total = loss.loss_critic(minibatch)[0].mean()
+                out = {"loss_critic": total.detach(), "kl_approx": 0.0, "clip_fraction": 0.0}
+            else:
+                out = loss(minibatch)
+                total = out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]
+                if rcfg["kind"] != "none" and rcfg["coef"] > 0:
+                    reg = regularization(rcfg["kind"], loss, minibatch)
+                    total = total + rcfg["coef"] * reg
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, ocfg["max_grad_norm"])
+            optimizer.step()
+            scheduler.step()
+            keys = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
+            values = {k: out[k] for k in keys if k in out} | {f"reg_{rcfg['kind']}": reg.detach(),
+                                                               "grad_norm": grad_norm}
+            for k, v in values.items():
+                sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
+            count += 1
+    return {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0]}
+
+
+# ------------------------------------------------------------------ statistics
+def batch_statistics(batch: TensorDictBase) -> dict[str, float]:
+    """Return, sub-score means, collision rate and explained variance of a collected batch (after GAE)."""
+    nxt = batch["next"]
+    done = nxt["done"].squeeze(-1)
+    stats = {"reward_mean": nxt["reward"].float().mean().item(), "episodes_ended": int(done.sum())}
+    if done.any():
+        stats["episode_return"] = nxt["episode_reward"].squeeze(-1)[done].float().mean().item()
+        stats["collision_rate"] = nxt["collision"][done].float().mean().item()  # per ended episode
+        stats["at_fault_collision_rate"] = nxt["at_fault_collision"][done].float().mean().item()
+    stats["collision_per_step"] = nxt["collision"].float().mean().item()
+    for name in STEP_SCORES:
+        stats[name] = nxt[name].float().mean().item()
+    target, value = batch["value_target"].flatten(), batch["state_value"].flatten()
+    variance = target.var()
+    stats["explained_variance"] = (1 - (target - value).var() / variance).item() if variance > 0 else float("nan")
+    return stats
+
+
+# ------------------------------------------------------------------ closed-loop evaluation
+class DeterministicActorPolicy:
+    """The actor as an envs.evaluate policy: the argmax mode with the mean refinement, one frame at a time."""
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    def reset(self, env) -> None:
+        pass
+
+    @torch.no_grad()
+    def act(self, observation: dict, env=None) -> np.ndarray:
+        from tensordict import TensorDict
+
+        td = TensorDict({k: torch.as_tensor(np.asarray(observation[k])) for k in OBSERVATION_KEYS}, batch_size=[])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.actor(td)[ACTION_KEY].numpy().astype(np.float64)
+
+
+def evaluate_closed_loop(cfg: dict, actor) -> dict:
+    """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds."""
+    ecfg = cfg["eval"]
+    overrides = merge(env_overrides(cfg), ecfg["env"], strict=False)
+    runner = EpisodeRunner(overrides)
+    runner.policies["ppo"] = DeterministicActorPolicy(actor)  # the runner's policy cache, filled by hand
+    configs = resolve_env_configs(cfg["scenarios"], overrides)
+    records = [runner.run(EpisodeTask("ppo", scenario, seed))
+               for scenario, config in configs.items()
+               for seed in scenario_seeds(config, "val", ecfg["episodes"])]
+    for env in runner.envs.values():
+        env.close()
+    out = {scenario: aggregate([r for r in records if r.scenario == scenario]) for scenario in configs}
+    out["overall"] = aggregate(records)
+    out["overall"]["pdms"] = mean_step_score(records, "pdms")
+    return out

@@ -1,0 +1,154 @@
+"""python -m rl_veteranad.ppo end to end on the real envs, from a tiny random "pretrain" checkpoint (never
+runs/pretrain/best.pt): train, interrupt, resume, refuse mismatched checkpoints and an absent ray."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import signal
+
+import pytest
+import torch
+from test_veteranad_actor import plausible_anchors  # tests/ is on sys.path under pytest (no __init__.py)
+
+from rl_veteranad import ppo
+from rl_veteranad.checkpoint import load_checkpoint, save_checkpoint
+from rl_veteranad.model import VeteranAD
+from rl_veteranad.model.config import load_model_config
+
+# 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
+TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
+        "optim.critic_warmup_iterations=1", "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1",
+        "env={duration: 3}", "threads=1", "regularization.kind=kl", "regularization.coef=0.1"]
+
+
+def tiny_checkpoint(path, anchors_seed=0, **model_changes):
+    cfg = load_model_config("tiny")
+    torch.manual_seed(0)
+    model = VeteranAD(cfg, plausible_anchors(seed=anchors_seed))
+    config = model.config
+    for key, value in model_changes.items():  # e.g. encoder={"base_channels": 8}: in the saved config only
+        config = {**config, key: {**config[key], **value}}
+    save_checkpoint(path, {"kind": "pretrain", "model_config": config, "model_state": model.state_dict(),
+                           "anchors": model.anchors})
+    return path
+
+
+@pytest.fixture(scope="module")
+def init(tmp_path_factory):
+    return tiny_checkpoint(tmp_path_factory.mktemp("init") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def straight(init, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("straight")
+    assert ppo.main(["--init", str(init), f"run_dir={run_dir}", *TINY]) == 0
+    return run_dir
+
+
+def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
+    last, best = load_checkpoint(straight / "last.pt", kind="ppo"), load_checkpoint(straight / "best.pt", kind="ppo")
+    assert last["iteration"] == 2 and last["frames"] == 32
+    assert {"actor_state", "critic_state", "optimizer_state", "scheduler_state", "reference"} <= set(last)
+    assert "log_std" in last["actor_state"] and any(k.startswith("head.") for k in last["critic_state"])
+    # the PPO iteration moved the actor: the zero-initialized refinement output layer is no longer zero
+    assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
+    assert last["reference"]["actor_state"]["refinement.out.weight"].abs().sum() == 0  # the frozen policy kept
+    # 1 critic-only iteration then 1 full one, 2 epochs x 2 minibatches each: 8 optimizer steps on the value head
+    value_head_steps = {int(s["step"]) for s in last["optimizer_state"]["state"].values()}
+    assert max(value_head_steps) == 8 and min(value_head_steps) == 4  # the actor moved only in iteration 2
+    assert best["best_val_pdms"] == pytest.approx(max(v["pdms"] for v in json.loads(
+        (straight / "history.json").read_text())["val"]))
+    val = best["val_metrics"]
+    assert set(val) == {"merge", "highway", "overall"}
+    for scenario in ("merge", "highway"):
+        assert val[scenario]["episodes"] == 1
+        assert 0.0 <= val[scenario]["pdms"] <= 1.0 and 0.0 <= val[scenario]["ds"] <= 1.0
+        assert val[scenario]["at_fault_collision_rate"] in (0.0, 1.0)
+    assert (straight / "learning_curve.png").stat().st_size > 1000
+    scalars = straight / "logs" / "scalars"
+    for name in ("train/pdms", "train/nc", "train/kl_approx", "train/clip_fraction", "train/explained_variance",
+                 "train/fps", "train/reg_kl", "val/overall/pdms", "val/merge/at_fault_collision_rate"):
+        rows = (scalars / f"{name}.csv").read_text().strip().splitlines()
+        assert len(rows) == 2, name  # one value per iteration
+    assert list((straight / "tensorboard").rglob("events*"))
+    history = json.loads((straight / "history.json").read_text())["train"]
+    assert [h["critic_only"] for h in history] == [1.0, 0.0]
+    assert all(0.0 <= h["pdms"] <= 1.0 and 0.0 <= h["clip_fraction"] <= 1.0 for h in history)
+    assert history[0]["kl_approx"] == 0.0 and history[0]["reg_kl"] == 0.0  # critic warm-up: the actor is still
+    run_info = json.loads((straight / "run.json").read_text())
+    assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
+
+
+def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_path, monkeypatch):
+    update = ppo.ppo_update
+
+    def interrupting_update(*args, **kwargs):
+        signal.raise_signal(signal.SIGINT)  # Ctrl-C during the first iteration's update
+        return update(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "ppo_update", interrupting_update)
+    assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY]) == 130
+    cut = load_checkpoint(tmp_path / "last.pt", kind="ppo")
+    assert (cut["iteration"], cut["frames"]) == (1, 16)
+    monkeypatch.setattr(ppo, "ppo_update", update)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+    assert ppo.main(["--resume", f"run_dir={tmp_path}", *TINY]) == 0
+    resumed, reference = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt")
+    assert (resumed["iteration"], resumed["frames"]) == (reference["iteration"], reference["frames"]) == (2, 32)
+    steps = lambda c: [int(s["step"]) for s in c["optimizer_state"]["state"].values()]
+    assert steps(resumed) == steps(reference)
+    assert resumed["scheduler_state"]["last_epoch"] == reference["scheduler_state"]["last_epoch"]
+    for key in ("model_state", "actor_state", "critic_state"):
+        for name, value in reference[key].items():
+            torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
+
+
+def test_mismatched_or_missing_init_is_refused_naming_the_difference(tmp_path, capsys):
+    other_model = tiny_checkpoint(tmp_path / "other_model.pt", encoder={"base_channels": 8})
+    assert ppo.main(["--init", str(other_model), f"run_dir={tmp_path / 'a'}", *TINY]) == 2
+    assert "encoder.base_channels: checkpoint 8, run 16" in capsys.readouterr().err
+    # anchors the run names (anchors=<file>) that differ from the checkpoint's
+    own = tiny_checkpoint(tmp_path / "own.pt", anchors_seed=0)
+    torch.save({"anchors": plausible_anchors(seed=1)}, tmp_path / "anchors.pt")
+    assert ppo.main(["--init", str(own), f"anchors={tmp_path / 'anchors.pt'}", f"run_dir={tmp_path / 'b'}",
+                     *TINY]) == 2
+    assert "other anchors" in capsys.readouterr().err
+    assert ppo.main(["--init", str(tmp_path / "absent.pt"), f"run_dir={tmp_path / 'c'}", *TINY]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "corrupt.pt").write_bytes(b"not a checkpoint")
+    assert ppo.main(["--init", str(tmp_path / "corrupt.pt"), f"run_dir={tmp_path / 'd'}", *TINY]) == 2
+    assert "cannot be read" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()  # refused before anything was written
+
+
+def test_bc_regularization_and_frozen_encoder(init, tmp_path):
+    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "regularization.kind=bc", "optim.freeze_encoder=true"]
+    assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY, *extra]) == 0
+    last, start = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(init)
+    moved = lambda name: not torch.equal(last["model_state"][name], start["model_state"][name])
+    encoder = [k for k in start["model_state"] if k.startswith(("image_encoder.", "image_to_bev."))
+               and start["model_state"][k].is_floating_point() and "running" not in k]
+    assert encoder and not any(moved(k) for k in encoder)
+    assert any(moved(k) for k in start["model_state"] if k.startswith("planning."))
+    history = json.loads((tmp_path / "history.json").read_text())["train"]
+    assert history[0]["reg_bc"] >= 0.0 and "reg_kl" not in history[0]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
+def test_ray_backend_without_ray_is_one_clear_error(init, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        ppo.main(["--init", str(init), f"run_dir={tmp_path}", "collector.backend=ray", *TINY])
+    assert "pip install ray / collector.backend=local" in capsys.readouterr().err
+
+
+def test_unknown_key_and_help(init, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        ppo.main(["--init", str(init), f"run_dir={tmp_path}", "optim.learning_rate=1"])
+    assert "unknown config key 'optim.learning_rate'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        ppo.main(["--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert "--init" in out and "--resume" in out and "key.sub=value" in out
