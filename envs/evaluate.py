@@ -1,6 +1,12 @@
 """python -m envs.evaluate: closed-loop benchmark of driving policies on the veteranad/* scenarios.
 
     python -m envs.evaluate --policy idm --policy pdm-closed --episodes 20 duration=30
+    python -m envs.evaluate --checkpoint runs/pretrain/best.pt --policy pdm-closed --episodes 20
+
+A policy spec is a built-in policy name or ``checkpoint:<path>`` (what ``--checkpoint PATH`` adds): a
+"pretrain" or "ppo" checkpoint driven deterministically (policies.checkpoint_policy), shown in the table by
+its path.  Each checkpoint is loaded once in the main process and checked against every scenario's camera
+rig before any episode runs.
 
 Every (policy, scenario, seed) of the seed split (``test`` by default) is one
 episode, run in a pool of worker processes.  Each episode is summarized into an
@@ -25,6 +31,7 @@ import io
 import json
 import multiprocessing
 import os
+import re
 import subprocess
 import sys
 import time
@@ -46,12 +53,38 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 # ------------------------------------------------------------------ policies
+CHECKPOINT_PREFIX = "checkpoint:"
+
+
 def build_policy(spec: str):
     """The policy a spec names; the only place specs become policies, in the main process and in the workers.
 
-    Today a spec is the name of a built-in policy.
+    A spec is the name of a built-in policy, or ``checkpoint:<path>`` for a pretrain / ppo checkpoint
+    (a missing, corrupt or wrong file raises rl_veteranad.checkpoint.CheckpointError, a ValueError).
     """
+    if spec.startswith(CHECKPOINT_PREFIX):
+        from policies.checkpoint_policy import CheckpointPolicy  # torch model code: only when a checkpoint is asked
+
+        path = spec[len(CHECKPOINT_PREFIX):]
+        if not path:
+            raise ValueError(f"policy spec '{spec}' names no checkpoint; write checkpoint:<path of a .pt file>")
+        return CheckpointPolicy(path)
     return make_policy(spec)
+
+
+def policy_label(spec: str) -> str:
+    """How a spec is shown in the table and records: a checkpoint by its path, a built-in policy by its name."""
+    return spec[len(CHECKPOINT_PREFIX):] if spec.startswith(CHECKPOINT_PREFIX) else spec
+
+
+def check_policies_fit(policies: dict[str, object], observation_spaces: dict, env_configs: dict[str, dict]) -> None:
+    """Refuse, before any episode, a policy that says it cannot read a scenario's observation (a camera rig)."""
+    for policy in policies.values():
+        check = getattr(policy, "check_observation_space", None)
+        if check is None:
+            continue
+        for scenario, space in observation_spaces.items():
+            check(space, env_configs[scenario], where=f"scenario '{scenario}'")
 
 
 class PolicyError(Exception):
@@ -141,8 +174,12 @@ def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, workers: int) ->
 
 
 # --------------------------------------------------------------------- setup
-def resolve_env_configs(scenarios: list[str], env_overrides: dict) -> dict[str, dict]:
-    """Each scenario's full env config with the overrides; a bad override fails here, before any episode runs."""
+def resolve_env_configs(scenarios: list[str], env_overrides: dict,
+                        observation_spaces: dict | None = None) -> dict[str, dict]:
+    """Each scenario's full env config with the overrides; a bad override fails here, before any episode runs.
+
+    ``observation_spaces``, if given, is filled with each scenario's observation space.
+    """
     configs = {}
     for scenario in scenarios:
         try:
@@ -153,6 +190,8 @@ def resolve_env_configs(scenarios: list[str], env_overrides: dict) -> dict[str, 
                 "(overrides apply to every scenario; pass --scenarios to leave out those without the key)"
             ) from error
         configs[scenario] = env.unwrapped.config
+        if observation_spaces is not None:
+            observation_spaces[scenario] = env.observation_space
         env.close()
     return configs
 
@@ -233,6 +272,11 @@ def write_atomic(path: Path, text: str) -> None:
 
 
 # ---------------------------------------------------------------------- main
+def run_name(labels: list[str]) -> str:
+    """The default run directory name: the labels joined by '-vs-', safe as one directory name."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", "-vs-".join(labels)).strip("._") or "run"
+
+
 def build_parser(defaults: dict) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m envs.evaluate",
@@ -241,8 +285,14 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
         epilog="Put key=value overrides after a single-valued flag or before --scenarios, "
                "since --scenarios takes every word that follows it.",
     )
-    parser.add_argument("--policy", action="append", dest="policies", required=True, metavar="NAME",
-                        help=f"policy to evaluate, one of {sorted(BUILTIN_POLICIES)}; repeat to compare several")
+    parser.add_argument("--policy", action="append", dest="policies", metavar="NAME",
+                        help=f"policy to evaluate, one of {sorted(BUILTIN_POLICIES)} or checkpoint:PATH; "
+                             "repeat to compare several")
+    parser.add_argument("--checkpoint", action="append", dest="policies", metavar="PATH",
+                        type=lambda path: CHECKPOINT_PREFIX + path,
+                        help="a pretrain or ppo checkpoint to evaluate (deterministic: argmax mode, mean "
+                             "refinement), shown by its path; repeatable, and usable with --policy; needs the "
+                             "camera rig the model was trained on (the env default)")
     parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=defaults["scenarios"],
                         help="scenarios to drive (default: %(default)s)")
     parser.add_argument("--episodes", type=int, default=defaults["episodes"],
@@ -251,7 +301,8 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
                         help="worker processes; 1 runs in-process (default: %(default)s)")
     parser.add_argument("--split", default=defaults["split"], help="seed split (default: %(default)s)")
     parser.add_argument("--out", default=defaults["out"], help="parent of the run directory (default: %(default)s)")
-    parser.add_argument("--name", help="run directory name (default: the policy names joined by '-vs-')")
+    parser.add_argument("--name", help="run directory name (default: the policy names or checkpoint paths "
+                                       "joined by '-vs-', '/' as '_')")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value",
                         help=f"env-config overrides for every scenario, on top of configs/eval.yaml's env section "
                              f"{defaults['env']} (e.g. duration=10 reward.form=progress)")
@@ -262,22 +313,30 @@ def main(argv: list[str] | None = None) -> None:
     defaults = load_yaml("eval.yaml")
     parser = build_parser(defaults)
     args = parser.parse_intermixed_args(argv)  # intermixed: overrides may sit between flags
+    if not args.policies:
+        parser.error("give at least one --policy NAME or --checkpoint PATH")
     if args.episodes < 1 or args.workers < 1:
         parser.error("--episodes and --workers must be at least 1")
-    name = args.name or "-vs-".join(args.policies)
+    if len(set(args.policies)) != len(args.policies):
+        parser.error(f"a policy is given twice: {[policy_label(p) for p in args.policies]}")
+    labels = {spec: policy_label(spec) for spec in args.policies}
+    name = args.name or run_name(list(labels.values()))
     command = [sys.executable, "-m", "envs.evaluate", *(sys.argv[1:] if argv is None else argv)]
 
     # everything that can be wrong with the input is checked before the first episode
     try:
-        for spec in args.policies:
-            build_policy(spec)
+        policies = {spec: build_policy(spec) for spec in args.policies}  # a checkpoint is loaded (validated) here
         env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
-        env_configs = resolve_env_configs(args.scenarios, env_overrides)
+        observation_spaces: dict = {}
+        env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
+        check_policies_fit(policies, observation_spaces, env_configs)
         tasks = episode_tasks(args.policies, env_configs, args.episodes, args.split)
-    except ValueError as error:  # ConfigError, unknown policy or split, too many episodes for the split
+    except ValueError as error:  # ConfigError, CheckpointError, rig mismatch, unknown policy or split, ...
         parser.error(str(error))
+    del policies  # the workers build their own
 
-    records = run_episodes(tasks, env_overrides, args.workers)
+    records = [dataclasses.replace(r, policy=labels[r.policy]) for r in run_episodes(tasks, env_overrides,
+                                                                                      args.workers)]
 
     metrics_config = ClosedLoopMetricsConfig()
     summary = summarize(records, metrics_config)

@@ -216,3 +216,132 @@ def test_cli_writes_metrics_report_and_episode_rows(tmp_path, capsys):
     report = (run_dir / "report.md").read_text()
     assert "| constant-velocity | **overall** |" in report
     assert not list(run_dir.glob("*.tmp"))
+
+
+# ------------------------------------------------------------ checkpoint policies
+def tiny_pretrain_checkpoint(path):
+    """A tiny random VeteranAD saved as a "pretrain" checkpoint (never runs/pretrain/best.pt)."""
+    import torch
+    from test_veteranad_actor import plausible_anchors  # tests/ is on sys.path under pytest
+
+    from rl_veteranad.checkpoint import save_checkpoint
+    from rl_veteranad.model import VeteranAD
+    from rl_veteranad.model.config import load_model_config
+
+    torch.manual_seed(0)
+    model = VeteranAD(load_model_config("tiny"), plausible_anchors(seed=0))
+    save_checkpoint(path, {"kind": "pretrain", "model_config": model.config, "model_state": model.state_dict(),
+                           "anchors": model.anchors})
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    return tiny_pretrain_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
+
+
+def merge_observation():
+    import gymnasium as gym
+
+    from envs.scenarios import env_id
+
+    env = gym.make(env_id("merge"), config=SHORT)
+    observation, _ = env.reset(seed=2000000)
+    return env, observation
+
+
+def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint):
+    import torch
+
+    policy = build_policy(f"checkpoint:{tiny_checkpoint}")
+    env, observation = merge_observation()
+    policy.reset(env.unwrapped)
+    plan = policy.act(observation, env.unwrapped)
+    assert plan.shape == (8, 3) and plan.dtype == np.float32 and np.isfinite(plan).all()
+    with torch.no_grad():
+        out = policy.model({k: torch.as_tensor(observation[k])[None]
+                            for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")})
+    expected = out["trajectories"][0, out["scores"][0].argmax()].numpy()
+    np.testing.assert_allclose(plan, expected, atol=1e-6)
+    env.close()
+
+
+def test_checkpoint_on_merge_drives_a_clean_episode_and_is_shown_by_its_path(tiny_checkpoint, tmp_path, capsys):
+    (result,) = run_episodes(merge_tasks(f"checkpoint:{tiny_checkpoint}", 1), SHORT, workers=1)
+    assert result.failure is None and 1 <= result.steps <= 6  # a random model may leave the road early
+    assert np.isfinite(result.pdms) and 0.0 <= result.pdms <= 1.0
+
+    main(["--checkpoint", str(tiny_checkpoint), "--policy", "constant-velocity", "--scenarios", "merge",
+          "--episodes", "1", "--workers", "1", "--out", str(tmp_path), "--name", "run", "duration=3"])
+    assert f"| {tiny_checkpoint} | merge |" in capsys.readouterr().out
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert list(saved["aggregates"]) == [str(tiny_checkpoint), "constant-velocity"]
+    assert saved["failures"] == []
+
+
+def test_camera_rig_mismatch_is_one_clear_error_before_any_episode(tiny_checkpoint, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--checkpoint", str(tiny_checkpoint), "--scenarios", "merge", "--out", str(tmp_path), "cameras=null"])
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err
+    assert "camera rig mismatch" in error and "env config cameras: None" in error
+    assert "model config cameras: num=3, width=128, height=72" in error
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("problem", ["missing", "corrupt", "foreign"])
+def test_bad_checkpoint_is_one_clear_error_and_nothing_is_written(problem, tmp_path, capsys):
+    import torch
+
+    path = tmp_path / "in" / f"{problem}.pt"
+    if problem != "missing":
+        path.parent.mkdir()
+        if problem == "corrupt":
+            path.write_bytes(b"not a checkpoint at all")
+        else:
+            torch.save({"weights": torch.zeros(3)}, path)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--checkpoint", str(path), "--scenarios", "merge", "--out", str(out)])
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err
+    expected = {"missing": "does not exist", "corrupt": "cannot be read", "foreign": "is not a rl-veteranad checkpoint"}
+    assert f"checkpoint {path}" in error or f"{path} is not" in error
+    assert expected[problem] in error
+    assert not out.exists()
+
+
+def test_no_policy_at_all_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    assert "--policy NAME or --checkpoint PATH" in capsys.readouterr().err
+
+
+def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, tmp_path):
+    import torch
+
+    from policies.veteranad_actor import ActorConfig, actor_params, make_actor
+    from rl_veteranad.checkpoint import load_checkpoint, save_checkpoint
+    from rl_veteranad.model import VeteranAD
+
+    pretrain = load_checkpoint(tiny_checkpoint)
+    model = VeteranAD.from_config(pretrain["model_config"], pretrain["anchors"])
+    model.load_state_dict(pretrain["model_state"])
+    config = ActorConfig(delta_max=[0.8, 0.4, 0.04])
+    params = actor_params(make_actor(model, config))
+    with torch.no_grad():
+        params.refinement.out.bias.fill_(0.5)
+    actor_state = {k: v for k, v in params.state_dict().items() if not k.startswith("model.")}
+    path = tmp_path / "ppo.pt"
+    save_checkpoint(path, {**pretrain, "kind": "ppo", "actor_state": actor_state,
+                           "critic_state": {}, "config": {"actor": {"delta_max": [0.8, 0.4, 0.04]}}})
+    policy = build_policy(f"checkpoint:{path}")
+    env, observation = merge_observation()
+    plan = policy.act(observation, env.unwrapped)
+    with torch.no_grad():
+        out = policy.model({k: torch.as_tensor(observation[k])[None]
+                            for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")})
+    expected = out["trajectories"][0, out["scores"][0].argmax()] + torch.tensor([0.8, 0.4, 0.04]) * np.tanh(0.5)
+    np.testing.assert_allclose(plan, expected.numpy(), atol=1e-5)
+    env.close()
