@@ -450,8 +450,9 @@ class TrajectoryDrivingEnv(AbstractEnv):
         ys = np.arange(bev["y_min"], bev["y_max"], res) + res / 2
         return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
 
-    def bev_semantics(self) -> np.ndarray:
-        """(H, W) uint8: 0 background, 1 drivable, 2 lane marking, 3 vehicle."""
+    def bev_semantics(self, agent_boxes: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) uint8: 0 background, 1 drivable, 2 lane marking, 3 vehicle (``agent_boxes``: the label rows,
+        if already computed)."""
         ego = self.vehicle
         cells = self.bev_grid()
         world, _ = ego_to_world(cells, None, ego.position, ego.heading)
@@ -459,7 +460,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         dilation = max(int(round(res / 2 / self.road_map.grid.resolution)), 0)
         labels = np.where(self.road_map.is_drivable(world), 1, 0).astype(np.uint8)
         labels[self.road_map.marking_at(world, dilation)] = 2
-        rows = self.agent_rows(np.inf, self._bev_region())
+        rows = self.agent_rows(np.inf, self._bev_region()) if agent_boxes is None else agent_boxes
         rows = rows[rows[:, 7] > 0]
         if len(rows):
             corners = box_corners(rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4])  # (A, 4, 2) ego frame
@@ -491,11 +492,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
         labels = {"expert_plan": self._reference_plan.plan} if self.config["expert_plan_label"] else {}
         if not self.config["compute_labels"]:
             return labels
-        return {
-            **labels,
-            "bev_semantics": self.bev_semantics(),
-            "agent_boxes": self.agent_rows(np.inf, self._bev_region()),
-        }
+        agent_boxes = self.agent_rows(np.inf, self._bev_region())
+        return {**labels, "bev_semantics": self.bev_semantics(agent_boxes), "agent_boxes": agent_boxes}
 
 
 def _points_in_boxes(points: np.ndarray, corners: np.ndarray) -> np.ndarray:

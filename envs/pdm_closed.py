@@ -30,7 +30,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from envs import pdms
 from envs.frames import world_to_ego
-from envs.road_map import lane_path
+from envs.road_map import Route, lane_path
 from envs.tracker import PLAN_DT, PLAN_STEPS, TrackerConfig, rollout
 
 
@@ -87,11 +87,11 @@ class PDMClosedPlanner:
         paths = self._candidate_paths(env)
         proposals_world, headings = [], []
         blend = 1.0 - _smoothstep(times / cfg.lateral_blend_time)
-        for path_xy, speed_limit, dead_end in paths:
-            s, offset0 = _project(path_xy, ego.position)
-            s_t = self._idm_profiles(ego.speed, s, path_xy, speed_limit, dead_end, agents, times, env.pdm_config)
+        for path, dead_end in paths:
+            s, offset0 = _project(path, ego.position)
+            s_t = self._idm_profiles(ego.speed, s, path, dead_end, agents, times, env.pdm_config)
             for s_profile in s_t:
-                xy, heading = _along(path_xy, s_profile, offset0 * blend)
+                xy, heading = _along(path, s_profile, offset0 * blend)
                 proposals_world.append(xy)
                 headings.append(heading)
         proposals_world = np.array(proposals_world)  # (P, T+1, 2)
@@ -136,8 +136,9 @@ class PDMClosedPlanner:
             lane = network.get_lane(lane_index)
             s0, _ = lane.local_coordinates(o.position)
             path_xy, _, _ = lane_path(network, lane_index, s0 - 5.0, o.speed * times[-1] + 10.0, getattr(o, "route", None))
-            s, offset = _project(path_xy, o.position)
-            xy[:, k], heading[:, k] = _along(path_xy, s + o.speed * times, offset * blend)
+            path = Route(path_xy, np.zeros(len(path_xy)))
+            s, offset = _project(path, o.position)
+            xy[:, k], heading[:, k] = _along(path, s + o.speed * times, offset * blend)
         return pdms.AgentTracks(
             xy=xy, heading=heading, speed=speed,
             length=np.array([o.LENGTH for o in objects], dtype=np.float64),
@@ -147,8 +148,8 @@ class PDMClosedPlanner:
         )
 
     # ----------------------------------------------------------------- paths
-    def _candidate_paths(self, env) -> list[tuple[np.ndarray, float, bool]]:
-        """(centerline xy, speed limit, dead end) per candidate lane."""
+    def _candidate_paths(self, env) -> list[tuple[Route, bool]]:
+        """(centerline with the lane's speed limit, dead end) per candidate lane."""
         network = env.road.network
         current = self._route_lane(env)
         lanes = [current]
@@ -169,7 +170,7 @@ class PDMClosedPlanner:
         network = env.road.network
         return min(env.route_lanes, key=lambda lane: network.get_lane(lane).distance(env.vehicle.position))
 
-    def _path_from(self, env, lane_index) -> tuple[np.ndarray, float, bool]:
+    def _path_from(self, env, lane_index) -> tuple[Route, bool]:
         """Centerline from 10 m behind the ego along the lane and the route, its speed limit, and whether it
         ends before the route does (a lane that merges away)."""
         network = env.road.network
@@ -187,20 +188,20 @@ class PDMClosedPlanner:
         # highway-env joins lanes with heading kinks (roundabout entries); a tracked car overshoots a kink
         xy = ndimage.gaussian_filter1d(xy, self.config.path_smoothing / self.config.path_step, axis=0, mode="nearest")
         limit = network.get_lane(lane_index).speed_limit or 30.0
-        return xy, float(limit), ran_out
+        return Route(xy, np.full(len(xy), float(limit))), ran_out
 
     # ------------------------------------------------------------------- IDM
-    def _idm_profiles(self, speed0, s0, path_xy, speed_limit, dead_end, agents: pdms.AgentTracks, times,
+    def _idm_profiles(self, speed0, s0, path: Route, dead_end, agents: pdms.AgentTracks, times,
                       pdm_config: pdms.PDMConfig) -> np.ndarray:
         """Arc length along the path (V, T+1) for each target speed, IDM behind the forecast leaders."""
         cfg = self.config
         dt = times[1] - times[0]
-        targets = np.array(cfg.speed_fractions) * speed_limit
-        path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
-        curve_speed = self._curve_speed(path_xy, path_s)
+        targets = np.array(cfg.speed_fractions) * path.speed_limit[0]
+        path_s = path.s
+        curve_speed = self._curve_speed(path.xy, path_s)
         ego_length, ego_width = pdm_config.ego_length, pdm_config.ego_width
         if agents.xy.shape[1]:
-            agent_s, agent_d = _project_many(path_xy, path_s, agents.xy)  # (T+1, A)
+            agent_s, agent_d = path.project(agents.xy)  # (T+1, A)
             in_way = agent_d < (ego_width + agents.width[None]) / 2 + cfg.corridor_margin
             rear_of_agent = agent_s - agents.length[None] / 2
         else:
@@ -266,39 +267,16 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * x * (10 - 15 * x + 6 * x * x)
 
 
-def _project(path_xy: np.ndarray, point: np.ndarray) -> tuple[float, float]:
+def _project(path: Route, point: np.ndarray) -> tuple[float, float]:
     """Arc length of the foot of ``point`` on the path and its signed offset (highway-env lateral)."""
-    path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
-    s, _ = _project_many(path_xy, path_s, point[None, None, :])
-    xy, heading = _along(path_xy, s[0], 0.0)
-    normal = np.array([-np.sin(heading[0]), np.cos(heading[0])])
-    return float(s[0, 0]), float(np.dot(point - xy[0], normal))
+    s, _ = path.project(point)
+    xy, heading = path.pose_at(s)
+    normal = np.array([-np.sin(heading), np.cos(heading)])
+    return float(s), float(np.dot(point - xy, normal))
 
 
-def _project_many(path_xy: np.ndarray, path_s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length and distance of points (..., 2) projected on the polyline."""
-    seg = np.diff(path_xy, axis=0)
-    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
-    direction = seg / length[:, None]
-    flat = points.reshape(-1, 2)
-    rel = flat[:, None, :] - path_xy[None, :-1]
-    t = np.clip(np.einsum("nsk,sk->ns", rel, direction), 0.0, length[None])
-    foot = path_xy[None, :-1] + t[..., None] * direction[None]
-    dist = np.linalg.norm(flat[:, None] - foot, axis=-1)
-    k = np.argmin(dist, axis=1)
-    n = np.arange(len(flat))
-    return (path_s[k] + t[n, k]).reshape(points.shape[:-1]), dist[n, k].reshape(points.shape[:-1])
-
-
-def _along(path_xy, s, lateral) -> tuple[np.ndarray, np.ndarray]:
+def _along(path: Route, s, lateral) -> tuple[np.ndarray, np.ndarray]:
     """Positions and headings at arc lengths ``s`` with a lateral offset (highway-env's lateral axis)."""
-    path_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
-    s = np.clip(np.asarray(s, dtype=np.float64), 0.0, path_s[-1])
-    k = np.clip(np.searchsorted(path_s, s, side="right") - 1, 0, len(path_s) - 2)
-    seg = path_xy[k + 1] - path_xy[k]
-    seg_len = np.maximum(np.linalg.norm(seg, axis=-1), 1e-9)
-    direction = seg / seg_len[..., None]
-    xy = path_xy[k] + (s - path_s[k])[..., None] * direction
-    heading = np.arctan2(direction[..., 1], direction[..., 0])
+    xy, heading = path.pose_at(s)
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
     return xy + np.asarray(lateral)[..., None] * normal, heading

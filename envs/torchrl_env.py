@@ -42,5 +42,5 @@ class _ZeroOnReset(default_info_dict_reader):
         full = dict(info_dict)
         for key, leaf in self.info_spec.items():
             if key not in full:
-                full[key] = np.zeros(leaf.shape, dtype=leaf.dtype == torch.bool and np.bool_ or np.float32)
+                full[key] = leaf.zero().numpy()
         return super().__call__(full, tensordict)
