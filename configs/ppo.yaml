@@ -1,5 +1,5 @@
 # PPO fine-tuning of the pretrained VeteranAD planner in closed loop (DESIGN.md section 7; issue #6).
-# First version: the actor/critic knobs only (policies/veteranad_actor.py); the PPO loop's sections come later.
+# These defaults are the run the README reports: 64 x 1024 = 65,536 env steps (plans at 2 Hz), ~1 h on two CPU cores.
 
 actor:                        # packed action (mode k, refinement delta): plan = P_f[k] + delta
   temperature: 1.0            # k ~ Categorical(S_f / temperature); -> 0 is the pretrained argmax mode
@@ -7,9 +7,8 @@ actor:                        # packed action (mode k, refinement delta): plan =
   delta_max: [1.0, 0.5, 0.05] # [m, m, rad] delta = delta_max * tanh(u) on x, y, heading of every waypoint
   refinement_hidden: 64       # refinement head MLP width on Q_traj (0: one linear layer); its output layer starts at 0
 
-critic:                       # ValueOperator: value MLP on VeteranAD's scene_feature (the actor's model, shared)
+critic:                       # ValueOperator: value MLP on the scene_feature the actor computed (no second trunk pass)
   hidden: 64                  # value MLP hidden width
-  detach_trunk: true          # true: critic gradients reach only the value head, never the planner
 
 # ---------------------------------------------------------------- the PPO loop (python -m rl_veteranad.ppo)
 run_dir: runs/ppo             # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, learning curve
@@ -20,14 +19,14 @@ reward_form: pdms             # env reward.form: pdms | progress
 plan_invalid: clip            # env plan.invalid: clip absurd exploratory plans instead of raising (raise | clip)
 env: {}                       # any other env-config overrides (configs/env/*.yaml keys, e.g. {duration: 20}), for
                               # training and evaluation; compute_labels is false unless set here (no aux losses yet)
-iterations: 100               # collect -> GAE -> update cycles
+iterations: 64                # collect -> GAE -> update cycles
 seed: 0                       # torch seed and env seeds, re-derived every iteration (resume reproduces them)
 threads: 2                    # torch CPU threads of the learner
 
 collector:
   backend: local              # local | ray (ray: torchrl's Collector(backend="ray"); needs `pip install ray`)
-  workers: 1                  # 1: in-process; >1: MultiSyncCollector over worker processes (OMP_NUM_THREADS=1)
-  frames_per_batch: 256       # frames per iteration, over all workers and scenarios
+  workers: 2                  # 1: in-process; >1: MultiSyncCollector over worker processes (OMP_NUM_THREADS=1)
+  frames_per_batch: 1024      # frames per iteration, over all workers and scenarios
   reset_every_iteration: true # every iteration starts fresh episodes from seeds seed + 1000 * iteration
 
 loss:                         # torchrl ClipPPOLoss + GAE (normalize_advantage on)
@@ -38,20 +37,20 @@ loss:                         # torchrl ClipPPOLoss + GAE (normalize_advantage o
   critic_coef: 0.5
 
 optim:
-  lr: 3.0e-5                  # Adam; small: the planner is pretrained
+  lr: 1.0e-4                  # Adam
   lr_schedule: linear         # linear | constant; linear decays to lr * lr_final_fraction over all updates
   lr_final_fraction: 0.0
-  epochs: 4                   # passes over each batch
-  minibatch_size: 64
+  epochs: 2                   # passes over each batch (the update costs ~1.3 s per 128 frames and pass)
+  minibatch_size: 128
   max_grad_norm: 0.5
-  critic_warmup_iterations: 2 # the first N iterations update only the critic (value head, with detach_trunk)
-  freeze_encoder: false       # true: no gradients for the image encoder and the lift-splat image-to-BEV
+  critic_warmup_iterations: 2 # the first N iterations update only the critic (its value head)
+  freeze_encoder: true        # true: no gradients for the image encoder and the lift-splat image-to-BEV
 
 regularization:               # toward the frozen pretrained policy (a frozen copy of the initial actor)
   kind: kl                    # kl: KL(current || frozen) on the batch's packed actions | bc: L1 of deterministic plans | none
   coef: 0.1
 
 eval:
-  every: 5                    # iterations between closed-loop evaluations (and at the last iteration)
-  episodes: 2                 # val-seed episodes per scenario, deterministic actor
+  every: 8                    # iterations between closed-loop evaluations (and at the last iteration)
+  episodes: 3                 # val-seed episodes per scenario, deterministic actor
   env: {}                     # extra env overrides for evaluation only

@@ -22,11 +22,14 @@ distribution is built with ``with_plan=True``, so its sample / mode / determinis
 written to ``"sample_log_prob"``.  ClipPPOLoss picks the first sample key, ``packed_action``, as its action key
 (``actor.dist_sample_keys[0]``), so the loss evaluates the stored (mode, delta).
 
-Critic (``make_critic``): a ``ValueOperator`` over the observation keys that runs the SAME VeteranAD instance as
-the actor and puts a value MLP on ``scene_feature``.  ``critic.detach_trunk`` (default true) runs the trunk under
-``torch.no_grad``: critic gradients reach only the value head, never the planner.  The trunk is re-run for the
-critic (a second forward) rather than reading a stored ``scene_feature``, because GAE needs values of the "next"
-observations, which the collector never ran the actor on.
+Critic (``make_critic``): a ``ValueOperator`` whose only input is ``scene_feature``, the actor's VeteranAD
+scene feature (Q_traj averaged over the modes), which the actor writes beside its distribution params (detached).
+The critic is a value MLP on it and never runs the trunk: a second VeteranAD forward per value, as a critic with
+its own pass over the trunk needs, tripled the learner's cost (measured: GAE on 256 frames + 256 next frames plus
+the loss's value calls, ~10 s of a ~50 s iteration on two cores), and its gradients would move the planner.  GAE
+needs V of the "next" observations, which the collector never ran the actor on: ``add_next_scene_features``
+copies them from the following frame (next[t] == obs[t+1] within an episode) and runs the trunk only where an
+episode ended or the batch was cut.
 
 For the PPO loop: VeteranAD's input checks are data-dependent, so torch.vmap cannot run the critic; build the
 advantage with ``GAE(..., value_network=critic, deactivate_vmap=True)`` (ClipPPOLoss's default estimator uses
@@ -43,6 +46,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 from torch.distributions import Categorical, Distribution, constraints
@@ -56,6 +60,7 @@ ACTION_KEY = "action"
 LOG_PROB_KEY = "sample_log_prob"
 VALUE_KEY = "state_value"
 DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
+FEATURE_KEY = "scene_feature"  # written by the actor beside DIST_KEYS, read by the critic
 _EDGE = 1e-6  # samples are kept |delta| <= (1 - _EDGE) delta_max so atanh stays finite
 
 
@@ -86,8 +91,7 @@ class ActorConfig:
 
 @dataclass
 class CriticConfig:
-    hidden: int = 64                         # value MLP hidden width
-    detach_trunk: bool = True                # critic gradients do not move the planner
+    hidden: int = 64                         # value MLP hidden width on scene_feature
 
     def __post_init__(self):
         if self.hidden <= 0:
@@ -265,23 +269,42 @@ class ActorParams(nn.Module):
     def forward(self, images, camera_intrinsics, camera_to_ego, ego_status):
         out = run_veteranad(self.model, images, camera_intrinsics, camera_to_ego, ego_status)
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
-        return out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale
+        return (out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale,
+                out["scene_feature"].detach())
 
 
-class CriticValue(nn.Module):
-    """Observations -> V(s): a value MLP on VeteranAD's scene_feature; the trunk under no_grad if detached."""
+class ValueHead(nn.Module):
+    """scene_feature (..., C) -> V(s) (..., 1)."""
 
-    def __init__(self, model: VeteranAD, config: CriticConfig):
+    def __init__(self, channels: int, config: CriticConfig):
         super().__init__()
-        self.model = model
-        self.detach_trunk = config.detach_trunk
-        C = model.cfg.channels
-        self.head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, config.hidden), nn.GELU(), nn.Linear(config.hidden, 1))
+        self.net = nn.Sequential(nn.LayerNorm(channels), nn.Linear(channels, config.hidden), nn.GELU(),
+                                 nn.Linear(config.hidden, 1))
 
-    def forward(self, images, camera_intrinsics, camera_to_ego, ego_status):
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.detach_trunk):
-            feature = run_veteranad(self.model, images, camera_intrinsics, camera_to_ego, ego_status)["scene_feature"]
-        return self.head(feature.detach() if self.detach_trunk else feature)
+    def forward(self, scene_feature: torch.Tensor) -> torch.Tensor:
+        return self.net(scene_feature)
+
+
+@torch.no_grad()
+def add_next_scene_features(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 64) -> None:
+    """Write ("next", scene_feature) of a collected batch (..., time), so that GAE can value the next states.
+
+    Within an episode the next observation is the following frame's, so its feature is copied from there; where
+    an episode ended (done) or the batch ends, the trunk runs on the next observation (batched, ``chunk`` at a
+    time).  The copied features were computed by the same weights (the collector's policy) as the run ones.
+    """
+    feature = batch[FEATURE_KEY]
+    next_feature = torch.empty_like(feature)
+    next_feature[..., :-1, :] = feature[..., 1:, :]
+    run = batch["next", "done"].squeeze(-1).clone()
+    run[..., -1] = True
+    if run.any():
+        model = actor_params(actor).model
+        observations = batch["next"][run].select(*OBSERVATION_KEYS)
+        next_feature[run] = torch.cat([
+            run_veteranad(model, *(part[k] for k in OBSERVATION_KEYS))["scene_feature"]
+            for part in observations.split(chunk)])
+    batch["next", FEATURE_KEY] = next_feature
 
 
 def make_actor(model: VeteranAD, config: ActorConfig | None = None) -> ProbabilisticActor:
@@ -289,7 +312,8 @@ def make_actor(model: VeteranAD, config: ActorConfig | None = None) -> Probabili
     plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
     the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement."""
     config = config or ActorConfig()
-    params = TensorDictModule(ActorParams(model, config), in_keys=list(OBSERVATION_KEYS), out_keys=list(DIST_KEYS))
+    params = TensorDictModule(ActorParams(model, config), in_keys=list(OBSERVATION_KEYS),
+                              out_keys=[*DIST_KEYS, FEATURE_KEY])
     return ProbabilisticActor(
         params,
         in_keys=list(DIST_KEYS),
@@ -303,8 +327,8 @@ def make_actor(model: VeteranAD, config: ActorConfig | None = None) -> Probabili
 
 
 def make_critic(model: VeteranAD, config: CriticConfig | None = None) -> ValueOperator:
-    """The critic: a ValueOperator on the observation keys writing ``state_value`` (…, 1)."""
-    return ValueOperator(CriticValue(model, config or CriticConfig()), in_keys=list(OBSERVATION_KEYS),
+    """The critic: a ValueOperator on the actor's ``scene_feature`` writing ``state_value`` (…, 1)."""
+    return ValueOperator(ValueHead(model.cfg.channels, config or CriticConfig()), in_keys=[FEATURE_KEY],
                          out_keys=[VALUE_KEY])
 
 

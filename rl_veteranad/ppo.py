@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from envs.config import ConfigError
 from rl_veteranad.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
+from policies.veteranad_actor import add_next_scene_features
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.ppo_utils import (
@@ -169,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                 collect_s = time.perf_counter() - t0
                 critic_only = iteration < cfg["optim"]["critic_warmup_iterations"]
                 with torch.no_grad():
+                    add_next_scene_features(batch, actor)
                     gae(batch)
                     if not critic_only:
                         add_frozen_targets(cfg["regularization"]["kind"], frozen, batch)

@@ -50,7 +50,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     last, best = load_checkpoint(straight / "last.pt", kind="ppo"), load_checkpoint(straight / "best.pt", kind="ppo")
     assert last["iteration"] == 2 and last["frames"] == 32
     assert {"actor_state", "critic_state", "optimizer_state", "scheduler_state", "reference"} <= set(last)
-    assert "log_std" in last["actor_state"] and any(k.startswith("head.") for k in last["critic_state"])
+    assert "log_std" in last["actor_state"] and any(k.startswith("net.") for k in last["critic_state"])
     # the PPO iteration moved the actor: the zero-initialized refinement output layer is no longer zero
     assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
     assert last["reference"]["actor_state"]["refinement.out.weight"].abs().sum() == 0  # the frozen policy kept

@@ -27,8 +27,8 @@ from policies.veteranad_actor import (
     ActionError,
     ActorConfig,
     AnchoredModeRefinement,
-    CriticConfig,
     actor_params,
+    add_next_scene_features,
     load_policy_config,
     make_actor,
     make_actor_critic,
@@ -97,6 +97,7 @@ def ppo_setup():
     env.close()
     gae = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False, deactivate_vmap=True)
     with torch.no_grad():
+        add_next_scene_features(batch, actor)
         gae(batch)
     return model, actor, critic, batch
 
@@ -140,7 +141,7 @@ def test_gradients_reach_logits_refinement_log_std_and_critic(ppo_setup):
     model, actor, critic, batch = ppo_setup
     loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01, functional=False)
     params = actor_params(actor)
-    value_head = critic.module.head
+    value_head = critic.module.net
     for p in list(actor.parameters()) + list(critic.parameters()):
         p.grad = None
     out = loss(batch.clone())
@@ -151,15 +152,12 @@ def test_gradients_reach_logits_refinement_log_std_and_critic(ppo_setup):
     assert params.log_std.grad.abs().sum() > 0
     assert nonzero(value_head)
 
-    # the critic alone moves its head only (detach_trunk, the default) ...
+    # the critic is its value head alone, on the stored scene feature: its loss never moves the planner
+    assert {id(p) for p in critic.parameters()} == {id(p) for p in value_head.parameters()}
     for p in list(actor.parameters()) + list(critic.parameters()):
         p.grad = None
     loss(batch.clone())["loss_critic"].backward()
     assert nonzero(value_head) and not nonzero(model)
-    # ... or the trunk too when detach_trunk is false
-    attached = make_critic(model, CriticConfig(detach_trunk=False))
-    attached(batch.select(*attached.in_keys).clone())["state_value"].sum().backward()
-    assert nonzero(model.planning)
 
 
 # ------------------------------------------------------------------ no re-sampling of the stored mode
@@ -244,7 +242,7 @@ def test_bad_packed_actions_are_refused_with_a_clear_error():
 def test_config_file_and_refusals():
     actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
     assert actor_cfg.temperature > 0 and actor_cfg.init_sigma > 0 and len(actor_cfg.delta_max) == 3
-    assert critic_cfg.detach_trunk is True
+    assert critic_cfg.hidden > 0
     with pytest.raises(ValueError, match="unknown actor keys"):
         load_policy_config({"actor": {"sigma": 0.1}})
     with pytest.raises(ValueError, match="temperature"):
@@ -268,3 +266,17 @@ def test_model_from_checkpoint_round_trip(tmp_path):
     loaded = model_from_checkpoint(tmp_path / "tiny.pt")
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
+
+
+def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup):
+    model, actor, critic, batch = ppo_setup
+    nxt = batch["next"]
+    with torch.no_grad():
+        direct = run_veteranad(model, *(nxt[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
+                                                           "ego_status")))["scene_feature"]
+        # copied from the following frame within an episode, run where an episode ended or the batch ends
+        torch.testing.assert_close(nxt["scene_feature"], direct, atol=1e-4, rtol=1e-4)
+        # GAE bootstrapped from the critic's value of exactly those features
+        torch.testing.assert_close(nxt["state_value"], critic.module(direct), atol=1e-4, rtol=1e-4)
+    # the frames differ (the check is not comparing a feature with itself)
+    assert (nxt["scene_feature"] - batch["scene_feature"]).abs().max() > 1e-3
