@@ -24,10 +24,15 @@ seed: 0                       # torch seed and env seeds, re-derived every itera
 threads: 2                    # torch CPU threads of the learner
 
 collector:
-  backend: local              # local | ray (ray: torchrl's Collector(backend="ray"); needs `pip install ray`)
+  backend: local              # local | ray (torchrl's RayCollector, one remote collector per worker; pip install .[ray])
   workers: 2                  # 1: in-process; >1: MultiSyncCollector over worker processes (OMP_NUM_THREADS=1)
   frames_per_batch: 1024      # frames per iteration, over all workers and scenarios
   reset_every_iteration: true # every iteration starts fresh episodes from seeds seed + 1000 * iteration
+  ray:                        # backend=ray only
+    address: null             # null: start a local Ray instance; "auto" or "ray://host:10001": join a cluster
+    num_cpus: null            # CPUs of the local instance (null: all); ignored when joining a cluster
+    cpus_per_worker: 1        # Ray resources of each remote collector
+    memory_gb: 2.0
 
 loss:                         # torchrl ClipPPOLoss + GAE (normalize_advantage on)
   gamma: 0.99

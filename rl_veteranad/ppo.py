@@ -48,6 +48,7 @@ from rl_veteranad.ppo_utils import (
     make_optimizer,
     policy_state,
     ppo_update,
+    restart_episodes,
     unique_trainable,
 )
 from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
@@ -127,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         collector = make_collector(cfg, actor)
     except ConfigError as error:
         parser.error(str(error))
+    collector.update_policy_weights_()  # RayCollector sets up its weight sync on the first call
 
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "config.yaml", "w") as f:
@@ -163,8 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed = cfg["seed"] + iteration
                 torch.manual_seed(seed)
                 if cfg["collector"]["reset_every_iteration"]:
-                    collector.set_seed(cfg["seed"] + 1000 * iteration)
-                    collector.reset()
+                    restart_episodes(collector, cfg["seed"] + 1000 * iteration)
                 t0 = time.perf_counter()
                 batch = next(stream)
                 collect_s = time.perf_counter() - t0

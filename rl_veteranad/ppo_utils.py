@@ -73,7 +73,8 @@ def worker_scenarios(scenarios: list[str], workers: int) -> list[list[str]]:
 
 
 def make_collector(cfg: dict, actor) -> Collector | MultiSyncCollector:
-    """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several."""
+    """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several, or
+    torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
     ccfg = cfg["collector"]
     unknown = sorted(set(cfg["scenarios"]) - set(SCENARIOS))
     if unknown or not cfg["scenarios"]:
@@ -90,13 +91,36 @@ def make_collector(cfg: dict, actor) -> Collector | MultiSyncCollector:
     resolve_env_configs(cfg["scenarios"], overrides)  # a bad env override fails here, with the scenario named
     fns = [functools.partial(make_worker_env, group, overrides, INFO_KEYS)
            for group in worker_scenarios(list(cfg["scenarios"]), ccfg["workers"])]
-    common = {"frames_per_batch": ccfg["frames_per_batch"], "total_frames": -1,
-              "exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
+    per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
     if ccfg["backend"] == "ray":
-        return Collector(fns, actor, backend="ray", num_collectors=len(fns), sync=True, **common)
+        from torchrl.collectors.distributed import RayCollector
+
+        rcfg = ccfg["ray"]
+        # the workers are CPU actors: torchrl's default remote config asks for a GPU share when CUDA is visible
+        remote = {"num_cpus": rcfg["cpus_per_worker"], "num_gpus": 0, "memory": int(rcfg["memory_gb"] * 2**30)}
+        # torchrl 0.14.1's RayCollector yields nothing for total_frames=-1 (it loops while collected < total)
+        total = ccfg["frames_per_batch"] * cfg["iterations"]
+        return RayCollector(fns, actor, frames_per_batch=ccfg["frames_per_batch"], total_frames=total, sync=True,
+                            num_collectors=len(fns), collector_kwargs=per_worker, remote_configs=remote,
+                            ray_init_config={"address": rcfg["address"], "num_cpus": rcfg["num_cpus"],
+                                             "include_dashboard": False, "log_to_driver": False})
+    common = {"frames_per_batch": ccfg["frames_per_batch"], "total_frames": -1, **per_worker}
     if len(fns) == 1:
         return Collector(fns[0], actor, **common)
     return MultiSyncCollector(fns, actor, **common)
+
+
+def restart_episodes(collector, seed: int) -> None:
+    """Every env of the collector starts a fresh episode, seeded from ``seed`` (RayCollector has no reset: its
+    remote Collectors are reset one by one)."""
+    collector.set_seed(seed)
+    remote = getattr(collector, "remote_collectors", None)
+    if remote is None:
+        collector.reset()
+    else:
+        import ray
+
+        ray.get([worker.reset.remote() for worker in remote])
 
 
 # ------------------------------------------------------------------ policy

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import signal
+import sys
 
 import pytest
 import torch
@@ -136,8 +137,8 @@ def test_bc_regularization_and_frozen_encoder(init, tmp_path):
     assert history[0]["reg_bc"] >= 0.0 and "reg_kl" not in history[0]
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
-def test_ray_backend_without_ray_is_one_clear_error(init, tmp_path, capsys):
+def test_ray_backend_without_ray_is_one_clear_error(init, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed: `import ray` raises ImportError
     with pytest.raises(SystemExit):
         ppo.main(["--init", str(init), f"run_dir={tmp_path}", "collector.backend=ray", *TINY])
     assert "pip install ray / collector.backend=local" in capsys.readouterr().err
@@ -152,3 +153,21 @@ def test_unknown_key_and_help(init, tmp_path, capsys):
     assert exit_.value.code == 0
     out = capsys.readouterr().out
     assert "--init" in out and "--resume" in out and "key.sub=value" in out
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
+def test_ray_backend_collects_on_a_local_two_cpu_instance(init, tmp_path):
+    import ray
+
+    ray_run = ["collector.backend=ray", "collector.workers=2", "collector.ray.num_cpus=2",
+               "collector.ray.memory_gb=0.5"]
+    try:
+        assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY, *ray_run]) == 0
+    finally:
+        ray.shutdown()
+    last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
+    assert (last["iteration"], last["frames"]) == (2, 32)
+    history = json.loads((tmp_path / "history.json").read_text())["train"]
+    # the two remote collectors' batches (one scenario each) were both used: every ended-or-not step was scored
+    assert all(0.0 <= h["pdms"] <= 1.0 for h in history) and history[1]["kl_approx"] != 0.0
+    assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
