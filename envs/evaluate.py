@@ -303,6 +303,11 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=defaults["out"], help="parent of the run directory (default: %(default)s)")
     parser.add_argument("--name", help="run directory name (default: the policy names or checkpoint paths "
                                        "joined by '-vs-', '/' as '_')")
+    parser.add_argument("--video", type=int, default=0, metavar="N",
+                        help="also film the first N episodes of each policy and scenario (N <= --episodes) as "
+                             "GIFs in <run>/videos/, after the benchmark, in this process (envs.video)")
+    parser.add_argument("--plots", action="store_true",
+                        help="also draw the comparison and sub-score bar charts into <run>/plots/ (envs.plots)")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value",
                         help=f"env-config overrides for every scenario, on top of configs/eval.yaml's env section "
                              f"{defaults['env']} (e.g. duration=10 reward.form=progress)")
@@ -317,6 +322,9 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("give at least one --policy NAME or --checkpoint PATH")
     if args.episodes < 1 or args.workers < 1:
         parser.error("--episodes and --workers must be at least 1")
+    if not 0 <= args.video <= args.episodes:
+        parser.error(f"--video {args.video}: films some of the benchmarked episodes, so it must lie in "
+                     f"[0, --episodes={args.episodes}]")
     if len(set(args.policies)) != len(args.policies):
         parser.error(f"a policy is given twice: {[policy_label(p) for p in args.policies]}")
     labels = {spec: policy_label(spec) for spec in args.policies}
@@ -363,6 +371,16 @@ def main(argv: list[str] | None = None) -> None:
                                         f"{report}\n")
     print(report)
     print(f"\nwrote {run_dir}/metrics.json, report.md, episodes.csv")
+    if args.plots:
+        from envs.plots import write_plots  # matplotlib only when pictures are asked for
+
+        print("wrote " + ", ".join(str(path) for path in write_plots(summary, run_dir)))
+    if args.video:
+        from envs.video import write_videos
+
+        videos = write_videos(episode_tasks(args.policies, env_configs, args.video, args.split), env_overrides,
+                              env_configs, run_dir / "videos")
+        print(f"wrote {len(videos)} videos to {run_dir / 'videos'}")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,9 @@ A pretrain checkpoint has no refinement head: the actor's is zero-initialized, s
 A ppo checkpoint also restores the actor's refinement head and log_std (``actor_state``) with the actor config
 it was trained with (the ``actor`` section of its saved ``config``).
 
+After each ``act``, ``last_modes`` holds what the plan was chosen from (for envs.video's pictures): the M modes
+P_f (M, T, 3) and the index of the chosen one; it is None before the first ``act`` of an episode.
+
 The model takes one camera rig (model config ``cameras``); ``check_observation_space`` refuses an env whose
 observation does not carry it (e.g. env config ``cameras: null``) with one message naming both rigs.
 """
@@ -17,6 +20,7 @@ observation does not carry it (e.g. env config ``cameras: null``) with one messa
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -26,6 +30,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from policies.veteranad_actor import (
     ACTION_KEY,
     OBSERVATION_KEYS,
+    PACKED_KEY,
     ActorConfig,
     actor_params,
     load_policy_config,
@@ -35,6 +40,11 @@ from rl_veteranad.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.model.veteranad import VeteranAD
 
 CHECKPOINT_KINDS = ("pretrain", "ppo")
+
+
+class PlannedModes(NamedTuple):
+    plans: np.ndarray  # (M, T, 3) float32 ego-frame P_f, before the refinement
+    chosen: int  # the mode the executed plan refines
 
 
 class RigMismatchError(ValueError):
@@ -67,6 +77,7 @@ class CheckpointPolicy:
         cams = model.cfg.cameras
         self.rig = (cams.num, cams.height, cams.width)
         self._checked: set[int] = set()
+        self.last_modes: PlannedModes | None = None
 
     # ----------------------------------------------------------------- loading
     def _ppo_actor_config(self, checkpoint: dict) -> ActorConfig:
@@ -115,6 +126,7 @@ class CheckpointPolicy:
 
     # ------------------------------------------------------------------ policy
     def reset(self, env) -> None:
+        self.last_modes = None
         if id(env) not in self._checked:
             self.check_observation_space(env.observation_space, getattr(env, "config", None))
             self._checked.add(id(env))
@@ -124,5 +136,7 @@ class CheckpointPolicy:
         batch = TensorDict({k: torch.as_tensor(np.asarray(observation[k]))[None] for k in OBSERVATION_KEYS},
                            batch_size=[1])
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            plan = self.actor(batch)[ACTION_KEY][0]
-        return plan.numpy().astype(np.float32)
+            out = self.actor(batch)
+        # the actor's own outputs, not a second forward: the modes are exactly those the plan came from
+        self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]))
+        return out[ACTION_KEY][0].numpy().astype(np.float32)
