@@ -7,3 +7,7 @@ split: test                   # seed split of the env configs (seed_splits); the
 out: runs/eval                # results go to <out>/<name>/
 env:                          # env-config overrides for every scenario
   compute_labels: false       # BEV / box labels are training targets; no policy reads them, so skip their cost
+mode: closed-loop             # closed-loop: drive episodes; open-loop: score plans on stored frames (NAVSIM's way)
+open_loop:                    # --mode open-loop: the stored frames, PDM-Closed's drives of the first seeds of `split`
+  data: data/open_loop_test   # made there once (rl_veteranad.data format), reused while the env config matches
+  episodes: 10                # expert episodes per scenario (--open-loop-episodes)

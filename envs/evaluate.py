@@ -19,6 +19,11 @@ revision, command line), ``report.md`` (the comparison table) and
 
 A policy that raises, or returns a plan the env rejects (``InvalidPlanError``),
 fails that episode only: the failure is recorded and the benchmark goes on.
+
+``--mode open-loop`` is the navtest analogue instead (``run_open_loop``): PDM-Closed's drives of the first
+``--open-loop-episodes`` seeds per scenario are stored once as demonstration frames (``--open-loop-data``),
+every policy plans once per frame and each plan is scored non-reactively (``envs.open_loop``): NC, DAC, TTC,
+C, EP, PDMS (the paper's Table 1) and L2 at 1-4 s to the logged future (Table 2).
 """
 
 from __future__ import annotations
@@ -308,10 +313,75 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
                              "GIFs in <run>/videos/, after the benchmark, in this process (envs.video)")
     parser.add_argument("--plots", action="store_true",
                         help="also draw the comparison and sub-score bar charts into <run>/plots/ (envs.plots)")
+    parser.add_argument("--mode", choices=("closed-loop", "open-loop"), default=defaults["mode"],
+                        help="closed-loop: drive the episodes; open-loop: score one plan per stored frame of "
+                             "PDM-Closed's drives on the split's seeds, non-reactively (NAVSIM's way): NC, DAC, "
+                             "TTC, C, EP, PDMS and L2 at 1-4 s (default: %(default)s)")
+    parser.add_argument("--open-loop-data", default=defaults["open_loop"]["data"], metavar="DIR",
+                        help="open-loop mode: where the stored frames are (made there once if missing; "
+                             "default: %(default)s)")
+    parser.add_argument("--open-loop-episodes", type=int, default=defaults["open_loop"]["episodes"], metavar="N",
+                        help="open-loop mode: stored expert episodes per scenario, the first seeds of the split "
+                             "(default: %(default)s)")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value",
                         help=f"env-config overrides for every scenario, on top of configs/eval.yaml's env section "
                              f"{defaults['env']} (e.g. duration=10 reward.form=progress)")
     return parser
+
+
+def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.ArgumentParser,
+                  labels: dict[str, str], name: str, command: list[str]) -> None:
+    """--mode open-loop, the navtest analogue: every policy plans once per stored frame, each plan is scored
+    non-reactively (``envs.open_loop``, EP against PDM-Closed's plan at the frame); results per scenario and
+    overall go to ``<out>/<name>/``: ``metrics.json``, ``report.md``, ``frames.csv`` (one row per policy and frame).
+    """
+    # rl_veteranad.data imports this module, so the open-loop benchmark is imported only when it runs
+    from rl_veteranad.open_loop_metrics import (check_open_loop_policy, frame_plans, open_loop_benchmark,
+                                                open_loop_csv, open_loop_markdown, open_loop_summary,
+                                                open_loop_test_set)
+
+    if args.video or args.plots:
+        parser.error("--video and --plots show closed-loop episodes; leave them out with --mode open-loop")
+    if args.open_loop_episodes < 1:
+        parser.error("--open-loop-episodes must be at least 1")
+    try:
+        for spec in args.policies:  # before any frame is made
+            check_open_loop_policy(spec)
+        policies = {spec: build_policy(spec) for spec in args.policies}
+        env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
+        observation_spaces: dict = {}
+        env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
+        check_policies_fit(policies, observation_spaces, env_configs)
+        frames, set_configs, dataset = open_loop_test_set(args.open_loop_data, env_overrides, args.scenarios,
+                                                          args.open_loop_episodes, args.split, args.workers)
+    except ValueError as error:  # ConfigError, DatasetError, CheckpointError, rig mismatch, live-env policy, ...
+        parser.error(str(error))
+    plans = {labels[spec]: frame_plans(spec, policy, frames) for spec, policy in policies.items()}
+    reports = open_loop_benchmark(plans, frames, set_configs)
+    summaries = {label: open_loop_summary(report) for label, report in reports.items()}
+    report = open_loop_markdown(summaries)
+    run_dir = Path(args.out) / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    results = {
+        "command": command,
+        "git_revision": git_revision(),
+        "mode": "open-loop",
+        "config": {
+            "eval": {key: value for key, value in vars(args).items() if key != "overrides"} | {"name": name},
+            "env_overrides": env_overrides,
+            "open_loop_set": {"data": str(args.open_loop_data), "episodes": args.open_loop_episodes,
+                              "frames": len(frames), "env_config_hash": dataset.env_config_hash,
+                              "expert": dataset.manifest["expert"], "env": dataset.manifest["env_configs"]},
+        },
+        "aggregates": summaries,
+    }
+    write_atomic(run_dir / "metrics.json", json.dumps(results, indent=2))
+    write_atomic(run_dir / "frames.csv", open_loop_csv(reports, frames))
+    write_atomic(run_dir / "report.md", f"# Open-loop evaluation: {name}\n\n"
+                                        f"`{' '.join(command)}` at git revision {results['git_revision']}, "
+                                        f"{len(frames)} frames of {args.open_loop_data}\n\n{report}\n")
+    print(report)
+    print(f"\nwrote {run_dir}/metrics.json, report.md, frames.csv")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -330,6 +400,8 @@ def main(argv: list[str] | None = None) -> None:
     labels = {spec: policy_label(spec) for spec in args.policies}
     name = args.name or run_name(list(labels.values()))
     command = [sys.executable, "-m", "envs.evaluate", *(sys.argv[1:] if argv is None else argv)]
+    if args.mode == "open-loop":
+        return run_open_loop(args, defaults, parser, labels, name, command)
 
     # everything that can be wrong with the input is checked before the first episode
     try:

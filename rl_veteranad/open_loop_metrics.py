@@ -10,17 +10,30 @@ can be accumulated batch by batch (``OpenLoopAccumulator``):
 - agent detection precision / recall: a predicted box (validity > 0.5) is a
   true positive when Hungarian matching pairs it with a real agent within
   ``DETECTION_RADIUS``.
+
+The open-loop benchmark (``python -m envs.evaluate --mode open-loop``, the navtest analogue) lives here too:
+``open_loop_test_set`` makes (once) and reopens the stored expert drives of the test seeds, a
+``rl_veteranad.data`` dataset like the demonstrations; ``frame_plans`` turns a policy into one plan per stored
+frame; ``open_loop_benchmark`` scores them with ``envs.open_loop.score_dataset``.
 """
 
 from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
 from envs.driving_env import BEV_CLASSES
+from envs.open_loop import L2_HORIZONS as _PLAN_L2_HORIZONS
+from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
+from envs.scenarios import SCENARIOS, scenario_seeds
 
-L2_HORIZONS = {"1s": 1, "2s": 3, "3s": 5, "4s": 7}  # pose index at 0.5 s spacing
+L2_HORIZONS = _PLAN_L2_HORIZONS  # pose index at 0.5 s spacing
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
 
@@ -94,3 +107,113 @@ class OpenLoopAccumulator:
         out["detection_precision"] = self.tp / max(self.predicted, 1)
         out["detection_recall"] = self.tp / max(self.real, 1)
         return out
+
+
+# ------------------------------------------------------------ open-loop benchmark
+# built-in policies whose plan at a logged frame is stored in it: the expert's own plan (what it planned there)
+LOGGED_PLAN_FIELDS = {"pdm-closed": "expert_plan"}
+# built-in policies that read nothing but the observation, so they can act on a stored frame as they do live
+OBSERVATION_POLICIES = ("constant-velocity",)
+# what a frame holds of the observation the env gave at it (rl_veteranad.data: "observation")
+OBSERVATION_FIELDS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status", "agents")
+TEST_SET_EXPERT = "pdm-closed"
+
+
+def open_loop_test_set(data_dir: str | Path, env_overrides: dict, scenarios: Sequence[str], episodes: int,
+                       split: str = "test", workers: int = 1, progress: bool = True):
+    """The stored expert (PDM-Closed) drives of the first ``episodes`` seeds of ``split`` per scenario: frames
+    (a TensorDict batch), their manifest's env configs (scenario -> overrides) and the dataset.
+
+    Made with ``rl_veteranad.data.collect`` into ``data_dir`` only where seeds are missing (collection is
+    deterministic, so a set extended to more episodes equals one made with that many at once); a ``data_dir``
+    made with another env config or expert raises one DatasetError naming the differences and the fix.
+    """
+    from rl_veteranad.data import DatasetError, collect, load_dataset  # rl_veteranad.data imports envs.evaluate
+
+    data_dir = Path(data_dir)
+    # the stored frames carry the labels (the demonstration format); no policy reads them
+    overrides = {**env_overrides, "compute_labels": True}
+    try:
+        collect(data_dir, overrides, scenarios, episodes, split, workers, shard_size=1, expert=TEST_SET_EXPERT,
+                progress=progress)
+    except DatasetError as error:
+        raise DatasetError(f"the stored open-loop set does not fit this run: {error}. For envs.evaluate that "
+                           f"means: pass --open-loop-data NEW_DIR, or the env overrides and --scenarios it was "
+                           f"made with, or delete {data_dir} to make it again") from error
+    dataset = load_dataset(data_dir, split, scenarios)
+    wanted = {(SCENARIOS.index(s), seed) for s in scenarios
+              for seed in scenario_seeds(dataset.manifest["env_configs"][s], split, episodes)}
+    keys = zip(dataset.column("scenario").tolist(), dataset.column("seed").tolist())
+    index = [i for i, key in enumerate(keys) if key in wanted]
+    return dataset.get_batch(index), env_configs_of(dataset.manifest), dataset
+
+
+def check_open_loop_policy(spec: str) -> None:
+    """Refuse (ValueError) a policy that cannot plan on a stored frame: one that needs the live simulator."""
+    if spec in LOGGED_PLAN_FIELDS or spec in OBSERVATION_POLICIES or spec.startswith("checkpoint:"):
+        return
+    raise ValueError(f"policy '{spec}' needs the live simulator (it reads highway-env's road and vehicles), "
+                     f"which a stored frame does not hold, so it cannot be scored open-loop; use "
+                     f"{sorted(LOGGED_PLAN_FIELDS)} (its logged plan), {list(OBSERVATION_POLICIES)} or "
+                     f"--checkpoint PATH, or --mode closed-loop")
+
+
+def frame_plans(spec: str, policy, frames) -> np.ndarray:
+    """(F, 8, 3) plans of one policy on stored frames.
+
+    ``spec``: the policy's name (or ``checkpoint:<path>``); ``policy``: the built policy.  PDM-Closed gives its
+    logged plan at the frame; constant velocity and checkpoints act on the frame's stored observation, as they
+    do live.  A policy that needs the live simulator (IDM: highway-env's road and vehicles) raises ValueError.
+    """
+    check_open_loop_policy(spec)
+    if spec in LOGGED_PLAN_FIELDS:
+        return frames[LOGGED_PLAN_FIELDS[spec]].numpy().astype(np.float32)
+    keys = [k for k in OBSERVATION_FIELDS if k in frames.keys()]
+    columns = {k: frames[k].numpy() for k in keys}
+    return np.stack([np.asarray(policy.act({k: columns[k][i] for k in keys}), dtype=np.float32)
+                     for i in range(len(frames))])
+
+
+OPEN_LOOP_COLUMNS = (("NC", "{:.3f}"), ("DAC", "{:.3f}"), ("TTC", "{:.3f}"), ("C", "{:.3f}"), ("EP", "{:.3f}"),
+                     ("PDMS", "{:.3f}"), ("L2_1s", "{:.2f}"), ("L2_2s", "{:.2f}"), ("L2_3s", "{:.2f}"),
+                     ("L2_4s", "{:.2f}"), ("L2_avg", "{:.2f}"), ("frames", "{}"))
+
+
+def open_loop_summary(report: OpenLoopReport) -> dict[str, dict[str, float]]:
+    """``{scenario: means, ..., "overall": means}``: Table 1's NC .. PDMS and Table 2's L2, frame means."""
+    return {**report.by_scenario(), "overall": report.means()}
+
+
+def open_loop_benchmark(plans: dict[str, np.ndarray], frames, env_configs: dict) -> dict[str, OpenLoopReport]:
+    """Each policy's plans (F, 8, 3) scored non-reactively on the frames, EP against PDM-Closed's plan there."""
+    return {label: score_dataset(frames, p, "expert_plan", env_configs) for label, p in plans.items()}
+
+
+def open_loop_markdown(summaries: dict[str, dict[str, dict[str, float]]]) -> str:
+    """Rows policy x scenario, then each policy's overall row."""
+    lines = ["| policy | scenario | " + " | ".join(name for name, _ in OPEN_LOOP_COLUMNS) + " |",
+             "|---|---|" + "---:|" * len(OPEN_LOOP_COLUMNS)]
+    for policy, rows in summaries.items():
+        for scenario, means in rows.items():
+            cells = ["n/a" if isinstance(means[k], float) and np.isnan(means[k]) else fmt.format(means[k])
+                     for k, fmt in OPEN_LOOP_COLUMNS]
+            name = f"**{scenario}**" if scenario == "overall" else scenario
+            lines.append(f"| {policy} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def open_loop_csv(reports: dict[str, OpenLoopReport], frames) -> str:
+    """One row per (policy, frame): its identity (scenario, seed, step) and every score."""
+    buffer = io.StringIO()
+    l2_names = [f"l2_{h}" for h in L2_HORIZONS]
+    fields = ["policy", "scenario", "seed", "step", "nc", "dac", "ttc", "comfort", "ep", "pdms", "progress", *l2_names]
+    writer = csv.DictWriter(buffer, fieldnames=fields)
+    writer.writeheader()
+    seeds, steps = frames["seed"].tolist(), frames["step"].tolist()
+    for policy, r in reports.items():
+        for i in range(len(r.pdms)):
+            row = {"policy": policy, "scenario": SCENARIOS[int(r.scenario[i])], "seed": seeds[i], "step": steps[i]}
+            row.update({k: float(getattr(r, k)[i]) for k in ("nc", "dac", "ttc", "comfort", "ep", "pdms", "progress")})
+            row.update({name: float(v) for name, v in zip(l2_names, r.l2[i])})
+            writer.writerow(row)
+    return buffer.getvalue()

@@ -1,0 +1,106 @@
+"""python -m envs.evaluate --mode open-loop: the stored test set, its reuse and refusal, the report, determinism.
+
+The stored set is tiny: PDM-Closed's 10 s drives of the first test seed of the roundabout and the
+intersection, without cameras (constant velocity and the expert's logged plan need none).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from envs.evaluate import main
+from envs.open_loop import score_dataset
+from rl_veteranad.open_loop_metrics import open_loop_test_set
+
+SCENARIOS = ["roundabout", "intersection"]
+OVERRIDES = ["duration=10", "cameras=null"]
+
+
+def evaluate(data_dir, out, name, *extra, policies=("pdm-closed", "constant-velocity")) -> dict:
+    argv = ["--mode", "open-loop", "--open-loop-data", str(data_dir), "--open-loop-episodes", "1", "--workers", "1",
+            "--out", str(out), "--name", name, *OVERRIDES, *extra]
+    for policy in policies:
+        argv += ["--policy", policy]
+    main(argv + ["--scenarios", *SCENARIOS])
+    return json.loads((out / name / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("open_loop_eval")
+    return root, evaluate(root / "set", root / "runs", "first")
+
+
+def test_the_report_has_every_column_per_scenario_and_overall(run):
+    root, results = run
+    assert results["mode"] == "open-loop" and results["config"]["open_loop_set"]["expert"] == "pdm-closed"
+    aggregates = results["aggregates"]
+    assert list(aggregates) == ["pdm-closed", "constant-velocity"]
+    frames = results["config"]["open_loop_set"]["frames"]
+    for rows in aggregates.values():
+        assert list(rows) == [*SCENARIOS, "overall"]
+        assert rows["overall"]["frames"] == frames == sum(rows[s]["frames"] for s in SCENARIOS)
+        assert set(rows["overall"]) >= {"NC", "DAC", "TTC", "C", "EP", "PDMS", "L2_1s", "L2_2s", "L2_3s", "L2_4s"}
+    # EP is normalized by PDM-Closed's plan at the frame: the expert's own plan scores EP 1 wherever it is safe
+    with open(root / "runs" / "first" / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * frames
+    expert = [r for r in rows if r["policy"] == "pdm-closed"]
+    assert all(float(r["ep"]) == 1.0 for r in expert if float(r["nc"]) * float(r["dac"]) > 0)
+    # straight ahead on a ring leaves the road; its plan drifts ever further from where the expert went
+    cv = aggregates["constant-velocity"]
+    assert cv["roundabout"]["DAC"] < 0.5 and cv["overall"]["PDMS"] < aggregates["pdm-closed"]["overall"]["PDMS"]
+    assert 0 < cv["overall"]["L2_1s"] < cv["overall"]["L2_2s"] < cv["overall"]["L2_3s"] < cv["overall"]["L2_4s"]
+    report = (root / "runs" / "first" / "report.md").read_text()
+    assert "| constant-velocity | **overall** |" in report and "PDMS" in report
+
+
+def test_the_stored_set_is_reused_and_two_fresh_sets_give_identical_numbers(run):
+    root, first = run
+    shards = sorted((root / "set" / "shards").iterdir())
+    stamps = [p.stat().st_mtime_ns for p in shards]
+    again = evaluate(root / "set", root / "runs", "again")  # same set: nothing is collected again
+    assert [p.stat().st_mtime_ns for p in sorted((root / "set" / "shards").iterdir())] == stamps
+    fresh = evaluate(root / "fresh_set", root / "runs", "fresh")  # made from scratch with the same seeds
+    assert again["aggregates"] == first["aggregates"] == fresh["aggregates"]
+    assert (root / "runs" / "fresh" / "frames.csv").read_text() == (root / "runs" / "first" / "frames.csv").read_text()
+
+
+def test_a_set_made_with_another_config_is_refused_with_the_difference_and_the_fix(run, capsys):
+    root, _ = run
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate(root / "set", root / "runs", "mismatch", "duration=7")
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().err
+    assert "duration: 10 -> 7" in message and "--open-loop-data" in message and str(root / "set") in message
+    with pytest.raises(SystemExit):
+        main(["--mode", "open-loop", "--open-loop-data", str(root / "set"), "--open-loop-episodes", "1",
+              "--workers", "1", "--out", str(root / "runs"), *OVERRIDES, "--policy", "pdm-closed",
+              "--scenarios", "roundabout", "merge"])
+    assert "also asks for ['merge']" in capsys.readouterr().err
+
+
+def test_a_missing_set_is_made_and_a_live_env_policy_is_refused_before_it(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        evaluate(tmp_path / "set", tmp_path / "runs", "idm", policies=("idm",))
+    assert "policy 'idm' needs the live simulator" in capsys.readouterr().err
+    assert not (tmp_path / "set").exists()  # refused before any frame was made
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured on this set: PDMS 0.59 (DAC 0.81, TTC 0.69, C 0.50). The expert's drive, not the scorer: "
+    "PDM-Closed brakes at its 8 m/s^2 limit and the tracker saturates at +5 m/s^2 when a new plan starts, so "
+    "lon_accel / lon_jerk fail on the raw 10 Hz drive as on its re-tracked poses, and NAVSIM's own comfort "
+    "filters fail them too; the re-tracked 0.5 s poses cut the roundabout exit by ~0.3 m where the drive grazes "
+    "the road edge (DAC). See envs/open_loop.py"))
+def test_the_experts_logged_future_scores_above_0_9_on_its_frames(run):
+    root, _ = run
+    frames, env_configs, _ = open_loop_test_set(root / "set", {"duration": 10, "cameras": None}, SCENARIOS, 1,
+                                                progress=False)
+    means = score_dataset(frames, frames["future_plan"].numpy(), env_configs=env_configs).means()
+    assert means["NC"] == 1.0 and means["L2_avg"] == 0.0
+    assert means["PDMS"] > 0.9, means
