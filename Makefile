@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 TORCH_PIN := $(shell grep -o '"torch==[^"]*"' pyproject.toml | tr -d '"')
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test bench clean-venv
+.PHONY: venv test bench demo clean-venv
 
 venv: $(STAMP)
 
@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q
+
+# pretrain -> PPO -> evaluate under runs/demo (about 25 min); QUICK=1: a few-minute version under runs/demo_quick
+demo: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m rl_veteranad.demo $(if $(QUICK),--quick)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) benchmarks/env_throughput.py
