@@ -23,24 +23,20 @@ is highway-env's own.  Each plan is
 frame means) and Table 2's L2 at 1, 2, 3, 4 s against the logged future
 (``future_plan``) and their average.
 
-The expert's own logged future (``future_plan``) does not score PDMS 1 (NAVSIM's human log scores 0.94),
-and the reasons are measured, not guessed (roundabout + intersection, train seed 0, 10 s: PDMS 0.862, C 0.462,
-EP 0.885, NC = DAC = TTC = 1):
-
-- C fails on the longitudinal checks (lon_accel outside [-4.05, 2.40] m/s^2, lon_jerk above 4.13 m/s^3;
-  the jerk magnitude in the 4 hardest-braking frames of 26; lateral and yaw never).  They fail on the drive
-  itself: its raw 10 Hz states brake at -8 m/s^2 for up to 0.6 s (PDM-Closed's ``idm_max_deceleration``,
-  the tracker's limit) and accelerate at +5 m/s^2 for 0.5 s right after some replans (the tracker's
-  ``max_acceleration``: the plan made there asks for more speed at its start than the car has), and those
-  states fail the same checks (C 0.27 on the raw drive, 0.46 re-tracked).
-- NAVSIM's filters (accelerations smoothed by one quadratic over the whole 4 s, jerk from a 41-state
-  derivative, yaw over 5 states) give C 0.58 on the same frames, so matching them would not lift the
-  expert above 0.9 either; the window here stays ``PDMConfig.savgol_window``, the thresholds nuPlan's.
-- On test seeds the re-tracked poses also leave the road at roundabout exits where the drive grazes the
-  edge (DAC 0: the re-track runs up to 0.3 m off the 10 Hz drive, which stayed on the road).
-
-So the expert, not the scorer, keeps its logged future under 0.9; the fix belongs to PDM-Closed's braking
-limit and the replanning transient (``tests/test_evaluate_open_loop.py`` keeps the target as a strict xfail).
+The expert's own logged future (``future_plan``) scores PDMS above 0.9 (NAVSIM's human log scores 0.94;
+``tests/test_evaluate_open_loop.py`` asserts it): on the test set there (roundabout + intersection, first test
+seed, 10 s) 0.937 (NC = DAC = TTC = 1, C 0.81, EP 0.93), on train seed 0 (tests/test_open_loop.py) 0.949
+(TTC 1, C 0.89).
+It did not (0.59: DAC 0.81, TTC 0.69, C 0.50) while PDM-Closed braked at 8 m/s^2, started some plans from a path
+whose start lay ahead of the car (the tracker then saturated at +5 m/s^2 and the car swerved towards the road
+edge at roundabout exits) and its full-stop proposal braked at 8 m/s^2, failed comfort and so tied with
+driving on into a TTC infraction at the intersection instead of yielding, and crept into the junction at
+2 m/s towards crossing traffic with right of way (now a virtual stop line at the junction entry); the fixes are in the planner
+(``envs.pdm_closed``), not in the scorer, whose thresholds are nuPlan's and whose window stays
+``PDMConfig.savgol_window``.  What C still fails on: the roundabout's entry and exit kinks, where highway-env
+joins lanes at an angle and the tracked speed dips by about 1 m/s (lon_jerk above 4.13 m/s^3), and braking
+onsets from the IDM's first-order acceleration steps (a jerk limit fixes the latter open loop but cost closed-loop
+success at the roundabout; see ``envs.pdm_closed``).
 
 The road map of a scenario comes from one env of that scenario built (and
 reset once) per process and env config; the raster is shared with every other

@@ -91,16 +91,16 @@ def test_a_missing_set_is_made_and_a_live_env_policy_is_refused_before_it(tmp_pa
     assert not (tmp_path / "set").exists()  # refused before any frame was made
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured on this set: PDMS 0.59 (DAC 0.81, TTC 0.69, C 0.50). The expert's drive, not the scorer: "
-    "PDM-Closed brakes at its 8 m/s^2 limit and the tracker saturates at +5 m/s^2 when a new plan starts, so "
-    "lon_accel / lon_jerk fail on the raw 10 Hz drive as on its re-tracked poses, and NAVSIM's own comfort "
-    "filters fail them too; the re-tracked 0.5 s poses cut the roundabout exit by ~0.3 m where the drive grazes "
-    "the road edge (DAC). See envs/open_loop.py"))
 def test_the_experts_logged_future_scores_above_0_9_on_its_frames(run):
     root, _ = run
     frames, env_configs, _ = open_loop_test_set(root / "set", {"duration": 10, "cameras": None}, SCENARIOS, 1,
                                                 progress=False)
+    # the expert's own drive, re-tracked from its logged 0.5 s poses and scored against the logged agents (NAVSIM's
+    # human-log analogue).  It passes because PDM-Closed drives within nuPlan's IDM limits (1.5 / 3.0 m/s^2), keeps
+    # each new plan continuous with the car (it never projects the ego outside its path), and offers a comfortable stop
+    # and stops at the junction entry for traffic with right of way (envs/pdm_closed.py); measured 0.937 here
+    # (DAC 1, TTC 1, C 0.81)
     means = score_dataset(frames, frames["future_plan"].numpy(), env_configs=env_configs).means()
     assert means["NC"] == 1.0 and means["L2_avg"] == 0.0
+    assert means["DAC"] == 1.0 and means["TTC"] == 1.0, means  # it stays on the road and yields in time
     assert means["PDMS"] > 0.9, means

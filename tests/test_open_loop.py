@@ -67,9 +67,8 @@ def test_the_experts_logged_future_scores_high_on_its_own_frames(dataset, report
     assert means["NC"] == 1.0 and means["TTC"] >= 0.9 and means["DAC"] >= 0.9
     # EP is against PDM-Closed's plan at the frame, which is more optimistic than what the expert later did
     assert means["EP"] > 0.8
-    # comfort: the expert's closed-loop drive itself (2 Hz replanning) breaks nuPlan's jerk and acceleration
-    # bounds on about half the roundabout/intersection windows, so C, not safety, keeps PDMS under 0.9 here
-    assert means["PDMS"] > 0.8
+    # comfort is the sub-score it loses most on (2 Hz replanning; the roundabout's lane kinks): measured 0.949
+    assert means["PDMS"] > 0.9 and means["C"] < means["TTC"]
     without_comfort = future.nc * future.dac * (5 * future.ep + 5 * future.ttc + 2) / 12
     assert without_comfort.mean() > 0.9
     # the plan PDM-Closed made at the frame is the EP reference: it scores EP 1 wherever it is safe
