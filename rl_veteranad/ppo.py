@@ -62,16 +62,18 @@ def plot_learning_curve(history: list[dict], evals: list[dict], path: Path) -> N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.5))
     frames = [h["frames"] for h in history]
-    axes[0].plot(frames, [h["reward_mean"] for h in history], label="reward / step")
-    axes[0].plot(frames, [h["pdms"] for h in history], label="train PDMS / step")
-    axes[1].plot(frames, [h["kl_approx"] for h in history], label="KL (approx, old || new)")
-    axes[1].plot(frames, [h["clip_fraction"] for h in history], label="clip fraction")
-    axes[2].plot([e["frames"] for e in evals], [e["pdms"] for e in evals], "o-", label="val closed-loop PDMS")
-    axes[2].plot([e["frames"] for e in evals], [e["ds"] for e in evals], "s-", label="val DS")
+    axes[0].plot(frames, [h.get("episode_return", float("nan")) for h in history], label="train episode return")
+    axes[1].plot(frames, [h["pdms"] for h in history], label="train PDMS / step")
+    axes[1].plot(frames, [h["dac"] for h in history], label="train DAC / step")
+    axes[2].plot(frames, [h["kl_approx"] for h in history], label="KL (approx, old || new)")
+    axes[2].plot(frames, [h["clip_fraction"] for h in history], label="clip fraction")
+    axes[2].plot(frames, [h["explained_variance"] for h in history], label="explained variance")
+    axes[3].plot([e["frames"] for e in evals], [e["pdms"] for e in evals], "o-", label="val closed-loop PDMS")
+    axes[3].plot([e["frames"] for e in evals], [e["ds"] for e in evals], "s-", label="val DS")
     for ax in axes:
-        ax.set_xlabel("frames")
+        ax.set_xlabel("env steps")
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
