@@ -83,6 +83,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
 
 def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_path, monkeypatch):
     update = ppo.ppo_update
+    handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
 
     def interrupting_update(*args, **kwargs):
         signal.raise_signal(signal.SIGINT)  # Ctrl-C during the first iteration's update
@@ -93,7 +94,7 @@ def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_
     cut = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (cut["iteration"], cut["frames"]) == (1, 16)
     monkeypatch.setattr(ppo, "ppo_update", update)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler_before  # the run put Ctrl-C back as it was
 
     assert ppo.main(["--resume", f"run_dir={tmp_path}", *TINY]) == 0
     resumed, reference = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt")

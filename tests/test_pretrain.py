@@ -53,6 +53,7 @@ def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, 
 
     calls = {"n": 0}
     loss = pretrain.veteranad_loss
+    handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
 
     def interrupting_loss(*args, **kwargs):
         calls["n"] += 1
@@ -65,7 +66,7 @@ def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, 
     cut = load_checkpoint(tmp_path / "cut" / "last.pt")
     assert (cut["epoch"], cut["batch_in_epoch"], cut["global_step"]) == (0, 5, 5)
     monkeypatch.setattr(pretrain, "veteranad_loss", loss)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run put Ctrl-C back as it was
+    assert signal.getsignal(signal.SIGINT) is handler_before  # the run put Ctrl-C back as it was
 
     assert run(data_root, tmp_path / "cut", "training.epochs=2", resume=True) == 0
     resumed = load_checkpoint(tmp_path / "cut" / "last.pt")
