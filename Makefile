@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q
 
-# pretrain -> PPO -> evaluate under runs/demo (about 25 min); QUICK=1: a few-minute version under runs/demo_quick
+# pretrain -> PPO -> evaluate under runs/demo (about 20 min); QUICK=1: a few-minute version under runs/demo_quick
 demo: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m rl_veteranad.demo $(if $(QUICK),--quick)
 

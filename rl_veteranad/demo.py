@@ -1,6 +1,6 @@
 """python -m rl_veteranad.demo (``make demo``, ``make demo QUICK=1``): pretrain -> PPO -> evaluate, end to end.
 
-    python -m rl_veteranad.demo            # the tiny recipe at a small budget: ~25 min on two CPU cores
+    python -m rl_veteranad.demo            # the tiny recipe at a small budget: ~20 min on two CPU cores
     python -m rl_veteranad.demo --quick    # a few-minute first look (tiny data, 1 epoch, 2 PPO iterations)
 
 The three mission commands in turn, each a subprocess with its own progress bar, all under ``runs/demo``
@@ -43,7 +43,7 @@ RECIPES = {
         pretrain=["training.epochs=4"],  # configs/pretrain.yaml's 24 + 4 expert episodes per scenario
         ppo=["iterations=8", "eval.every=4"],  # 8 x 1024 env steps
         evaluate=["--episodes", "5"],
-        minutes=25,
+        minutes=20,
     ),
     "quick": Recipe(
         root="runs/demo_quick",

@@ -46,7 +46,7 @@ def test_fresh_demo_runs_the_three_stages_in_order_with_their_arguments(recorded
     assert evaluate[evaluate.index("--out") + 1] == str(root.parent)
     assert evaluate[evaluate.index("--name") + 1] == "demo"
     out = capsys.readouterr().out
-    assert "about 25 min" in out.splitlines()[0] and "| policy | PDMS |" in out
+    assert "about 20 min" in out.splitlines()[0] and "| policy | PDMS |" in out
 
 
 def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):
