@@ -306,3 +306,17 @@ def test_bad_inputs_get_one_clear_error():
     del broken["heads"]
     with pytest.raises(ConfigError, match="missing config key 'model.heads'"):
         load_model_config(broken)
+
+
+def test_every_model_config_file_loads_and_the_nar_ablation_differs_only_in_decoding():
+    from pathlib import Path
+
+    from rl_veteranad.model.config import load_model_config
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "model"
+    configs = {path.relative_to(root).as_posix(): load_model_config(path).to_dict()
+               for path in sorted(root.rglob("*.yaml"))}
+    assert {"tiny.yaml", "paper.yaml", "ablations/tiny_nar.yaml"} <= set(configs)
+    tiny, nar = configs["tiny.yaml"], configs["ablations/tiny_nar.yaml"]
+    assert nar["planning"]["decoding"] == "nar" and tiny["planning"]["decoding"] == "ar"
+    assert {**nar, "planning": {**nar["planning"], "decoding": "ar"}} == tiny
