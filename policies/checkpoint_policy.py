@@ -51,7 +51,29 @@ class RigMismatchError(ValueError):
     """The env's observation does not carry the camera rig the checkpoint's model was built for."""
 
 
-class CheckpointPolicy:
+class ActorPolicy:
+    """A make_actor actor as an envs.evaluate policy: the argmax mode with the mean refinement, one frame at a
+    time; ``last_modes`` after each ``act``."""
+
+    def __init__(self, actor):
+        self.actor = actor
+        self.last_modes: PlannedModes | None = None
+
+    def reset(self, env) -> None:
+        self.last_modes = None
+
+    @torch.no_grad()
+    def act(self, observation: dict, env=None) -> np.ndarray:
+        batch = TensorDict({k: torch.as_tensor(np.asarray(observation[k]))[None] for k in OBSERVATION_KEYS},
+                           batch_size=[1])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.actor(batch)
+        # the actor's own outputs, not a second forward: the modes are exactly those the plan came from
+        self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]))
+        return out[ACTION_KEY][0].numpy().astype(np.float32)
+
+
+class CheckpointPolicy(ActorPolicy):
     """Drives a pretrain or ppo checkpoint's VeteranAD deterministically, one frame at a time, on the CPU."""
 
     def __init__(self, path: str | Path):
@@ -68,16 +90,15 @@ class CheckpointPolicy:
             raise CheckpointError(f"checkpoint {self.path}: its model cannot be rebuilt from its model_config, "
                                   f"anchors and model_state ({type(error).__name__}: {str(error)[:300]})") from error
         if self.kind == "ppo":
-            self.actor = make_actor(model, self._ppo_actor_config(checkpoint))
+            super().__init__(make_actor(model, self._ppo_actor_config(checkpoint)))
             self._load_actor_state(checkpoint)
         else:
-            self.actor = make_actor(model, ActorConfig())  # zero refinement: P_f[argmax S_f]
+            super().__init__(make_actor(model, ActorConfig()))  # zero refinement: P_f[argmax S_f]
         self.actor.eval()
         self.model = model.eval()
         cams = model.cfg.cameras
         self.rig = (cams.num, cams.height, cams.width)
         self._checked: set[int] = set()
-        self.last_modes: PlannedModes | None = None
 
     # ----------------------------------------------------------------- loading
     def _ppo_actor_config(self, checkpoint: dict) -> ActorConfig:
@@ -126,17 +147,7 @@ class CheckpointPolicy:
 
     # ------------------------------------------------------------------ policy
     def reset(self, env) -> None:
-        self.last_modes = None
+        super().reset(env)
         if id(env) not in self._checked:
             self.check_observation_space(env.observation_space, getattr(env, "config", None))
             self._checked.add(id(env))
-
-    @torch.no_grad()
-    def act(self, observation: dict, env=None) -> np.ndarray:
-        batch = TensorDict({k: torch.as_tensor(np.asarray(observation[k]))[None] for k in OBSERVATION_KEYS},
-                           batch_size=[1])
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            out = self.actor(batch)
-        # the actor's own outputs, not a second forward: the modes are exactly those the plan came from
-        self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]))
-        return out[ACTION_KEY][0].numpy().astype(np.float32)

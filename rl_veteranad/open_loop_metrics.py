@@ -29,11 +29,10 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from envs.driving_env import BEV_CLASSES
-from envs.open_loop import L2_HORIZONS as _PLAN_L2_HORIZONS
+from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
 
-L2_HORIZONS = _PLAN_L2_HORIZONS  # pose index at 0.5 s spacing
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
 

@@ -13,13 +13,12 @@ import functools
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import RewardSum, SerialEnv, TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -29,8 +28,8 @@ from envs.evaluate import EpisodeRunner, EpisodeTask, resolve_env_configs
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
 from envs.scenarios import SCENARIOS, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
+from policies.checkpoint_policy import ActorPolicy
 from policies.veteranad_actor import (
-    ACTION_KEY,
     OBSERVATION_KEYS,
     PACKED_KEY,
     actor_params,
@@ -330,30 +329,12 @@ def batch_statistics(batch: TensorDictBase) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------ closed-loop evaluation
-class DeterministicActorPolicy:
-    """The actor as an envs.evaluate policy: the argmax mode with the mean refinement, one frame at a time."""
-
-    def __init__(self, actor):
-        self.actor = actor
-
-    def reset(self, env) -> None:
-        pass
-
-    @torch.no_grad()
-    def act(self, observation: dict, env=None) -> np.ndarray:
-        from tensordict import TensorDict
-
-        td = TensorDict({k: torch.as_tensor(np.asarray(observation[k])) for k in OBSERVATION_KEYS}, batch_size=[])
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return self.actor(td)[ACTION_KEY].numpy().astype(np.float64)
-
-
 def evaluate_closed_loop(cfg: dict, actor) -> dict:
     """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds."""
     ecfg = cfg["eval"]
     overrides = merge(env_overrides(cfg), ecfg["env"], strict=False)
     runner = EpisodeRunner(overrides)
-    runner.policies["ppo"] = DeterministicActorPolicy(actor)  # the runner's policy cache, filled by hand
+    runner.policies["ppo"] = ActorPolicy(actor)  # the runner's policy cache, filled by hand
     configs = resolve_env_configs(cfg["scenarios"], overrides)
     records = [runner.run(EpisodeTask("ppo", scenario, seed))
                for scenario, config in configs.items()

@@ -25,7 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
@@ -33,7 +32,7 @@ from tqdm import tqdm
 
 from envs.config import ConfigError
 from envs.open_loop import score_dataset
-from policies.baselines import ConstantVelocityPolicy
+from policies import make_policy
 from rl_veteranad.anchors import build_anchors
 from rl_veteranad.checkpoint import check_matches, load_checkpoint, save_checkpoint
 from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
@@ -41,7 +40,7 @@ from rl_veteranad.data import collect_from_config, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss
-from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan
+from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan, frame_plans
 
 MODEL_INPUTS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
 
@@ -88,11 +87,7 @@ def validate(model: VeteranAD, dataset, batch_size: int, loss_config, device: to
 def baseline_scores(dataset) -> dict[str, dict[str, float]]:
     """Open-loop scores of the expert's own plans and of constant velocity on the same val frames, for scale."""
     frames = dataset.get_batch(torch.arange(len(dataset)))
-    constant_velocity = ConstantVelocityPolicy()
-    plans = {
-        "pdm-closed": frames["expert_plan"].numpy(),
-        "constant-velocity": np.stack([constant_velocity.act({"ego_status": s}) for s in frames["ego_status"].numpy()]),
-    }
+    plans = {name: frame_plans(name, make_policy(name), frames) for name in ("pdm-closed", "constant-velocity")}
     return {name: score_dataset(dataset, p).means() for name, p in plans.items()}
 
 
