@@ -3,6 +3,8 @@
     python -m rl_veteranad.ppo --init runs/pretrain/best.pt                 # configs/ppo.yaml, writes runs/ppo/
     python -m rl_veteranad.ppo --init runs/pretrain/best.pt iterations=3 collector.frames_per_batch=256
     python -m rl_veteranad.ppo --resume                                     # continue runs/ppo/last.pt
+    python -m rl_veteranad.ppo --init scratch anchors=data/demos/anchors.pt regularization.kind=none \
+        run_dir=runs/ppo_scratch                                            # no imitation: random VeteranAD
 
 A thin loop over library parts (construction in rl_veteranad/ppo_utils.py): a torchrl collector over the
 scenario mix samples the packed-action actor; GAE (bootstrapping through ("next", "terminated") only, so a
@@ -39,6 +41,7 @@ from rl_veteranad.ppo_utils import (
     batch_statistics,
     build_policy_for_resume,
     build_policy_from_init,
+    build_policy_from_scratch,
     evaluate_closed_loop,
     freeze_encoder,
     frozen_copy,
@@ -83,7 +86,8 @@ def plot_learning_curve(history: list[dict], evals: list[dict], path: Path) -> N
 def main(argv: list[str] | None = None) -> int:
     parser = config_parser("python -m rl_veteranad.ppo", __doc__.split("\n")[0], "ppo.yaml",
                            "iterations=3 collector.workers=2 regularization.kind=bc loss.clip_epsilon=0.1")
-    parser.add_argument("--init", help="the checkpoint to fine-tune (kind pretrain or ppo), e.g. runs/pretrain/best.pt")
+    parser.add_argument("--init", help="the checkpoint to fine-tune (kind pretrain or ppo), e.g. runs/pretrain/best.pt; "
+                        "or 'scratch' for a randomly initialized VeteranAD on the anchors=... file")
     args, cfg = parse_config(parser, argv)
     if not args.resume and not args.init:
         parser.error("pass --init <checkpoint> (e.g. runs/pretrain/best.pt), or --resume")
@@ -106,7 +110,13 @@ def main(argv: list[str] | None = None) -> int:
             if last_path.exists():
                 parser.error(f"{run_dir} already holds a run (last.pt); pass --resume to continue it, or "
                              "run_dir=... for a new one")
-            model, actor, critic, _ = build_policy_from_init(cfg, args.init)
+            if args.init == "scratch":
+                if cfg["regularization"]["kind"] != "none":
+                    parser.error("--init scratch has no pretrained policy to regularize toward: pass "
+                                 "regularization.kind=none")
+                model, actor, critic = build_policy_from_scratch(cfg)
+            else:
+                model, actor, critic, _ = build_policy_from_init(cfg, args.init)
             reference = {"init": str(args.init), "model_state": model.state_dict(), **policy_state(actor, critic)}
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -148,6 +148,17 @@ def build_policy_from_init(cfg: dict, init: str | Path):
     return model, actor, critic, checkpoint
 
 
+def build_policy_from_scratch(cfg: dict):
+    """A randomly initialized VeteranAD (no imitation) on the ``anchors`` file: PPO from scratch; returns
+    (model, actor, critic).  The anchors are the only thing it takes from the demonstrations."""
+    if cfg["anchors"] is None:
+        raise CheckpointError("--init scratch needs the anchors to plan around: pass anchors=data/demos/anchors.pt "
+                              "(K-means over the demonstrations, written by rl_veteranad.pretrain)")
+    model = VeteranAD(load_model_config(cfg["model"]), load_anchors_file(cfg["anchors"]))
+    actor, critic = make_actor_critic(model, cfg)
+    return model, actor, critic
+
+
 def build_policy_for_resume(cfg: dict, checkpoint: dict):
     model = VeteranAD.from_config(checkpoint["model_config"], checkpoint["anchors"])
     model.load_state_dict(checkpoint["model_state"])
