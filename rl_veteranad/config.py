@@ -19,12 +19,24 @@ from envs.config import ConfigError
 __all__ = ["ConfigError", "from_dict", "load_yaml"]
 
 
-def load_yaml(name: str | Path, folder: str) -> dict[str, Any]:
-    """``configs/<folder>/<name>.yaml`` for a bare name (``"tiny"``), else the path as given."""
+def load_yaml(name: str | Path, folder: str, _chain: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``configs/<folder>/<name>.yaml`` for a bare name (``"tiny"``), else the path as given.
+
+    A file with ``base: <name>`` is that config (a name under the same folder, or a path) with the file's other
+    keys merged over it, strictly: an ablation names only what it changes, and a misspelt key is refused.
+    """
     path = Path(name)
     if path.suffix not in (".yaml", ".yml"):
         path = Path(folder) / f"{name}.yaml"
-    return envs_config.load_yaml(path)
+    data = envs_config.load_yaml(path)
+    if not isinstance(data, dict) or "base" not in data:
+        return data
+    if str(path) in _chain:
+        raise ConfigError(f"config {path}: its base chain {' -> '.join(_chain)} -> {path} is a cycle; "
+                          "point base at a config without base")
+    overrides = {k: v for k, v in data.items() if k != "base"}
+    base = load_yaml(data["base"], folder, (*_chain, str(path)))
+    return envs_config.merge(base, overrides, strict=True, where=f"{path}: ")
 
 
 def from_dict(cls: type, data: Any, where: str = "config"):

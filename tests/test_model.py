@@ -308,7 +308,15 @@ def test_bad_inputs_get_one_clear_error():
         load_model_config(broken)
 
 
-def test_every_model_config_file_loads_and_the_nar_ablation_differs_only_in_decoding():
+ABLATION_SWITCHES = {"tiny_nar": ("decoding", "nar"),
+                     "tiny_no_position_guided_perception": ("position_guided_perception", False),
+                     "tiny_no_position_guided_planning": ("position_guided_planning", False),
+                     "tiny_no_image_attention": ("image_attention", False),
+                     "tiny_no_bev_attention": ("bev_attention", False),
+                     "tiny_no_agent_attention": ("agent_attention", False)}
+
+
+def test_every_model_config_file_loads_and_each_ablation_differs_from_tiny_in_its_one_switch():
     from pathlib import Path
 
     from rl_veteranad.model.config import load_model_config
@@ -316,7 +324,21 @@ def test_every_model_config_file_loads_and_the_nar_ablation_differs_only_in_deco
     root = Path(__file__).resolve().parents[1] / "configs" / "model"
     configs = {path.relative_to(root).as_posix(): load_model_config(path).to_dict()
                for path in sorted(root.rglob("*.yaml"))}
-    assert {"tiny.yaml", "paper.yaml", "ablations/tiny_nar.yaml"} <= set(configs)
-    tiny, nar = configs["tiny.yaml"], configs["ablations/tiny_nar.yaml"]
-    assert nar["planning"]["decoding"] == "nar" and tiny["planning"]["decoding"] == "ar"
-    assert {**nar, "planning": {**nar["planning"], "decoding": "ar"}} == tiny
+    assert {"tiny.yaml", "paper.yaml"} | {f"ablations/{name}.yaml" for name in ABLATION_SWITCHES} <= set(configs)
+    tiny = configs["tiny.yaml"]
+    for name, (switch, value) in ABLATION_SWITCHES.items():
+        ablation = configs[f"ablations/{name}.yaml"]
+        assert ablation["planning"][switch] == value != tiny["planning"][switch], name
+        assert {**ablation, "planning": {**ablation["planning"], switch: tiny["planning"][switch]}} == tiny, name
+
+
+def test_a_config_with_base_refuses_a_misspelt_key_and_a_cycle(tmp_path):
+    from rl_veteranad.model.config import load_model_config
+
+    (tmp_path / "typo.yaml").write_text("base: tiny\nplanning:\n  decodng: nar\n")
+    with pytest.raises(ConfigError, match=r"unknown config key '.*typo.yaml: planning.decodng'"):
+        load_model_config(tmp_path / "typo.yaml")
+    (tmp_path / "a.yaml").write_text(f"base: {tmp_path / 'b.yaml'}\nchannels: 32\n")
+    (tmp_path / "b.yaml").write_text(f"base: {tmp_path / 'a.yaml'}\nchannels: 16\n")
+    with pytest.raises(ConfigError, match="is a cycle"):
+        load_model_config(tmp_path / "a.yaml")

@@ -1,0 +1,145 @@
+"""The README's results tables from the runs on disk: closed- and open-loop scores (envs.evaluate's metrics.json)
+beside what each planner cost to train (env steps and wall time of rl_veteranad.pretrain / rl_veteranad.ppo).
+
+    .venv/bin/python benchmarks/results_table.py [benchmarks/results.yaml] [--out runs/results.md]
+
+benchmarks/results.yaml lists the tables and their rows; each row names an evaluated policy by the eval run
+directory and the policy's key in it (``--policy`` name or ``--checkpoint`` path), and the training run
+directories behind it.  A row whose runs are missing is printed as missing (with the path), not skipped.
+Training cost:
+  - imitation: the expert's env steps in the demonstrations (train frames, 0.5 s plans) and the wall time of
+    collecting them plus training (the pretrain run's metrics.json timings);
+  - PPO: the env steps of the evaluated checkpoint (its ``frames``) and the wall time of the run's iterations up
+    to it (collect + update from history.json; the periodic val evaluations are not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+import yaml
+
+CLOSED = (("pdms", "PDMS"), ("nc", "NC"), ("dac", "DAC"), ("ep", "EP"), ("ttc", "TTC"), ("comfort", "C"),
+          ("ds", "DS"), ("sr", "SR"), ("at_fault_collision_rate", "at-fault"))
+OPEN = (("PDMS", "OL PDMS"), ("L2_avg", "OL L2 avg [m]"))
+SCENARIOS = ("highway", "merge", "roundabout", "intersection")
+
+
+class MissingRun(Exception):
+    pass
+
+
+def read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise MissingRun(str(path))
+    return json.loads(path.read_text())
+
+
+def aggregates(run: str, policy: str) -> dict:
+    metrics = read_json(Path(run) / "metrics.json")["aggregates"]
+    if policy not in metrics:
+        raise MissingRun(f"{run}: no policy {policy!r} (it has {sorted(metrics)})")
+    return metrics[policy]
+
+
+def imitation_cost(run_dir: Path) -> tuple[int, float]:
+    metrics = read_json(run_dir / "metrics.json")
+    timings = metrics["timings"]
+    return metrics["train_frames"], timings["collection_s"] + timings["training_s"]
+
+
+def ppo_cost(checkpoint: Path) -> tuple[int, float]:
+    """Env steps of the checkpoint and the run's collect + update seconds up to it."""
+    if not checkpoint.is_file():
+        raise MissingRun(str(checkpoint))
+    frames = torch.load(checkpoint, map_location="cpu", weights_only=True)["frames"]
+    history = read_json(checkpoint.parent / "history.json")["train"]
+    seconds, previous = 0.0, 0
+    for entry in history:
+        if entry["frames"] > frames:
+            break
+        seconds += (entry["frames"] - previous) / entry["fps"]
+        previous = entry["frames"]
+    return frames, seconds
+
+
+def training_cost(row: dict) -> tuple[str, str]:
+    parts, total_s = [], 0.0
+    if "pretrain" in row:
+        steps, seconds = imitation_cost(Path(row["pretrain"]))
+        parts.append(f"{steps:,} expert")
+        total_s += seconds
+    if "ppo" in row:
+        steps, seconds = ppo_cost(Path(row["ppo"]))
+        parts.append(f"{steps:,} PPO")
+        total_s += seconds
+    return (" + ".join(parts) or "-"), (f"{total_s / 60:.0f}" if parts else "-")
+
+
+def fmt(value, key: str) -> str:
+    if value is None:
+        return "-"
+    return f"{100 * value:.1f} %" if key == "at_fault_collision_rate" else f"{value:.3f}" if key != "L2_avg" \
+        else f"{value:.2f}"
+
+
+def overall_table(rows: list[dict]) -> list[str]:
+    head = ["policy", "seeds / scenario", *(label for _, label in CLOSED), *(label for _, label in OPEN),
+            "env steps trained", "train wall [min]"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for row in rows:
+        try:
+            closed = aggregates(*row["closed"])["overall"]
+            cells = [str(closed["episodes"] // len(SCENARIOS)), *(fmt(closed[k], k) for k, _ in CLOSED)]
+            if "open" in row:
+                opened = aggregates(*row["open"])["overall"]
+                cells += [fmt(opened[k], k) for k, _ in OPEN]
+            else:
+                cells += ["-"] * len(OPEN)
+            cells += training_cost(row)
+        except MissingRun as missing:
+            cells = [f"missing: {missing}"] + [""] * (len(head) - 2)
+        lines.append("| " + " | ".join([row["name"], *cells]) + " |")
+    return lines
+
+
+def scenario_table(rows: list[dict]) -> list[str]:
+    head = ["policy", *(f"{s} PDMS / at-fault" for s in SCENARIOS)]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(SCENARIOS)]
+    for row in rows:
+        try:
+            closed = aggregates(*row["closed"])
+            cells = [f"{closed[s]['pdms']:.3f} / {100 * closed[s]['at_fault_collision_rate']:.0f} %"
+                     for s in SCENARIOS]
+        except MissingRun as missing:
+            cells = [f"missing: {missing}"] + [""] * (len(SCENARIOS) - 1)
+        lines.append("| " + " | ".join([row["name"], *cells]) + " |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("spec", nargs="?", default=str(Path(__file__).with_name("results.yaml")))
+    parser.add_argument("--out", help="also write the tables to this markdown file")
+    args = parser.parse_args(argv)
+    spec = yaml.safe_load(Path(args.spec).read_text())
+    lines: list[str] = []
+    for table in spec["tables"]:
+        lines += [f"### {table['title']}", "", *overall_table(table["rows"]), ""]
+        if table.get("per_scenario"):
+            lines += ["Closed-loop PDMS / at-fault collision rate per scenario:", "",
+                      *scenario_table(table["rows"]), ""]
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

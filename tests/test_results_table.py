@@ -1,0 +1,63 @@
+"""benchmarks/results_table.py: the README's tables from eval runs and training runs on disk."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+import yaml
+
+spec = importlib.util.spec_from_file_location(
+    "results_table", Path(__file__).resolve().parents[1] / "benchmarks" / "results_table.py")
+results_table = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(results_table)
+
+SCENES = ("highway", "merge", "roundabout", "intersection")
+
+
+def closed_scores(pdms: float, at_fault: float, episodes: int) -> dict:
+    keys = ("pdms", "nc", "dac", "ep", "ttc", "comfort", "ds", "sr")
+    return {**{k: pdms for k in keys}, "at_fault_collision_rate": at_fault, "episodes": episodes}
+
+
+def write_runs(root: Path) -> None:
+    closed = {"overall": closed_scores(0.75, 0.05, 40), **{s: closed_scores(0.7 + 0.05 * i, 0.1 * i, 10)
+                                                          for i, s in enumerate(SCENES)}}
+    (root / "eval").mkdir()
+    (root / "eval" / "metrics.json").write_text(json.dumps({"aggregates": {"ckpt": closed}}))
+    (root / "open").mkdir()
+    (root / "open" / "metrics.json").write_text(json.dumps(
+        {"aggregates": {"ckpt": {"overall": {"PDMS": 0.8, "L2_avg": 2.345}}}}))
+    (root / "pre").mkdir()
+    (root / "pre" / "metrics.json").write_text(json.dumps(
+        {"train_frames": 3502, "timings": {"collection_s": 60.0, "training_s": 540.0}}))
+    (root / "ppo").mkdir()
+    torch.save({"frames": 2048}, root / "ppo" / "best.pt")
+    # 1024 frames at 10 fps, 1024 at 20 fps: 153.6 s up to the checkpoint; the third iteration comes after it
+    history = [{"frames": 1024, "fps": 10.0}, {"frames": 2048, "fps": 20.0}, {"frames": 3072, "fps": 1.0}]
+    (root / "ppo" / "history.json").write_text(json.dumps({"train": history, "val": []}))
+
+
+def test_rows_carry_scores_and_training_cost_up_to_the_checkpoint(tmp_path, capsys):
+    write_runs(tmp_path)
+    rows = [{"name": "fine-tuned", "closed": [str(tmp_path / "eval"), "ckpt"],
+             "open": [str(tmp_path / "open"), "ckpt"], "pretrain": str(tmp_path / "pre"),
+             "ppo": str(tmp_path / "ppo" / "best.pt")},
+            {"name": "absent", "closed": [str(tmp_path / "nowhere"), "ckpt"]}]
+    spec_path = tmp_path / "results.yaml"
+    spec_path.write_text(yaml.safe_dump({"tables": [{"title": "T", "per_scenario": True, "rows": rows}]}))
+    assert results_table.main([str(spec_path), "--out", str(tmp_path / "out.md")]) == 0
+    text = (tmp_path / "out.md").read_text()
+    assert text.strip() == capsys.readouterr().out.strip()
+    fine_tuned = [line for line in text.splitlines() if line.startswith("| fine-tuned")]
+    # overall row: 10 seeds per scenario, 9 scores, open loop, 3502 + 2048 steps, (600 + 153.6) s = 13 min
+    assert fine_tuned[0] == ("| fine-tuned | 10 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | "
+                             "5.0 % | 0.800 | 2.35 | 3,502 expert + 2,048 PPO | 13 |")
+    assert fine_tuned[1] == "| fine-tuned | 0.700 / 0 % | 0.750 / 10 % | 0.800 / 20 % | 0.850 / 30 % |"
+    assert f"| absent | missing: {tmp_path / 'nowhere' / 'metrics.json'} |" in text
+
+
+def test_a_policy_the_eval_run_lacks_is_named_as_missing(tmp_path):
+    write_runs(tmp_path)
+    lines = results_table.overall_table([{"name": "other", "closed": [str(tmp_path / "eval"), "nope"]}])
+    assert "missing: " in lines[-1] and "no policy 'nope' (it has ['ckpt'])" in lines[-1]
