@@ -1,7 +1,8 @@
-"""A trained VeteranAD checkpoint as a driving policy for envs.evaluate (``--checkpoint PATH``).
+"""A trained planner checkpoint as a driving policy for envs.evaluate (``--checkpoint PATH``).
 
 ``CheckpointPolicy(path)`` reads a "pretrain" or "ppo" checkpoint (rl_veteranad.checkpoint, weights only),
-rebuilds VeteranAD from the checkpoint's own model config and anchors, and wraps it in the PPO actor
+rebuilds its planner (policies/planners.py: VeteranAD, or AgentsMLP for a checkpoint whose ``planner`` says so)
+from the checkpoint's own model config and anchors, and wraps it in the PPO actor
 (policies.veteranad_actor.make_actor).  It drives deterministically: the argmax mode with the mean refinement,
 
     plan = P_f[k] + delta_max * tanh(mu_k),    k = argmax S_f.
@@ -13,8 +14,10 @@ it was trained with (the ``actor`` section of its saved ``config``).
 After each ``act``, ``last_modes`` holds what the plan was chosen from (for envs.video's pictures): the M modes
 P_f (M, T, 3) and the index of the chosen one; it is None before the first ``act`` of an episode.
 
-The model takes one camera rig (model config ``cameras``); ``check_observation_space`` refuses an env whose
-observation does not carry it (e.g. env config ``cameras: null``) with one message naming both rigs.
+VeteranAD takes one camera rig (model config ``cameras``); ``check_observation_space`` refuses an env whose
+observation does not carry it (e.g. env config ``cameras: null``) with one message naming both rigs.  AgentsMLP
+reads only ``agents`` and ``ego_status`` (the images of an env that renders them are ignored); an env without
+them is refused likewise.
 """
 
 from __future__ import annotations
@@ -27,17 +30,17 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from policies.planners import checkpoint_planner, planner_from_checkpoint
 from policies.veteranad_actor import (
     ACTION_KEY,
-    OBSERVATION_KEYS,
     PACKED_KEY,
     ActorConfig,
     actor_params,
     load_policy_config,
     make_actor,
+    observation_keys,
 )
 from rl_veteranad.checkpoint import CheckpointError, load_checkpoint
-from rl_veteranad.model.veteranad import VeteranAD
 
 CHECKPOINT_KINDS = ("pretrain", "ppo")
 
@@ -47,7 +50,11 @@ class PlannedModes(NamedTuple):
     chosen: int  # the mode the executed plan refines
 
 
-class RigMismatchError(ValueError):
+class ObservationMismatchError(ValueError):
+    """The env's observation does not carry the keys and shapes the checkpoint's planner reads."""
+
+
+class RigMismatchError(ObservationMismatchError):
     """The env's observation does not carry the camera rig the checkpoint's model was built for."""
 
 
@@ -57,6 +64,7 @@ class ActorPolicy:
 
     def __init__(self, actor):
         self.actor = actor
+        self.keys = observation_keys(actor_params(actor).model)
         self.last_modes: PlannedModes | None = None
 
     def reset(self, env) -> None:
@@ -64,7 +72,7 @@ class ActorPolicy:
 
     @torch.no_grad()
     def act(self, observation: dict, env=None) -> np.ndarray:
-        batch = TensorDict({k: torch.as_tensor(np.asarray(observation[k]))[None] for k in OBSERVATION_KEYS},
+        batch = TensorDict({k: torch.as_tensor(np.asarray(observation[k]))[None] for k in self.keys},
                            batch_size=[1])
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             out = self.actor(batch)
@@ -74,7 +82,7 @@ class ActorPolicy:
 
 
 class CheckpointPolicy(ActorPolicy):
-    """Drives a pretrain or ppo checkpoint's VeteranAD deterministically, one frame at a time, on the CPU."""
+    """Drives a pretrain or ppo checkpoint's planner deterministically, one frame at a time, on the CPU."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -83,9 +91,9 @@ class CheckpointPolicy(ActorPolicy):
         if self.kind not in CHECKPOINT_KINDS:
             raise CheckpointError(f"checkpoint {self.path} is a '{self.kind}' checkpoint; a policy needs a "
                                   f"{' or '.join(repr(k) for k in CHECKPOINT_KINDS)} one")
+        self.planner = checkpoint_planner(checkpoint)
         try:
-            model = VeteranAD.from_config(checkpoint["model_config"], checkpoint["anchors"])
-            model.load_state_dict(checkpoint["model_state"])
+            model = planner_from_checkpoint(checkpoint)
         except (ValueError, KeyError, RuntimeError, TypeError) as error:
             raise CheckpointError(f"checkpoint {self.path}: its model cannot be rebuilt from its model_config, "
                                   f"anchors and model_state ({type(error).__name__}: {str(error)[:300]})") from error
@@ -96,8 +104,8 @@ class CheckpointPolicy(ActorPolicy):
             super().__init__(make_actor(model, ActorConfig()))  # zero refinement: P_f[argmax S_f]
         self.actor.eval()
         self.model = model.eval()
-        cams = model.cfg.cameras
-        self.rig = (cams.num, cams.height, cams.width)
+        cams = getattr(model.cfg, "cameras", None)
+        self.rig = (cams.num, cams.height, cams.width) if cams else None
         self._checked: set[int] = set()
 
     # ----------------------------------------------------------------- loading
@@ -128,18 +136,24 @@ class CheckpointPolicy(ActorPolicy):
 
     def check_observation_space(self, observation_space, env_config: dict | None = None,
                                 where: str = "the env") -> None:
-        """Refuse an observation space without the model's camera keys and image shape (one message)."""
-        N, H, W = self.rig
-        expected = {"images": (N, 3, H, W), "camera_intrinsics": (N, 3, 3), "camera_to_ego": (N, 4, 4)}
+        """Refuse an observation space without the planner's keys and shapes (for VeteranAD its camera rig), in
+        one message."""
+        expected = self.model.observation_shapes
         spaces = getattr(observation_space, "spaces", None) or {}
-        missing = [k for k in OBSERVATION_KEYS if k not in spaces]
+        missing = [k for k in expected if k not in spaces]
         wrong = {k: tuple(spaces[k].shape) for k, shape in expected.items()
                  if k in spaces and tuple(spaces[k].shape) != shape}
         if not missing and not wrong:
             return
-        cameras = (env_config or {}).get("cameras", "?")
         found = f"lacks {missing}" if missing else "has " + ", ".join(
             f"{k} {shape} (expected {expected[k]})" for k, shape in wrong.items())
+        if self.rig is None:
+            inputs = ", ".join(f"{k} {shape}" for k, shape in expected.items())
+            raise ObservationMismatchError(
+                f"observation mismatch: checkpoint {self.path} ({self.planner} planner) reads {inputs}, but the "
+                f"observation of {where} {found}; drive it in an env that gives them (the env config's "
+                f"agents_max must equal the model config's agents)")
+        cameras = (env_config or {}).get("cameras", "?")
         raise RigMismatchError(
             f"camera rig mismatch: checkpoint {self.path} takes {self.rig_text()}, but the observation of "
             f"{where} (env config cameras: {cameras!r}) {found}; drive it with the rig it was trained on "

@@ -1,5 +1,9 @@
 """The VeteranAD RL policy (DESIGN.md section 7): one distribution over a packed (mode, refinement) action.
 
+The planner is VeteranAD or any other of policies/planners.py (AgentsMLP on the privileged ``agents``): the
+actor reads the planner's own ``observation_shapes`` keys and its forward's scores, trajectories, features and
+scene_feature, so one actor, critic and PPO loop serve them all.
+
 Action semantics.  VeteranAD gives M refined trajectories P_f (B, M, T, 3) and their logits S_f (B, M).  The
 actor samples
 
@@ -52,9 +56,6 @@ from torch import nn
 from torch.distributions import Categorical, Distribution, constraints
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
-from rl_veteranad.model.veteranad import VeteranAD
-
-OBSERVATION_KEYS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
 PACKED_KEY = "packed_action"
 ACTION_KEY = "action"
 LOG_PROB_KEY = "sample_log_prob"
@@ -247,27 +248,35 @@ class RefinementHead(nn.Module):
         return self.net(features).unflatten(-1, (self.steps, 3))
 
 
-def run_veteranad(model: VeteranAD, images, camera_intrinsics, camera_to_ego, ego_status) -> dict[str, torch.Tensor]:
-    """VeteranAD on observations with any leading batch shape (none, (B,), (B, T), ...)."""
-    lead = images.shape[:-4]
-    flat = lambda x, n: x.reshape((-1,) + x.shape[x.ndim - n:])
-    out = model({"images": flat(images, 4), "camera_intrinsics": flat(camera_intrinsics, 3),
-                 "camera_to_ego": flat(camera_to_ego, 3), "ego_status": flat(ego_status, 1)})
+def observation_keys(model: nn.Module) -> list[str]:
+    """The observation keys a planner reads (policies/planners.py), in its forward's argument order."""
+    return list(model.observation_shapes)
+
+
+def run_planner(model: nn.Module, *observations: torch.Tensor) -> dict[str, torch.Tensor]:
+    """A planner on its observations (``observation_keys(model)`` order) with any leading batch shape (none,
+    (B,), (B, T), ...)."""
+    shapes = model.observation_shapes
+    first = observations[0]
+    lead = first.shape[:first.ndim - len(next(iter(shapes.values())))]
+    out = model({k: x.reshape((-1,) + x.shape[x.ndim - len(shape):])
+                 for (k, shape), x in zip(shapes.items(), observations)})
     return {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
 
 
 class ActorParams(nn.Module):
     """Observations -> the distribution params: mode logits S_f / temperature, P_f, mu, sigma."""
 
-    def __init__(self, model: VeteranAD, config: ActorConfig):
+    def __init__(self, model: nn.Module, config: ActorConfig):
         super().__init__()
         self.model = model
         self.temperature = config.temperature
-        self.refinement = RefinementHead(model.cfg.channels, model.cfg.planning.steps, config.refinement_hidden)
-        self.log_std = nn.Parameter(torch.full((model.cfg.planning.steps, 3), math.log(config.init_sigma)))
+        steps = model.anchors.shape[-2]
+        self.refinement = RefinementHead(model.cfg.channels, steps, config.refinement_hidden)
+        self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
 
-    def forward(self, images, camera_intrinsics, camera_to_ego, ego_status):
-        out = run_veteranad(self.model, images, camera_intrinsics, camera_to_ego, ego_status)
+    def forward(self, *observations):
+        out = run_planner(self.model, *observations)
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         return (out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale,
                 out["scene_feature"].detach())
@@ -300,19 +309,20 @@ def add_next_scene_features(batch: TensorDictBase, actor: ProbabilisticActor, ch
     run[..., -1] = True
     if run.any():
         model = actor_params(actor).model
-        observations = batch["next"][run].select(*OBSERVATION_KEYS)
+        keys = observation_keys(model)
+        observations = batch["next"][run].select(*keys)
         next_feature[run] = torch.cat([
-            run_veteranad(model, *(part[k] for k in OBSERVATION_KEYS))["scene_feature"]
+            run_planner(model, *(part[k] for k in keys))["scene_feature"]
             for part in observations.split(chunk)])
     batch["next", FEATURE_KEY] = next_feature
 
 
-def make_actor(model: VeteranAD, config: ActorConfig | None = None) -> ProbabilisticActor:
-    """The ProbabilisticActor: observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
+def make_actor(model: nn.Module, config: ActorConfig | None = None) -> ProbabilisticActor:
+    """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
     plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
     the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement."""
     config = config or ActorConfig()
-    params = TensorDictModule(ActorParams(model, config), in_keys=list(OBSERVATION_KEYS),
+    params = TensorDictModule(ActorParams(model, config), in_keys=observation_keys(model),
                               out_keys=[*DIST_KEYS, FEATURE_KEY])
     return ProbabilisticActor(
         params,
@@ -326,29 +336,27 @@ def make_actor(model: VeteranAD, config: ActorConfig | None = None) -> Probabili
     )
 
 
-def make_critic(model: VeteranAD, config: CriticConfig | None = None) -> ValueOperator:
+def make_critic(model: nn.Module, config: CriticConfig | None = None) -> ValueOperator:
     """The critic: a ValueOperator on the actor's ``scene_feature`` writing ``state_value`` (…, 1)."""
     return ValueOperator(ValueHead(model.cfg.channels, config or CriticConfig()), in_keys=[FEATURE_KEY],
                          out_keys=[VALUE_KEY])
 
 
 def actor_params(actor: ProbabilisticActor) -> ActorParams:
-    """The ActorParams module inside a make_actor actor (refinement head, log_std, the VeteranAD model)."""
+    """The ActorParams module inside a make_actor actor (refinement head, log_std, the planner)."""
     return actor.module[0].module
 
 
-def make_actor_critic(model: VeteranAD, config: str | Path | dict | None = None
+def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None
                       ) -> tuple[ProbabilisticActor, ValueOperator]:
     """Actor and critic sharing ``model``, from configs/ppo.yaml's actor/critic sections."""
     actor_cfg, critic_cfg = load_policy_config(config)
     return make_actor(model, actor_cfg), make_critic(model, critic_cfg)
 
 
-def model_from_checkpoint(path: str | Path, kind: str | None = "pretrain") -> VeteranAD:
-    """The VeteranAD of a checkpoint (rl_veteranad.checkpoint): its config, anchors and weights."""
+def model_from_checkpoint(path: str | Path, kind: str | None = "pretrain") -> nn.Module:
+    """The planner of a checkpoint (rl_veteranad.checkpoint): its class, config, anchors and weights."""
+    from policies.planners import planner_from_checkpoint
     from rl_veteranad.checkpoint import load_checkpoint
 
-    checkpoint = load_checkpoint(path, kind=kind)
-    model = VeteranAD.from_config(checkpoint["model_config"], checkpoint["anchors"])
-    model.load_state_dict(checkpoint["model_state"])
-    return model
+    return planner_from_checkpoint(load_checkpoint(path, kind=kind))

@@ -5,6 +5,13 @@
     python -m rl_veteranad.ppo --resume                                     # continue runs/ppo/last.pt
     python -m rl_veteranad.ppo --init scratch anchors=data/demos/anchors.pt regularization.kind=none \
         run_dir=runs/ppo_scratch                                            # no imitation: random VeteranAD
+    python -m rl_veteranad.ppo --init scratch model=agents_mlp anchors=data/demos/anchors.pt \
+        regularization.kind=none env.cameras=null run_dir=runs/ppo_mlp     # baseline: MLP on privileged agents
+
+``model=agents_mlp`` (configs/model/agents_mlp.yaml) swaps the planner for AgentsMLP (policies/agents_mlp.py) under
+the same actor distribution, critic and loop; it reads ``agents`` and ``ego_status`` only, so ``env.cameras=null``
+(any key under the free-form ``env`` section is accepted) skips rendering.  The checkpoints record the planner
+(``planner``), and ``python -m envs.evaluate --checkpoint runs/ppo_mlp/best.pt`` drives it in any env.
 
 A thin loop over library parts (construction in rl_veteranad/ppo_utils.py): a torchrl collector over the
 scenario mix samples the packed-action actor; GAE (bootstrapping through ("next", "terminated") only, so a
@@ -32,10 +39,10 @@ from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
 from envs.config import ConfigError
-from rl_veteranad.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
+from policies.planners import build_planner, check_planner_matches
 from policies.veteranad_actor import add_next_scene_features
-from rl_veteranad.model import VeteranAD
-from rl_veteranad.model.config import load_model_config
+from rl_veteranad.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
 from rl_veteranad.ppo_utils import (
     add_frozen_targets,
     batch_statistics,
@@ -54,7 +61,6 @@ from rl_veteranad.ppo_utils import (
     restart_episodes,
     unique_trainable,
 )
-from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
 
 EVAL_KEYS = ("pdms", "at_fault_collision_rate", "ds", "rc", "nc", "dac", "ep", "ttc", "comfort")
 
@@ -87,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = config_parser("python -m rl_veteranad.ppo", __doc__.split("\n")[0], "ppo.yaml",
                            "iterations=3 collector.workers=2 regularization.kind=bc loss.clip_epsilon=0.1")
     parser.add_argument("--init", help="the checkpoint to fine-tune (kind pretrain or ppo), e.g. runs/pretrain/best.pt; "
-                        "or 'scratch' for a randomly initialized VeteranAD on the anchors=... file")
+                        "or 'scratch' for a randomly initialized planner (model=...) on the anchors=... file")
     args, cfg = parse_config(parser, argv)
     if not args.resume and not args.init:
         parser.error("pass --init <checkpoint> (e.g. runs/pretrain/best.pt), or --resume")
@@ -103,8 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             resumed = load_checkpoint(last_path, kind="ppo")
             model, actor, critic = build_policy_for_resume(cfg, resumed)
             anchors = resumed["anchors"] if cfg["anchors"] is None else load_anchors_file(cfg["anchors"])
-            check_matches(resumed, VeteranAD(load_model_config(cfg["model"]), anchors).config, anchors,
-                          str(last_path))
+            check_planner_matches(resumed, build_planner(cfg["model"], anchors), str(last_path))
             reference = resumed["reference"]
         else:
             if last_path.exists():
@@ -117,8 +122,11 @@ def main(argv: list[str] | None = None) -> int:
                 model, actor, critic = build_policy_from_scratch(cfg)
             else:
                 model, actor, critic, _ = build_policy_from_init(cfg, args.init)
-            reference = {"init": str(args.init), "model_state": model.state_dict(), **policy_state(actor, critic)}
-    except CheckpointError as error:
+            # a copy: state_dict() shares storage with the parameters the updates move in place
+            reference = {"init": str(args.init), "model_state": {k: v.detach().cpu().clone()
+                                                                 for k, v in model.state_dict().items()},
+                         **policy_state(actor, critic)}
+    except (CheckpointError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     # the frozen pretrained policy: the initial actor (kept in the checkpoints, so a resumed run has it too)
@@ -160,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                     logger.log_scalar(name, float(value), step=step)
 
     def checkpoint_now(val=None) -> dict:
-        return {"kind": "ppo", "model_config": model.config,
+        return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
                 "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
                 "anchors": model.anchors.cpu().clone(), **policy_state(actor, critic),
                 "optimizer_state": optimizer.state_dict(), "scheduler_state": scheduler.state_dict(),

@@ -29,15 +29,18 @@ from envs.metrics import STEP_SCORES, aggregate, mean_step_score
 from envs.scenarios import SCENARIOS, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
+from policies.planners import (
+    build_planner,
+    check_planner_matches,
+    planner_from_checkpoint,
+)
 from policies.veteranad_actor import (
-    OBSERVATION_KEYS,
     PACKED_KEY,
     actor_params,
     make_actor_critic,
+    observation_keys,
 )
-from rl_veteranad.checkpoint import CheckpointError, check_matches, load_checkpoint
-from rl_veteranad.model import VeteranAD
-from rl_veteranad.model.config import load_model_config
+from rl_veteranad.checkpoint import CheckpointError, load_checkpoint
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
@@ -133,14 +136,14 @@ def load_anchors_file(path: str | Path) -> torch.Tensor:
 
 
 def build_policy_from_init(cfg: dict, init: str | Path):
-    """VeteranAD from the --init checkpoint (kind "pretrain" or "ppo"), refused if its model config or anchors
-    differ from the run's (``model``, ``anchors``); returns (model, actor, critic, init checkpoint)."""
+    """The planner from the --init checkpoint (kind "pretrain" or "ppo"), refused if its planner, model config or
+    anchors differ from the run's (``model``, ``anchors``); returns (model, actor, critic, init checkpoint)."""
     checkpoint = load_checkpoint(init)
     if checkpoint["kind"] not in ("pretrain", "ppo"):
         raise CheckpointError(f"--init {init} is a '{checkpoint['kind']}' checkpoint; expected a pretrain or ppo one")
     anchors = checkpoint["anchors"] if cfg["anchors"] is None else load_anchors_file(cfg["anchors"])
-    model = VeteranAD(load_model_config(cfg["model"]), anchors)
-    check_matches(checkpoint, model.config, model.anchors, f"--init {init}")
+    model = build_planner(cfg["model"], anchors)
+    check_planner_matches(checkpoint, model, f"--init {init}")
     model.load_state_dict(checkpoint["model_state"])
     actor, critic = make_actor_critic(model, cfg)
     if checkpoint["kind"] == "ppo":  # a fine-tuned policy: its refinement head, log_std and value head too
@@ -149,26 +152,26 @@ def build_policy_from_init(cfg: dict, init: str | Path):
 
 
 def build_policy_from_scratch(cfg: dict):
-    """A randomly initialized VeteranAD (no imitation) on the ``anchors`` file: PPO from scratch; returns
-    (model, actor, critic).  The anchors are the only thing it takes from the demonstrations."""
+    """A randomly initialized planner of the ``model`` config (VeteranAD, or AgentsMLP for model=agents_mlp; no
+    imitation) on the ``anchors`` file: PPO from scratch; returns (model, actor, critic).  The anchors are the only
+    thing it takes from the demonstrations."""
     if cfg["anchors"] is None:
         raise CheckpointError("--init scratch needs the anchors to plan around: pass anchors=data/demos/anchors.pt "
                               "(K-means over the demonstrations, written by rl_veteranad.pretrain)")
-    model = VeteranAD(load_model_config(cfg["model"]), load_anchors_file(cfg["anchors"]))
+    model = build_planner(cfg["model"], load_anchors_file(cfg["anchors"]))
     actor, critic = make_actor_critic(model, cfg)
     return model, actor, critic
 
 
 def build_policy_for_resume(cfg: dict, checkpoint: dict):
-    model = VeteranAD.from_config(checkpoint["model_config"], checkpoint["anchors"])
-    model.load_state_dict(checkpoint["model_state"])
+    model = planner_from_checkpoint(checkpoint)
     actor, critic = make_actor_critic(model, cfg)
     load_policy_state(actor, critic, checkpoint)
     return model, actor, critic
 
 
 def heads_state(module: nn.Module) -> dict:
-    """A state dict without the shared VeteranAD (``model.*``): refinement head + log_std, or the value head."""
+    """A state dict without the shared planner (``model.*``): refinement head + log_std, or the value head."""
     return {k: v.detach().cpu().clone() for k, v in module.state_dict().items() if not k.startswith("model.")}
 
 
@@ -186,15 +189,18 @@ def load_policy_state(actor, critic, checkpoint: dict) -> None:
 
 
 def frozen_copy(actor):
-    """The frozen reference policy: a deep copy of the initial actor (its own VeteranAD), no gradients."""
+    """The frozen reference policy: a deep copy of the initial actor (its own planner), no gradients."""
     frozen = copy.deepcopy(actor)
     for p in frozen.parameters():
         p.requires_grad_(False)
     return frozen.eval()
 
 
-def freeze_encoder(model: VeteranAD) -> None:
-    """No gradients for the image encoder and the lift-splat image-to-BEV."""
+def freeze_encoder(model: nn.Module) -> None:
+    """No gradients for the image encoder and the lift-splat image-to-BEV (VeteranAD's; a planner without images,
+    AgentsMLP, has nothing to freeze and trains whole)."""
+    if not hasattr(model, "image_encoder"):
+        return
     for module in (model.image_encoder, model.image_to_bev):
         for p in module.parameters():
             p.requires_grad_(False)
@@ -256,10 +262,11 @@ def add_frozen_targets(kind: str, frozen, batch: TensorDictBase, chunk: int = 64
     if kind == "none":
         return
     flat = batch.reshape(-1)
+    keys = observation_keys(actor_params(frozen).model)
     out = []
     for start in range(0, flat.numel(), chunk):
         part = flat[start:start + chunk]
-        dist = frozen.get_dist(part.select(*OBSERVATION_KEYS).clone())
+        dist = frozen.get_dist(part.select(*keys).clone())
         out.append(dist.log_prob(part[PACKED_KEY]) if kind == "kl" else dist.deterministic_sample[1])
     values = torch.cat(out).reshape(batch.shape + out[0].shape[1:])
     batch.set("frozen_log_prob" if kind == "kl" else "frozen_plan", values)

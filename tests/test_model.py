@@ -322,8 +322,9 @@ def test_every_model_config_file_loads_and_each_ablation_differs_from_tiny_in_it
     from rl_veteranad.model.config import load_model_config
 
     root = Path(__file__).resolve().parents[1] / "configs" / "model"
+    # agents_mlp.yaml describes the other planner (policies/agents_mlp.py; tests/test_agents_mlp.py loads it)
     configs = {path.relative_to(root).as_posix(): load_model_config(path).to_dict()
-               for path in sorted(root.rglob("*.yaml"))}
+               for path in sorted(root.rglob("*.yaml")) if path.name != "agents_mlp.yaml"}
     assert {"tiny.yaml", "paper.yaml"} | {f"ablations/{name}.yaml" for name in ABLATION_SWITCHES} <= set(configs)
     tiny = configs["tiny.yaml"]
     for name, (switch, value) in ABLATION_SWITCHES.items():

@@ -33,7 +33,7 @@ from policies.veteranad_actor import (
     make_actor,
     make_actor_critic,
     make_critic,
-    run_veteranad,
+    run_planner,
 )
 from rl_veteranad.config import load_yaml
 from rl_veteranad.model import VeteranAD
@@ -198,8 +198,8 @@ def test_low_noise_actor_executes_the_pretrained_argmax_plan():
     model = make_model(2)
     obs = make_obs(3, seed=2)
     with torch.no_grad():
-        out = run_veteranad(model, *(obs[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
-                                                      "ego_status")))
+        out = run_planner(model, *(obs[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
+                                                    "ego_status")))
     argmax_plan = out["trajectories"][torch.arange(3), out["scores"].argmax(-1)]
 
     cold = make_actor(model, ActorConfig(temperature=1e-6, init_sigma=1e-6))
@@ -272,8 +272,8 @@ def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup)
     model, actor, critic, batch = ppo_setup
     nxt = batch["next"]
     with torch.no_grad():
-        direct = run_veteranad(model, *(nxt[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
-                                                           "ego_status")))["scene_feature"]
+        direct = run_planner(model, *(nxt[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
+                                                         "ego_status")))["scene_feature"]
         # copied from the following frame within an episode, run where an episode ended or the batch ends
         torch.testing.assert_close(nxt["scene_feature"], direct, atol=1e-4, rtol=1e-4)
         # GAE bootstrapped from the critic's value of exactly those features

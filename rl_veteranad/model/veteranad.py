@@ -14,6 +14,7 @@ construction, so a checkpoint carries the anchors its planner was trained with.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -30,6 +31,8 @@ class ModelInputError(ValueError):
 
 
 class VeteranAD(nn.Module):
+    planner: ClassVar[str] = "veteranad"  # its name in checkpoints and model configs (policies/planners.py)
+
     def __init__(self, config: VeteranADConfig, anchors: torch.Tensor):
         super().__init__()
         self.cfg = config
@@ -45,6 +48,13 @@ class VeteranAD(nn.Module):
     def from_config(cls, model_cfg: str | Path | dict | VeteranADConfig, anchors: torch.Tensor) -> VeteranAD:
         """model_cfg: a name under configs/model ("tiny", "paper"), a YAML path, a plain mapping or a config."""
         return cls(load_model_config(model_cfg), anchors)
+
+    @property
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The observation keys it reads and the shape of one observation of each (its camera rig)."""
+        N, H, W = self.cfg.cameras.num, self.cfg.cameras.height, self.cfg.cameras.width
+        return {"images": (N, 3, H, W), "camera_intrinsics": (N, 3, 3), "camera_to_ego": (N, 4, 4),
+                "ego_status": (EGO_STATUS_FIELDS,)}
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """batch: images (B, N, 3, H, W) uint8, or float on the same 0..255 scale; camera_intrinsics (B, N, 3, 3);

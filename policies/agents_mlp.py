@@ -1,0 +1,137 @@
+"""AgentsMLP: a planner on the PRIVILEGED ``agents`` table (+ ``ego_status``), the PPO-from-scratch baseline.
+
+    e_i           = MLP_agent(agent row i, normalized)                 one embedding per agent row
+    pooled        = max over the VALID rows of e_i (zeros if none)     order-free, blind to padded rows
+    scene_feature = MLP_scene([pooled, ego_status normalized])         (B, C)
+    features_m    = MLP_mode([scene_feature, anchor_m / scale])        (B, M, C), per anchored plan
+    scores_m      = Linear(features_m)                                 (B, M)
+    trajectories  = the anchors (B, M, T, 3)
+
+It returns the subset of VeteranAD's forward contract the PPO actor (policies/veteranad_actor.py) reads, so the
+same distribution runs on it: mode k over the M anchors, and the actor's refinement head on ``features`` gives
+the learned delta (the trajectories themselves are the fixed anchors).  It reads no camera: in an env that
+renders them the images are simply not among its ``observation_shapes``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import ClassVar, Literal
+
+import torch
+from torch import nn
+
+from rl_veteranad.config import ConfigError, from_dict, load_yaml
+from rl_veteranad.model.config import BOX_FIELDS, EGO_STATUS_FIELDS, PLAN_FIELDS
+from rl_veteranad.model.veteranad import ModelInputError
+
+VALID = BOX_FIELDS - 1  # the last field of an agents row: 1 for a real agent, 0 for padding
+AGENT_FEATURES = BOX_FIELDS  # x, y, cos heading, sin heading, length, width, vx, vy (valid is the mask)
+
+
+@dataclass(frozen=True)
+class AgentsMLPConfig:
+    planner: Literal["agents_mlp"]  # which planner class the config describes (policies/planners.py)
+    agents: int  # rows of the agents table (the env's agents_max)
+    modes: int  # M anchored plans
+    steps: int  # T poses per plan
+    channels: int  # C of scene_feature and of the per-mode features
+    hidden: int  # hidden width of every MLP
+    layers: int  # hidden layers of every MLP
+    position_scale: float  # [m] positions enter the MLPs divided by this, so they work at O(1)
+    speed_scale: float  # [m/s] likewise speeds (and accelerations, per second)
+
+    def __post_init__(self):
+        for key in ("agents", "modes", "steps", "channels", "hidden", "layers", "position_scale", "speed_scale"):
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"config key 'model.{key}' must be > 0, got {getattr(self, key)}")
+
+
+def load_agents_mlp_config(config: str | Path | dict | AgentsMLPConfig) -> AgentsMLPConfig:
+    """A name under configs/model ("agents_mlp"), a YAML path, a plain mapping or a config."""
+    if isinstance(config, AgentsMLPConfig):
+        return config
+    if isinstance(config, (str, Path)):
+        config = load_yaml(config, "model")
+    return from_dict(AgentsMLPConfig, config, "model")
+
+
+def mlp(inputs: int, hidden: int, outputs: int, layers: int) -> nn.Sequential:
+    widths = [inputs] + [hidden] * layers
+    blocks: list[nn.Module] = []
+    for a, b in itertools.pairwise(widths):
+        blocks += [nn.Linear(a, b), nn.GELU()]
+    return nn.Sequential(*blocks, nn.Linear(widths[-1], outputs))
+
+
+class AgentsMLP(nn.Module):
+    planner: ClassVar[str] = "agents_mlp"
+
+    def __init__(self, config: AgentsMLPConfig, anchors: torch.Tensor):
+        super().__init__()
+        self.cfg = config
+        self.config = asdict(config)  # plain data, for checkpoints
+        shape = (config.modes, config.steps, PLAN_FIELDS)
+        if not isinstance(anchors, torch.Tensor) or tuple(anchors.shape) != shape:
+            got = tuple(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
+            raise ModelInputError(f"anchors have shape {got}, expected (modes, steps, 3) = {shape} from the model "
+                                  "config (modes, steps); set modes / steps to the anchor file's")
+        if not torch.isfinite(anchors).all():
+            raise ModelInputError("anchors hold NaN or infinite values; recompute the anchor file")
+        self.register_buffer("anchors", anchors.detach().float().clone())
+        C, H, L = config.channels, config.hidden, config.layers
+        self.agent_encoder = mlp(AGENT_FEATURES, H, H, L)
+        self.scene_encoder = mlp(H + EGO_STATUS_FIELDS, H, C, L)
+        self.mode_encoder = mlp(C + config.steps * PLAN_FIELDS, H, C, L)
+        self.score = nn.Linear(C, 1)
+
+    @classmethod
+    def from_config(cls, model_cfg: str | Path | dict | AgentsMLPConfig, anchors: torch.Tensor) -> AgentsMLP:
+        return cls(load_agents_mlp_config(model_cfg), anchors)
+
+    @property
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The observation keys it reads and the shape of one observation of each."""
+        return {"agents": (self.cfg.agents, BOX_FIELDS), "ego_status": (EGO_STATUS_FIELDS,)}
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """batch: agents (B, Q, 8) ego-frame rows (x, y, heading, length, width, vx, vy, valid), ego_status
+        (B, 6).  Returns trajectories (B, M, T, 3) = the anchors, scores (B, M) logits, features (B, M, C),
+        scene_feature (B, C)."""
+        self.check_batch(batch)
+        agents, ego = batch["agents"].float(), batch["ego_status"].float()
+        valid = agents[..., VALID] > 0.5
+        p, s = self.cfg.position_scale, self.cfg.speed_scale
+        heading = agents[..., 2]
+        # sizes are O(1) in metres already; the valid flag is the mask, not an input
+        rows = torch.stack([agents[..., 0] / p, agents[..., 1] / p, heading.cos(), heading.sin(), agents[..., 3],
+                            agents[..., 4], agents[..., 5] / s, agents[..., 6] / s], dim=-1)
+        # torch.where, not a product: a padded row holding NaN must not leak into the output either
+        rows = torch.where(valid[..., None], rows, torch.zeros_like(rows))
+        embedded = self.agent_encoder(rows).masked_fill(~valid[..., None], float("-inf"))
+        pooled = torch.where(valid.any(-1, keepdim=True), embedded.amax(-2), torch.zeros_like(embedded[..., 0, :]))
+        status = torch.cat([ego[..., :2] / s, ego[..., 2:]], dim=-1)
+        scene = self.scene_encoder(torch.cat([pooled, status], dim=-1))
+        B, M = scene.shape[0], self.cfg.modes
+        # a copy, not a view of the buffer: torchrl's collector writes into the policy's outputs in place
+        anchors = self.anchors.expand(B, -1, -1, -1).clone()
+        plans = torch.cat([anchors[..., :2] / p, anchors[..., 2:]], dim=-1).flatten(-2)
+        features = self.mode_encoder(torch.cat([scene[:, None].expand(B, M, -1), plans], dim=-1))
+        return {"trajectories": anchors, "scores": self.score(features).squeeze(-1), "features": features,
+                "scene_feature": scene}
+
+    def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        missing = [k for k in self.observation_shapes if k not in batch]
+        if missing:
+            raise ModelInputError(f"batch lacks {missing}; AgentsMLP reads the privileged agents table and "
+                                  "ego_status, each with a leading batch dimension")
+        B = batch["ego_status"].shape[0] if batch["ego_status"].ndim == 2 else None
+        for key, shape in self.observation_shapes.items():
+            if B is None or tuple(batch[key].shape) != (B, *shape):
+                raise ModelInputError(f"{key} has shape {tuple(batch[key].shape)}, expected (B, "
+                                      f"{', '.join(map(str, shape))}); the "
+                                      f"model is built for agents={self.cfg.agents} rows (env agents_max)")
+        if not torch.isfinite(batch["ego_status"]).all():
+            raise ModelInputError("ego_status holds NaN or infinite values; fix the observation or drop the sample")
