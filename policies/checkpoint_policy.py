@@ -36,6 +36,7 @@ from policies.veteranad_actor import (
     PACKED_KEY,
     ActorConfig,
     actor_params,
+    load_heads_state,
     load_policy_config,
     make_actor,
     observation_keys,
@@ -99,7 +100,7 @@ class CheckpointPolicy(ActorPolicy):
                                   f"anchors and model_state ({type(error).__name__}: {str(error)[:300]})") from error
         if self.kind == "ppo":
             super().__init__(make_actor(model, self._ppo_actor_config(checkpoint)))
-            self._load_actor_state(checkpoint)
+            load_heads_state(actor_params(self.actor), checkpoint, "actor_state", f"ppo checkpoint {self.path}")
         else:
             super().__init__(make_actor(model, ActorConfig()))  # zero refinement: P_f[argmax S_f]
         self.actor.eval()
@@ -114,20 +115,6 @@ class CheckpointPolicy(ActorPolicy):
             return load_policy_config(checkpoint.get("config") or {})[0]
         except (ValueError, TypeError) as error:
             raise CheckpointError(f"checkpoint {self.path}: its saved actor config is not usable ({error})") from error
-
-    def _load_actor_state(self, checkpoint: dict) -> None:
-        if "actor_state" not in checkpoint:
-            raise CheckpointError(f"ppo checkpoint {self.path} lacks 'actor_state' (the refinement head and "
-                                  "log_std); it was not written by rl_veteranad.ppo")
-        try:
-            missing, unexpected = actor_params(self.actor).load_state_dict(checkpoint["actor_state"], strict=False)
-        except RuntimeError as error:
-            raise CheckpointError(f"ppo checkpoint {self.path}: actor_state does not fit the actor config it was "
-                                  f"saved with ({str(error)[:300]})") from error
-        missing = [k for k in missing if not k.startswith("model.")]
-        if missing or unexpected:
-            raise CheckpointError(f"ppo checkpoint {self.path}: actor_state does not fit the actor "
-                                  f"(missing {missing}, unexpected {unexpected})")
 
     # ------------------------------------------------------------------ checks
     def rig_text(self) -> str:

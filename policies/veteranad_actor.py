@@ -56,6 +56,8 @@ from torch import nn
 from torch.distributions import Categorical, Distribution, constraints
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
+from rl_veteranad.checkpoint import CheckpointError
+
 PACKED_KEY = "packed_action"
 ACTION_KEY = "action"
 LOG_PROB_KEY = "sample_log_prob"
@@ -315,6 +317,22 @@ def add_next_scene_features(batch: TensorDictBase, actor: ProbabilisticActor, ch
             run_planner(model, *(part[k] for k in keys))["scene_feature"]
             for part in observations.split(chunk)])
     batch["next", FEATURE_KEY] = next_feature
+
+
+def load_heads_state(module: nn.Module, checkpoint: dict, key: str, where: str) -> None:
+    """Load a ppo checkpoint's ``actor_state`` (refinement head, log_std) or ``critic_state`` (value head) into
+    the make_actor / make_critic ``module``; the shared planner (``model.*``) is loaded on its own."""
+    if key not in checkpoint:
+        raise CheckpointError(f"{where} lacks {key!r}; it was not written by rl_veteranad.ppo")
+    try:
+        missing, unexpected = module.load_state_dict(checkpoint[key], strict=False)
+    except RuntimeError as error:
+        raise CheckpointError(f"{where}: its {key} does not fit the actor/critic ({str(error)[:300]}); use the "
+                              "actor/critic config it was saved with") from error
+    missing = [k for k in missing if not k.startswith("model.")]
+    if missing or unexpected:
+        raise CheckpointError(f"{where}: its {key} does not fit the actor/critic (missing {missing}, unexpected "
+                              f"{unexpected}); use the actor/critic config it was saved with")
 
 
 def make_actor(model: nn.Module, config: ActorConfig | None = None) -> ProbabilisticActor:

@@ -37,6 +37,7 @@ from policies.planners import (
 from policies.veteranad_actor import (
     PACKED_KEY,
     actor_params,
+    load_heads_state,
     make_actor_critic,
     observation_keys,
 )
@@ -147,7 +148,7 @@ def build_policy_from_init(cfg: dict, init: str | Path):
     model.load_state_dict(checkpoint["model_state"])
     actor, critic = make_actor_critic(model, cfg)
     if checkpoint["kind"] == "ppo":  # a fine-tuned policy: its refinement head, log_std and value head too
-        load_policy_state(actor, critic, checkpoint)
+        load_policy_state(actor, critic, checkpoint, f"--init {init}")
     return model, actor, critic, checkpoint
 
 
@@ -179,13 +180,9 @@ def policy_state(actor, critic) -> dict:
     return {"actor_state": heads_state(actor_params(actor)), "critic_state": heads_state(critic.module)}
 
 
-def load_policy_state(actor, critic, checkpoint: dict) -> None:
-    for module, key in ((actor_params(actor), "actor_state"), (critic.module, "critic_state")):
-        missing, unexpected = module.load_state_dict(checkpoint[key], strict=False)
-        missing = [k for k in missing if not k.startswith("model.")]
-        if missing or unexpected:
-            raise CheckpointError(f"{key} of the checkpoint does not fit the configured actor/critic "
-                                  f"(missing {missing}, unexpected {unexpected}); use the same actor/critic config")
+def load_policy_state(actor, critic, checkpoint: dict, where: str = "the checkpoint") -> None:
+    load_heads_state(actor_params(actor), checkpoint, "actor_state", where)
+    load_heads_state(critic.module, checkpoint, "critic_state", where)
 
 
 def frozen_copy(actor):

@@ -280,3 +280,22 @@ def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup)
         torch.testing.assert_close(nxt["state_value"], critic.module(direct), atol=1e-4, rtol=1e-4)
     # the frames differ (the check is not comparing a feature with itself)
     assert (nxt["scene_feature"] - batch["scene_feature"]).abs().max() > 1e-3
+
+
+def test_heads_state_loads_back_and_a_mismatched_one_is_refused_naming_the_key():
+    from policies.veteranad_actor import load_heads_state
+    from rl_veteranad.checkpoint import CheckpointError
+
+    actor, critic = make_actor_critic(make_model())
+    params = actor_params(actor)
+    state = {k: v.clone() + 1 for k, v in params.state_dict().items() if not k.startswith("model.")}
+    load_heads_state(params, {"actor_state": state}, "actor_state", "ckpt.pt")
+    assert torch.equal(params.log_std, state["log_std"])
+    with pytest.raises(CheckpointError, match=r"ckpt.pt lacks 'critic_state'; it was not written by rl_veteranad.ppo"):
+        load_heads_state(critic.module, {"actor_state": state}, "critic_state", "ckpt.pt")
+    with pytest.raises(CheckpointError, match=r"ckpt.pt: its actor_state does not fit the actor/critic \(missing "
+                                              r"\['log_std'\], unexpected \['bogus'\]\)"):
+        load_heads_state(params, {"actor_state": {**{k: v for k, v in state.items() if k != "log_std"},
+                                                  "bogus": torch.zeros(1)}}, "actor_state", "ckpt.pt")
+    with pytest.raises(CheckpointError, match=r"its actor_state does not fit the actor/critic \(Error"):
+        load_heads_state(params, {"actor_state": {**state, "log_std": torch.zeros(3)}}, "actor_state", "ckpt.pt")
