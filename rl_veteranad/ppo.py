@@ -19,7 +19,8 @@ truncated episode keeps its V(next)) gives advantages and value targets; ClipPPO
 runs minibatch epochs with gradient clipping and a linearly decaying learning rate, plus a KL (or BC) term
 toward a frozen copy of the initial actor; the first iterations update only the critic.  Every ``eval.every``
 iterations the deterministic actor drives the val seeds of each scenario (envs.metrics: PDMS, at-fault rate,
-DS); ``last.pt`` and ``best.pt`` (by val closed-loop PDMS) are written atomically.  Ctrl-C finishes the
+DS), and once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
+is the first candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C finishes the
 current iteration's update, saves ``last.pt`` and exits with 130; ``--resume`` continues from it with the
 same optimizer state, schedule and iteration.  Every iteration re-seeds torch and the envs from
 ``seed + iteration``, so a resumed run repeats an uninterrupted one.
@@ -176,10 +177,27 @@ def main(argv: list[str] | None = None) -> int:
                 "config": cfg, **({"val_metrics": val} if val is not None else {})}
 
     # ---------------------------------------------------------------- the loop
+    def validate() -> dict:
+        """Val closed-loop metrics of the deterministic actor now; best.pt when its PDMS beats every earlier one."""
+        nonlocal best
+        val = evaluate_closed_loop(cfg, actor)
+        log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None}, frames)
+        overall = val["overall"]
+        history["val"].append({"iteration": iteration, "frames": frames, **{k: overall[k] for k in EVAL_KEYS}})
+        improved = overall["pdms"] is not None and overall["pdms"] > best
+        if improved:
+            best = overall["pdms"]
+            save_checkpoint(best_path, checkpoint_now(val))
+        tqdm.write(f"iteration {iteration}: val closed-loop PDMS {overall['pdms']:.3f}, DS {overall['ds']:.3f}, "
+                   f"at-fault {overall['at_fault_collision_rate']:.0%}{' (best)' if improved else ''}")
+        return val
+
     val: dict = {}
     bar = tqdm(total=cfg["iterations"], initial=iteration, desc="ppo", unit="it")
     try:
         with StopRequest() as stop:
+            if iteration == 0:  # the initial policy is the first candidate: best.pt is never worse on val than it
+                val = validate()
             stream = iter(collector)
             while iteration < cfg["iterations"]:
                 seed = cfg["seed"] + iteration
@@ -209,19 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                 bar.set_postfix(pdms=f"{stats['pdms']:.3f}", kl=f"{stats['kl_approx']:.2g}",
                                 fps=f"{stats['fps']:.1f}")
                 if iteration % cfg["eval"]["every"] == 0 or iteration == cfg["iterations"]:
-                    val = evaluate_closed_loop(cfg, actor)
-                    log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None},
-                        frames)
-                    overall = val["overall"]
-                    history["val"].append({"iteration": iteration, "frames": frames,
-                                           **{k: overall[k] for k in EVAL_KEYS}})
-                    improved = overall["pdms"] is not None and overall["pdms"] > best
-                    if improved:
-                        best = overall["pdms"]
-                        save_checkpoint(best_path, checkpoint_now(val))
-                    tqdm.write(f"iteration {iteration}: val closed-loop PDMS {overall['pdms']:.3f}, DS "
-                               f"{overall['ds']:.3f}, at-fault {overall['at_fault_collision_rate']:.0%}"
-                               f"{' (best)' if improved else ''}")
+                    val = validate()
                 save_checkpoint(last_path, checkpoint_now(val or None))
                 history_path.write_text(json.dumps(history, indent=1))
                 if stop.requested and iteration < cfg["iterations"]:

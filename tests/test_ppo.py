@@ -58,8 +58,12 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     # 1 critic-only iteration then 1 full one, 2 epochs x 2 minibatches each: 8 optimizer steps on the value head
     value_head_steps = {int(s["step"]) for s in last["optimizer_state"]["state"].values()}
     assert max(value_head_steps) == 8 and min(value_head_steps) == 4  # the actor moved only in iteration 2
-    assert best["best_val_pdms"] == pytest.approx(max(v["pdms"] for v in json.loads(
-        (straight / "history.json").read_text())["val"]))
+    evals = json.loads((straight / "history.json").read_text())["val"]
+    # the initial policy is validated before the first update, then every iteration (eval.every=1)
+    assert [(v["iteration"], v["frames"]) for v in evals] == [(0, 0), (1, 16), (2, 32)]
+    assert evals[1]["pdms"] == evals[0]["pdms"]  # iteration 1 updates the critic only: the same deterministic driving
+    assert best["best_val_pdms"] == pytest.approx(max(v["pdms"] for v in evals))
+    assert best["frames"] == next(v["frames"] for v in evals if v["pdms"] == max(e["pdms"] for e in evals))
     val = best["val_metrics"]
     assert set(val) == {"merge", "highway", "overall"}
     for scenario in ("merge", "highway"):
@@ -71,7 +75,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     for name in ("train/pdms", "train/nc", "train/kl_approx", "train/clip_fraction", "train/explained_variance",
                  "train/fps", "train/reg_kl", "val/overall/pdms", "val/merge/at_fault_collision_rate"):
         rows = (scalars / f"{name}.csv").read_text().strip().splitlines()
-        assert len(rows) == 2, name  # one value per iteration
+        assert len(rows) == (3 if name.startswith("val/") else 2), name  # one per iteration, val also at 0
     assert list((straight / "tensorboard").rglob("events*"))
     history = json.loads((straight / "history.json").read_text())["train"]
     assert [h["critic_only"] for h in history] == [1.0, 0.0]
