@@ -13,12 +13,12 @@ tables:
         closed: [runs/eval/comparison, constant-velocity]
         open: [runs/eval/comparison_open_loop, constant-velocity]
       - name: PPO from scratch, agents MLP (privileged)
-        closed: [runs/eval/scratch, runs/ppo_mlp/best.pt]
-        open: [runs/eval/scratch_open_loop, runs/ppo_mlp/best.pt]
+        closed: [runs/eval/scratch_mlp, runs/ppo_mlp/best.pt]
+        open: [runs/eval/scratch_mlp_open_loop, runs/ppo_mlp/best.pt]
         ppo: runs/ppo_mlp/best.pt
       - name: PPO from scratch, VeteranAD actor
-        closed: [runs/eval/scratch, runs/ppo_scratch/best.pt]
-        open: [runs/eval/scratch_open_loop, runs/ppo_scratch/best.pt]
+        closed: [runs/eval/scratch_veteranad, runs/ppo_scratch/best.pt]
+        open: [runs/eval/scratch_veteranad_open_loop, runs/ppo_scratch/best.pt]
         ppo: runs/ppo_scratch/best.pt
       - name: VeteranAD imitation
         closed: [runs/eval/comparison, runs/pretrain/best.pt]
