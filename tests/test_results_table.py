@@ -61,3 +61,28 @@ def test_a_policy_the_eval_run_lacks_is_named_as_missing(tmp_path):
     write_runs(tmp_path)
     lines = results_table.overall_table([{"name": "other", "closed": [str(tmp_path / "eval"), "nope"]}])
     assert "missing: " in lines[-1] and "no policy 'nope' (it has ['ckpt'])" in lines[-1]
+
+
+def test_ppo_curves_plots_runs_and_refuses_a_directory_without_history(tmp_path):
+    import pytest
+
+    curves_spec = importlib.util.spec_from_file_location(
+        "ppo_curves", Path(__file__).resolve().parents[1] / "benchmarks" / "ppo_curves.py")
+    ppo_curves = importlib.util.module_from_spec(curves_spec)
+    curves_spec.loader.exec_module(ppo_curves)
+    for name, scale in (("a", 1.0), ("b", 2.0)):
+        (tmp_path / name).mkdir()
+        train = [{"frames": 1024 * i, "episode_return": scale * i, "dac": 0.9} for i in (1, 2, 3)]
+        # an iteration in which no episode ended has no episode_return: it is left out, not plotted as 0
+        train.append({"frames": 4096, "dac": 0.95})
+        (tmp_path / name / "history.json").write_text(json.dumps(
+            {"train": train, "val": [{"frames": 0, "pdms": 0.5}, {"frames": 4096, "pdms": 0.6}]}))
+    history = json.loads((tmp_path / "b" / "history.json").read_text())
+    assert ppo_curves.curve(history, "train", "episode_return") == [(1024, 2.0), (2048, 4.0), (3072, 6.0)]
+    assert ppo_curves.curve(history, "val", "pdms") == [(0, 0.5), (4096, 0.6)]
+    out = tmp_path / "curves.png"
+    assert ppo_curves.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    with pytest.raises(SystemExit) as exit_info:
+        ppo_curves.main([str(tmp_path / "nowhere"), "--out", str(out)])
+    assert exit_info.value.code == 2
