@@ -10,7 +10,8 @@ Training cost:
   - imitation: the expert's env steps in the demonstrations (train frames, 0.5 s plans) and the wall time of
     collecting them plus training (the pretrain run's metrics.json timings);
   - PPO: the env steps of the evaluated checkpoint (its ``frames``) and the wall time of the run's iterations up
-    to it (collect + update from history.json; the periodic val evaluations are not counted).
+    to it (collect + update from history.json; the periodic val evaluations are not counted), and in brackets
+    the whole run's, where PPO's best checkpoint by val came before its end.
 """
 
 from __future__ import annotations
@@ -52,32 +53,41 @@ def imitation_cost(run_dir: Path) -> tuple[int, float]:
     return metrics["train_frames"], timings["collection_s"] + timings["training_s"]
 
 
-def ppo_cost(checkpoint: Path) -> tuple[int, float]:
-    """Env steps of the checkpoint and the run's collect + update seconds up to it."""
+def ppo_cost(checkpoint: Path) -> tuple[int, float, int, float]:
+    """Env steps of the checkpoint and the run's collect + update seconds up to it; the same for the whole run."""
     if not checkpoint.is_file():
         raise MissingRun(str(checkpoint))
     frames = torch.load(checkpoint, map_location="cpu", weights_only=True)["frames"]
     history = read_json(checkpoint.parent / "history.json")["train"]
-    seconds, previous = 0.0, 0
+    seconds = run_seconds = 0.0
+    previous = 0
     for entry in history:
-        if entry["frames"] > frames:
-            break
-        seconds += (entry["frames"] - previous) / entry["fps"]
+        run_seconds += (entry["frames"] - previous) / entry["fps"]
+        if entry["frames"] <= frames:
+            seconds = run_seconds
         previous = entry["frames"]
-    return frames, seconds
+    return frames, seconds, previous, run_seconds
 
 
 def training_cost(row: dict) -> tuple[str, str]:
-    parts, total_s = [], 0.0
+    """Env steps and wall minutes to the evaluated checkpoint; for PPO also the whole run's (PPO keeps the best
+    checkpoint by val, which can come before the end of the run)."""
+    steps, minutes = [], []
+    imitation_s = 0.0
     if "pretrain" in row:
-        steps, seconds = imitation_cost(Path(row["pretrain"]))
-        parts.append(f"{steps:,} expert")
-        total_s += seconds
+        frames, imitation_s = imitation_cost(Path(row["pretrain"]))
+        steps.append(f"{frames:,} expert")
     if "ppo" in row:
-        steps, seconds = ppo_cost(Path(row["ppo"]))
-        parts.append(f"{steps:,} PPO")
-        total_s += seconds
-    return (" + ".join(parts) or "-"), (f"{total_s / 60:.0f}" if parts else "-")
+        frames, seconds, run_frames, run_seconds = ppo_cost(Path(row["ppo"]))
+        steps.append(f"{frames:,} PPO" + (f" (of {run_frames:,})" if run_frames != frames else ""))
+        minutes = [imitation_s + seconds, imitation_s + run_seconds]
+    elif "pretrain" in row:
+        minutes = [imitation_s]
+    if not steps:
+        return "-", "-"
+    wall = f"{minutes[0] / 60:.0f}" + (f" (of {minutes[1] / 60:.0f})" if len(minutes) == 2 and
+                                       round(minutes[1] / 60) != round(minutes[0] / 60) else "")
+    return " + ".join(steps), wall
 
 
 def fmt(value, key: str) -> str:

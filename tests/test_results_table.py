@@ -50,9 +50,10 @@ def test_rows_carry_scores_and_training_cost_up_to_the_checkpoint(tmp_path, caps
     text = (tmp_path / "out.md").read_text()
     assert text.strip() == capsys.readouterr().out.strip()
     fine_tuned = [line for line in text.splitlines() if line.startswith("| fine-tuned")]
-    # overall row: 10 seeds per scenario, 9 scores, open loop, 3502 + 2048 steps, (600 + 153.6) s = 13 min
+    # overall row: 10 seeds per scenario, 9 scores, open loop, 3502 + 2048 steps, (600 + 153.6) s = 13 min to the
+    # checkpoint, of (600 + 153.6 + 1024) s = 30 min for the whole run of 3072 steps
     assert fine_tuned[0] == ("| fine-tuned | 10 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | 0.750 | "
-                             "5.0 % | 0.800 | 2.35 | 3,502 expert + 2,048 PPO | 13 |")
+                             "5.0 % | 0.800 | 2.35 | 3,502 expert + 2,048 PPO (of 3,072) | 13 (of 30) |")
     assert fine_tuned[1] == "| fine-tuned | 0.700 / 0 % | 0.750 / 10 % | 0.800 / 20 % | 0.850 / 30 % |"
     assert f"| absent | missing: {tmp_path / 'nowhere' / 'metrics.json'} |" in text
 
