@@ -23,7 +23,7 @@ from typing import ClassVar, Literal
 import torch
 from torch import nn
 
-from rl_veteranad.config import ConfigError, from_dict, load_yaml
+from rl_veteranad.config import ConfigError, load_config
 from rl_veteranad.model.config import BOX_FIELDS, EGO_STATUS_FIELDS, PLAN_FIELDS
 from rl_veteranad.model.veteranad import ModelInputError
 
@@ -51,11 +51,7 @@ class AgentsMLPConfig:
 
 def load_agents_mlp_config(config: str | Path | dict | AgentsMLPConfig) -> AgentsMLPConfig:
     """A name under configs/model ("agents_mlp"), a YAML path, a plain mapping or a config."""
-    if isinstance(config, AgentsMLPConfig):
-        return config
-    if isinstance(config, (str, Path)):
-        config = load_yaml(config, "model")
-    return from_dict(AgentsMLPConfig, config, "model")
+    return load_config(AgentsMLPConfig, config, "model")
 
 
 def mlp(inputs: int, hidden: int, outputs: int, layers: int) -> nn.Sequential:

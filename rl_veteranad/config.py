@@ -16,7 +16,7 @@ from typing import Any, Literal
 from envs import config as envs_config
 from envs.config import ConfigError
 
-__all__ = ["ConfigError", "from_dict", "load_yaml"]
+__all__ = ["ConfigError", "from_dict", "load_config", "load_yaml"]
 
 
 def load_yaml(name: str | Path, folder: str, _chain: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -37,6 +37,15 @@ def load_yaml(name: str | Path, folder: str, _chain: tuple[str, ...] = ()) -> di
     overrides = {k: v for k, v in data.items() if k != "base"}
     base = load_yaml(data["base"], folder, (*_chain, str(path)))
     return envs_config.merge(base, overrides, strict=True, where=f"{path}: ")
+
+
+def load_config(cls: type, config: Any, folder: str):
+    """A ``cls`` config from a name under configs/<folder>, a YAML path, a plain mapping, or a ``cls`` itself."""
+    if isinstance(config, cls):
+        return config
+    if isinstance(config, (str, Path)):
+        config = load_yaml(config, folder)
+    return from_dict(cls, config, folder)
 
 
 def from_dict(cls: type, data: Any, where: str = "config"):

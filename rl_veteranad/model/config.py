@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from rl_veteranad.config import ConfigError, from_dict, load_yaml
+from rl_veteranad.config import ConfigError, load_config
 
 PLAN_FIELDS = 3  # a plan pose is (x, y, heading) in the ego frame
 EGO_STATUS_FIELDS = 6  # speed, acceleration, yaw rate, command one-hot left / straight / right
@@ -161,8 +161,4 @@ class VeteranADConfig:
 
 def load_model_config(config: str | Path | dict | VeteranADConfig) -> VeteranADConfig:
     """A model config from a name under configs/model ("tiny", "paper"), a YAML path, or a plain mapping."""
-    if isinstance(config, VeteranADConfig):
-        return config
-    if isinstance(config, (str, Path)):
-        config = load_yaml(config, "model")
-    return from_dict(VeteranADConfig, config, "model")
+    return load_config(VeteranADConfig, config, "model")
