@@ -22,9 +22,10 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.config import load_yaml, merge  # noqa: E402
+from rl_veteranad.common.config import load_yaml, merge  # noqa: E402
 from policies.baselines import PLAN_TIMES  # noqa: E402
-from policies.veteranad_actor import make_actor_critic, model_from_checkpoint  # noqa: E402
+from policies.veteranad_actor import make_actor_critic  # noqa: E402
+from rl_veteranad.model.planners import model_from_checkpoint  # noqa: E402
 from rl_veteranad.ppo_utils import make_collector  # noqa: E402
 
 

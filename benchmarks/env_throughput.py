@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402,F401  (registers veteranad/*)
 import highway_env  # noqa: E402,F401  (registers highway-fast-v0)
-from envs.config import load_yaml, merge  # noqa: E402
+from rl_veteranad.common.config import load_yaml, merge  # noqa: E402
 from envs.scenarios import SCENARIOS, env_id  # noqa: E402
 from policies import make_policy  # noqa: E402
 

@@ -21,7 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.sensors import _scenario_state, load_rig  # noqa: E402
+from envs.sensors import load_rig  # noqa: E402
+from envs.sensors_preview import scenario_state  # noqa: E402
 
 
 def time_render(rig, base, agents, repeats: int) -> np.ndarray:
@@ -52,7 +53,7 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for scenario in args.scenarios:
-        env, obs, _ = _scenario_state(scenario, args.seed, args.steps)
+        env, obs, _ = scenario_state(scenario, args.seed, args.steps)
         base = env.unwrapped
         agents = obs["agents"]
         boxes = int((agents[:, 7] > 0).sum())

@@ -25,8 +25,9 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
 from envs import pdms
-from envs.config import ConfigError, load_yaml, merge
+from rl_veteranad.common.config import ConfigError, load_yaml, merge
 from envs.frames import box_corners, vector_world_to_ego, world_to_ego, ego_to_world
+from envs.pdm_closed import PDMClosedPlanner
 from envs.road_map import RoadMap, Route, lanes_to
 from envs.sensors import load_rig
 from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
@@ -361,8 +362,6 @@ class TrajectoryDrivingEnv(AbstractEnv):
         """The PDM-Closed plan from the current state, when a label or the reward needs it (one plan serves both)."""
         self._reference_plan = None
         if self._needs_reference_plan():
-            from envs.pdm_closed import PDMClosedPlanner  # the planner imports this module
-
             self._reference_plan = PDMClosedPlanner.for_env(self).plan(self)
 
     def _reference_progress(self, duration: float) -> float:

@@ -29,57 +29,23 @@ C, EP, PDMS (the paper's Table 1) and L2 at 1-4 s to the logged future (Table 2)
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import dataclasses
 import io
 import json
-import multiprocessing
-import os
-import re
-import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
-import gymnasium as gym
-import torch
-from tqdm import tqdm
-
-import envs  # noqa: F401  (registers the veteranad/* scenarios)
-from envs.config import ConfigError, load_yaml, merge, parse_overrides
-from envs.driving_env import InvalidPlanError
-from envs.metrics import ClosedLoopMetricsConfig, EpisodeRecord, episode_record, summarize
-from envs.scenarios import SCENARIOS, env_id, scenario_seeds
-from policies import BUILTIN_POLICIES, make_policy
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-# ------------------------------------------------------------------ policies
-CHECKPOINT_PREFIX = "checkpoint:"
-
-
-def build_policy(spec: str):
-    """The policy a spec names; the only place specs become policies, in the main process and in the workers.
-
-    A spec is the name of a built-in policy, or ``checkpoint:<path>`` for a pretrain / ppo checkpoint
-    (a missing, corrupt or wrong file raises rl_veteranad.checkpoint.CheckpointError, a ValueError).
-    """
-    if spec.startswith(CHECKPOINT_PREFIX):
-        from policies.checkpoint_policy import CheckpointPolicy  # torch model code: only when a checkpoint is asked
-
-        path = spec[len(CHECKPOINT_PREFIX):]
-        if not path:
-            raise ValueError(f"policy spec '{spec}' names no checkpoint; write checkpoint:<path of a .pt file>")
-        return CheckpointPolicy(path)
-    return make_policy(spec)
-
-
-def policy_label(spec: str) -> str:
-    """How a spec is shown in the table and records: a checkpoint by its path, a built-in policy by its name."""
-    return spec[len(CHECKPOINT_PREFIX):] if spec.startswith(CHECKPOINT_PREFIX) else spec
+from envs.metrics import ClosedLoopMetricsConfig, EpisodeRecord, markdown_table, summarize
+from envs.plots import write_plots
+from envs.rollout import episode_tasks, run_episodes
+from envs.scenarios import SCENARIOS, resolve_env_configs
+from envs.video import write_videos
+from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
+from rl_veteranad.common.config import load_yaml, merge, parse_overrides
+from rl_veteranad.common.files import git_revision, run_name, write_atomic
+from rl_veteranad.open_loop_metrics import (check_open_loop_policy, frame_plans, open_loop_benchmark, open_loop_csv,
+                                            open_loop_markdown, open_loop_summary, open_loop_test_set)
 
 
 def check_policies_fit(policies: dict[str, object], observation_spaces: dict, env_configs: dict[str, dict]) -> None:
@@ -92,167 +58,7 @@ def check_policies_fit(policies: dict[str, object], observation_spaces: dict, en
             check(space, env_configs[scenario], where=f"scenario '{scenario}'")
 
 
-class PolicyError(Exception):
-    """The policy under evaluation raised: its episode fails, the benchmark goes on."""
-
-
-def call_policy(method: Callable, *args):
-    """Call a policy method, turning any exception into a PolicyError so it is told apart from an env bug."""
-    try:
-        return method(*args)
-    except Exception as error:
-        raise PolicyError(f"{method.__qualname__} raised {type(error).__name__}: {error}") from error
-
-
-# ------------------------------------------------------------------ episodes
-@dataclasses.dataclass(frozen=True)
-class EpisodeTask:
-    policy: str  # policy spec, see build_policy
-    scenario: str
-    seed: int
-
-
-class EpisodeRunner:
-    """Runs episodes, keeping one env per scenario and one policy per spec: building them costs more than an episode."""
-
-    def __init__(self, env_overrides: dict):
-        self.env_overrides = env_overrides
-        self.envs: dict[str, gym.Env] = {}
-        self.policies: dict[str, object] = {}
-
-    def run(self, task: EpisodeTask) -> EpisodeRecord:
-        if task.scenario not in self.envs:
-            self.envs[task.scenario] = gym.make(env_id(task.scenario), config=self.env_overrides)
-        if task.policy not in self.policies:
-            self.policies[task.policy] = build_policy(task.policy)
-        env, policy = self.envs[task.scenario], self.policies[task.policy]
-
-        observation, _ = env.reset(seed=task.seed)
-        step_infos, latencies_s = [], []
-        truncated, failure = False, None
-        try:
-            call_policy(policy.reset, env.unwrapped)
-            done = False
-            while not done:
-                start = time.perf_counter()
-                plan = call_policy(policy.act, observation, env.unwrapped)
-                latencies_s.append(time.perf_counter() - start)
-                # an invalid plan is rejected before the simulator moves, so the env is left as it was
-                observation, _, terminated, truncated, info = env.step(plan)
-                step_infos.append(info)
-                done = terminated or truncated
-        except (PolicyError, InvalidPlanError) as error:
-            failure = f"step {len(step_infos)}: {error}"
-        timed_out = bool(truncated and not step_infos[-1]["route_completed"])
-        return episode_record(task.policy, task.scenario, task.seed, step_infos, env.unwrapped.time, timed_out,
-                              latencies_s, failure)
-
-
-_worker_runner: EpisodeRunner | None = None  # one per worker process, so its env and policy caches live there
-
-
-def _start_worker(env_overrides: dict) -> None:
-    # one thread per worker: the workers are the parallelism, and more threads would fight over the cores
-    os.environ["OMP_NUM_THREADS"] = "1"
-    torch.set_num_threads(1)
-    global _worker_runner
-    _worker_runner = EpisodeRunner(env_overrides)
-
-
-def _run_in_worker(task: EpisodeTask) -> EpisodeRecord:
-    return _worker_runner.run(task)
-
-
-def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, workers: int) -> list[EpisodeRecord]:
-    """One record per task, in task order; ``workers == 1`` runs in this process."""
-    with contextlib.ExitStack() as stack:
-        if workers == 1:
-            records = map(EpisodeRunner(env_overrides).run, tasks)
-        else:
-            # spawn, not fork: forking a process that may hold torch/OpenMP threads can deadlock the children
-            pool = multiprocessing.get_context("spawn").Pool(
-                min(workers, len(tasks)), initializer=_start_worker, initargs=(env_overrides,)
-            )
-            stack.enter_context(pool)
-            records = pool.imap(_run_in_worker, tasks)
-        return list(tqdm(records, total=len(tasks), desc="episodes", unit="episode"))
-
-
-# --------------------------------------------------------------------- setup
-def resolve_env_configs(scenarios: list[str], env_overrides: dict,
-                        observation_spaces: dict | None = None) -> dict[str, dict]:
-    """Each scenario's full env config with the overrides; a bad override fails here, before any episode runs.
-
-    ``observation_spaces``, if given, is filled with each scenario's observation space.
-    """
-    configs = {}
-    for scenario in scenarios:
-        try:
-            env = gym.make(env_id(scenario), config=env_overrides)
-        except ConfigError as error:
-            raise ConfigError(
-                f"env override for scenario '{scenario}': {error} "
-                "(overrides apply to every scenario; pass --scenarios to leave out those without the key)"
-            ) from error
-        configs[scenario] = env.unwrapped.config
-        if observation_spaces is not None:
-            observation_spaces[scenario] = env.observation_space
-        env.close()
-    return configs
-
-
-def episode_tasks(policies: list[str], env_configs: dict[str, dict], episodes: int, split: str) -> list[EpisodeTask]:
-    return [
-        EpisodeTask(policy, scenario, seed)
-        for policy in policies
-        for scenario, config in env_configs.items()
-        for seed in scenario_seeds(config, split, episodes)
-    ]
-
-
-def git_revision() -> str:
-    try:
-        result = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return result.stdout.strip()
-
-
 # -------------------------------------------------------------------- report
-REPORT_COLUMNS = (  # header, aggregate key, format
-    ("RC", "rc", "{:.3f}"),
-    ("DS", "ds", "{:.3f}"),
-    ("SR", "sr", "{:.3f}"),
-    ("at-fault %", "at_fault_collision_rate", "{:.1%}"),
-    ("off-road %", "off_road_rate", "{:.1%}"),
-    ("coll/km", "collisions_per_km", "{:.2f}"),
-    ("speed", "mean_speed", "{:.1f}"),
-    ("comfort viol.", "comfort_violations_per_episode", "{:.2f}"),
-    ("PDMS", "pdms", "{:.3f}"),
-    ("NC", "nc", "{:.3f}"),
-    ("DAC", "dac", "{:.3f}"),
-    ("EP", "ep", "{:.3f}"),
-    ("TTC", "ttc", "{:.3f}"),
-    ("C", "comfort", "{:.3f}"),
-    ("latency ms", "planning_latency_ms", "{:.2f}"),
-    ("episodes", "episodes", "{}"),
-)
-
-
-def markdown_table(summary: dict) -> str:
-    """Rows policy x scenario, then each policy's overall row."""
-    lines = [
-        "| policy | scenario | " + " | ".join(header for header, _, _ in REPORT_COLUMNS) + " |",
-        "|---|---|" + "---:|" * len(REPORT_COLUMNS),
-    ]
-    for policy, rows in summary.items():
-        for scenario, metrics in rows.items():
-            cells = ["n/a" if metrics[key] is None else fmt.format(metrics[key]) for _, key, fmt in REPORT_COLUMNS]
-            name = f"**{scenario}**" if scenario == "overall" else scenario
-            lines.append(f"| {policy} | {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 def failures_section(records: list[EpisodeRecord]) -> str:
     failed = [r for r in records if r.failure is not None]
     if not failed:
@@ -269,19 +75,7 @@ def episodes_csv(records: list[EpisodeRecord]) -> str:
     return buffer.getvalue()
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write to a temporary file, then rename: an interrupted run leaves the old file or the new one, never half."""
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
-
-
 # ---------------------------------------------------------------------- main
-def run_name(labels: list[str]) -> str:
-    """The default run directory name: the labels joined by '-vs-', safe as one directory name."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", "-vs-".join(labels)).strip("._") or "run"
-
-
 def build_parser(defaults: dict) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m envs.evaluate",
@@ -335,11 +129,6 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
     non-reactively (``envs.open_loop``, EP against PDM-Closed's plan at the frame); results per scenario and
     overall go to ``<out>/<name>/``: ``metrics.json``, ``report.md``, ``frames.csv`` (one row per policy and frame).
     """
-    # rl_veteranad.data imports this module, so the open-loop benchmark is imported only when it runs
-    from rl_veteranad.open_loop_metrics import (check_open_loop_policy, frame_plans, open_loop_benchmark,
-                                                open_loop_csv, open_loop_markdown, open_loop_summary,
-                                                open_loop_test_set)
-
     if args.video or args.plots:
         parser.error("--video and --plots show closed-loop episodes; leave them out with --mode open-loop")
     if args.open_loop_episodes < 1:
@@ -347,7 +136,7 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
     try:
         for spec in args.policies:  # before any frame is made
             check_open_loop_policy(spec)
-        policies = {spec: build_policy(spec) for spec in args.policies}
+        policies = {spec: make_policy(spec) for spec in args.policies}
         env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
         observation_spaces: dict = {}
         env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
@@ -405,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
 
     # everything that can be wrong with the input is checked before the first episode
     try:
-        policies = {spec: build_policy(spec) for spec in args.policies}  # a checkpoint is loaded (validated) here
+        policies = {spec: make_policy(spec) for spec in args.policies}  # a checkpoint is loaded (validated) here
         env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
         observation_spaces: dict = {}
         env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
@@ -416,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
     del policies  # the workers build their own
 
     records = [dataclasses.replace(r, policy=labels[r.policy]) for r in run_episodes(tasks, env_overrides,
-                                                                                      args.workers)]
+                                                                                      make_policy, args.workers)]
 
     metrics_config = ClosedLoopMetricsConfig()
     summary = summarize(records, metrics_config)
@@ -444,12 +233,8 @@ def main(argv: list[str] | None = None) -> None:
     print(report)
     print(f"\nwrote {run_dir}/metrics.json, report.md, episodes.csv")
     if args.plots:
-        from envs.plots import write_plots  # matplotlib only when pictures are asked for
-
         print("wrote " + ", ".join(str(path) for path in write_plots(summary, run_dir)))
     if args.video:
-        from envs.video import write_videos
-
         videos = write_videos(episode_tasks(args.policies, env_configs, args.video, args.split), env_overrides,
                               env_configs, run_dir / "videos")
         print(f"wrote {len(videos)} videos to {run_dir / 'videos'}")

@@ -206,3 +206,38 @@ def summarize(records: Sequence[EpisodeRecord], config: ClosedLoopMetricsConfig 
         }
         summary[policy]["overall"] = aggregate(mine, config)
     return summary
+
+
+# ------------------------------------------------------------------ the table
+REPORT_COLUMNS = (  # header, aggregate key, format
+    ("RC", "rc", "{:.3f}"),
+    ("DS", "ds", "{:.3f}"),
+    ("SR", "sr", "{:.3f}"),
+    ("at-fault %", "at_fault_collision_rate", "{:.1%}"),
+    ("off-road %", "off_road_rate", "{:.1%}"),
+    ("coll/km", "collisions_per_km", "{:.2f}"),
+    ("speed", "mean_speed", "{:.1f}"),
+    ("comfort viol.", "comfort_violations_per_episode", "{:.2f}"),
+    ("PDMS", "pdms", "{:.3f}"),
+    ("NC", "nc", "{:.3f}"),
+    ("DAC", "dac", "{:.3f}"),
+    ("EP", "ep", "{:.3f}"),
+    ("TTC", "ttc", "{:.3f}"),
+    ("C", "comfort", "{:.3f}"),
+    ("latency ms", "planning_latency_ms", "{:.2f}"),
+    ("episodes", "episodes", "{}"),
+)
+
+
+def markdown_table(summary: dict) -> str:
+    """Rows policy x scenario, then each policy's overall row."""
+    lines = [
+        "| policy | scenario | " + " | ".join(header for header, _, _ in REPORT_COLUMNS) + " |",
+        "|---|---|" + "---:|" * len(REPORT_COLUMNS),
+    ]
+    for policy, rows in summary.items():
+        for scenario, metrics in rows.items():
+            cells = ["n/a" if metrics[key] is None else fmt.format(metrics[key]) for _, key, fmt in REPORT_COLUMNS]
+            name = f"**{scenario}**" if scenario == "overall" else scenario
+            lines.append(f"| {policy} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from envs.evaluate import REPORT_COLUMNS
+from envs.metrics import REPORT_COLUMNS
 
 COMPARISON_METRICS = ("pdms", "ds", "sr", "at_fault_collision_rate")
 SUB_SCORES = ("nc", "dac", "ep", "ttc", "comfort")

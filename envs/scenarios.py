@@ -19,6 +19,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from envs.driving_env import TrajectoryDrivingEnv
+from rl_veteranad.common.config import ConfigError
 
 SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 
@@ -194,3 +195,25 @@ for _scenario, _cls in zip(SCENARIOS, (HighwayScenario, MergeScenario, Roundabou
     if env_id(_scenario) not in gym.registry:
         gym.register(id=env_id(_scenario), entry_point=f"{__name__}:{_cls.__name__}",
                      max_episode_steps=None, disable_env_checker=True)
+
+
+def resolve_env_configs(scenarios: list[str], env_overrides: dict,
+                        observation_spaces: dict | None = None) -> dict[str, dict]:
+    """Each scenario's full env config with the overrides; a bad override fails here, before any episode runs.
+
+    ``observation_spaces``, if given, is filled with each scenario's observation space.
+    """
+    configs = {}
+    for scenario in scenarios:
+        try:
+            env = gym.make(env_id(scenario), config=env_overrides)
+        except ConfigError as error:
+            raise ConfigError(
+                f"env override for scenario '{scenario}': {error} "
+                "(overrides apply to every scenario; pass --scenarios to leave out those without the key)"
+            ) from error
+        configs[scenario] = env.unwrapped.config
+        if observation_spaces is not None:
+            observation_spaces[scenario] = env.observation_space
+        env.close()
+    return configs

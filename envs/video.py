@@ -12,7 +12,7 @@ and beside it the observation's camera images (front-left, front, front-right). 
 frame shows the state the episode ended in, captioned with how it ended (route completed, collision, off road,
 time limit, or the failure), so a video has ``steps + 1`` frames, one per 0.5 s of simulated time.
 
-The episodes run through ``envs.evaluate.EpisodeRunner``, the benchmark's own episode loop, in the main process
+The episodes run through ``envs.rollout.EpisodeRunner``, the benchmark's own episode loop, in the main process
 after the benchmark, on the same seeds and with the same env overrides plus ``expert_plan_label=true`` (and the
 default camera rig where the benchmark ran without cameras).  Neither changes the simulation, so a video shows
 the very episode the benchmark scored, and the benchmark numbers do not depend on ``--video``.
@@ -39,13 +39,15 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from PIL import Image
 
-from envs.config import merge
-from envs.evaluate import EpisodeRunner, EpisodeTask, build_policy, policy_label, run_name
 from envs.frames import box_corners, ego_to_world
 from envs.metrics import EpisodeRecord
+from envs.rollout import EpisodeRunner, EpisodeTask
 from envs.scenarios import env_id
 from envs.sensors import MARKING
 from envs.tracker import PLAN_DT
+from policies import make_policy, policy_label
+from rl_veteranad.common.config import merge
+from rl_veteranad.common.files import run_name
 
 MODE_COLOUR = "#1f77b4"  # the paper's colours: modes blue, chosen plan orange, expert green
 CHOSEN_COLOUR = "#ff7f0e"
@@ -331,7 +333,7 @@ def write_videos(tasks: list[EpisodeTask], env_overrides: dict, env_configs: dic
                  out_dir: Path) -> list[Video]:
     """Film each task's episode into ``out_dir`` (``video_path``), in this process, one after the other."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    runner = EpisodeRunner(env_overrides)
+    runner = EpisodeRunner(env_overrides, make_policy)
     videos = []
     for task in tasks:
         # the runner's caches are filled with a filming env and the policy it films, so the episode runs
@@ -339,10 +341,8 @@ def write_videos(tasks: list[EpisodeTask], env_overrides: dict, env_configs: dic
         if task.scenario not in runner.envs:
             config = filming_overrides(env_overrides, env_configs[task.scenario])
             runner.envs[task.scenario] = FilmingEnv(gym.make(env_id(task.scenario), config=config))
-        if task.policy not in runner.policies:
-            runner.policies[task.policy] = build_policy(task.policy)
         filming = runner.envs[task.scenario]
-        filming.start(runner.policies[task.policy],
+        filming.start(runner.policy(task.policy),
                       f"{policy_label(task.policy)} | {task.scenario} seed {task.seed}")
         record = runner.run(task)
         if record.failure is not None:
@@ -350,6 +350,5 @@ def write_videos(tasks: list[EpisodeTask], env_overrides: dict, env_configs: dic
         path = video_path(out_dir, task)
         write_gif(filming.frames, path)
         videos.append(Video(path, len(filming.frames), record))
-    for env in runner.envs.values():
-        env.close()
+    runner.close()
     return videos

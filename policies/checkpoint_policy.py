@@ -1,7 +1,7 @@
 """A trained planner checkpoint as a driving policy for envs.evaluate (``--checkpoint PATH``).
 
-``CheckpointPolicy(path)`` reads a "pretrain" or "ppo" checkpoint (rl_veteranad.checkpoint, weights only),
-rebuilds its planner (policies/planners.py: VeteranAD, or AgentsMLP for a checkpoint whose ``planner`` says so)
+``CheckpointPolicy(path)`` reads a "pretrain" or "ppo" checkpoint (rl_veteranad.common.checkpoint, weights only),
+rebuilds its planner (rl_veteranad/model/planners.py: VeteranAD, or AgentsMLP for a checkpoint whose ``planner`` says so)
 from the checkpoint's own model config and anchors, and wraps it in the PPO actor
 (policies.veteranad_actor.make_actor).  It drives deterministically: the argmax mode with the mean refinement,
 
@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from policies.planners import checkpoint_planner, planner_from_checkpoint
+from rl_veteranad.model.planners import checkpoint_planner, planner_from_checkpoint
 from policies.veteranad_actor import (
     ACTION_KEY,
     PACKED_KEY,
@@ -41,7 +41,7 @@ from policies.veteranad_actor import (
     make_actor,
     observation_keys,
 )
-from rl_veteranad.checkpoint import CheckpointError, load_checkpoint
+from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 
 CHECKPOINT_KINDS = ("pretrain", "ppo")
 

@@ -1,6 +1,6 @@
 """The VeteranAD RL policy (DESIGN.md section 7): one distribution over a packed (mode, refinement) action.
 
-The planner is VeteranAD or any other of policies/planners.py (AgentsMLP on the privileged ``agents``): the
+The planner is VeteranAD or any other of rl_veteranad/model/planners.py (AgentsMLP on the privileged ``agents``): the
 actor reads the planner's own ``observation_shapes`` keys and its forward's scores, trajectories, features and
 scene_feature, so one actor, critic and PPO loop serve them all.
 
@@ -56,7 +56,8 @@ from torch import nn
 from torch.distributions import Categorical, Distribution, constraints
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
-from rl_veteranad.checkpoint import CheckpointError
+from rl_veteranad.common.checkpoint import CheckpointError
+from rl_veteranad.common.config import load_yaml
 
 PACKED_KEY = "packed_action"
 ACTION_KEY = "action"
@@ -108,9 +109,7 @@ def load_policy_config(config: str | Path | dict | None = None) -> tuple[ActorCo
     elif isinstance(config, dict):
         data = config
     else:
-        from envs import config as envs_config
-
-        data = envs_config.load_yaml(Path(config))
+        data = load_yaml(Path(config))
     actor, critic = dict(data.get("actor") or {}), dict(data.get("critic") or {})
     for name, section, cls in (("actor", actor, ActorConfig), ("critic", critic, CriticConfig)):
         unknown = sorted(set(section) - set(cls.__dataclass_fields__))
@@ -251,7 +250,7 @@ class RefinementHead(nn.Module):
 
 
 def observation_keys(model: nn.Module) -> list[str]:
-    """The observation keys a planner reads (policies/planners.py), in its forward's argument order."""
+    """The observation keys a planner reads (rl_veteranad/model/planners.py), in its forward's argument order."""
     return list(model.observation_shapes)
 
 
@@ -370,11 +369,3 @@ def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None
     """Actor and critic sharing ``model``, from configs/ppo.yaml's actor/critic sections."""
     actor_cfg, critic_cfg = load_policy_config(config)
     return make_actor(model, actor_cfg), make_critic(model, critic_cfg)
-
-
-def model_from_checkpoint(path: str | Path, kind: str | None = "pretrain") -> nn.Module:
-    """The planner of a checkpoint (rl_veteranad.checkpoint): its class, config, anchors and weights."""
-    from policies.planners import planner_from_checkpoint
-    from rl_veteranad.checkpoint import load_checkpoint
-
-    return planner_from_checkpoint(load_checkpoint(path, kind=kind))

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from envs.tracker import PLAN_STEPS
+from rl_veteranad.data import load_dataset
 
 FORMAT_VERSION = 1
 ANCHORS_FILE = "anchors.pt"
@@ -174,8 +175,6 @@ def build_anchors(data_dir: str | Path, anchors_config: dict, run_dir: str | Pat
     """Anchors of the train split at ``data_dir`` as ``anchors_config`` (configs/pretrain.yaml) says, saved
     beside the dataset (reused if it was fitted with the same settings on the same frames), plotted to
     ``run_dir``."""
-    from rl_veteranad.data import load_dataset
-
     dataset = load_dataset(data_dir, "train")
     plans = dataset.column("future_plan")
     m, seed, n_init = (int(anchors_config[k]) for k in ("num_anchors", "seed", "n_init"))

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import signal
-import subprocess
-from pathlib import Path
 
 from tqdm import tqdm
 
-from envs.config import ConfigError, load_yaml, merge, parse_overrides
+from rl_veteranad.common.config import ConfigError, load_yaml, merge, parse_overrides
 
 
 def load_config(path: str, overrides: list[str]) -> dict:
@@ -35,14 +33,6 @@ def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None) -> tup
         return args, load_config(args.config, args.overrides)
     except ConfigError as error:
         parser.error(str(error))
-
-
-def git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 class StopRequest:

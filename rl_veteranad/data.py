@@ -93,7 +93,6 @@ import copy
 import fcntl
 import hashlib
 import json
-import multiprocessing
 import os
 import shutil
 import sys
@@ -112,14 +111,15 @@ from tqdm import tqdm
 
 import envs  # registers the veteranad/* scenarios; code_hash reads its sources
 import policies
-from envs.config import ConfigError, load_yaml, merge, parse_overrides
+from rl_veteranad.common.config import ConfigError, load_yaml, merge, parse_overrides
 from envs.driving_env import InvalidPlanError
-from envs.evaluate import resolve_env_configs, write_atomic
 from envs.frames import world_to_ego
 from envs.pdms import DEFAULT_CONFIG as PDM_DEFAULTS
-from envs.scenarios import SCENARIOS, env_id, scenario_seeds
+from envs.scenarios import SCENARIOS, env_id, resolve_env_configs, scenario_seeds
 from envs.tracker import PLAN_DT, PLAN_STEPS
 from policies import make_policy
+from rl_veteranad.common.files import write_atomic
+from rl_veteranad.common.pools import spawn_pool
 
 FORMAT_VERSION = 2  # 2: the open-loop scoring fields (ego_state, agent_*, route_*)
 FORMAT_CHANGES = {2: "version 2 added the fields open-loop PDMS scoring needs (ego_state, agent_futures, agent_valid, "
@@ -681,12 +681,6 @@ def collect_shard(task: ShardTask) -> dict:
     return write_shard(task.shard_dir, frames, marker)
 
 
-def _start_worker() -> None:
-    # one thread per worker: the workers are the parallelism (as envs.evaluate's pool)
-    os.environ["OMP_NUM_THREADS"] = "1"
-    torch.set_num_threads(1)
-
-
 # ---------------------------------------------------------------- collection
 def _record(marker: dict) -> dict:
     keys = ("split", "scenario", "seeds", "expert", "frames")
@@ -851,18 +845,7 @@ def collect(
                 if workers == 1:
                     markers = map(collect_shard, tasks)
                 else:
-                    previous = os.environ.get("OMP_NUM_THREADS")
-                    os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the spawned workers from their start
-                    try:
-                        # spawn, not fork: forking a process holding torch/OpenMP threads can deadlock the children
-                        pool = multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)),
-                                                                         initializer=_start_worker)
-                    finally:
-                        if previous is None:
-                            os.environ.pop("OMP_NUM_THREADS")
-                        else:
-                            os.environ["OMP_NUM_THREADS"] = previous
-                    stack.enter_context(pool)  # on any exception (Ctrl-C included) the pool is terminated
+                    pool = stack.enter_context(spawn_pool(min(workers, len(tasks))))
                     markers = pool.imap_unordered(collect_shard, tasks)
                 for marker in markers:
                     record = _record(marker)

@@ -32,6 +32,7 @@ from envs.driving_env import BEV_CLASSES
 from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
+from rl_veteranad.data import DatasetError, collect, load_dataset
 
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
@@ -127,8 +128,6 @@ def open_loop_test_set(data_dir: str | Path, env_overrides: dict, scenarios: Seq
     deterministic, so a set extended to more episodes equals one made with that many at once); a ``data_dir``
     made with another env config or expert raises one DatasetError naming the differences and the fix.
     """
-    from rl_veteranad.data import DatasetError, collect, load_dataset  # rl_veteranad.data imports envs.evaluate
-
     data_dir = Path(data_dir)
     # the stored frames carry the labels (the demonstration format); no policy reads them
     overrides = {**env_overrides, "compute_labels": True}

@@ -8,7 +8,7 @@
     python -m rl_veteranad.ppo --init scratch model=agents_mlp anchors=data/demos/anchors.pt \
         regularization.kind=none env.cameras=null run_dir=runs/ppo_mlp     # baseline: MLP on privileged agents
 
-``model=agents_mlp`` (configs/model/agents_mlp.yaml) swaps the planner for AgentsMLP (policies/agents_mlp.py) under
+``model=agents_mlp`` (configs/model/agents_mlp.yaml) swaps the planner for AgentsMLP (rl_veteranad/model/agents_mlp.py) under
 the same actor distribution, critic and loop; it reads ``agents`` and ``ego_status`` only, so ``env.cameras=null``
 (any key under the free-form ``env`` section is accepted) skips rendering.  The checkpoints record the planner
 (``planner``), and ``python -m envs.evaluate --checkpoint runs/ppo_mlp/best.pt`` drives it in any env.
@@ -39,11 +39,12 @@ import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from envs.config import ConfigError
-from policies.planners import build_planner, check_planner_matches
+from rl_veteranad.common.config import ConfigError
+from rl_veteranad.model.planners import build_planner, check_planner_matches
 from policies.veteranad_actor import add_next_scene_features
-from rl_veteranad.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
+from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from rl_veteranad.cli import StopRequest, config_parser, parse_config
+from rl_veteranad.common.files import git_revision
 from rl_veteranad.ppo_utils import (
     add_frozen_targets,
     batch_statistics,

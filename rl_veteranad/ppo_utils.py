@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import os
 from pathlib import Path
 
 import torch
@@ -22,14 +21,13 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-import envs  # noqa: F401  (registers the veteranad/* scenarios)
-from envs.config import ConfigError, merge
-from envs.evaluate import EpisodeRunner, EpisodeTask, resolve_env_configs
+from rl_veteranad.common.config import ConfigError, merge
+from envs.rollout import EpisodeRunner, EpisodeTask
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
-from envs.scenarios import SCENARIOS, scenario_seeds
+from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
-from policies.planners import (
+from rl_veteranad.model.planners import (
     build_planner,
     check_planner_matches,
     planner_from_checkpoint,
@@ -41,7 +39,8 @@ from policies.veteranad_actor import (
     make_actor_critic,
     observation_keys,
 )
-from rl_veteranad.checkpoint import CheckpointError, load_checkpoint
+from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
+from rl_veteranad.common.pools import single_threaded
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
@@ -56,8 +55,7 @@ def env_overrides(cfg: dict) -> dict:
 
 def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str]):
     """One worker's envs: its scenarios side by side (a SerialEnv for several), with the episode return."""
-    os.environ["OMP_NUM_THREADS"] = "1"
-    torch.set_num_threads(1)
+    single_threaded()
     if len(scenarios) == 1:
         env = make_torchrl_env(scenarios[0], overrides, info_keys)
     else:
@@ -348,14 +346,13 @@ def evaluate_closed_loop(cfg: dict, actor) -> dict:
     """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds."""
     ecfg = cfg["eval"]
     overrides = merge(env_overrides(cfg), ecfg["env"], strict=False)
-    runner = EpisodeRunner(overrides)
-    runner.policies["ppo"] = ActorPolicy(actor)  # the runner's policy cache, filled by hand
+    policy = ActorPolicy(actor)
+    runner = EpisodeRunner(overrides, lambda spec: policy)
     configs = resolve_env_configs(cfg["scenarios"], overrides)
     records = [runner.run(EpisodeTask("ppo", scenario, seed))
                for scenario, config in configs.items()
                for seed in scenario_seeds(config, "val", ecfg["episodes"])]
-    for env in runner.envs.values():
-        env.close()
+    runner.close()
     out = {scenario: aggregate([r for r in records if r.scenario == scenario]) for scenario in configs}
     out["overall"] = aggregate(records)
     out["overall"]["pdms"] = mean_step_score(records, "pdms")

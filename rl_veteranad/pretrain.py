@@ -30,12 +30,13 @@ import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from envs.config import ConfigError
+from rl_veteranad.common.config import ConfigError
 from envs.open_loop import score_dataset
 from policies import make_policy
 from rl_veteranad.anchors import build_anchors
-from rl_veteranad.checkpoint import check_matches, load_checkpoint, save_checkpoint
-from rl_veteranad.cli import StopRequest, config_parser, git_revision, parse_config
+from rl_veteranad.common.checkpoint import check_matches, load_checkpoint, save_checkpoint
+from rl_veteranad.cli import StopRequest, config_parser, parse_config
+from rl_veteranad.common.files import git_revision
 from rl_veteranad.data import collect_from_config, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config

@@ -1,4 +1,4 @@
-"""AgentsMLP (policies/agents_mlp.py), the PPO-from-scratch baseline on the privileged agents table: its outputs,
+"""AgentsMLP (rl_veteranad/model/agents_mlp.py), the PPO-from-scratch baseline on the privileged agents table: its outputs,
 its blindness to padded rows, a tiny PPO run with cameras off, evaluation in an env with cameras, resume, and the
 planner recorded in (and read from) checkpoints.  Test-only anchors and random weights throughout."""
 
@@ -18,18 +18,13 @@ from test_veteranad_actor import (  # tests/ is on sys.path under pytest
 
 import envs  # noqa: F401  (registers the veteranad/* scenarios)
 from envs.scenarios import env_id
-from policies.agents_mlp import AgentsMLP
+from rl_veteranad.model.agents_mlp import AgentsMLP
 from policies.checkpoint_policy import CheckpointPolicy, ObservationMismatchError
-from policies.planners import build_planner
-from policies.veteranad_actor import (
-    LOG_PROB_KEY,
-    PACKED_KEY,
-    make_actor,
-    model_from_checkpoint,
-)
+from rl_veteranad.model.planners import build_planner, model_from_checkpoint
+from policies.veteranad_actor import LOG_PROB_KEY, PACKED_KEY, make_actor
 from rl_veteranad import ppo
-from rl_veteranad.checkpoint import load_checkpoint, save_checkpoint
-from rl_veteranad.config import ConfigError
+from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import VeteranAD
 
 torch.set_num_threads(1)

@@ -16,7 +16,10 @@ import pytest
 
 from envs.driving_env import ROUTE_END_TOLERANCE
 from envs import metrics
-from envs.evaluate import EpisodeTask, build_policy, episode_tasks, main, resolve_env_configs, run_episodes
+from envs.evaluate import main
+from envs.rollout import EpisodeTask, episode_tasks, run_episodes
+from envs.scenarios import resolve_env_configs
+from policies import make_policy
 from envs.metrics import EpisodeRecord, episode_record, summarize
 from policies import registry
 
@@ -119,7 +122,7 @@ def merge_tasks(policy: str, episodes: int) -> list[EpisodeTask]:
 def test_same_seeds_give_identical_records():
     tasks = merge_tasks("constant-velocity", 2)
     assert [t.seed for t in tasks] == [2000000, 2000001]  # the first seeds of the test split
-    runs = [run_episodes(tasks, SHORT, workers=1) for _ in range(2)]
+    runs = [run_episodes(tasks, SHORT, make_policy, workers=1) for _ in range(2)]
     timing_free = [[dataclasses.replace(r, planning_latency_ms=None) for r in run] for run in runs]
     assert timing_free[0] == timing_free[1]
     first = runs[0][0]
@@ -136,7 +139,7 @@ class RaisesAtStepTwo:
         self.step += 1
         if self.step > 2:
             raise RuntimeError("planner blew up")
-        return build_policy("constant-velocity").act(observation, env)
+        return make_policy("constant-velocity").act(observation, env)
 
 
 class NanPlan:
@@ -155,7 +158,7 @@ def broken_policies(monkeypatch):
 
 def test_failing_policies_fail_their_episodes_and_the_run_goes_on(broken_policies, tmp_path, capsys):
     raised, nan, fine = run_episodes(merge_tasks("raises", 1) + merge_tasks("nan", 1)
-                                     + merge_tasks("constant-velocity", 1), SHORT, workers=1)
+                                     + merge_tasks("constant-velocity", 1), SHORT, make_policy, workers=1)
     assert raised.failure == "step 2: RaisesAtStepTwo.act raised RuntimeError: planner blew up"
     assert raised.steps == 2 and raised.route_completion == pytest.approx(20.0 / (390.0 - ROUTE_END_TOLERANCE), rel=1e-3)
     assert "non-finite" in nan.failure and nan.failure.startswith("step 0:")
@@ -184,7 +187,7 @@ def test_unknown_override_key_is_one_clear_error_before_any_episode(tmp_path, ca
 
 def test_unknown_policy_is_one_clear_error_listing_the_valid_ones(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"unknown policy 'no-such-policy'; built-in policies are .*'idm'"):
-        build_policy("no-such-policy")
+        make_policy("no-such-policy")
     with pytest.raises(SystemExit):
         main(["--policy", "no-such-policy", "--out", str(tmp_path)])
     assert "unknown policy 'no-such-policy'" in capsys.readouterr().err
@@ -224,7 +227,7 @@ def tiny_pretrain_checkpoint(path):
     import torch
     from test_veteranad_actor import plausible_anchors  # tests/ is on sys.path under pytest
 
-    from rl_veteranad.checkpoint import save_checkpoint
+    from rl_veteranad.common.checkpoint import save_checkpoint
     from rl_veteranad.model import VeteranAD
     from rl_veteranad.model.config import load_model_config
 
@@ -253,7 +256,7 @@ def merge_observation():
 def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint):
     import torch
 
-    policy = build_policy(f"checkpoint:{tiny_checkpoint}")
+    policy = make_policy(f"checkpoint:{tiny_checkpoint}")
     env, observation = merge_observation()
     policy.reset(env.unwrapped)
     plan = policy.act(observation, env.unwrapped)
@@ -267,7 +270,7 @@ def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint)
 
 
 def test_checkpoint_on_merge_drives_a_clean_episode_and_is_shown_by_its_path(tiny_checkpoint, tmp_path, capsys):
-    (result,) = run_episodes(merge_tasks(f"checkpoint:{tiny_checkpoint}", 1), SHORT, workers=1)
+    (result,) = run_episodes(merge_tasks(f"checkpoint:{tiny_checkpoint}", 1), SHORT, make_policy, workers=1)
     assert result.failure is None and 1 <= result.steps <= 6  # a random model may leave the road early
     assert np.isfinite(result.pdms) and 0.0 <= result.pdms <= 1.0
 
@@ -322,7 +325,7 @@ def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, tmp_path):
     import torch
 
     from policies.veteranad_actor import ActorConfig, actor_params, make_actor
-    from rl_veteranad.checkpoint import load_checkpoint, save_checkpoint
+    from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
     from rl_veteranad.model import VeteranAD
 
     pretrain = load_checkpoint(tiny_checkpoint)
@@ -336,7 +339,7 @@ def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, tmp_path):
     path = tmp_path / "ppo.pt"
     save_checkpoint(path, {**pretrain, "kind": "ppo", "actor_state": actor_state,
                            "critic_state": {}, "config": {"actor": {"delta_max": [0.8, 0.4, 0.04]}}})
-    policy = build_policy(f"checkpoint:{path}")
+    policy = make_policy(f"checkpoint:{path}")
     env, observation = merge_observation()
     plan = policy.act(observation, env.unwrapped)
     with torch.no_grad():

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from envs.sensors import load_rig
-from rl_veteranad.config import ConfigError, load_yaml
+from rl_veteranad.common.config import ConfigError, load_yaml
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
 from rl_veteranad.model.losses import agent_loss, match_agents
@@ -322,7 +322,7 @@ def test_every_model_config_file_loads_and_each_ablation_differs_from_tiny_in_it
     from rl_veteranad.model.config import load_model_config
 
     root = Path(__file__).resolve().parents[1] / "configs" / "model"
-    # agents_mlp.yaml describes the other planner (policies/agents_mlp.py; tests/test_agents_mlp.py loads it)
+    # agents_mlp.yaml describes the other planner (rl_veteranad/model/agents_mlp.py; tests/test_agents_mlp.py loads it)
     configs = {path.relative_to(root).as_posix(): load_model_config(path).to_dict()
                for path in sorted(root.rglob("*.yaml")) if path.name != "agents_mlp.yaml"}
     assert {"tiny.yaml", "paper.yaml"} | {f"ablations/{name}.yaml" for name in ABLATION_SWITCHES} <= set(configs)

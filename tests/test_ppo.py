@@ -13,7 +13,7 @@ import torch
 from test_veteranad_actor import plausible_anchors  # tests/ is on sys.path under pytest (no __init__.py)
 
 from rl_veteranad import ppo
-from rl_veteranad.checkpoint import load_checkpoint, save_checkpoint
+from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 

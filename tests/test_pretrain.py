@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from rl_veteranad import pretrain
-from rl_veteranad.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
+from rl_veteranad.common.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
 
 # two short expert episodes per split and scenario: about 150 train frames, collected once per module
 DATA_OVERRIDES = ["data.train_seeds=2", "data.val_seeds=1", "data.workers=1", "data.shard_size=2",

@@ -35,7 +35,7 @@ from policies.veteranad_actor import (
     make_critic,
     run_planner,
 )
-from rl_veteranad.config import load_yaml
+from rl_veteranad.common.config import load_yaml
 from rl_veteranad.model import VeteranAD
 
 torch.set_num_threads(1)
@@ -257,8 +257,8 @@ def test_config_file_and_refusals():
 
 
 def test_model_from_checkpoint_round_trip(tmp_path):
-    from policies.veteranad_actor import model_from_checkpoint
-    from rl_veteranad.checkpoint import save_checkpoint
+    from rl_veteranad.model.planners import model_from_checkpoint
+    from rl_veteranad.common.checkpoint import save_checkpoint
 
     model = make_model(4)
     save_checkpoint(tmp_path / "tiny.pt", {"kind": "pretrain", "model_config": model.config,
@@ -284,7 +284,7 @@ def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup)
 
 def test_heads_state_loads_back_and_a_mismatched_one_is_refused_naming_the_key():
     from policies.veteranad_actor import load_heads_state
-    from rl_veteranad.checkpoint import CheckpointError
+    from rl_veteranad.common.checkpoint import CheckpointError
 
     actor, critic = make_actor_critic(make_model())
     params = actor_params(actor)

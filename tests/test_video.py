@@ -12,7 +12,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from envs.evaluate import episode_tasks, main, resolve_env_configs, run_episodes
+from envs.evaluate import main
+from envs.rollout import episode_tasks, run_episodes
+from envs.scenarios import resolve_env_configs
+from policies import make_policy
 from envs.metrics import summarize
 from envs.video import (
     CHOSEN_COLOUR,
@@ -103,7 +106,7 @@ def test_video_has_a_frame_per_plan_and_one_of_the_end_and_shows_the_benchmarked
     assert len(frames) == video.frames == video.record.steps + 1 == 7
     # the filmed episode is the benchmark's: same seed, same simulation (the expert label and drawing change nothing)
     (benchmarked,) = run_episodes(episode_tasks(["constant-velocity"], resolve_env_configs(["merge"], SHORT), 1,
-                                                "test"), SHORT, workers=1)
+                                                "test"), SHORT, make_policy, workers=1)
     timing_free = lambda r: dataclasses.replace(r, planning_latency_ms=None)
     assert timing_free(video.record) == timing_free(benchmarked)
     renderer = FrameRenderer(View.of_env_config(resolve_env_configs(["merge"], SHORT)["merge"]), CAMERAS)
@@ -118,7 +121,7 @@ def test_a_benchmark_without_cameras_is_filmed_with_the_default_rig(tmp_path):
     frames = gif_frames(video.path)
     assert len(frames) == 7 and frames[0].shape == (715, 729, 3)  # the same layout as with the tiny rig
     (benchmarked,) = run_episodes(episode_tasks(["constant-velocity"], resolve_env_configs(["merge"], no_cameras),
-                                                1, "test"), no_cameras, workers=1)
+                                                1, "test"), no_cameras, make_policy, workers=1)
     assert dataclasses.replace(video.record, planning_latency_ms=None) == dataclasses.replace(
         benchmarked, planning_latency_ms=None)  # cameras only look: the simulation is the same
 
@@ -139,9 +142,7 @@ def tiny_checkpoint(tmp_path_factory):
 
 
 def test_checkpoint_policy_exposes_the_modes_its_plan_came_from(tiny_checkpoint):
-    from envs.evaluate import build_policy
-
-    policy = build_policy(f"checkpoint:{tiny_checkpoint}")
+    policy = make_policy(f"checkpoint:{tiny_checkpoint}")
     env, observation = merge_observation()
     policy.reset(env.unwrapped)
     assert policy.last_modes is None

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from rl_veteranad.config import ConfigError, load_config
+from rl_veteranad.common.config import ConfigError, load_config
 
 PLAN_FIELDS = 3  # a plan pose is (x, y, heading) in the ego frame
 EGO_STATUS_FIELDS = 6  # speed, acceleration, yaw rate, command one-hot left / straight / right

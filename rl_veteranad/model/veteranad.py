@@ -31,7 +31,7 @@ class ModelInputError(ValueError):
 
 
 class VeteranAD(nn.Module):
-    planner: ClassVar[str] = "veteranad"  # its name in checkpoints and model configs (policies/planners.py)
+    planner: ClassVar[str] = "veteranad"  # its name in checkpoints and model configs (rl_veteranad/model/planners.py)
 
     def __init__(self, config: VeteranADConfig, anchors: torch.Tensor):
         super().__init__()

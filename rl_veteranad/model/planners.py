@@ -15,9 +15,9 @@ from pathlib import Path
 
 import torch
 
-from policies.agents_mlp import AgentsMLP
-from rl_veteranad.checkpoint import CheckpointError, check_matches
-from rl_veteranad.config import ConfigError, load_yaml
+from rl_veteranad.model.agents_mlp import AgentsMLP
+from rl_veteranad.common.checkpoint import CheckpointError, check_matches, load_checkpoint
+from rl_veteranad.common.config import ConfigError, load_yaml
 from rl_veteranad.model.veteranad import VeteranAD
 
 PLANNERS = {cls.planner: cls for cls in (VeteranAD, AgentsMLP)}
@@ -57,3 +57,8 @@ def check_planner_matches(checkpoint: dict, model, where: str) -> None:
         raise CheckpointError(f"{where} holds a {saved!r} planner, but the run's model config builds "
                               f"{model.planner!r}; pass model=<the model config it was trained with>")
     check_matches(checkpoint, model.config, model.anchors, where)
+
+
+def model_from_checkpoint(path: str | Path, kind: str | None = "pretrain"):
+    """The planner of a checkpoint file (rl_veteranad.common.checkpoint): its class, config, anchors and weights."""
+    return planner_from_checkpoint(load_checkpoint(path, kind=kind))

@@ -23,7 +23,7 @@ from typing import ClassVar, Literal
 import torch
 from torch import nn
 
-from rl_veteranad.config import ConfigError, load_config
+from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.model.config import BOX_FIELDS, EGO_STATUS_FIELDS, PLAN_FIELDS
 from rl_veteranad.model.veteranad import ModelInputError
 
@@ -33,7 +33,7 @@ AGENT_FEATURES = BOX_FIELDS  # x, y, cos heading, sin heading, length, width, vx
 
 @dataclass(frozen=True)
 class AgentsMLPConfig:
-    planner: Literal["agents_mlp"]  # which planner class the config describes (policies/planners.py)
+    planner: Literal["agents_mlp"]  # which planner class the config describes (rl_veteranad/model/planners.py)
     agents: int  # rows of the agents table (the env's agents_max)
     modes: int  # M anchored plans
     steps: int  # T poses per plan

@@ -1,0 +1,120 @@
+"""Closed-loop episodes: a policy drives one (scenario, seed), summarized as an ``envs.metrics.EpisodeRecord``.
+
+The benchmark (``envs.evaluate``), its videos and PPO's val evaluation all drive episodes here.  Which object a
+policy spec names is the caller's business: the runner takes a ``build_policy(spec)`` factory, so this layer
+knows nothing of the networks or the policies above it.  A policy that raises, or returns a plan the env rejects
+(``InvalidPlanError``), fails that episode only: the failure is recorded and the caller goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+from tqdm import tqdm
+
+from envs.driving_env import InvalidPlanError
+from envs.metrics import EpisodeRecord, episode_record
+from envs.scenarios import env_id, scenario_seeds
+from rl_veteranad.common.pools import spawn_pool
+
+
+class PolicyError(Exception):
+    """The policy under evaluation raised: its episode fails, the benchmark goes on."""
+
+
+def call_policy(method: Callable, *args):
+    """Call a policy method, turning any exception into a PolicyError so it is told apart from an env bug."""
+    try:
+        return method(*args)
+    except Exception as error:
+        raise PolicyError(f"{method.__qualname__} raised {type(error).__name__}: {error}") from error
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeTask:
+    policy: str  # policy spec, resolved by the runner's build_policy
+    scenario: str
+    seed: int
+
+
+def episode_tasks(policies: list[str], env_configs: dict[str, dict], episodes: int, split: str) -> list[EpisodeTask]:
+    """Every (policy, scenario, seed) of the first ``episodes`` seeds of ``split``, policy-major."""
+    return [
+        EpisodeTask(policy, scenario, seed)
+        for policy in policies
+        for scenario, config in env_configs.items()
+        for seed in scenario_seeds(config, split, episodes)
+    ]
+
+
+class EpisodeRunner:
+    """Runs episodes, keeping one env per scenario and one policy per spec: building them costs more than an episode."""
+
+    def __init__(self, env_overrides: dict, build_policy: Callable[[str], object]):
+        self.env_overrides = env_overrides
+        self.build_policy = build_policy
+        self.envs: dict[str, gym.Env] = {}
+        self.policies: dict[str, object] = {}
+
+    def env(self, scenario: str) -> gym.Env:
+        if scenario not in self.envs:
+            self.envs[scenario] = gym.make(env_id(scenario), config=self.env_overrides)
+        return self.envs[scenario]
+
+    def policy(self, spec: str):
+        if spec not in self.policies:
+            self.policies[spec] = self.build_policy(spec)
+        return self.policies[spec]
+
+    def run(self, task: EpisodeTask) -> EpisodeRecord:
+        env, policy = self.env(task.scenario), self.policy(task.policy)
+        observation, _ = env.reset(seed=task.seed)
+        step_infos, latencies_s = [], []
+        truncated, failure = False, None
+        try:
+            call_policy(policy.reset, env.unwrapped)
+            done = False
+            while not done:
+                start = time.perf_counter()
+                plan = call_policy(policy.act, observation, env.unwrapped)
+                latencies_s.append(time.perf_counter() - start)
+                # an invalid plan is rejected before the simulator moves, so the env is left as it was
+                observation, _, terminated, truncated, info = env.step(plan)
+                step_infos.append(info)
+                done = terminated or truncated
+        except (PolicyError, InvalidPlanError) as error:
+            failure = f"step {len(step_infos)}: {error}"
+        timed_out = bool(truncated and not step_infos[-1]["route_completed"])
+        return episode_record(task.policy, task.scenario, task.seed, step_infos, env.unwrapped.time, timed_out,
+                              latencies_s, failure)
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
+
+_worker_runner: EpisodeRunner | None = None  # one per worker process, so its env and policy caches live there
+
+
+def _start_worker(env_overrides: dict, build_policy: Callable[[str], object]) -> None:
+    global _worker_runner
+    _worker_runner = EpisodeRunner(env_overrides, build_policy)
+
+
+def _run_in_worker(task: EpisodeTask) -> EpisodeRecord:
+    return _worker_runner.run(task)
+
+
+def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Callable[[str], object],
+                 workers: int) -> list[EpisodeRecord]:
+    """One record per task, in task order; ``workers == 1`` runs in this process.  ``build_policy`` must be a
+    module-level function when ``workers > 1`` (it is sent to the spawned workers)."""
+    if workers == 1:
+        return list(tqdm(map(EpisodeRunner(env_overrides, build_policy).run, tasks), total=len(tasks),
+                         desc="episodes", unit="episode"))
+    with spawn_pool(min(workers, len(tasks)), _start_worker, (env_overrides, build_policy)) as pool:
+        return list(tqdm(pool.imap(_run_in_worker, tasks), total=len(tasks), desc="episodes", unit="episode"))

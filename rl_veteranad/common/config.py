@@ -1,0 +1,170 @@
+"""The one config system: YAML files under ``configs/``, ``key.sub=value`` overrides, strict typed sections.
+
+Every knob lives in ``configs/``; a run overrides it from the command line.  Three rules hold everywhere:
+
+- an override or a file key that the defaults do not have is refused, naming the nearest known key (a typo must
+  never silently do nothing), except inside a mapping that is empty in the defaults, which is open by design
+  (``env: {}``: overrides for another config, validated by that config when it is built);
+- override values are parsed as YAML, so ``x=3``, ``x=0.5``, ``x=true`` and ``x=[1,2]`` have their natural types;
+- a typed section (a dataclass, ``from_dict``) refuses unknown, missing and ill-typed keys with one message.
+
+A file with ``base: <name>`` is that config with the file's other keys merged over it, strictly, so an ablation
+names only what it changes.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+__all__ = ["CONFIG_DIR", "ConfigError", "config_path", "from_dict", "load_config", "load_yaml", "merge",
+           "parse_overrides"]
+
+
+class ConfigError(ValueError):
+    """A config file or override is wrong; the message says how to fix it."""
+
+
+def nearest(key: str, known) -> str:
+    """`` (did you mean 'x'?)`` for the closest known key, or nothing when none is close."""
+    close = difflib.get_close_matches(str(key), [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def config_path(name: str | Path, folder: str = "") -> Path:
+    """``configs/<folder>/<name>.yaml`` for a bare name (``"tiny"``), else the path as given (relative paths that
+    do not exist from the working directory are looked up under ``configs/``)."""
+    path = Path(name)
+    if path.suffix not in (".yaml", ".yml"):
+        path = Path(folder) / f"{name}.yaml"
+    if not path.is_absolute() and not path.exists():
+        path = CONFIG_DIR / path
+    return path
+
+
+def load_yaml(name: str | Path, folder: str = "", _chain: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A config file as a mapping (see ``config_path``), with its ``base:`` chain resolved."""
+    path = config_path(name, folder)
+    if not path.exists():
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise ConfigError(f"config file {path} does not exist; known configs in {path.parent}: {known}")
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping at top level, got {type(data).__name__}")
+    if "base" not in data:
+        return data
+    if str(path) in _chain:
+        raise ConfigError(f"config {path}: its base chain {' -> '.join(_chain)} -> {path} is a cycle; "
+                          "point base at a config without base")
+    overrides = {k: v for k, v in data.items() if k != "base"}
+    base = load_yaml(data["base"], folder, (*_chain, str(path)))
+    return merge(base, overrides, strict=True, where=f"{path}: ")
+
+
+def merge(base: dict[str, Any], update: dict[str, Any], *, strict: bool = True, where: str = "") -> dict[str, Any]:
+    """Recursive update; with ``strict`` an unknown key raises ConfigError."""
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        path = f"{where}{key}"
+        if key not in out:
+            if strict:
+                raise ConfigError(f"unknown config key '{path}'{nearest(key, out)}; known keys here: {sorted(out)}")
+            out[key] = copy.deepcopy(value)
+        elif isinstance(out[key], dict) and isinstance(value, dict):
+            # an empty mapping in the base is an open one (e.g. env overrides): any key may go in
+            out[key] = merge(out[key], value, strict=strict and bool(out[key]), where=f"{path}.")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["a.b=1", "c=x"]`` -> ``{"a": {"b": 1}, "c": "x"}``."""
+    nested: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"override '{item}' must look like key.sub=value")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw) if raw != "" else ""
+        node = nested
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return nested
+
+
+def load_config(cls: type, config: Any, folder: str):
+    """A ``cls`` config from a name under configs/<folder>, a YAML path, a plain mapping, or a ``cls`` itself."""
+    if isinstance(config, cls):
+        return config
+    if isinstance(config, (str, Path)):
+        config = load_yaml(config, folder)
+    return from_dict(cls, config, folder)
+
+
+def from_dict(cls: type, data: Any, where: str = "config"):
+    """Build dataclass ``cls`` from a plain mapping, refusing unknown, missing and ill-typed keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must be a mapping with keys {[f.name for f in dataclasses.fields(cls)]}, "
+                          f"got {type(data).__name__}")
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown config key '{where}.{unknown[0]}'{nearest(unknown[0], names)}; "
+                          f"known keys of {where}: {names} (check the spelling, or remove the key)")
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise ConfigError(f"missing config key '{where}.{missing[0]}'; {where} needs every one of {names}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{n: _typed(hints[n], data[n], f"{where}.{n}") for n in names})
+
+
+def _typed(kind: Any, value: Any, where: str) -> Any:
+    if dataclasses.is_dataclass(kind):
+        return from_dict(kind, value, where)
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is typing.Union or (origin is not None and type(None) in args and len(args) == 2):
+        if value is None and type(None) in args:
+            return None
+        return _typed(next(a for a in args if a is not type(None)), value, where)
+    if origin is Literal:
+        if value not in args or isinstance(value, bool) != isinstance(args[0], bool):
+            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
+        return tuple(_typed(args[0], v, f"{where}[{k}]") for k, v in enumerate(value))
+    if origin is dict or kind is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} must be a mapping, got {value!r}")
+        return copy.deepcopy(value)
+    if kind is Any:
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    raise TypeError(f"{where}: config type {kind} is not supported by from_dict")
