@@ -1,6 +1,6 @@
 """The numbers a behaviour-preserving change must leave identical: run the fixed commands, write one JSON.
 
-    python benchmarks/behaviour_fingerprint.py OUT_DIR [--repo PATH]
+    python benchmarks/behaviour_fingerprint.py OUT_DIR [--repo PATH] [--no-run]
 
 Runs, in the repository at --repo (default: this one), with fixed seeds:
 1. ``envs.evaluate`` of the three built-in policies on 5 test seeds per scenario (closed loop);
@@ -9,7 +9,8 @@ Runs, in the repository at --repo (default: this one), with fixed seeds:
 4. a 2-iteration ``rl_veteranad.ppo`` from that checkpoint (one critic-only iteration, one full update).
 
 ``OUT_DIR/fingerprint.json`` holds every metric, loss and logged scalar of those runs, and a SHA-256 of every
-checkpoint tensor; wall-clock fields (latency, fps, time) are left out. Two trees behave the same when their
+checkpoint tensor; wall-clock fields (latency, fps, times, *_s) are left out and OUT_DIR is written as <OUT>
+(``--no-run`` rebuilds the JSON from the runs already in OUT_DIR). Two trees behave the same when their
 fingerprints are equal: ``diff <(jq -S . a/fingerprint.json) <(jq -S . b/fingerprint.json)``.
 """
 
@@ -32,7 +33,7 @@ WALL_CLOCK = ("latency", "fps", "time", "seconds", "wall", "revision", "command"
 def without_wall_clock(value):
     if isinstance(value, dict):
         return {k: without_wall_clock(v) for k, v in value.items()
-                if not any(word in str(k).lower() for word in WALL_CLOCK)}
+                if not any(word in str(k).lower() for word in WALL_CLOCK) and not str(k).endswith("_s")}
     if isinstance(value, list):
         return [without_wall_clock(v) for v in value]
     return value
@@ -59,7 +60,7 @@ def scalar_logs(run_dir: Path) -> dict:
     logs = {}
     for path in sorted((run_dir / "logs").rglob("*.csv")):
         name = str(path.relative_to(run_dir / "logs"))
-        if any(word in name.lower() for word in WALL_CLOCK):
+        if any(word in name.lower() for word in WALL_CLOCK) or name.endswith("_s.csv"):
             continue
         with path.open() as f:
             rows = list(csv.reader(f))
@@ -72,6 +73,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("out", type=Path)
     parser.add_argument("--repo", type=Path, default=Path(__file__).resolve().parents[1])
+    parser.add_argument("--no-run", action="store_true", help="only rebuild fingerprint.json from OUT_DIR's runs")
     args = parser.parse_args()
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -79,7 +81,8 @@ def main() -> int:
 
     def run(*command: str) -> None:
         print("$ python", " ".join(command), flush=True)
-        subprocess.run([sys.executable, *command], cwd=args.repo, env=env, check=True)
+        if not args.no_run:
+            subprocess.run([sys.executable, *command], cwd=args.repo, env=env, check=True)
 
     builtins = ["--policy", "pdm-closed", "--policy", "idm", "--policy", "constant-velocity"]
     run("-m", "envs.evaluate", *builtins, "--episodes", "5", "--out", str(out), "--name", "closed_loop")
@@ -107,7 +110,8 @@ def main() -> int:
         }
         if (run_dir / "history.json").exists():
             fingerprint[name]["history"] = without_wall_clock(json.loads((run_dir / "history.json").read_text()))
-    (out / "fingerprint.json").write_text(json.dumps(fingerprint, indent=1, sort_keys=True, default=str))
+    text = json.dumps(fingerprint, indent=1, sort_keys=True, default=str).replace(str(out), "<OUT>")
+    (out / "fingerprint.json").write_text(text)
     print(f"wrote {out / 'fingerprint.json'}")
     return 0
 

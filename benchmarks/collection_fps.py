@@ -22,11 +22,12 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rl_veteranad.common.config import load_yaml, merge  # noqa: E402
+from rl_veteranad.common.config import load_typed  # noqa: E402
 from policies.baselines import PLAN_TIMES  # noqa: E402
 from policies.veteranad_actor import make_actor_critic  # noqa: E402
 from rl_veteranad.model.planners import model_from_checkpoint  # noqa: E402
 from rl_veteranad.ppo_utils import make_collector  # noqa: E402
+from rl_veteranad.run_configs import PPOConfig  # noqa: E402
 
 
 class ConstantVelocityPlan(nn.Module):
@@ -41,7 +42,7 @@ class ConstantVelocityPlan(nn.Module):
         return torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], dim=-1)
 
 
-def frames_per_second(cfg: dict, policy, batches: int) -> float:
+def frames_per_second(cfg: PPOConfig, policy, batches: int) -> float:
     collector = make_collector(cfg, policy)
     try:
         stream = iter(collector)
@@ -63,16 +64,16 @@ def main() -> None:
         parser.error(f"{args.checkpoint} does not exist; make it with python -m rl_veteranad.pretrain or pass "
                      "--checkpoint")
     torch.set_num_threads(1)
-    base = load_yaml("ppo.yaml")
+    base = load_typed(PPOConfig, "ppo.yaml")
     actor, _ = make_actor_critic(model_from_checkpoint(args.checkpoint), base)
     policies = {"VeteranAD actor (tiny)": actor,
                 "constant velocity": TensorDictModule(ConstantVelocityPlan(), ["ego_status"], ["action"])}
-    print(f"scenarios {base['scenarios']}, {args.frames} frames per batch, {args.batches} timed batches\n")
+    print(f"scenarios {base.scenarios}, {args.frames} frames per batch, {args.batches} timed batches\n")
     print("| policy | workers | frames/s | speed-up 1 -> 2 workers |\n|---|---:|---:|---:|")
     for name, policy in policies.items():
         fps = {}
         for workers in (1, 2):
-            cfg = merge(base, {"collector": {"workers": workers, "frames_per_batch": args.frames}})
+            cfg = load_typed(PPOConfig, "ppo.yaml", {"collector": {"workers": workers, "frames_per_batch": args.frames}})
             fps[workers] = frames_per_second(cfg, policy, args.batches)
             speedup = f"{fps[2] / fps[1]:.2f}x" if workers == 2 else ""
             print(f"| {name} | {workers} | {fps[workers]:.1f} | {speedup} |", flush=True)

@@ -1,5 +1,6 @@
 # PPO fine-tuning of the pretrained VeteranAD planner in closed loop (DESIGN.md section 7; issue #6).
 # These defaults are the run the README reports: 64 x 1024 = 65,536 env steps (plans at 2 Hz), ~1 h on two CPU cores.
+# Every key is typed and checked at start-up (rl_veteranad/run_configs.py: PPOConfig).
 
 actor:                        # packed action (mode k, refinement delta): plan = P_f[k] + delta
   temperature: 1.0            # k ~ Categorical(S_f / temperature); -> 0 is the pretrained argmax mode
@@ -15,10 +16,11 @@ run_dir: runs/ppo             # checkpoints (last.pt, best.pt), logs (CSV + Tens
 model: tiny                   # configs/model/<name>.yaml; the --init checkpoint must have been trained with it
 anchors: null                 # null: the --init checkpoint's anchors; or a file (data/demos/anchors.pt) they must equal
 scenarios: [highway, merge, roundabout, intersection]   # the training mix, round-robin over the workers
-reward_form: pdms             # env reward.form: pdms | progress
-plan_invalid: clip            # env plan.invalid: clip absurd exploratory plans instead of raising (raise | clip)
-env: {}                       # any other env-config overrides (configs/env/*.yaml keys, e.g. {duration: 20}), for
-                              # training and evaluation; compute_labels is false unless set here (no aux losses yet)
+env:                          # env-config overrides (any configs/env/*.yaml key, e.g. env.duration=20), for training
+                              # and evaluation; checked against the env's own config at start-up
+  reward: {form: pdms}        # the step reward: pdms (weighted PDMS sub-scores) | progress (CaRL-style)
+  plan: {invalid: clip}       # clip absurd exploratory plans instead of raising (raise | clip)
+  compute_labels: false       # BEV / box labels: no auxiliary loss reads them during PPO yet
 iterations: 64                # collect -> GAE -> update cycles
 seed: 0                       # torch seed and env seeds, re-derived every iteration (resume reproduces them)
 threads: 2                    # torch CPU threads of the learner

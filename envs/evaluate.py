@@ -42,10 +42,11 @@ from envs.rollout import episode_tasks, run_episodes
 from envs.scenarios import SCENARIOS, resolve_env_configs
 from envs.video import write_videos
 from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
-from rl_veteranad.common.config import load_yaml, merge, parse_overrides
+from rl_veteranad.common.config import load_typed, merge, parse_overrides
 from rl_veteranad.common.files import git_revision, run_name, write_atomic
 from rl_veteranad.open_loop_metrics import (check_open_loop_policy, frame_plans, open_loop_benchmark, open_loop_csv,
                                             open_loop_markdown, open_loop_summary, open_loop_test_set)
+from rl_veteranad.run_configs import EvalConfig
 
 
 def check_policies_fit(policies: dict[str, object], observation_spaces: dict, env_configs: dict[str, dict]) -> None:
@@ -76,7 +77,7 @@ def episodes_csv(records: list[EpisodeRecord]) -> str:
 
 
 # ---------------------------------------------------------------------- main
-def build_parser(defaults: dict) -> argparse.ArgumentParser:
+def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m envs.evaluate",
         description="Closed-loop benchmark: RC, DS, SR, collisions, comfort, per-step PDMS and latency "
@@ -92,14 +93,14 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
                         help="a pretrain or ppo checkpoint to evaluate (deterministic: argmax mode, mean "
                              "refinement), shown by its path; repeatable, and usable with --policy; needs the "
                              "camera rig the model was trained on (the env default)")
-    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=defaults["scenarios"],
+    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=defaults.scenarios,
                         help="scenarios to drive (default: %(default)s)")
-    parser.add_argument("--episodes", type=int, default=defaults["episodes"],
+    parser.add_argument("--episodes", type=int, default=defaults.episodes,
                         help="episodes per scenario, the first seeds of the split (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=defaults["workers"],
+    parser.add_argument("--workers", type=int, default=defaults.workers,
                         help="worker processes; 1 runs in-process (default: %(default)s)")
-    parser.add_argument("--split", default=defaults["split"], help="seed split (default: %(default)s)")
-    parser.add_argument("--out", default=defaults["out"], help="parent of the run directory (default: %(default)s)")
+    parser.add_argument("--split", default=defaults.split, help="seed split (default: %(default)s)")
+    parser.add_argument("--out", default=defaults.out, help="parent of the run directory (default: %(default)s)")
     parser.add_argument("--name", help="run directory name (default: the policy names or checkpoint paths "
                                        "joined by '-vs-', '/' as '_')")
     parser.add_argument("--video", type=int, default=0, metavar="N",
@@ -107,23 +108,23 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
                              "GIFs in <run>/videos/, after the benchmark, in this process (envs.video)")
     parser.add_argument("--plots", action="store_true",
                         help="also draw the comparison and sub-score bar charts into <run>/plots/ (envs.plots)")
-    parser.add_argument("--mode", choices=("closed-loop", "open-loop"), default=defaults["mode"],
+    parser.add_argument("--mode", choices=("closed-loop", "open-loop"), default=defaults.mode,
                         help="closed-loop: drive the episodes; open-loop: score one plan per stored frame of "
                              "PDM-Closed's drives on the split's seeds, non-reactively (NAVSIM's way): NC, DAC, "
                              "TTC, C, EP, PDMS and L2 at 1-4 s (default: %(default)s)")
-    parser.add_argument("--open-loop-data", default=defaults["open_loop"]["data"], metavar="DIR",
+    parser.add_argument("--open-loop-data", default=defaults.open_loop.data, metavar="DIR",
                         help="open-loop mode: where the stored frames are (made there once if missing; "
                              "default: %(default)s)")
-    parser.add_argument("--open-loop-episodes", type=int, default=defaults["open_loop"]["episodes"], metavar="N",
+    parser.add_argument("--open-loop-episodes", type=int, default=defaults.open_loop.episodes, metavar="N",
                         help="open-loop mode: stored expert episodes per scenario, the first seeds of the split "
                              "(default: %(default)s)")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value",
                         help=f"env-config overrides for every scenario, on top of configs/eval.yaml's env section "
-                             f"{defaults['env']} (e.g. duration=10 reward.form=progress)")
+                             f"{defaults.env} (e.g. duration=10 reward.form=progress)")
     return parser
 
 
-def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.ArgumentParser,
+def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argparse.ArgumentParser,
                   labels: dict[str, str], name: str, command: list[str]) -> None:
     """--mode open-loop, the navtest analogue: every policy plans once per stored frame, each plan is scored
     non-reactively (``envs.open_loop``, EP against PDM-Closed's plan at the frame); results per scenario and
@@ -137,7 +138,7 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
         for spec in args.policies:  # before any frame is made
             check_open_loop_policy(spec)
         policies = {spec: make_policy(spec) for spec in args.policies}
-        env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
+        env_overrides = merge(defaults.env, parse_overrides(args.overrides), strict=False)
         observation_spaces: dict = {}
         env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
         check_policies_fit(policies, observation_spaces, env_configs)
@@ -174,7 +175,7 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = load_yaml("eval.yaml")
+    defaults = load_typed(EvalConfig, "eval.yaml")
     parser = build_parser(defaults)
     args = parser.parse_intermixed_args(argv)  # intermixed: overrides may sit between flags
     if not args.policies:
@@ -195,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
     # everything that can be wrong with the input is checked before the first episode
     try:
         policies = {spec: make_policy(spec) for spec in args.policies}  # a checkpoint is loaded (validated) here
-        env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
+        env_overrides = merge(defaults.env, parse_overrides(args.overrides), strict=False)
         observation_spaces: dict = {}
         env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
         check_policies_fit(policies, observation_spaces, env_configs)

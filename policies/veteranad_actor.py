@@ -45,7 +45,7 @@ ratio); frame by frame it is bit-exact (tests/test_veteranad_actor.py).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -57,7 +57,7 @@ from torch.distributions import Categorical, Distribution, constraints
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
 from rl_veteranad.common.checkpoint import CheckpointError
-from rl_veteranad.common.config import load_yaml
+from rl_veteranad.common.config import ConfigError, from_dict, load_yaml
 
 PACKED_KEY = "packed_action"
 ACTION_KEY = "action"
@@ -77,20 +77,20 @@ class ActionError(ValueError):
 class ActorConfig:
     temperature: float = 1.0                 # mode logits are S_f / temperature
     init_sigma: float = 0.3                  # initial std of u (pre-tanh, in units of delta_max)
-    delta_max: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] bound on x, y, heading
+    delta_max: float | list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] on x, y, heading
     refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
 
     def __post_init__(self):
         if not self.temperature > 0:
-            raise ValueError(f"actor.temperature must be > 0, got {self.temperature}")
+            raise ConfigError(f"actor.temperature must be > 0, got {self.temperature}")
         if not self.init_sigma > 0:
-            raise ValueError(f"actor.init_sigma must be > 0, got {self.init_sigma}")
+            raise ConfigError(f"actor.init_sigma must be > 0, got {self.init_sigma}")
         if isinstance(self.delta_max, (int, float)):
             self.delta_max = [float(self.delta_max)] * 3
         if len(self.delta_max) != 3 or not all(d > 0 for d in self.delta_max):
-            raise ValueError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
+            raise ConfigError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
         if self.refinement_hidden < 0:
-            raise ValueError(f"actor.refinement_hidden must be >= 0, got {self.refinement_hidden}")
+            raise ConfigError(f"actor.refinement_hidden must be >= 0, got {self.refinement_hidden}")
 
 
 @dataclass
@@ -99,23 +99,17 @@ class CriticConfig:
 
     def __post_init__(self):
         if self.hidden <= 0:
-            raise ValueError(f"critic.hidden must be > 0, got {self.hidden}")
+            raise ConfigError(f"critic.hidden must be > 0, got {self.hidden}")
 
 
-def load_policy_config(config: str | Path | dict | None = None) -> tuple[ActorConfig, CriticConfig]:
-    """The ``actor:`` and ``critic:`` sections of configs/ppo.yaml (a path, a mapping, or None for defaults)."""
-    if config is None:
-        data: dict[str, Any] = {}
-    elif isinstance(config, dict):
-        data = config
-    else:
-        data = load_yaml(Path(config))
-    actor, critic = dict(data.get("actor") or {}), dict(data.get("critic") or {})
-    for name, section, cls in (("actor", actor, ActorConfig), ("critic", critic, CriticConfig)):
-        unknown = sorted(set(section) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"unknown {name} keys {unknown}; known: {sorted(cls.__dataclass_fields__)}")
-    return ActorConfig(**actor), CriticConfig(**critic)
+def load_policy_config(config: Any = None) -> tuple[ActorConfig, CriticConfig]:
+    """The ``actor:`` and ``critic:`` sections of a PPO config: a typed config (rl_veteranad.run_configs), a YAML
+    path, a plain mapping (a checkpoint's saved config; keys it lacks take the defaults), or None for defaults."""
+    if isinstance(getattr(config, "actor", None), ActorConfig):
+        return config.actor, config.critic
+    data = load_yaml(Path(config)) if isinstance(config, (str, Path)) else (config or {})
+    return tuple(from_dict(cls, {**asdict(cls()), **(data.get(name) or {})}, name)
+                 for name, cls in (("actor", ActorConfig), ("critic", CriticConfig)))
 
 
 # ------------------------------------------------------------------ the distribution
@@ -207,6 +201,11 @@ class AnchoredModeRefinement(Distribution):
     @property
     def mode(self):
         return self.deterministic_sample
+
+    def mean_plan(self) -> torch.Tensor:
+        """The argmax mode's plan with the mean refinement, P_f[k] + delta_max tanh(mu_k) (..., T, 3), differentiable
+        in P_f and mu (``deterministic_sample`` detaches the refinement): what a BC regularization pulls on."""
+        return self._gather(self.mode_plans + self.delta_max * torch.tanh(self.delta_loc), self.mode_logits.argmax(-1))
 
     @property
     def mean(self):

@@ -1,18 +1,22 @@
-"""What the training command lines share: config + overrides parsing, Ctrl-C handling, provenance."""
+"""What the training command lines share: the typed config with its overrides, the run directory (checkpoints,
+config, provenance, logs), and Ctrl-C handling."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import signal
+import sys
+from pathlib import Path
+from typing import Any
 
+import yaml
+from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from rl_veteranad.common.config import ConfigError, load_yaml, merge, parse_overrides
-
-
-def load_config(path: str, overrides: list[str]) -> dict:
-    """configs/<path> with ``key.sub=value`` overrides; an unknown key is a ConfigError."""
-    return merge(load_yaml(path), parse_overrides(overrides), strict=True)
+from rl_veteranad.common.config import ConfigError, as_plain_data, load_typed
+from rl_veteranad.common.files import git_revision
 
 
 def config_parser(prog: str, description: str, default_config: str, examples: str) -> argparse.ArgumentParser:
@@ -26,13 +30,45 @@ def config_parser(prog: str, description: str, default_config: str, examples: st
     return parser
 
 
-def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None) -> tuple[argparse.Namespace, dict]:
-    """The arguments and the resolved config; a bad override is one parser error (exit 2)."""
+def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None, cls: type) -> tuple[argparse.Namespace, Any]:
+    """The arguments and the typed config (``cls``, rl_veteranad.run_configs); a misspelt, mistyped or out-of-range
+    key is one parser error (exit 2) before any work."""
     args = parser.parse_args(argv)
     try:
-        return args, load_config(args.config, args.overrides)
+        return args, load_typed(cls, args.config, args.overrides)
     except ConfigError as error:
         parser.error(str(error))
+
+
+class RunDirectory:
+    """A training run's directory: ``last.pt`` / ``best.pt``, ``config.yaml``, ``run.json`` (command, git revision,
+    provenance), CSV and TensorBoard logs.  A directory that holds a run is refused unless resuming."""
+
+    def __init__(self, path: str | Path, resume: bool, parser: argparse.ArgumentParser):
+        self.path = Path(path)
+        self.last, self.best = self.path / "last.pt", self.path / "best.pt"
+        if not resume and self.last.exists():
+            parser.error(f"{self.path} already holds a run (last.pt); pass --resume to continue it, or run_dir=... "
+                         "for a new one")
+        self.loggers: list = []
+
+    def start(self, config, module: str, argv: list[str] | None, **provenance) -> None:
+        """Write the resolved config and the provenance, open the loggers."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        with open(self.path / "config.yaml", "w") as f:
+            yaml.safe_dump(as_plain_data(config), f, sort_keys=False)
+        with open(self.path / "run.json", "w") as f:
+            json.dump({"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
+                       "git_revision": git_revision(), **provenance}, f, indent=2, default=str)
+        self.loggers = [CSVLogger("logs", log_dir=str(self.path)), TensorboardLogger("tensorboard",
+                                                                                      log_dir=str(self.path))]
+
+    def log(self, values: dict[str, Any], step: int) -> None:
+        """Every finite number of ``values`` as a scalar at ``step`` (a metric undefined this time is left out)."""
+        for logger in self.loggers:
+            for name, value in values.items():
+                if isinstance(value, (int, float)) and not math.isnan(value):
+                    logger.log_scalar(name, float(value), step=step)
 
 
 class StopRequest:

@@ -8,12 +8,14 @@
     python -m rl_veteranad.ppo --init scratch model=agents_mlp anchors=data/demos/anchors.pt \
         regularization.kind=none env.cameras=null run_dir=runs/ppo_mlp     # baseline: MLP on privileged agents
 
-``model=agents_mlp`` (configs/model/agents_mlp.yaml) swaps the planner for AgentsMLP (rl_veteranad/model/agents_mlp.py) under
-the same actor distribution, critic and loop; it reads ``agents`` and ``ego_status`` only, so ``env.cameras=null``
-(any key under the free-form ``env`` section is accepted) skips rendering.  The checkpoints record the planner
+``model=agents_mlp`` (configs/model/agents_mlp.yaml) swaps the planner for AgentsMLP (rl_veteranad/model/agents_mlp.py)
+under the same actor distribution, critic and loop; it reads ``agents`` and ``ego_status`` only, so
+``env.cameras=null`` (the ``env`` section takes any env-config key, checked against the env's config at start-up)
+skips rendering.  The checkpoints record the planner
 (``planner``), and ``python -m envs.evaluate --checkpoint runs/ppo_mlp/best.pt`` drives it in any env.
 
-A thin loop over library parts (construction in rl_veteranad/ppo_utils.py): a torchrl collector over the
+The loop and the update read top to bottom below, over parts that rl_veteranad/ppo_utils.py's ``make_*`` build
+from the typed config (rl_veteranad/run_configs.py, checked whole before any work): a torchrl collector over the
 scenario mix samples the packed-action actor; GAE (bootstrapping through ("next", "terminated") only, so a
 truncated episode keeps its V(next)) gives advantages and value targets; ClipPPOLoss with normalized advantages
 runs minibatch epochs with gradient clipping and a linearly decaying learning rate, plus a KL (or BC) term
@@ -29,42 +31,41 @@ same optimizer state, schedule and iteration.  Every iteration re-seeds torch an
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
 import torch
-import yaml
-from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from rl_veteranad.common.config import ConfigError
-from rl_veteranad.model.planners import build_planner, check_planner_matches
 from policies.veteranad_actor import add_next_scene_features
+from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from rl_veteranad.cli import StopRequest, config_parser, parse_config
-from rl_veteranad.common.files import git_revision
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.ppo_utils import (
     add_frozen_targets,
     batch_statistics,
-    build_policy_for_resume,
-    build_policy_from_init,
-    build_policy_from_scratch,
+    check_env_overrides,
+    check_ray_installed,
     evaluate_closed_loop,
     freeze_encoder,
-    frozen_copy,
-    load_anchors_file,
     make_collector,
+    make_frozen_policy,
     make_loss,
     make_optimizer,
-    policy_state,
-    ppo_update,
+    make_policy_for_resume,
+    make_policy_from_init,
+    make_policy_from_scratch,
+    ppo_checkpoint,
+    reference_state,
+    regularization,
     restart_episodes,
-    unique_trainable,
+    trainable_parameters,
 )
+from rl_veteranad.run_configs import PPOConfig
 
 EVAL_KEYS = ("pdms", "at_fault_collision_rate", "ds", "rc", "nc", "dac", "ep", "ttc", "comfort")
+UPDATE_KEYS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
 
 
 def plot_learning_curve(history: list[dict], evals: list[dict], path: Path) -> None:
@@ -96,151 +97,157 @@ def main(argv: list[str] | None = None) -> int:
                            "iterations=3 collector.workers=2 regularization.kind=bc loss.clip_epsilon=0.1")
     parser.add_argument("--init", help="the checkpoint to fine-tune (kind pretrain or ppo), e.g. runs/pretrain/best.pt; "
                         "or 'scratch' for a randomly initialized planner (model=...) on the anchors=... file")
-    args, cfg = parse_config(parser, argv)
+    args, cfg = parse_config(parser, argv, PPOConfig)
     if not args.resume and not args.init:
         parser.error("pass --init <checkpoint> (e.g. runs/pretrain/best.pt), or --resume")
-    run_dir = Path(cfg["run_dir"])
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
-    torch.set_num_threads(cfg["threads"])
-    torch.manual_seed(cfg["seed"])
+    if args.init == "scratch" and not args.resume and cfg.regularization.kind != "none":
+        parser.error("--init scratch has no pretrained policy to regularize toward: pass regularization.kind=none")
+    try:
+        check_env_overrides(cfg)
+        check_ray_installed(cfg)
+    except ConfigError as error:
+        parser.error(str(error))
+    run = RunDirectory(cfg.run_dir, args.resume, parser)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
 
-    # ---------------------------------------------------------------- policy, reference, optimizer
+    # ---------------------------------------------------------------- policy, frozen reference, loss, optimizer
     iteration, frames, best, resumed = 0, 0, float("-inf"), None
     try:
         if args.resume:
-            resumed = load_checkpoint(last_path, kind="ppo")
-            model, actor, critic = build_policy_for_resume(cfg, resumed)
-            anchors = resumed["anchors"] if cfg["anchors"] is None else load_anchors_file(cfg["anchors"])
-            check_planner_matches(resumed, build_planner(cfg["model"], anchors), str(last_path))
+            resumed = load_checkpoint(run.last, kind="ppo")
+            model, actor, critic = make_policy_for_resume(cfg, resumed, str(run.last))
             reference = resumed["reference"]
         else:
-            if last_path.exists():
-                parser.error(f"{run_dir} already holds a run (last.pt); pass --resume to continue it, or "
-                             "run_dir=... for a new one")
             if args.init == "scratch":
-                if cfg["regularization"]["kind"] != "none":
-                    parser.error("--init scratch has no pretrained policy to regularize toward: pass "
-                                 "regularization.kind=none")
-                model, actor, critic = build_policy_from_scratch(cfg)
+                model, actor, critic = make_policy_from_scratch(cfg)
             else:
-                model, actor, critic, _ = build_policy_from_init(cfg, args.init)
-            # a copy: state_dict() shares storage with the parameters the updates move in place
-            reference = {"init": str(args.init), "model_state": {k: v.detach().cpu().clone()
-                                                                 for k, v in model.state_dict().items()},
-                         **policy_state(actor, critic)}
+                model, actor, critic = make_policy_from_init(cfg, args.init)
+            reference = reference_state(args.init, model, actor, critic)
     except (CheckpointError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    # the frozen pretrained policy: the initial actor (kept in the checkpoints, so a resumed run has it too)
-    frozen = frozen_copy(actor)
-    frozen_params = frozen.module[0].module
-    frozen_params.model.load_state_dict(reference["model_state"])
-    frozen_params.load_state_dict(reference["actor_state"], strict=False)
-    if cfg["optim"]["freeze_encoder"]:
+    frozen = make_frozen_policy(actor, reference)  # the initial policy, which the regularization pulls toward
+    if cfg.optim.freeze_encoder:
         freeze_encoder(model)
-    params = unique_trainable(actor, critic)
+    params = trainable_parameters(actor, critic)
     optimizer, scheduler = make_optimizer(cfg, params)
-    loss, gae = make_loss(cfg, actor, critic)
+    loss_module, gae = make_loss(cfg, actor, critic)
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer_state"])
         scheduler.load_state_dict(resumed["scheduler_state"])
         iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val_pdms"]
-        print(f"resuming {last_path}: iteration {iteration}, {frames} frames")
-    try:
-        collector = make_collector(cfg, actor)
-    except ConfigError as error:
-        parser.error(str(error))
+        print(f"resuming {run.last}: iteration {iteration}, {frames} frames")
+    collector = make_collector(cfg, actor)
     collector.update_policy_weights_()  # RayCollector sets up its weight sync on the first call
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "config.yaml", "w") as f:
-        yaml.safe_dump(cfg, f, sort_keys=False)
-    with open(run_dir / "run.json", "w") as f:
-        json.dump({"command": ["python", "-m", "rl_veteranad.ppo", *(sys.argv[1:] if argv is None else argv)],
-                   "git_revision": git_revision(), "init": reference["init"]}, f, indent=2)
-    loggers = [CSVLogger("logs", log_dir=str(run_dir)), TensorboardLogger("tensorboard", log_dir=str(run_dir))]
-    history_path = run_dir / "history.json"
+    run.start(cfg, "rl_veteranad.ppo", argv, init=reference["init"])
+    history_path = run.path / "history.json"
     history = json.loads(history_path.read_text()) if resumed is not None and history_path.exists() else {
         "train": [], "val": []}
 
-    def log(values: dict, step: int) -> None:
-        for logger in loggers:
-            for name, value in values.items():
-                if isinstance(value, (int, float)) and not math.isnan(value):
-                    logger.log_scalar(name, float(value), step=step)
-
-    def checkpoint_now(val=None) -> dict:
-        return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
-                "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
-                "anchors": model.anchors.cpu().clone(), **policy_state(actor, critic),
-                "optimizer_state": optimizer.state_dict(), "scheduler_state": scheduler.state_dict(),
-                "iteration": iteration, "frames": frames, "best_val_pdms": best, "reference": reference,
-                "config": cfg, **({"val_metrics": val} if val is not None else {})}
-
     # ---------------------------------------------------------------- the loop
-    def validate() -> dict:
-        """Val closed-loop metrics of the deterministic actor now; best.pt when its PDMS beats every earlier one."""
-        nonlocal best
-        val = evaluate_closed_loop(cfg, actor)
-        log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None}, frames)
-        overall = val["overall"]
-        history["val"].append({"iteration": iteration, "frames": frames, **{k: overall[k] for k in EVAL_KEYS}})
-        improved = overall["pdms"] is not None and overall["pdms"] > best
-        if improved:
-            best = overall["pdms"]
-            save_checkpoint(best_path, checkpoint_now(val))
-        tqdm.write(f"iteration {iteration}: val closed-loop PDMS {overall['pdms']:.3f}, DS {overall['ds']:.3f}, "
-                   f"at-fault {overall['at_fault_collision_rate']:.0%}{' (best)' if improved else ''}")
-        return val
-
     val: dict = {}
-    bar = tqdm(total=cfg["iterations"], initial=iteration, desc="ppo", unit="it")
+    start_iteration = iteration
+    bar = tqdm(total=cfg.iterations, initial=iteration, desc="ppo", unit="it")
     try:
         with StopRequest() as stop:
-            if iteration == 0:  # the initial policy is the first candidate: best.pt is never worse on val than it
-                val = validate()
             stream = iter(collector)
-            while iteration < cfg["iterations"]:
-                seed = cfg["seed"] + iteration
-                torch.manual_seed(seed)
-                if cfg["collector"]["reset_every_iteration"]:
-                    restart_episodes(collector, cfg["seed"] + 1000 * iteration)
+            while True:
+                # validation: the initial policy (the first candidate, so best.pt is never worse on val than it),
+                # then every eval.every iterations and the last; best.pt when val PDMS beats every earlier one
+                trained = iteration > start_iteration
+                if iteration == 0 or trained and (iteration % cfg.eval.every == 0 or iteration == cfg.iterations):
+                    val = evaluate_closed_loop(cfg, actor)
+                    overall = val["overall"]
+                    run.log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None},
+                            frames)
+                    history["val"].append({"iteration": iteration, "frames": frames,
+                                           **{k: overall[k] for k in EVAL_KEYS}})
+                    improved = overall["pdms"] is not None and overall["pdms"] > best
+                    if improved:
+                        best = overall["pdms"]
+                        save_checkpoint(run.best, ppo_checkpoint(cfg, model, actor, critic, optimizer, scheduler,
+                                                                 reference, iteration, frames, best, val))
+                    tqdm.write(f"iteration {iteration}: val closed-loop PDMS {overall['pdms']:.3f}, DS "
+                               f"{overall['ds']:.3f}, at-fault {overall['at_fault_collision_rate']:.0%}"
+                               f"{' (best)' if improved else ''}")
+                if trained:
+                    save_checkpoint(run.last, ppo_checkpoint(cfg, model, actor, critic, optimizer, scheduler,
+                                                             reference, iteration, frames, best, val or None))
+                    history_path.write_text(json.dumps(history, indent=1))
+                    if stop.requested and iteration < cfg.iterations:
+                        print(f"saved {run.last} at iteration {iteration}; continue with --resume")
+                        return 130
+                if iteration == cfg.iterations:
+                    break
+
+                # collection, every iteration re-seeded from seed + iteration (a resumed run repeats)
+                torch.manual_seed(cfg.seed + iteration)
+                if cfg.collector.reset_every_iteration:
+                    restart_episodes(collector, cfg.seed + 1000 * iteration)
                 t0 = time.perf_counter()
                 batch = next(stream)
                 collect_s = time.perf_counter() - t0
-                critic_only = iteration < cfg["optim"]["critic_warmup_iterations"]
+
+                # advantages, value targets and the frozen policy's targets, once per batch
+                critic_only = iteration < cfg.optim.critic_warmup_iterations
                 with torch.no_grad():
                     add_next_scene_features(batch, actor)
                     gae(batch)
                     if not critic_only:
-                        add_frozen_targets(cfg["regularization"]["kind"], frozen, batch)
+                        add_frozen_targets(cfg.regularization.kind, frozen, batch)
                 stats = batch_statistics(batch)
+
+                # the update: epochs x minibatches of the clipped objective + value loss + entropy + regularization
                 t1 = time.perf_counter()
-                stats |= ppo_update(cfg, batch, loss, optimizer, scheduler, params, critic_only)
+                flat = batch.reshape(-1)
+                size = min(cfg.optim.minibatch_size, flat.numel())
+                regularize = cfg.regularization.kind != "none" and cfg.regularization.coef > 0
+                sums: dict[str, float] = {}
+                count = 0
+                for _ in range(cfg.optim.epochs):
+                    order = torch.randperm(flat.numel())
+                    for start in range(0, flat.numel() - size + 1, size):
+                        minibatch = flat[order[start:start + size]].clone()
+                        reg = torch.zeros(())
+                        if critic_only:  # critic warm-up: the value loss alone, without running the actor
+                            total = loss_module.loss_critic(minibatch)[0].mean()
+                            out = {"loss_critic": total.detach(), "kl_approx": 0.0, "clip_fraction": 0.0}
+                        else:
+                            out = loss_module(minibatch)
+                            total = out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]
+                            if regularize:
+                                reg = regularization(cfg.regularization.kind, loss_module, minibatch)
+                                total = total + cfg.regularization.coef * reg
+                        optimizer.zero_grad(set_to_none=True)
+                        total.backward()
+                        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
+                        optimizer.step()
+                        scheduler.step()
+                        values = {k: out[k] for k in UPDATE_KEYS if k in out} | {
+                            f"reg_{cfg.regularization.kind}": reg.detach(), "grad_norm": grad_norm}
+                        for k, v in values.items():
+                            sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
+                        count += 1
                 collector.update_policy_weights_()
+
                 iteration, frames = iteration + 1, frames + batch.numel()
+                stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0]}
                 stats |= {"frames": frames, "critic_only": float(critic_only),
                           "collect_fps": batch.numel() / collect_s,
                           "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1}
-                log({f"train/{k}": v for k, v in stats.items()}, frames)
+                run.log({f"train/{k}": v for k, v in stats.items()}, frames)
                 history["train"].append({"iteration": iteration, **stats})
                 bar.update()
-                bar.set_postfix(pdms=f"{stats['pdms']:.3f}", kl=f"{stats['kl_approx']:.2g}",
-                                fps=f"{stats['fps']:.1f}")
-                if iteration % cfg["eval"]["every"] == 0 or iteration == cfg["iterations"]:
-                    val = validate()
-                save_checkpoint(last_path, checkpoint_now(val or None))
-                history_path.write_text(json.dumps(history, indent=1))
-                if stop.requested and iteration < cfg["iterations"]:
-                    print(f"saved {last_path} at iteration {iteration}; continue with --resume")
-                    return 130
+                bar.set_postfix(pdms=f"{stats['pdms']:.3f}", kl=f"{stats['kl_approx']:.2g}", fps=f"{stats['fps']:.1f}")
     finally:
         bar.close()
         collector.shutdown()
-    plot_learning_curve(history["train"], history["val"], run_dir / "learning_curve.png")
+    plot_learning_curve(history["train"], history["val"], run.path / "learning_curve.png")
     summary = {"iterations": iteration, "frames": frames, "best_val_pdms": best, "final_val": val,
                "train_fps": history["train"][-1]["fps"] if history["train"] else None}
-    with open(run_dir / "metrics.json", "w") as f:
+    with open(run.path / "metrics.json", "w") as f:
         json.dump(summary, f, indent=2, default=str)
     print(json.dumps({k: summary[k] for k in ("iterations", "frames", "best_val_pdms", "train_fps")}))
     return 0

@@ -1,9 +1,9 @@
-"""Construction helpers for python -m rl_veteranad.ppo (the loop itself lives in rl_veteranad/ppo.py).
+"""Construction helpers for python -m rl_veteranad.ppo (the loop and the update live in rl_veteranad/ppo.py).
 
-Each helper builds one part from the config (configs/ppo.yaml): the training envs and the collector, the policy
-from an --init checkpoint (refusing a mismatched one), the frozen reference policy, the loss / GAE / optimizer /
-schedule, the regularization toward the frozen policy, the PPO update, the batch statistics and the closed-loop
-evaluation of the deterministic actor.
+Each ``make_*`` builds one part from the typed config (``rl_veteranad.run_configs.PPOConfig``): the training envs
+and the collector, the policy (from an --init checkpoint, from scratch, or from last.pt), the frozen reference
+policy, the loss and GAE, the optimizer and schedule.  Beside them: the frozen policy's regularization targets
+and term, the batch statistics, the checkpoint contents and the closed-loop evaluation of the deterministic actor.
 """
 
 from __future__ import annotations
@@ -21,36 +21,32 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rl_veteranad.common.config import ConfigError, merge
-from envs.rollout import EpisodeRunner, EpisodeTask
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
-from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds
+from envs.rollout import EpisodeRunner, EpisodeTask
+from envs.scenarios import resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
-from rl_veteranad.model.planners import (
-    build_planner,
-    check_planner_matches,
-    planner_from_checkpoint,
-)
-from policies.veteranad_actor import (
-    PACKED_KEY,
-    actor_params,
-    load_heads_state,
-    make_actor_critic,
-    observation_keys,
-)
+from policies.veteranad_actor import PACKED_KEY, actor_params, load_heads_state, make_actor_critic, observation_keys
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
+from rl_veteranad.common.config import ConfigError, as_plain_data, merge
 from rl_veteranad.common.pools import single_threaded
+from rl_veteranad.model.planners import build_planner, check_planner_matches, planner_from_checkpoint
+from rl_veteranad.run_configs import PPOConfig
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
 
 
 # ------------------------------------------------------------------ envs and collector
-def env_overrides(cfg: dict) -> dict:
-    """The training env config: ``env`` overrides with the reward form (and the labels only if needed)."""
-    base = {"reward": {"form": cfg["reward_form"]}, "plan": {"invalid": cfg["plan_invalid"]}, "compute_labels": False}
-    return merge(base, cfg["env"], strict=False)
+def eval_env_overrides(cfg: PPOConfig) -> dict:
+    """The val episodes' env config: the training overrides with the evaluation-only ones over them."""
+    return merge(cfg.env, cfg.eval.env, strict=False)
+
+
+def check_env_overrides(cfg: PPOConfig) -> None:
+    """A bad env override fails here, with the scenario named, before any model is built."""
+    resolve_env_configs(cfg.scenarios, cfg.env)
+    resolve_env_configs(cfg.scenarios, eval_env_overrides(cfg))
 
 
 def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str]):
@@ -73,39 +69,35 @@ def worker_scenarios(scenarios: list[str], workers: int) -> list[list[str]]:
     return [scenarios[i::workers] for i in range(workers)]
 
 
-def make_collector(cfg: dict, actor) -> Collector | MultiSyncCollector:
-    """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several, or
-    torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
-    ccfg = cfg["collector"]
-    unknown = sorted(set(cfg["scenarios"]) - set(SCENARIOS))
-    if unknown or not cfg["scenarios"]:
-        raise ConfigError(f"scenarios must be a non-empty list from {list(SCENARIOS)}, got {cfg['scenarios']}")
-    if ccfg["backend"] == "ray":
+def check_ray_installed(cfg: PPOConfig) -> None:
+    if cfg.collector.backend == "ray":
         try:
-            import ray  # noqa: F401
+            import ray  # noqa: F401  (an optional dependency: pip install .[ray])
         except ImportError:
             raise ConfigError("collector.backend=ray needs the ray package, which is not installed: "
                               "pip install ray / collector.backend=local") from None
-    elif ccfg["backend"] != "local":
-        raise ConfigError(f"collector.backend must be local or ray, got {ccfg['backend']!r}")
-    overrides = env_overrides(cfg)
-    resolve_env_configs(cfg["scenarios"], overrides)  # a bad env override fails here, with the scenario named
-    fns = [functools.partial(make_worker_env, group, overrides, INFO_KEYS)
-           for group in worker_scenarios(list(cfg["scenarios"]), ccfg["workers"])]
-    per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
-    if ccfg["backend"] == "ray":
-        from torchrl.collectors.distributed import RayCollector
 
-        rcfg = ccfg["ray"]
+
+def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
+    """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several, or
+    torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
+    ccfg = cfg.collector
+    fns = [functools.partial(make_worker_env, group, cfg.env, INFO_KEYS)
+           for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]
+    per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
+    if ccfg.backend == "ray":
+        from torchrl.collectors.distributed import RayCollector  # imports ray, an optional dependency
+
+        rcfg = ccfg.ray
         # the workers are CPU actors: torchrl's default remote config asks for a GPU share when CUDA is visible
-        remote = {"num_cpus": rcfg["cpus_per_worker"], "num_gpus": 0, "memory": int(rcfg["memory_gb"] * 2**30)}
+        remote = {"num_cpus": rcfg.cpus_per_worker, "num_gpus": 0, "memory": int(rcfg.memory_gb * 2**30)}
         # torchrl 0.14.1's RayCollector yields nothing for total_frames=-1 (it loops while collected < total)
-        total = ccfg["frames_per_batch"] * cfg["iterations"]
-        return RayCollector(fns, actor, frames_per_batch=ccfg["frames_per_batch"], total_frames=total, sync=True,
+        total = ccfg.frames_per_batch * cfg.iterations
+        return RayCollector(fns, actor, frames_per_batch=ccfg.frames_per_batch, total_frames=total, sync=True,
                             num_collectors=len(fns), collector_kwargs=per_worker, remote_configs=remote,
-                            ray_init_config={"address": rcfg["address"], "num_cpus": rcfg["num_cpus"],
+                            ray_init_config={"address": rcfg.address, "num_cpus": rcfg.num_cpus,
                                              "include_dashboard": False, "log_to_driver": False})
-    common = {"frames_per_batch": ccfg["frames_per_batch"], "total_frames": -1, **per_worker}
+    common = {"frames_per_batch": ccfg.frames_per_batch, "total_frames": -1, **per_worker}
     if len(fns) == 1:
         return Collector(fns[0], actor, **common)
     return MultiSyncCollector(fns, actor, **common)
@@ -119,7 +111,7 @@ def restart_episodes(collector, seed: int) -> None:
     if remote is None:
         collector.reset()
     else:
-        import ray
+        import ray  # only a RayCollector has remote collectors
 
         ray.get([worker.reset.remote() for worker in remote])
 
@@ -134,38 +126,41 @@ def load_anchors_file(path: str | Path) -> torch.Tensor:
     return (data["anchors"] if isinstance(data, dict) else data).float()
 
 
-def build_policy_from_init(cfg: dict, init: str | Path):
+def make_policy_from_init(cfg: PPOConfig, init: str | Path):
     """The planner from the --init checkpoint (kind "pretrain" or "ppo"), refused if its planner, model config or
-    anchors differ from the run's (``model``, ``anchors``); returns (model, actor, critic, init checkpoint)."""
+    anchors differ from the run's (``model``, ``anchors``); returns (model, actor, critic)."""
     checkpoint = load_checkpoint(init)
     if checkpoint["kind"] not in ("pretrain", "ppo"):
         raise CheckpointError(f"--init {init} is a '{checkpoint['kind']}' checkpoint; expected a pretrain or ppo one")
-    anchors = checkpoint["anchors"] if cfg["anchors"] is None else load_anchors_file(cfg["anchors"])
-    model = build_planner(cfg["model"], anchors)
+    anchors = checkpoint["anchors"] if cfg.anchors is None else load_anchors_file(cfg.anchors)
+    model = build_planner(cfg.model, anchors)
     check_planner_matches(checkpoint, model, f"--init {init}")
     model.load_state_dict(checkpoint["model_state"])
     actor, critic = make_actor_critic(model, cfg)
     if checkpoint["kind"] == "ppo":  # a fine-tuned policy: its refinement head, log_std and value head too
         load_policy_state(actor, critic, checkpoint, f"--init {init}")
-    return model, actor, critic, checkpoint
+    return model, actor, critic
 
 
-def build_policy_from_scratch(cfg: dict):
+def make_policy_from_scratch(cfg: PPOConfig):
     """A randomly initialized planner of the ``model`` config (VeteranAD, or AgentsMLP for model=agents_mlp; no
     imitation) on the ``anchors`` file: PPO from scratch; returns (model, actor, critic).  The anchors are the only
     thing it takes from the demonstrations."""
-    if cfg["anchors"] is None:
+    if cfg.anchors is None:
         raise CheckpointError("--init scratch needs the anchors to plan around: pass anchors=data/demos/anchors.pt "
                               "(K-means over the demonstrations, written by rl_veteranad.pretrain)")
-    model = build_planner(cfg["model"], load_anchors_file(cfg["anchors"]))
+    model = build_planner(cfg.model, load_anchors_file(cfg.anchors))
     actor, critic = make_actor_critic(model, cfg)
     return model, actor, critic
 
 
-def build_policy_for_resume(cfg: dict, checkpoint: dict):
+def make_policy_for_resume(cfg: PPOConfig, checkpoint: dict, where: str):
+    """The planner, actor and critic of a ppo checkpoint (last.pt), refused if the run's model or anchors differ."""
     model = planner_from_checkpoint(checkpoint)
     actor, critic = make_actor_critic(model, cfg)
     load_policy_state(actor, critic, checkpoint)
+    anchors = checkpoint["anchors"] if cfg.anchors is None else load_anchors_file(cfg.anchors)
+    check_planner_matches(checkpoint, build_planner(cfg.model, anchors), where)
     return model, actor, critic
 
 
@@ -183,11 +178,22 @@ def load_policy_state(actor, critic, checkpoint: dict, where: str = "the checkpo
     load_heads_state(critic.module, checkpoint, "critic_state", where)
 
 
-def frozen_copy(actor):
-    """The frozen reference policy: a deep copy of the initial actor (its own planner), no gradients."""
+def reference_state(init: str, model: nn.Module, actor, critic) -> dict:
+    """What the frozen reference policy is made of, kept in every checkpoint so a resumed run has it too.
+    The weights are copies: ``state_dict()`` shares storage with the parameters the updates move in place."""
+    return {"init": str(init), "model_state": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+            **policy_state(actor, critic)}
+
+
+def make_frozen_policy(actor, reference: dict):
+    """The frozen reference policy: a deep copy of the actor (its own planner) holding ``reference``'s weights,
+    no gradients."""
     frozen = copy.deepcopy(actor)
     for p in frozen.parameters():
         p.requires_grad_(False)
+    params = actor_params(frozen)
+    params.model.load_state_dict(reference["model_state"])
+    params.load_state_dict(reference["actor_state"], strict=False)
     return frozen.eval()
 
 
@@ -201,7 +207,8 @@ def freeze_encoder(model: nn.Module) -> None:
             p.requires_grad_(False)
 
 
-def unique_trainable(*modules: nn.Module) -> list[nn.Parameter]:
+def trainable_parameters(*modules: nn.Module) -> list[nn.Parameter]:
+    """Each trainable parameter once (the actor and the critic share the planner)."""
     seen, out = set(), []
     for module in modules:
         for p in module.parameters():
@@ -212,35 +219,11 @@ def unique_trainable(*modules: nn.Module) -> list[nn.Parameter]:
 
 
 # ------------------------------------------------------------------ loss, advantage, optimizer
-def make_loss(cfg: dict, actor, critic) -> tuple[RegularizedClipPPOLoss, GAE]:
-    lcfg = cfg["loss"]
-    loss = RegularizedClipPPOLoss(actor, critic, clip_epsilon=lcfg["clip_epsilon"], entropy_coeff=lcfg["entropy_coef"],
-                       critic_coeff=lcfg["critic_coef"], normalize_advantage=True, functional=False)
-    # torchrl's GAE bootstraps through ("next", "terminated") only: a truncated step keeps V(next)
-    gae = GAE(gamma=lcfg["gamma"], lmbda=lcfg["lmbda"], value_network=critic, average_gae=False,
-              deactivate_vmap=True)
-    return loss, gae
-
-
-def updates_per_iteration(cfg: dict) -> int:
-    frames, minibatch = cfg["collector"]["frames_per_batch"], cfg["optim"]["minibatch_size"]
-    return cfg["optim"]["epochs"] * max(frames // minibatch, 1)
-
-
-def make_optimizer(cfg: dict, params: list[nn.Parameter]):
-    ocfg = cfg["optim"]
-    optimizer = torch.optim.Adam(params, lr=ocfg["lr"], eps=1e-5)
-    total = max(cfg["iterations"] * updates_per_iteration(cfg), 1)
-    floor = ocfg["lr_final_fraction"]
-    schedule = (lambda step: max(1.0 - step / total, floor)) if ocfg["lr_schedule"] == "linear" else (lambda step: 1.0)
-    if ocfg["lr_schedule"] not in ("linear", "constant"):
-        raise ConfigError(f"optim.lr_schedule must be linear or constant, got {ocfg['lr_schedule']!r}")
-    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
-
-
 class RegularizedClipPPOLoss(ClipPPOLoss):
-    """ClipPPOLoss that keeps the current distribution and log-prob of the stored packed actions it computed,
-    so the regularization toward the frozen policy needs no second forward of the actor."""
+    """ClipPPOLoss that keeps the current distribution and log-prob of the stored packed actions it computed, so
+    the regularization toward the frozen policy needs no second forward of the actor.  ``_get_cur_log_prob`` is
+    the hook torchrl names for this (its own error message: "implement your own logic in _get_cur_log_prob");
+    ClipPPOLoss has no public accessor for the distribution of its last forward."""
 
     def _get_cur_log_prob(self, tensordict):
         log_prob, dist, is_composite = super()._get_cur_log_prob(tensordict)
@@ -248,12 +231,34 @@ class RegularizedClipPPOLoss(ClipPPOLoss):
         return log_prob, dist, is_composite
 
 
+def make_loss(cfg: PPOConfig, actor, critic) -> tuple[RegularizedClipPPOLoss, GAE]:
+    lcfg = cfg.loss
+    loss = RegularizedClipPPOLoss(actor, critic, clip_epsilon=lcfg.clip_epsilon, entropy_coeff=lcfg.entropy_coef,
+                                  critic_coeff=lcfg.critic_coef, normalize_advantage=True, functional=False)
+    # torchrl's GAE bootstraps through ("next", "terminated") only: a truncated step keeps V(next)
+    gae = GAE(gamma=lcfg.gamma, lmbda=lcfg.lmbda, value_network=critic, average_gae=False, deactivate_vmap=True)
+    return loss, gae
+
+
+def updates_per_iteration(cfg: PPOConfig) -> int:
+    return cfg.optim.epochs * max(cfg.collector.frames_per_batch // cfg.optim.minibatch_size, 1)
+
+
+def make_optimizer(cfg: PPOConfig, params: list[nn.Parameter]):
+    """Adam and its learning-rate schedule (linear decay to lr * lr_final_fraction over all updates, or constant)."""
+    ocfg = cfg.optim
+    optimizer = torch.optim.Adam(params, lr=ocfg.lr, eps=1e-5)
+    total = max(cfg.iterations * updates_per_iteration(cfg), 1)
+    floor = ocfg.lr_final_fraction
+    schedule = (lambda step: max(1.0 - step / total, floor)) if ocfg.lr_schedule == "linear" else (lambda step: 1.0)
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+
+# ------------------------------------------------------------------ regularization toward the frozen policy
 @torch.no_grad()
 def add_frozen_targets(kind: str, frozen, batch: TensorDictBase, chunk: int = 64) -> None:
     """Once per batch: the frozen policy's log-prob of each stored packed action (kl) or its deterministic plan
     (bc), written to ``frozen_log_prob`` / ``frozen_plan``."""
-    if kind not in ("kl", "bc", "none"):
-        raise ConfigError(f"regularization.kind must be kl, bc or none, got {kind!r}")
     if kind == "none":
         return
     flat = batch.reshape(-1)
@@ -279,50 +284,10 @@ def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDic
         current = loss.last_log_prob
         log_r = minibatch["frozen_log_prob"].reshape(current.shape) - current
         return (log_r.exp() - 1 - log_r).mean()
-    dist = loss.last_dist
-    mode = dist.mode_logits.argmax(-1)
-    plan = dist._gather(dist.mode_plans + dist.delta_max * torch.tanh(dist.delta_loc), mode)
-    return (plan - minibatch["frozen_plan"]).abs().mean()
+    return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
 
 
-def ppo_update(cfg: dict, batch: TensorDictBase, loss: RegularizedClipPPOLoss, optimizer, scheduler,
-               params: list[nn.Parameter], critic_only: bool) -> dict[str, float]:
-    """Minibatch epochs over the flattened batch (it already holds the GAE advantage and value target, and the
-    frozen policy's targets of ``add_frozen_targets``)."""
-    ocfg, rcfg = cfg["optim"], cfg["regularization"]
-    flat = batch.reshape(-1)
-    n, size = flat.numel(), min(cfg["optim"]["minibatch_size"], flat.numel())
-    sums: dict[str, float] = {}
-    count = 0
-    for _ in range(ocfg["epochs"]):
-        order = torch.randperm(n)
-        for start in range(0, n - size + 1, size):
-            minibatch = flat[order[start:start + size]].clone()
-            reg = torch.zeros(())
-            if critic_only:  # critic warm-up: the value loss alone, without running the actor
-                total = loss.loss_critic(minibatch)[0].mean()
-                out = {"loss_critic": total.detach(), "kl_approx": 0.0, "clip_fraction": 0.0}
-            else:
-                out = loss(minibatch)
-                total = out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]
-                if rcfg["kind"] != "none" and rcfg["coef"] > 0:
-                    reg = regularization(rcfg["kind"], loss, minibatch)
-                    total = total + rcfg["coef"] * reg
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, ocfg["max_grad_norm"])
-            optimizer.step()
-            scheduler.step()
-            keys = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
-            values = {k: out[k] for k in keys if k in out} | {f"reg_{rcfg['kind']}": reg.detach(),
-                                                               "grad_norm": grad_norm}
-            for k, v in values.items():
-                sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
-            count += 1
-    return {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0]}
-
-
-# ------------------------------------------------------------------ statistics
+# ------------------------------------------------------------------ statistics and checkpoints
 def batch_statistics(batch: TensorDictBase) -> dict[str, float]:
     """Return, sub-score means, collision rate and explained variance of a collected batch (after GAE)."""
     nxt = batch["next"]
@@ -341,17 +306,27 @@ def batch_statistics(batch: TensorDictBase) -> dict[str, float]:
     return stats
 
 
+def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, reference: dict, iteration: int,
+                   frames: int, best: float, val: dict | None = None) -> dict:
+    """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``."""
+    return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
+            "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
+            "anchors": model.anchors.cpu().clone(), **policy_state(actor, critic),
+            "optimizer_state": optimizer.state_dict(), "scheduler_state": scheduler.state_dict(),
+            "iteration": iteration, "frames": frames, "best_val_pdms": best, "reference": reference,
+            "config": as_plain_data(cfg), **({"val_metrics": val} if val is not None else {})}
+
+
 # ------------------------------------------------------------------ closed-loop evaluation
-def evaluate_closed_loop(cfg: dict, actor) -> dict:
+def evaluate_closed_loop(cfg: PPOConfig, actor) -> dict:
     """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds."""
-    ecfg = cfg["eval"]
-    overrides = merge(env_overrides(cfg), ecfg["env"], strict=False)
+    overrides = eval_env_overrides(cfg)
     policy = ActorPolicy(actor)
     runner = EpisodeRunner(overrides, lambda spec: policy)
-    configs = resolve_env_configs(cfg["scenarios"], overrides)
+    configs = resolve_env_configs(cfg.scenarios, overrides)
     records = [runner.run(EpisodeTask("ppo", scenario, seed))
                for scenario, config in configs.items()
-               for seed in scenario_seeds(config, "val", ecfg["episodes"])]
+               for seed in scenario_seeds(config, "val", cfg.eval.episodes)]
     runner.close()
     out = {scenario: aggregate([r for r in records if r.scenario == scenario]) for scenario in configs}
     out["overall"] = aggregate(records)

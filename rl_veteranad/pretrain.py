@@ -23,25 +23,22 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 
 import torch
-import yaml
-from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from rl_veteranad.common.config import ConfigError
 from envs.open_loop import score_dataset
 from policies import make_policy
 from rl_veteranad.anchors import build_anchors
 from rl_veteranad.common.checkpoint import check_matches, load_checkpoint, save_checkpoint
-from rl_veteranad.cli import StopRequest, config_parser, parse_config
-from rl_veteranad.common.files import git_revision
+from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
+from rl_veteranad.common.config import as_plain_data
 from rl_veteranad.data import collect_from_config, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan, frame_plans
+from rl_veteranad.run_configs import PretrainConfig
 
 MODEL_INPUTS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
 
@@ -56,11 +53,11 @@ def targets(batch) -> dict[str, torch.Tensor]:
             "expert_plan": batch["future_plan"]}
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str, parser) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"training.device={name} but no CUDA device is visible; use training.device=cpu or auto")
+        parser.error(f"training.device={name} but no CUDA device is visible; use training.device=cpu or auto")
     return torch.device(name)
 
 
@@ -95,103 +92,87 @@ def baseline_scores(dataset) -> dict[str, dict[str, float]]:
 def main(argv: list[str] | None = None) -> int:
     parser = config_parser("python -m rl_veteranad.pretrain", __doc__.split("\n")[0], "pretrain.yaml",
                            "training.epochs=2 data.train_seeds=8 model=paper")
-    args, cfg = parse_config(parser, argv)
-    train_cfg = cfg["training"]
-    run_dir = Path(cfg["run_dir"])
-    torch.manual_seed(train_cfg["seed"])
-    torch.set_num_threads(train_cfg["threads"])
+    args, cfg = parse_config(parser, argv, PretrainConfig)
+    train_cfg = cfg.training
+    run = RunDirectory(cfg.run_dir, args.resume, parser)
+    device = resolve_device(train_cfg.device, parser)
+    torch.manual_seed(train_cfg.seed)
+    torch.set_num_threads(train_cfg.threads)
 
     # ---------------------------------------------------------------- stage 1: demonstrations
     t0 = time.perf_counter()
-    collection = collect_from_config(cfg["data"])
+    collection = collect_from_config(as_plain_data(cfg.data))
     timings = {"collection_s": time.perf_counter() - t0}
-    train_set = load_dataset(cfg["data"]["root"], "train")
-    val_set = load_dataset(cfg["data"]["root"], "val")
+    train_set = load_dataset(cfg.data.root, "train")
+    val_set = load_dataset(cfg.data.root, "val")
 
     # ---------------------------------------------------------------- stage 2: anchors
     t0 = time.perf_counter()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    anchors = build_anchors(cfg["data"]["root"], cfg["anchors"], run_dir)["anchors"]
+    run.path.mkdir(parents=True, exist_ok=True)
+    anchors = build_anchors(cfg.data.root, as_plain_data(cfg.anchors), run.path)["anchors"]
     timings["anchors_s"] = time.perf_counter() - t0
 
     # ---------------------------------------------------------------- stage 3: imitation
-    model_cfg = load_model_config(cfg["model"])
-    device = resolve_device(train_cfg["device"])
+    model_cfg = load_model_config(cfg.model)
     model = VeteranAD(model_cfg, anchors).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg["lr"], weight_decay=train_cfg["weight_decay"])
-    steps_per_epoch = max(len(train_set) // train_cfg["batch_size"], 1)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=train_cfg["epochs"] * steps_per_epoch)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    steps_per_epoch = max(len(train_set) // train_cfg.batch_size, 1)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=train_cfg.epochs * steps_per_epoch)
     epoch, batch_in_epoch, global_step, best = 0, 0, 0, float("inf")
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
     if args.resume:
-        checkpoint = load_checkpoint(last_path, kind="pretrain")
-        check_matches(checkpoint, model.config, anchors, str(last_path))
+        checkpoint = load_checkpoint(run.last, kind="pretrain")
+        check_matches(checkpoint, model.config, anchors, str(run.last))
         model.load_state_dict(checkpoint["model_state"])
         optimizer.load_state_dict(checkpoint["optimizer_state"])  # onto the parameters' device
         scheduler.load_state_dict(checkpoint["scheduler_state"])
         epoch, batch_in_epoch = checkpoint["epoch"], checkpoint["batch_in_epoch"]
         global_step, best = checkpoint["global_step"], checkpoint["best_val_l2"]
-        print(f"resuming {last_path}: epoch {epoch}, batch {batch_in_epoch}, step {global_step}")
-    elif last_path.exists():
-        parser.error(f"{run_dir} already holds a run (last.pt); pass --resume to continue it, or run_dir=... "
-                     "for a new one")
-
-    with open(run_dir / "config.yaml", "w") as f:
-        yaml.safe_dump(cfg, f, sort_keys=False)
-    with open(run_dir / "run.json", "w") as f:
-        json.dump({"command": ["python", "-m", "rl_veteranad.pretrain", *(sys.argv[1:] if argv is None else argv)],
-                   "git_revision": git_revision(), "train_frames": len(train_set), "val_frames": len(val_set),
-                   "collection": {split: dataclasses.asdict(s) for split, s in collection.items()}},
-                  f, indent=2, default=str)
-    loggers = [CSVLogger("logs", log_dir=str(run_dir)), TensorboardLogger("tensorboard", log_dir=str(run_dir))]
-
-    def log(values: dict[str, float], step: int) -> None:
-        for logger in loggers:
-            for name, value in values.items():
-                logger.log_scalar(name, value, step=step)
+        print(f"resuming {run.last}: epoch {epoch}, batch {batch_in_epoch}, step {global_step}")
+    run.start(cfg, "rl_veteranad.pretrain", argv, train_frames=len(train_set), val_frames=len(val_set),
+              collection={split: dataclasses.asdict(s) for split, s in collection.items()})
 
     def checkpoint_now() -> dict:
         return {"kind": "pretrain", "model_config": model.config,
                 "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
                 "anchors": model.anchors.cpu().clone(), "optimizer_state": optimizer.state_dict(),
                 "scheduler_state": scheduler.state_dict(), "epoch": epoch, "batch_in_epoch": batch_in_epoch,
-                "global_step": global_step, "best_val_l2": best, "config": cfg}
+                "global_step": global_step, "best_val_l2": best, "config": as_plain_data(cfg)}
 
     val: dict[str, float] = {}
     t0 = time.perf_counter()
     model.train()
     with StopRequest() as stop:
-        while epoch < train_cfg["epochs"]:
-            shuffle = torch.Generator().manual_seed(train_cfg["seed"] + epoch)
+        while epoch < train_cfg.epochs:
+            shuffle = torch.Generator().manual_seed(train_cfg.seed + epoch)
             order = torch.randperm(len(train_set), generator=shuffle)
-            bar = tqdm(range(batch_in_epoch, steps_per_epoch), desc=f"epoch {epoch + 1}/{train_cfg['epochs']}",
+            bar = tqdm(range(batch_in_epoch, steps_per_epoch), desc=f"epoch {epoch + 1}/{train_cfg.epochs}",
                        initial=batch_in_epoch, total=steps_per_epoch)
             for batch_in_epoch in bar:
                 if stop.requested:
-                    save_checkpoint(last_path, checkpoint_now())
-                    print(f"saved {last_path} at epoch {epoch}, batch {batch_in_epoch}; continue with --resume")
+                    save_checkpoint(run.last, checkpoint_now())
+                    print(f"saved {run.last} at epoch {epoch}, batch {batch_in_epoch}; continue with --resume")
                     return 130
-                size = train_cfg["batch_size"]
+                size = train_cfg.batch_size
                 batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size]).to(device)
                 losses = veteranad_loss(model(model_inputs(batch)), targets(batch), model_cfg.loss)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg["grad_clip"])
+                torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
                 optimizer.step()
                 scheduler.step()
                 global_step += 1
                 bar.set_postfix(loss=f"{losses['total'].item():.3f}")
-                if global_step % train_cfg["log_every"] == 0:
-                    log({f"train/{k}": v.item() for k, v in losses.items()}
+                if global_step % train_cfg.log_every == 0:
+                    run.log({f"train/{k}": v.item() for k, v in losses.items()}
                         | {"train/lr": scheduler.get_last_lr()[0]}, global_step)
             epoch, batch_in_epoch = epoch + 1, 0
-            val = validate(model, val_set, train_cfg["batch_size"], model_cfg.loss, device)
-            log({f"val/{k}": v for k, v in val.items()}, global_step)
+            val = validate(model, val_set, train_cfg.batch_size, model_cfg.loss, device)
+            run.log({f"val/{k}": v for k, v in val.items()}, global_step)
             improved = val["l2_avg"] < best
             best = min(best, val["l2_avg"])
-            save_checkpoint(last_path, checkpoint_now())
+            save_checkpoint(run.last, checkpoint_now())
             if improved:
-                save_checkpoint(best_path, checkpoint_now() | {"val_metrics": val})
+                save_checkpoint(run.best, checkpoint_now() | {"val_metrics": val})
             tqdm.write(f"epoch {epoch}: val L2 1/2/3/4 s {val['l2_1s']:.2f}/{val['l2_2s']:.2f}/"
                        f"{val['l2_3s']:.2f}/{val['l2_4s']:.2f} m, minADE {val['min_ade']:.2f} m, "
                        f"BEV IoU vehicle {val['iou_vehicle']:.2f}, detection P/R "
@@ -200,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     timings["training_s"] = time.perf_counter() - t0
     summary = {"timings": timings, "train_frames": len(train_set), "val_frames": len(val_set),
                "best_val_l2_avg": best, "final_val": val, "val_baselines": baseline_scores(val_set)}
-    with open(run_dir / "metrics.json", "w") as f:
+    with open(run.path / "metrics.json", "w") as f:
         json.dump(summary, f, indent=2)
     print(json.dumps(summary, indent=2))
     return 0

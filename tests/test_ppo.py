@@ -86,18 +86,18 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
 
 
 def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_path, monkeypatch):
-    update = ppo.ppo_update
+    statistics = ppo.batch_statistics
     handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
 
-    def interrupting_update(*args, **kwargs):
-        signal.raise_signal(signal.SIGINT)  # Ctrl-C during the first iteration's update
-        return update(*args, **kwargs)
+    def interrupting_statistics(*args, **kwargs):
+        signal.raise_signal(signal.SIGINT)  # Ctrl-C during the first iteration, just before its update
+        return statistics(*args, **kwargs)
 
-    monkeypatch.setattr(ppo, "ppo_update", interrupting_update)
+    monkeypatch.setattr(ppo, "batch_statistics", interrupting_statistics)
     assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY]) == 130
     cut = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (cut["iteration"], cut["frames"]) == (1, 16)
-    monkeypatch.setattr(ppo, "ppo_update", update)
+    monkeypatch.setattr(ppo, "batch_statistics", statistics)
     assert signal.getsignal(signal.SIGINT) is handler_before  # the run put Ctrl-C back as it was
 
     assert ppo.main(["--resume", f"run_dir={tmp_path}", *TINY]) == 0

@@ -243,7 +243,7 @@ def test_config_file_and_refusals():
     actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
     assert actor_cfg.temperature > 0 and actor_cfg.init_sigma > 0 and len(actor_cfg.delta_max) == 3
     assert critic_cfg.hidden > 0
-    with pytest.raises(ValueError, match="unknown actor keys"):
+    with pytest.raises(ValueError, match="unknown config key .actor.sigma."):
         load_policy_config({"actor": {"sigma": 0.1}})
     with pytest.raises(ValueError, match="temperature"):
         ActorConfig(temperature=0.0)

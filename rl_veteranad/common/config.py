@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import types
 import typing
 from pathlib import Path
 from typing import Any, Literal
@@ -25,8 +26,8 @@ import yaml
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
-__all__ = ["CONFIG_DIR", "ConfigError", "config_path", "from_dict", "load_config", "load_yaml", "merge",
-           "parse_overrides"]
+__all__ = ["CONFIG_DIR", "ConfigError", "as_plain_data", "config_path", "from_dict", "load_config", "load_typed",
+           "load_yaml", "merge", "merge_typed", "parse_overrides"]
 
 
 class ConfigError(ValueError):
@@ -70,8 +71,20 @@ def load_yaml(name: str | Path, folder: str = "", _chain: tuple[str, ...] = ()) 
     return merge(base, overrides, strict=True, where=f"{path}: ")
 
 
+def _kind(value: Any) -> str | None:
+    """What a value is, as far as an override must match its default: true/false, a number, a list, a mapping."""
+    if isinstance(value, bool):
+        return "true or false"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, (list, dict)):
+        return "a list" if isinstance(value, list) else "a mapping"
+    return None  # strings and null: a name may be replaced by an inline config (cameras), anything may be null
+
+
 def merge(base: dict[str, Any], update: dict[str, Any], *, strict: bool = True, where: str = "") -> dict[str, Any]:
-    """Recursive update; with ``strict`` an unknown key raises ConfigError."""
+    """Recursive update; with ``strict`` an unknown key, or a value of another kind than the key's default (a
+    string for a number, a number for a flag, ...), raises ConfigError."""
     out = copy.deepcopy(base)
     for key, value in update.items():
         path = f"{where}{key}"
@@ -83,6 +96,10 @@ def merge(base: dict[str, Any], update: dict[str, Any], *, strict: bool = True, 
             # an empty mapping in the base is an open one (e.g. env overrides): any key may go in
             out[key] = merge(out[key], value, strict=strict and bool(out[key]), where=f"{path}.")
         else:
+            expected = _kind(out[key])
+            if strict and expected and value is not None and _kind(value) != expected:
+                raise ConfigError(f"config key '{path}' must be {expected} like its default {out[key]!r}, "
+                                  f"got {value!r}")
             out[key] = copy.deepcopy(value)
     return out
 
@@ -112,39 +129,78 @@ def load_config(cls: type, config: Any, folder: str):
     return from_dict(cls, config, folder)
 
 
-def from_dict(cls: type, data: Any, where: str = "config"):
-    """Build dataclass ``cls`` from a plain mapping, refusing unknown, missing and ill-typed keys."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where} must be a mapping with keys {[f.name for f in dataclasses.fields(cls)]}, "
-                          f"got {type(data).__name__}")
+def from_dict(cls: type, data: Any, where: str = ""):
+    """Build dataclass ``cls`` from a plain mapping, refusing unknown, missing and ill-typed keys (``where``: the
+    section's dotted name in messages, "" for a whole file)."""
     names = [f.name for f in dataclasses.fields(cls)]
+    section = where or "the config"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{section} must be a mapping with keys {names}, got {type(data).__name__}")
+    prefix = f"{where}." if where else ""
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ConfigError(f"unknown config key '{where}.{unknown[0]}'{nearest(unknown[0], names)}; "
-                          f"known keys of {where}: {names} (check the spelling, or remove the key)")
+        raise ConfigError(f"unknown config key '{prefix}{unknown[0]}'{nearest(unknown[0], names)}; "
+                          f"known keys of {section}: {names} (check the spelling, or remove the key)")
     missing = [n for n in names if n not in data]
     if missing:
-        raise ConfigError(f"missing config key '{where}.{missing[0]}'; {where} needs every one of {names}")
+        raise ConfigError(f"missing config key '{prefix}{missing[0]}'; {section} needs every one of {names}")
     hints = typing.get_type_hints(cls)
-    return cls(**{n: _typed(hints[n], data[n], f"{where}.{n}") for n in names})
+    return cls(**{n: _typed(hints[n], data[n], f"{prefix}{n}") for n in names})
+
+
+def merge_typed(cls: type, base: dict[str, Any], update: dict[str, Any], where: str = "") -> dict[str, Any]:
+    """``update`` merged over ``base`` along the fields of dataclass ``cls``: an unknown key raises ConfigError
+    naming the nearest known one; a field typed ``dict`` is an open mapping (e.g. env overrides, which the env
+    validates against its own config), merged key by key."""
+    hints = typing.get_type_hints(cls)
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        path = f"{where}{key}"
+        if key not in hints:
+            raise ConfigError(f"unknown config key '{path}'{nearest(key, hints)}; known keys here: {sorted(hints)}")
+        kind = hints[key]
+        if dataclasses.is_dataclass(kind) and isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_typed(kind, out[key], value, f"{path}.")
+        elif (kind is dict or typing.get_origin(kind) is dict) and isinstance(value, dict):
+            out[key] = merge(out.get(key) or {}, value, strict=False)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_typed(cls: type, name: str | Path, overrides: list[str] | dict[str, Any] = (), folder: str = ""):
+    """The ``cls`` config of a YAML file with ``key.sub=value`` overrides, every key checked before any work."""
+    updates = parse_overrides(list(overrides)) if not isinstance(overrides, dict) else overrides
+    return from_dict(cls, merge_typed(cls, load_yaml(name, folder), updates))
+
+
+def as_plain_data(config: Any) -> Any:
+    """A typed config as YAML / checkpoint data (dicts, lists, numbers, strings)."""
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else copy.deepcopy(config)
 
 
 def _typed(kind: Any, value: Any, where: str) -> Any:
     if dataclasses.is_dataclass(kind):
         return from_dict(kind, value, where)
     origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin is typing.Union or (origin is not None and type(None) in args and len(args) == 2):
+    if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        return _typed(next(a for a in args if a is not type(None)), value, where)
+        errors = []
+        for alternative in (a for a in args if a is not type(None)):
+            try:
+                return _typed(alternative, value, where)
+            except ConfigError as error:
+                errors.append(str(error).removeprefix(f"{where} must be "))
+        raise ConfigError(f"{where} must be {' or '.join(errors)}")
     if origin is Literal:
         if value not in args or isinstance(value, bool) != isinstance(args[0], bool):
-            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}")
+            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}{nearest(value, args)}")
         return value
-    if origin is tuple:
+    if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where} must be a list, got {value!r}")
-        return tuple(_typed(args[0], v, f"{where}[{k}]") for k, v in enumerate(value))
+        return origin(_typed(args[0], v, f"{where}[{k}]") for k, v in enumerate(value))
     if origin is dict or kind is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{where} must be a mapping, got {value!r}")

@@ -1,0 +1,192 @@
+"""The typed sections of the command lines' configs: configs/pretrain.yaml, configs/ppo.yaml, configs/eval.yaml.
+
+Each file is loaded by ``rl_veteranad.common.config.load_typed`` into the dataclass below, with the command
+line's ``key.sub=value`` overrides, at start-up: a misspelt key (named with its nearest known key), a value of the
+wrong type or outside its range, or an unknown choice fails before any work, with one message.  The model
+config (configs/model/*.yaml) is typed the same way by ``rl_veteranad.model.config``, the actor and critic
+sections by ``policies.veteranad_actor``.  ``env`` sections are open mappings of env-config overrides: the env
+checks them against its own config (``envs.scenarios.resolve_env_configs``), also at start-up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from envs.scenarios import SCENARIOS
+from policies.veteranad_actor import ActorConfig, CriticConfig
+from rl_veteranad.common.config import ConfigError
+
+Scenario = Literal[SCENARIOS]
+
+
+def _at_least(minimum: float, **values: float) -> None:
+    for name, value in values.items():
+        if value < minimum:
+            raise ConfigError(f"{name} must be at least {minimum:g}, got {value}")
+
+
+def _some_scenarios(where: str, scenarios: list[str]) -> None:
+    if not scenarios or len(set(scenarios)) != len(scenarios):
+        raise ConfigError(f"{where} must be a non-empty list of distinct scenarios from {list(SCENARIOS)}, "
+                          f"got {scenarios}")
+
+
+# ------------------------------------------------------------------ configs/pretrain.yaml
+@dataclass
+class DataConfig:
+    root: str                      # dataset directory
+    expert: str                    # the demonstrator, a built-in policy
+    scenarios: list[Scenario]
+    train_seeds: int               # episodes per scenario
+    val_seeds: int
+    shard_size: int                # episodes per shard
+    workers: int                   # collection processes; 1 runs in-process
+    env: dict                      # env-config overrides for collection, part of the dataset's identity
+
+    def __post_init__(self):
+        _some_scenarios("data.scenarios", self.scenarios)
+        _at_least(0, **{"data.train_seeds": self.train_seeds, "data.val_seeds": self.val_seeds})
+        _at_least(1, **{"data.shard_size": self.shard_size, "data.workers": self.workers})
+
+
+@dataclass
+class AnchorsConfig:
+    num_anchors: int               # M
+    seed: int                      # KMeans random_state
+    n_init: int                    # KMeans restarts
+
+    def __post_init__(self):
+        _at_least(1, **{"anchors.num_anchors": self.num_anchors, "anchors.n_init": self.n_init})
+
+
+@dataclass
+class TrainingConfig:
+    epochs: int
+    batch_size: int
+    lr: float                      # AdamW, cosine-annealed to 0
+    weight_decay: float
+    grad_clip: float               # max gradient norm
+    seed: int
+    threads: int                   # torch CPU threads
+    device: str                    # auto | cpu | cuda[:N]
+    log_every: int                 # optimizer steps between training-loss log lines
+
+    def __post_init__(self):
+        _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
+                        "training.threads": self.threads, "training.log_every": self.log_every})
+        if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
+            raise ConfigError(f"training.device must be auto, cpu or cuda[:N], got {self.device!r}")
+
+
+@dataclass
+class PretrainConfig:
+    run_dir: str
+    model: str                     # configs/model/<name>.yaml
+    data: DataConfig
+    anchors: AnchorsConfig
+    training: TrainingConfig
+
+
+# ------------------------------------------------------------------ configs/ppo.yaml
+@dataclass
+class RayConfig:
+    address: str | None            # null: a local Ray instance; "auto" or "ray://host:10001": a cluster
+    num_cpus: int | None           # CPUs of the local instance (null: all)
+    cpus_per_worker: float
+    memory_gb: float
+
+
+@dataclass
+class CollectorConfig:
+    backend: Literal["local", "ray"]
+    workers: int
+    frames_per_batch: int
+    reset_every_iteration: bool
+    ray: RayConfig
+
+    def __post_init__(self):
+        _at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch})
+
+
+@dataclass
+class LossConfig:
+    gamma: float
+    lmbda: float
+    clip_epsilon: float
+    entropy_coef: float
+    critic_coef: float
+
+
+@dataclass
+class OptimConfig:
+    lr: float                      # Adam
+    lr_schedule: Literal["linear", "constant"]
+    lr_final_fraction: float
+    epochs: int                    # passes over each batch
+    minibatch_size: int
+    max_grad_norm: float
+    critic_warmup_iterations: int  # the first N iterations update only the critic
+    freeze_encoder: bool           # no gradients for the image encoder and the lift-splat image-to-BEV
+
+    def __post_init__(self):
+        _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size})
+        _at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
+
+
+@dataclass
+class RegularizationConfig:
+    kind: Literal["kl", "bc", "none"]  # toward the frozen initial policy
+    coef: float
+
+
+@dataclass
+class PPOEvalConfig:
+    every: int                     # iterations between val evaluations (and at the last)
+    episodes: int                  # val episodes per scenario
+    env: dict                      # env overrides for evaluation only
+
+    def __post_init__(self):
+        _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes})
+
+
+@dataclass
+class PPOConfig:
+    actor: ActorConfig
+    critic: CriticConfig
+    run_dir: str
+    model: str                     # configs/model/<name>.yaml
+    anchors: str | None            # null: the --init checkpoint's; or a file they must equal
+    scenarios: list[Scenario]      # the training mix
+    env: dict                      # env-config overrides for training and evaluation
+    iterations: int
+    seed: int
+    threads: int                   # torch CPU threads of the learner
+    collector: CollectorConfig
+    loss: LossConfig
+    optim: OptimConfig
+    regularization: RegularizationConfig
+    eval: PPOEvalConfig
+
+    def __post_init__(self):
+        _some_scenarios("scenarios", self.scenarios)
+        _at_least(1, iterations=self.iterations, threads=self.threads)
+
+
+# ------------------------------------------------------------------ configs/eval.yaml
+@dataclass
+class OpenLoopSetConfig:
+    data: str                      # where the stored frames are
+    episodes: int                  # expert episodes per scenario
+
+
+@dataclass
+class EvalConfig:
+    episodes: int                  # per scenario, the first seeds of split
+    workers: int
+    scenarios: list[Scenario]
+    split: str
+    out: str
+    env: dict
+    mode: Literal["closed-loop", "open-loop"]
+    open_loop: OpenLoopSetConfig
