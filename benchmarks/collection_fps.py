@@ -22,7 +22,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rl_veteranad.common.config import load_typed  # noqa: E402
+from rl_veteranad.common.config import load_config  # noqa: E402
 from policies.baselines import PLAN_TIMES  # noqa: E402
 from policies.veteranad_actor import make_actor_critic  # noqa: E402
 from rl_veteranad.model.planners import model_from_checkpoint  # noqa: E402
@@ -64,7 +64,7 @@ def main() -> None:
         parser.error(f"{args.checkpoint} does not exist; make it with python -m rl_veteranad.pretrain or pass "
                      "--checkpoint")
     torch.set_num_threads(1)
-    base = load_typed(PPOConfig, "ppo.yaml")
+    base = load_config(PPOConfig, "ppo.yaml")
     actor, _ = make_actor_critic(model_from_checkpoint(args.checkpoint), base)
     policies = {"VeteranAD actor (tiny)": actor,
                 "constant velocity": TensorDictModule(ConstantVelocityPlan(), ["ego_status"], ["action"])}
@@ -73,7 +73,8 @@ def main() -> None:
     for name, policy in policies.items():
         fps = {}
         for workers in (1, 2):
-            cfg = load_typed(PPOConfig, "ppo.yaml", {"collector": {"workers": workers, "frames_per_batch": args.frames}})
+            collector = {"workers": workers, "frames_per_batch": args.frames}
+            cfg = load_config(PPOConfig, "ppo.yaml", overrides={"collector": collector})
             fps[workers] = frames_per_second(cfg, policy, args.batches)
             speedup = f"{fps[2] / fps[1]:.2f}x" if workers == 2 else ""
             print(f"| {name} | {workers} | {fps[workers]:.1f} | {speedup} |", flush=True)

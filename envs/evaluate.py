@@ -42,7 +42,7 @@ from envs.rollout import episode_tasks, run_episodes
 from envs.scenarios import SCENARIOS, resolve_env_configs
 from envs.video import write_videos
 from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
-from rl_veteranad.common.config import load_typed, merge, parse_overrides
+from rl_veteranad.common.config import load_config, merge, parse_overrides
 from rl_veteranad.common.files import git_revision, run_name, write_atomic
 from rl_veteranad.open_loop_metrics import (check_open_loop_policy, frame_plans, open_loop_benchmark, open_loop_csv,
                                             open_loop_markdown, open_loop_summary, open_loop_test_set)
@@ -175,7 +175,7 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = load_typed(EvalConfig, "eval.yaml")
+    defaults = load_config(EvalConfig, "eval.yaml")
     parser = build_parser(defaults)
     args = parser.parse_intermixed_args(argv)  # intermixed: overrides may sit between flags
     if not args.policies:

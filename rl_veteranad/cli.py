@@ -15,7 +15,7 @@ import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from rl_veteranad.common.config import ConfigError, as_plain_data, load_typed
+from rl_veteranad.common.config import ConfigError, as_plain_data, load_config
 from rl_veteranad.common.files import git_revision
 
 
@@ -35,7 +35,7 @@ def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None, cls: t
     key is one parser error (exit 2) before any work."""
     args = parser.parse_args(argv)
     try:
-        return args, load_typed(cls, args.config, args.overrides)
+        return args, load_config(cls, args.config, overrides=args.overrides)
     except ConfigError as error:
         parser.error(str(error))
 

@@ -1,6 +1,6 @@
 """The typed sections of the command lines' configs: configs/pretrain.yaml, configs/ppo.yaml, configs/eval.yaml.
 
-Each file is loaded by ``rl_veteranad.common.config.load_typed`` into the dataclass below, with the command
+Each file is loaded by ``rl_veteranad.common.config.load_config`` into the dataclass below, with the command
 line's ``key.sub=value`` overrides, at start-up: a misspelt key (named with its nearest known key), a value of the
 wrong type or outside its range, or an unknown choice fails before any work, with one message.  The model
 config (configs/model/*.yaml) is typed the same way by ``rl_veteranad.model.config``, the actor and critic

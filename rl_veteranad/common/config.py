@@ -26,8 +26,8 @@ import yaml
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
-__all__ = ["CONFIG_DIR", "ConfigError", "as_plain_data", "config_path", "from_dict", "load_config", "load_typed",
-           "load_yaml", "merge", "merge_typed", "parse_overrides"]
+__all__ = ["CONFIG_DIR", "ConfigError", "as_plain_data", "config_path", "from_dict", "load_config", "load_yaml",
+           "merge", "merge_typed", "parse_overrides"]
 
 
 class ConfigError(ValueError):
@@ -120,15 +120,6 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     return nested
 
 
-def load_config(cls: type, config: Any, folder: str):
-    """A ``cls`` config from a name under configs/<folder>, a YAML path, a plain mapping, or a ``cls`` itself."""
-    if isinstance(config, cls):
-        return config
-    if isinstance(config, (str, Path)):
-        config = load_yaml(config, folder)
-    return from_dict(cls, config, folder)
-
-
 def from_dict(cls: type, data: Any, where: str = ""):
     """Build dataclass ``cls`` from a plain mapping, refusing unknown, missing and ill-typed keys (``where``: the
     section's dotted name in messages, "" for a whole file)."""
@@ -168,10 +159,19 @@ def merge_typed(cls: type, base: dict[str, Any], update: dict[str, Any], where: 
     return out
 
 
-def load_typed(cls: type, name: str | Path, overrides: list[str] | dict[str, Any] = (), folder: str = ""):
-    """The ``cls`` config of a YAML file with ``key.sub=value`` overrides, every key checked before any work."""
-    updates = parse_overrides(list(overrides)) if not isinstance(overrides, dict) else overrides
-    return from_dict(cls, merge_typed(cls, load_yaml(name, folder), updates))
+def load_config(cls: type, config: Any, folder: str = "", overrides: list[str] | dict[str, Any] = ()):
+    """The one config loader: a ``cls`` (a dataclass) from a name under configs/<folder>, a YAML path, a plain
+    mapping, or a ``cls`` itself, with ``key.sub=value`` overrides; every key is checked before any work.
+    Messages name keys under ``folder`` ("model.planning.decoding"), or bare for a whole file ("optim.lr")."""
+    if isinstance(config, cls) and not overrides:
+        return config
+    if isinstance(config, (str, Path)):
+        config = load_yaml(config, folder)
+    elif isinstance(config, cls):
+        config = as_plain_data(config)
+    updates = overrides if isinstance(overrides, dict) else parse_overrides(list(overrides))
+    return from_dict(cls, merge_typed(cls, config, updates, f"{folder}." if folder else "") if updates else config,
+                     folder)
 
 
 def as_plain_data(config: Any) -> Any:
