@@ -317,22 +317,6 @@ def add_next_scene_features(batch: TensorDictBase, actor: ProbabilisticActor, ch
     batch["next", FEATURE_KEY] = next_feature
 
 
-def load_heads_state(module: nn.Module, checkpoint: dict, key: str, where: str) -> None:
-    """Load a ppo checkpoint's ``actor_state`` (refinement head, log_std) or ``critic_state`` (value head) into
-    the make_actor / make_critic ``module``; the shared planner (``model.*``) is loaded on its own."""
-    if key not in checkpoint:
-        raise CheckpointError(f"{where} lacks {key!r}; it was not written by rl_veteranad.ppo")
-    try:
-        missing, unexpected = module.load_state_dict(checkpoint[key], strict=False)
-    except RuntimeError as error:
-        raise CheckpointError(f"{where}: its {key} does not fit the actor/critic ({str(error)[:300]}); use the "
-                              "actor/critic config it was saved with") from error
-    missing = [k for k in missing if not k.startswith("model.")]
-    if missing or unexpected:
-        raise CheckpointError(f"{where}: its {key} does not fit the actor/critic (missing {missing}, unexpected "
-                              f"{unexpected}); use the actor/critic config it was saved with")
-
-
 def make_actor(model: nn.Module, config: ActorConfig | None = None) -> ProbabilisticActor:
     """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
     plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
@@ -368,3 +352,35 @@ def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None
     """Actor and critic sharing ``model``, from configs/ppo.yaml's actor/critic sections."""
     actor_cfg, critic_cfg = load_policy_config(config)
     return make_actor(model, actor_cfg), make_critic(model, critic_cfg)
+
+
+# ------------------------------------------------------------------ the heads' state in checkpoints
+def heads_state(module: nn.Module) -> dict:
+    """A state dict without the shared planner (``model.*``): refinement head + log_std, or the value head."""
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items() if not k.startswith("model.")}
+
+
+def policy_state(actor: ProbabilisticActor, critic: ValueOperator) -> dict:
+    return {"actor_state": heads_state(actor_params(actor)), "critic_state": heads_state(critic.module)}
+
+
+def load_heads_state(module: nn.Module, checkpoint: dict, key: str, where: str) -> None:
+    """Load a ppo checkpoint's ``actor_state`` (refinement head, log_std) or ``critic_state`` (value head) into
+    the make_actor / make_critic ``module``; the shared planner (``model.*``) is loaded on its own."""
+    if key not in checkpoint:
+        raise CheckpointError(f"{where} lacks {key!r}; it was not written by rl_veteranad.ppo")
+    try:
+        missing, unexpected = module.load_state_dict(checkpoint[key], strict=False)
+    except RuntimeError as error:
+        raise CheckpointError(f"{where}: its {key} does not fit the actor/critic ({str(error)[:300]}); use the "
+                              "actor/critic config it was saved with") from error
+    missing = [k for k in missing if not k.startswith("model.")]
+    if missing or unexpected:
+        raise CheckpointError(f"{where}: its {key} does not fit the actor/critic (missing {missing}, unexpected "
+                              f"{unexpected}); use the actor/critic config it was saved with")
+
+
+def load_policy_state(actor: ProbabilisticActor, critic: ValueOperator, checkpoint: dict,
+                      where: str = "the checkpoint") -> None:
+    load_heads_state(actor_params(actor), checkpoint, "actor_state", where)
+    load_heads_state(critic.module, checkpoint, "critic_state", where)

@@ -14,7 +14,7 @@ under the same actor distribution, critic and loop; it reads ``agents`` and ``eg
 skips rendering.  The checkpoints record the planner
 (``planner``), and ``python -m envs.evaluate --checkpoint runs/ppo_mlp/best.pt`` drives it in any env.
 
-The loop and the update read top to bottom below, over parts that rl_veteranad/ppo_utils.py's ``make_*`` build
+The loop and the update read top to bottom below, over parts that the ``make_*`` of rl_veteranad/ppo_utils.py and ppo_objective.py build
 from the typed config (rl_veteranad/run_configs.py, checked whole before any work): a torchrl collector over the
 scenario mix samples the packed-action actor; GAE (bootstrapping through ("next", "terminated") only, so a
 truncated episode keeps its V(next)) gives advantages and value targets; ClipPPOLoss with normalized advantages
@@ -42,23 +42,20 @@ from policies.veteranad_actor import add_next_scene_features
 from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
+from rl_veteranad.ppo_objective import add_frozen_targets, batch_statistics, make_loss, regularization
 from rl_veteranad.ppo_utils import (
-    add_frozen_targets,
-    batch_statistics,
     check_env_overrides,
     check_ray_installed,
     evaluate_closed_loop,
     freeze_encoder,
     make_collector,
     make_frozen_policy,
-    make_loss,
     make_optimizer,
     make_policy_for_resume,
     make_policy_from_init,
     make_policy_from_scratch,
     ppo_checkpoint,
     reference_state,
-    regularization,
     restart_episodes,
     trainable_parameters,
 )

@@ -2,8 +2,8 @@
 
 Each ``make_*`` builds one part from the typed config (``rl_veteranad.run_configs.PPOConfig``): the training envs
 and the collector, the policy (from an --init checkpoint, from scratch, or from last.pt), the frozen reference
-policy, the loss and GAE, the optimizer and schedule.  Beside them: the frozen policy's regularization targets
-and term, the batch statistics, the checkpoint contents and the closed-loop evaluation of the deterministic actor.
+policy, the optimizer and schedule (the loss and GAE: ``rl_veteranad.ppo_objective.make_loss``).  Beside them:
+what a checkpoint holds, and the closed-loop evaluation of the deterministic actor.
 """
 
 from __future__ import annotations
@@ -13,20 +13,17 @@ import functools
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import RewardSum, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import ClipPPOLoss
-from torchrl.objectives.value import GAE
 
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
 from envs.rollout import EpisodeRunner, EpisodeTask
 from envs.scenarios import resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
-from policies.veteranad_actor import PACKED_KEY, actor_params, load_heads_state, make_actor_critic, observation_keys
+from policies.veteranad_actor import actor_params, load_policy_state, make_actor_critic, policy_state
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
 from rl_veteranad.common.pools import single_threaded
@@ -164,20 +161,6 @@ def make_policy_for_resume(cfg: PPOConfig, checkpoint: dict, where: str):
     return model, actor, critic
 
 
-def heads_state(module: nn.Module) -> dict:
-    """A state dict without the shared planner (``model.*``): refinement head + log_std, or the value head."""
-    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items() if not k.startswith("model.")}
-
-
-def policy_state(actor, critic) -> dict:
-    return {"actor_state": heads_state(actor_params(actor)), "critic_state": heads_state(critic.module)}
-
-
-def load_policy_state(actor, critic, checkpoint: dict, where: str = "the checkpoint") -> None:
-    load_heads_state(actor_params(actor), checkpoint, "actor_state", where)
-    load_heads_state(critic.module, checkpoint, "critic_state", where)
-
-
 def reference_state(init: str, model: nn.Module, actor, critic) -> dict:
     """What the frozen reference policy is made of, kept in every checkpoint so a resumed run has it too.
     The weights are copies: ``state_dict()`` shares storage with the parameters the updates move in place."""
@@ -218,28 +201,7 @@ def trainable_parameters(*modules: nn.Module) -> list[nn.Parameter]:
     return out
 
 
-# ------------------------------------------------------------------ loss, advantage, optimizer
-class RegularizedClipPPOLoss(ClipPPOLoss):
-    """ClipPPOLoss that keeps the current distribution and log-prob of the stored packed actions it computed, so
-    the regularization toward the frozen policy needs no second forward of the actor.  ``_get_cur_log_prob`` is
-    the hook torchrl names for this (its own error message: "implement your own logic in _get_cur_log_prob");
-    ClipPPOLoss has no public accessor for the distribution of its last forward."""
-
-    def _get_cur_log_prob(self, tensordict):
-        log_prob, dist, is_composite = super()._get_cur_log_prob(tensordict)
-        self.last_log_prob, self.last_dist = log_prob, dist
-        return log_prob, dist, is_composite
-
-
-def make_loss(cfg: PPOConfig, actor, critic) -> tuple[RegularizedClipPPOLoss, GAE]:
-    lcfg = cfg.loss
-    loss = RegularizedClipPPOLoss(actor, critic, clip_epsilon=lcfg.clip_epsilon, entropy_coeff=lcfg.entropy_coef,
-                                  critic_coeff=lcfg.critic_coef, normalize_advantage=True, functional=False)
-    # torchrl's GAE bootstraps through ("next", "terminated") only: a truncated step keeps V(next)
-    gae = GAE(gamma=lcfg.gamma, lmbda=lcfg.lmbda, value_network=critic, average_gae=False, deactivate_vmap=True)
-    return loss, gae
-
-
+# ------------------------------------------------------------------ optimizer
 def updates_per_iteration(cfg: PPOConfig) -> int:
     return cfg.optim.epochs * max(cfg.collector.frames_per_batch // cfg.optim.minibatch_size, 1)
 
@@ -254,58 +216,7 @@ def make_optimizer(cfg: PPOConfig, params: list[nn.Parameter]):
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
 
 
-# ------------------------------------------------------------------ regularization toward the frozen policy
-@torch.no_grad()
-def add_frozen_targets(kind: str, frozen, batch: TensorDictBase, chunk: int = 64) -> None:
-    """Once per batch: the frozen policy's log-prob of each stored packed action (kl) or its deterministic plan
-    (bc), written to ``frozen_log_prob`` / ``frozen_plan``."""
-    if kind == "none":
-        return
-    flat = batch.reshape(-1)
-    keys = observation_keys(actor_params(frozen).model)
-    out = []
-    for start in range(0, flat.numel(), chunk):
-        part = flat[start:start + chunk]
-        dist = frozen.get_dist(part.select(*keys).clone())
-        out.append(dist.log_prob(part[PACKED_KEY]) if kind == "kl" else dist.deterministic_sample[1])
-    values = torch.cat(out).reshape(batch.shape + out[0].shape[1:])
-    batch.set("frozen_log_prob" if kind == "kl" else "frozen_plan", values)
-
-
-def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDictBase) -> torch.Tensor:
-    """The regularization toward the frozen pretrained policy on a minibatch, after ``loss(minibatch)``.
-
-    kl: KL(current || frozen) by the k3 estimator on the stored packed actions (log-prob differences):
-        r = p_frozen / p_current, KL ~ mean(r - 1 - log r) >= 0.
-    bc: L1 of the current deterministic plan (argmax mode + mean refinement; differentiable in P_f and mu) to
-        the frozen policy's deterministic plan.
-    """
-    if kind == "kl":
-        current = loss.last_log_prob
-        log_r = minibatch["frozen_log_prob"].reshape(current.shape) - current
-        return (log_r.exp() - 1 - log_r).mean()
-    return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
-
-
-# ------------------------------------------------------------------ statistics and checkpoints
-def batch_statistics(batch: TensorDictBase) -> dict[str, float]:
-    """Return, sub-score means, collision rate and explained variance of a collected batch (after GAE)."""
-    nxt = batch["next"]
-    done = nxt["done"].squeeze(-1)
-    stats = {"reward_mean": nxt["reward"].float().mean().item(), "episodes_ended": int(done.sum())}
-    if done.any():
-        stats["episode_return"] = nxt["episode_reward"].squeeze(-1)[done].float().mean().item()
-        stats["collision_rate"] = nxt["collision"][done].float().mean().item()  # per ended episode
-        stats["at_fault_collision_rate"] = nxt["at_fault_collision"][done].float().mean().item()
-    stats["collision_per_step"] = nxt["collision"].float().mean().item()
-    for name in STEP_SCORES:
-        stats[name] = nxt[name].float().mean().item()
-    target, value = batch["value_target"].flatten(), batch["state_value"].flatten()
-    variance = target.var()
-    stats["explained_variance"] = (1 - (target - value).var() / variance).item() if variance > 0 else float("nan")
-    return stats
-
-
+# ------------------------------------------------------------------ checkpoints
 def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, reference: dict, iteration: int,
                    frames: int, best: float, val: dict | None = None) -> dict:
     """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``."""

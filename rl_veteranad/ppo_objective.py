@@ -1,0 +1,84 @@
+"""The PPO objective of python -m rl_veteranad.ppo: torchrl's ClipPPOLoss and GAE, the regularization toward the
+frozen initial policy, and the statistics of a collected batch."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from envs.metrics import STEP_SCORES
+from policies.veteranad_actor import PACKED_KEY, actor_params, observation_keys
+from rl_veteranad.run_configs import PPOConfig
+
+
+class RegularizedClipPPOLoss(ClipPPOLoss):
+    """ClipPPOLoss that keeps the current distribution and log-prob of the stored packed actions it computed, so
+    the regularization toward the frozen policy needs no second forward of the actor.  ``_get_cur_log_prob`` is
+    the hook torchrl names for this (its own error message: "implement your own logic in _get_cur_log_prob");
+    ClipPPOLoss has no public accessor for the distribution of its last forward."""
+
+    def _get_cur_log_prob(self, tensordict):
+        log_prob, dist, is_composite = super()._get_cur_log_prob(tensordict)
+        self.last_log_prob, self.last_dist = log_prob, dist
+        return log_prob, dist, is_composite
+
+
+def make_loss(cfg: PPOConfig, actor, critic) -> tuple[RegularizedClipPPOLoss, GAE]:
+    lcfg = cfg.loss
+    loss = RegularizedClipPPOLoss(actor, critic, clip_epsilon=lcfg.clip_epsilon, entropy_coeff=lcfg.entropy_coef,
+                                  critic_coeff=lcfg.critic_coef, normalize_advantage=True, functional=False)
+    # torchrl's GAE bootstraps through ("next", "terminated") only: a truncated step keeps V(next)
+    gae = GAE(gamma=lcfg.gamma, lmbda=lcfg.lmbda, value_network=critic, average_gae=False, deactivate_vmap=True)
+    return loss, gae
+
+
+@torch.no_grad()
+def add_frozen_targets(kind: str, frozen, batch: TensorDictBase, chunk: int = 64) -> None:
+    """Once per batch: the frozen policy's log-prob of each stored packed action (kl) or its deterministic plan
+    (bc), written to ``frozen_log_prob`` / ``frozen_plan``."""
+    if kind == "none":
+        return
+    flat = batch.reshape(-1)
+    keys = observation_keys(actor_params(frozen).model)
+    out = []
+    for start in range(0, flat.numel(), chunk):
+        part = flat[start:start + chunk]
+        dist = frozen.get_dist(part.select(*keys).clone())
+        out.append(dist.log_prob(part[PACKED_KEY]) if kind == "kl" else dist.deterministic_sample[1])
+    values = torch.cat(out).reshape(batch.shape + out[0].shape[1:])
+    batch.set("frozen_log_prob" if kind == "kl" else "frozen_plan", values)
+
+
+def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDictBase) -> torch.Tensor:
+    """The regularization toward the frozen pretrained policy on a minibatch, after ``loss(minibatch)``.
+
+    kl: KL(current || frozen) by the k3 estimator on the stored packed actions (log-prob differences):
+        r = p_frozen / p_current, KL ~ mean(r - 1 - log r) >= 0.
+    bc: L1 of the current deterministic plan (argmax mode + mean refinement; differentiable in P_f and mu) to
+        the frozen policy's deterministic plan.
+    """
+    if kind == "kl":
+        current = loss.last_log_prob
+        log_r = minibatch["frozen_log_prob"].reshape(current.shape) - current
+        return (log_r.exp() - 1 - log_r).mean()
+    return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
+
+
+def batch_statistics(batch: TensorDictBase) -> dict[str, float]:
+    """Return, sub-score means, collision rate and explained variance of a collected batch (after GAE)."""
+    nxt = batch["next"]
+    done = nxt["done"].squeeze(-1)
+    stats = {"reward_mean": nxt["reward"].float().mean().item(), "episodes_ended": int(done.sum())}
+    if done.any():
+        stats["episode_return"] = nxt["episode_reward"].squeeze(-1)[done].float().mean().item()
+        stats["collision_rate"] = nxt["collision"][done].float().mean().item()  # per ended episode
+        stats["at_fault_collision_rate"] = nxt["at_fault_collision"][done].float().mean().item()
+    stats["collision_per_step"] = nxt["collision"].float().mean().item()
+    for name in STEP_SCORES:
+        stats[name] = nxt[name].float().mean().item()
+    target, value = batch["value_target"].flatten(), batch["state_value"].flatten()
+    variance = target.var()
+    stats["explained_variance"] = (1 - (target - value).var() / variance).item() if variance > 0 else float("nan")
+    return stats
