@@ -19,10 +19,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rl_veteranad.common.tables import pipe_table  # noqa: E402
 
 CLOSED = (("pdms", "PDMS"), ("nc", "NC"), ("dac", "DAC"), ("ep", "EP"), ("ttc", "TTC"), ("comfort", "C"),
           ("ds", "DS"), ("sr", "SR"), ("at_fault_collision_rate", "at-fault"))
@@ -97,38 +102,42 @@ def fmt(value, key: str) -> str:
         else f"{value:.2f}"
 
 
+def overall_cells(row: dict) -> list[str]:
+    closed = aggregates(*row["closed"])["overall"]
+    cells = [str(closed["episodes"] // len(SCENARIOS)), *(fmt(closed[k], k) for k, _ in CLOSED)]
+    if "open" in row:
+        opened = aggregates(*row["open"])["overall"]
+        cells += [fmt(opened[k], k) for k, _ in OPEN]
+    else:
+        cells += ["-"] * len(OPEN)
+    return cells + list(training_cost(row))
+
+
+def scenario_cells(row: dict) -> list[str]:
+    closed = aggregates(*row["closed"])
+    return [f"{closed[s]['pdms']:.3f} / {100 * closed[s]['at_fault_collision_rate']:.0f} %" for s in SCENARIOS]
+
+
+def table(head: list[str], rows: list[dict], cells: Callable[[dict], list[str]]) -> list[str]:
+    """One line per row: its name and ``cells(row)``, or the run it misses, the other cells left blank."""
+    lines = []
+    for row in rows:
+        try:
+            line = cells(row)
+        except MissingRun as missing:
+            line = [f"missing: {missing}"] + [""] * (len(head) - 2)
+        lines.append([row["name"], *line])
+    return pipe_table(head, lines)
+
+
 def overall_table(rows: list[dict]) -> list[str]:
     head = ["policy", "seeds / scenario", *(label for _, label in CLOSED), *(label for _, label in OPEN),
             "env steps trained", "train wall [min]"]
-    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
-    for row in rows:
-        try:
-            closed = aggregates(*row["closed"])["overall"]
-            cells = [str(closed["episodes"] // len(SCENARIOS)), *(fmt(closed[k], k) for k, _ in CLOSED)]
-            if "open" in row:
-                opened = aggregates(*row["open"])["overall"]
-                cells += [fmt(opened[k], k) for k, _ in OPEN]
-            else:
-                cells += ["-"] * len(OPEN)
-            cells += training_cost(row)
-        except MissingRun as missing:
-            cells = [f"missing: {missing}"] + [""] * (len(head) - 2)
-        lines.append("| " + " | ".join([row["name"], *cells]) + " |")
-    return lines
+    return table(head, rows, overall_cells)
 
 
 def scenario_table(rows: list[dict]) -> list[str]:
-    head = ["policy", *(f"{s} PDMS / at-fault" for s in SCENARIOS)]
-    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(SCENARIOS)]
-    for row in rows:
-        try:
-            closed = aggregates(*row["closed"])
-            cells = [f"{closed[s]['pdms']:.3f} / {100 * closed[s]['at_fault_collision_rate']:.0f} %"
-                     for s in SCENARIOS]
-        except MissingRun as missing:
-            cells = [f"missing: {missing}"] + [""] * (len(SCENARIOS) - 1)
-        lines.append("| " + " | ".join([row["name"], *cells]) + " |")
-    return lines
+    return table(["policy", *(f"{s} PDMS / at-fault" for s in SCENARIOS)], rows, scenario_cells)
 
 
 def main(argv: list[str] | None = None) -> int:

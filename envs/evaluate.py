@@ -36,7 +36,7 @@ import json
 import sys
 from pathlib import Path
 
-from envs.metrics import ClosedLoopMetricsConfig, EpisodeRecord, markdown_table, summarize
+from envs.metrics import REPORT_COLUMNS, ClosedLoopMetricsConfig, EpisodeRecord, summarize
 from envs.plots import write_plots
 from envs.rollout import episode_tasks, run_episodes
 from envs.scenarios import SCENARIOS, resolve_env_configs
@@ -44,8 +44,9 @@ from envs.video import write_videos
 from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
 from rl_veteranad.common.config import load_yaml, merge, parse_overrides
 from rl_veteranad.common.files import git_revision, run_name, write_atomic
-from rl_veteranad.open_loop_metrics import (check_open_loop_policy, frame_plans, open_loop_benchmark, open_loop_csv,
-                                            open_loop_markdown, open_loop_summary, open_loop_test_set)
+from rl_veteranad.common.tables import policy_scenario_table
+from rl_veteranad.open_loop_metrics import (OPEN_LOOP_COLUMNS, check_open_loop_policy, frame_plans, open_loop_benchmark,
+                                            open_loop_csv, open_loop_summary, open_loop_test_set)
 
 
 def check_policies_fit(policies: dict[str, object], observation_spaces: dict, env_configs: dict[str, dict]) -> None:
@@ -148,7 +149,7 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
     plans = {labels[spec]: frame_plans(spec, policy, frames) for spec, policy in policies.items()}
     reports = open_loop_benchmark(plans, frames, set_configs)
     summaries = {label: open_loop_summary(report) for label, report in reports.items()}
-    report = open_loop_markdown(summaries)
+    report = policy_scenario_table(summaries, OPEN_LOOP_COLUMNS)
     run_dir = Path(args.out) / name
     run_dir.mkdir(parents=True, exist_ok=True)
     results = {
@@ -209,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
 
     metrics_config = ClosedLoopMetricsConfig()
     summary = summarize(records, metrics_config)
-    report = markdown_table(summary) + failures_section(records)
+    report = policy_scenario_table(summary, REPORT_COLUMNS) + failures_section(records)
     run_dir = Path(args.out) / name
     run_dir.mkdir(parents=True, exist_ok=True)
     results = {

@@ -209,7 +209,8 @@ def summarize(records: Sequence[EpisodeRecord], config: ClosedLoopMetricsConfig 
 
 
 # ------------------------------------------------------------------ the table
-REPORT_COLUMNS = (  # header, aggregate key, format
+# the closed-loop report (rl_veteranad.common.tables.policy_scenario_table): header, aggregate key, format
+REPORT_COLUMNS = (
     ("RC", "rc", "{:.3f}"),
     ("DS", "ds", "{:.3f}"),
     ("SR", "sr", "{:.3f}"),
@@ -228,16 +229,3 @@ REPORT_COLUMNS = (  # header, aggregate key, format
     ("episodes", "episodes", "{}"),
 )
 
-
-def markdown_table(summary: dict) -> str:
-    """Rows policy x scenario, then each policy's overall row."""
-    lines = [
-        "| policy | scenario | " + " | ".join(header for header, _, _ in REPORT_COLUMNS) + " |",
-        "|---|---|" + "---:|" * len(REPORT_COLUMNS),
-    ]
-    for policy, rows in summary.items():
-        for scenario, metrics in rows.items():
-            cells = ["n/a" if metrics[key] is None else fmt.format(metrics[key]) for _, key, fmt in REPORT_COLUMNS]
-            name = f"**{scenario}**" if scenario == "overall" else scenario
-            lines.append(f"| {policy} | {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)

@@ -172,9 +172,11 @@ def frame_plans(spec: str, policy, frames) -> np.ndarray:
                      for i in range(len(frames))])
 
 
-OPEN_LOOP_COLUMNS = (("NC", "{:.3f}"), ("DAC", "{:.3f}"), ("TTC", "{:.3f}"), ("C", "{:.3f}"), ("EP", "{:.3f}"),
-                     ("PDMS", "{:.3f}"), ("L2_1s", "{:.2f}"), ("L2_2s", "{:.2f}"), ("L2_3s", "{:.2f}"),
-                     ("L2_4s", "{:.2f}"), ("L2_avg", "{:.2f}"), ("frames", "{}"))
+# the open-loop report (rl_veteranad.common.tables.policy_scenario_table): header = key of open_loop_summary, format
+OPEN_LOOP_COLUMNS = tuple((key, key, fmt) for key, fmt in (
+    ("NC", "{:.3f}"), ("DAC", "{:.3f}"), ("TTC", "{:.3f}"), ("C", "{:.3f}"), ("EP", "{:.3f}"), ("PDMS", "{:.3f}"),
+    ("L2_1s", "{:.2f}"), ("L2_2s", "{:.2f}"), ("L2_3s", "{:.2f}"), ("L2_4s", "{:.2f}"), ("L2_avg", "{:.2f}"),
+    ("frames", "{}")))
 
 
 def open_loop_summary(report: OpenLoopReport) -> dict[str, dict[str, float]]:
@@ -185,19 +187,6 @@ def open_loop_summary(report: OpenLoopReport) -> dict[str, dict[str, float]]:
 def open_loop_benchmark(plans: dict[str, np.ndarray], frames, env_configs: dict) -> dict[str, OpenLoopReport]:
     """Each policy's plans (F, 8, 3) scored non-reactively on the frames, EP against PDM-Closed's plan there."""
     return {label: score_dataset(frames, p, "expert_plan", env_configs) for label, p in plans.items()}
-
-
-def open_loop_markdown(summaries: dict[str, dict[str, dict[str, float]]]) -> str:
-    """Rows policy x scenario, then each policy's overall row."""
-    lines = ["| policy | scenario | " + " | ".join(name for name, _ in OPEN_LOOP_COLUMNS) + " |",
-             "|---|---|" + "---:|" * len(OPEN_LOOP_COLUMNS)]
-    for policy, rows in summaries.items():
-        for scenario, means in rows.items():
-            cells = ["n/a" if isinstance(means[k], float) and np.isnan(means[k]) else fmt.format(means[k])
-                     for k, fmt in OPEN_LOOP_COLUMNS]
-            name = f"**{scenario}**" if scenario == "overall" else scenario
-            lines.append(f"| {policy} | {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def open_loop_csv(reports: dict[str, OpenLoopReport], frames) -> str:
