@@ -236,7 +236,12 @@ class OpenLoopReport:
 
 
 def l2_errors(plans_ego: Any, future_plans: Any) -> np.ndarray:
-    """(F, 4) displacement [m] between plans and the logged futures at 1, 2, 3, 4 s (ego frame)."""
+    """(F, 4) displacement [m] between plans and the logged futures at 1, 2, 3, 4 s (ego frame).
+
+    In numpy float64, as the scorer beside it; ``rl_veteranad.open_loop_metrics.l2_at_horizons`` is the torch
+    twin for validation during training (the two norms round differently, so neither can replace the other
+    without changing the numbers).
+    """
     error = np.linalg.norm(_array(plans_ego)[..., :2].astype(np.float64)
                            - _array(future_plans)[..., :2].astype(np.float64), axis=-1)
     return error[..., list(L2_HORIZONS.values())]

@@ -33,6 +33,7 @@ from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.data import DatasetError, collect, load_dataset
+from rl_veteranad.model.losses import displacement, mode_ade
 
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
@@ -44,15 +45,19 @@ def chosen_plan(trajectories: torch.Tensor, scores: torch.Tensor) -> torch.Tenso
 
 
 def l2_at_horizons(plan: torch.Tensor, future: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Summed over the batch: displacement [m] between plan and future at each horizon."""
-    error = (plan[..., :2] - future[..., :2]).norm(dim=-1)
+    """Summed over the batch: displacement [m] between plan and future at each horizon.
+
+    The benchmark's ``envs.open_loop.l2_errors`` is the same quantity in numpy float64 (torch's norm rounds
+    differently from numpy's, so one cannot serve both with the same numbers); this one runs on the model's
+    device during training.
+    """
+    error = displacement(plan, future)
     return {f"l2_{name}": error[:, k].sum() for name, k in L2_HORIZONS.items()}
 
 
 def min_ade(trajectories: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
     """Summed over the batch: mean displacement of the closest of the M modes."""
-    ade = (trajectories[..., :2] - future[:, None, :, :2]).norm(dim=-1).mean(dim=-1)
-    return ade.min(dim=1).values.sum()
+    return mode_ade(trajectories, future).min(dim=1).values.sum()
 
 
 def bev_confusion(logits: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

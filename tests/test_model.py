@@ -16,7 +16,7 @@ from envs.sensors import load_rig
 from rl_veteranad.common.config import ConfigError, load_yaml
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
-from rl_veteranad.model.losses import agent_loss, match_agents
+from rl_veteranad.model.losses import agent_loss, closest_mode, displacement, match_agents, mode_ade
 from rl_veteranad.model.perception import camera_projection, project_to_cameras
 
 torch.set_num_threads(1)
@@ -261,6 +261,18 @@ def test_winner_takes_all_trains_the_closest_mode_only():
     grad, = torch.autograd.grad(losses["reg"], out["trajectories"])
     assert grad[:, 7].abs().sum() > 0 and grad[:, :7].abs().sum() == 0 and grad[:, 8:].abs().sum() == 0
     assert set(losses) == {"bev", "agent", "reg", "cls", "total"}
+
+
+def test_displacement_and_mode_ade_measure_x_y_only_in_metres():
+    plan = torch.zeros(1, 4, 3)
+    plan[0, :, 0] = torch.arange(1.0, 5.0)
+    modes = plan[:, None].repeat(1, 3, 1, 1)
+    modes[0, 0, :, 1] += 3.0  # 3 m to the side at every pose
+    modes[0, 1, 3, :2] += torch.tensor([3.0, 4.0])  # 5 m off at the last pose only
+    modes[0, 2, :, 2] += 1.0  # heading only: no displacement
+    assert displacement(modes[0, 1], plan[0]).tolist() == [0.0, 0.0, 0.0, 5.0]
+    assert mode_ade(modes, plan).tolist() == [[3.0, 1.25, 0.0]]
+    assert closest_mode(modes, plan).tolist() == [2]
 
 
 # ----------------------------------------------------------------- ablations

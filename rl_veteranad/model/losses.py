@@ -55,10 +55,19 @@ def agent_loss(boxes: torch.Tensor, logits: torch.Tensor, agent_boxes: torch.Ten
     return l1 / max(matched, 1) + F.binary_cross_entropy_with_logits(logits, label)
 
 
+def displacement(poses: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """(..., T) distance [m] in x, y between poses (..., T, 3) and targets (broadcast): the L2 error."""
+    return (poses[..., :2] - targets[..., :2]).norm(dim=-1)
+
+
+def mode_ade(trajectories: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
+    """(B, M, T, 3), (B, T, 3) -> (B, M) average displacement error [m] of each mode from the plan."""
+    return displacement(trajectories, plan[:, None]).mean(-1)
+
+
 def closest_mode(trajectories: torch.Tensor, expert_plan: torch.Tensor) -> torch.Tensor:
     """(B, M, T, 3), (B, T, 3) -> (B,) the mode whose points are nearest the expert's (mean L2 over x, y)."""
-    distance = (trajectories[..., :2] - expert_plan[:, None, :, :2]).norm(dim=-1).mean(-1)
-    return distance.detach().argmin(dim=1)
+    return mode_ade(trajectories, expert_plan).detach().argmin(dim=1)
 
 
 def focal_loss(logits: torch.Tensor, positive: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
