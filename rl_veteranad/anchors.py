@@ -25,16 +25,19 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from envs.tracker import PLAN_STEPS
 from rl_veteranad.data import load_dataset
+from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
 FORMAT_VERSION = 1
 ANCHORS_FILE = "anchors.pt"
 CLUSTERING = "xy+circular-mean-heading"
+FIX = "fit them again (python -m rl_veteranad.pretrain fits them after collecting the demonstrations)"
 
 
 class AnchorsError(ValueError):
@@ -77,7 +80,7 @@ def save_anchors(path: str | Path, anchors: torch.Tensor, *, seed: int, n_init: 
                  env_config_hash: str, inertia: float = float("nan")) -> dict:
     """Write the anchors file atomically (temporary file, then rename); returns what was saved."""
     anchors = torch.as_tensor(anchors, dtype=torch.float32).detach().cpu().contiguous()
-    _check_shape(anchors, Path(path))
+    check_anchors(anchors, None, PLAN_STEPS, "")
     record = {
         "format_version": FORMAT_VERSION,
         "anchors": anchors,
@@ -97,44 +100,62 @@ def save_anchors(path: str | Path, anchors: torch.Tensor, *, seed: int, n_init: 
     return record
 
 
-def _check_shape(anchors, path: Path) -> None:
-    if not torch.is_tensor(anchors) or anchors.ndim != 3 or anchors.shape[1:] != (PLAN_STEPS, 3) or not len(anchors):
-        shape = tuple(anchors.shape) if torch.is_tensor(anchors) else type(anchors).__name__
-        raise AnchorsError(f"anchors in {path} must be a (M, {PLAN_STEPS}, 3) tensor, got {shape}")
+def _check_loaded(anchors: Any, path: Path) -> None:
+    try:
+        check_anchors(anchors, None, PLAN_STEPS, f": delete it and {FIX}")
+    except ModelInputError as error:
+        raise AnchorsError(f"anchors file {path}: {error}") from error
+
+
+def _read(path: str | Path) -> tuple[Path, Any]:
+    """The file (``anchors.pt`` for a dataset directory) and what it holds; AnchorsError if missing or unreadable."""
+    path = Path(path)
+    if path.is_dir():
+        path = anchors_path(path)
+    if not path.exists():
+        raise AnchorsError(f"no anchors at {path}: {FIX}")
+    try:
+        return path, torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # unpickling errors of every kind: truncated, not a torch file, foreign objects
+        raise AnchorsError(f"anchors file {path} is corrupt or not an anchors file "
+                           f"({type(error).__name__}: {error}): delete it and {FIX}") from error
 
 
 def load_anchors(path: str | Path, num_anchors: int | None = None, env_config_hash: str | None = None) -> dict:
     """The saved anchors record (see the module docstring), checked; AnchorsError if missing, corrupt or mismatched."""
-    path = Path(path)
-    if path.is_dir():
-        path = anchors_path(path)
-    fix = "fit them again (python -m rl_veteranad.pretrain fits them after collecting the demonstrations)"
-    if not path.exists():
-        raise AnchorsError(f"no anchors at {path}: {fix}")
-    try:
-        record = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # unpickling errors of every kind: truncated, not a torch file, foreign objects
-        raise AnchorsError(f"anchors file {path} is corrupt or not an anchors file "
-                           f"({type(error).__name__}: {error}): delete it and {fix}") from error
+    path, record = _read(path)
     if not isinstance(record, dict) or "anchors" not in record:
-        raise AnchorsError(f"anchors file {path} is not an anchors file (no 'anchors' entry): delete it and {fix}")
+        raise AnchorsError(f"anchors file {path} is not an anchors file (no 'anchors' entry): delete it and {FIX}")
     if record.get("format_version") != FORMAT_VERSION:
         raise AnchorsError(f"anchors file {path} has format version {record.get('format_version')}, this code "
-                           f"reads {FORMAT_VERSION}: {fix}")
+                           f"reads {FORMAT_VERSION}: {FIX}")
     anchors = record["anchors"]
-    _check_shape(anchors, path)
-    if anchors.dtype != torch.float32 or not torch.isfinite(anchors).all():
-        raise AnchorsError(f"anchors in {path} must be finite float32, got {anchors.dtype}: delete it and {fix}")
+    _check_loaded(anchors, path)
+    if anchors.dtype != torch.float32:
+        raise AnchorsError(f"anchors in {path} must be float32, got {anchors.dtype}: delete it and {FIX}")
     if record.get("num_anchors") != anchors.shape[0]:
         raise AnchorsError(f"anchors file {path} says num_anchors={record.get('num_anchors')} but holds "
-                           f"{anchors.shape[0]}: delete it and {fix}")
+                           f"{anchors.shape[0]}: delete it and {FIX}")
     if num_anchors is not None and anchors.shape[0] != num_anchors:
         raise AnchorsError(f"anchors file {path} holds {anchors.shape[0]} anchors, {num_anchors} were asked for "
-                           f"(anchors.num_anchors): {fix}")
+                           f"(anchors.num_anchors): {FIX}")
     if env_config_hash is not None and record.get("env_config_hash") != env_config_hash:
         raise AnchorsError(f"anchors file {path} was fitted on a dataset with env config hash "
-                           f"{record.get('env_config_hash')}, this dataset has {env_config_hash}: {fix}")
+                           f"{record.get('env_config_hash')}, this dataset has {env_config_hash}: {FIX}")
     return record
+
+
+def read_anchors(path: str | Path) -> torch.Tensor:
+    """The (M, 8, 3) anchors a file holds, as float32: an anchors record, a checkpoint (its planner's anchors) or
+    a bare tensor; AnchorsError if it is missing, unreadable or holds no such anchors."""
+    path, data = _read(path)
+    if isinstance(data, dict):
+        if "anchors" not in data:
+            raise AnchorsError(f"{path} has no 'anchors' entry: pass an anchors file ({FIX}), a checkpoint or an "
+                               f"(M, {PLAN_STEPS}, 3) tensor")
+        data = data["anchors"]
+    _check_loaded(data, path)
+    return data.float()
 
 
 def plot_anchors(anchors: torch.Tensor, run_dir: str | Path, plans=None, filename: str = "anchors.png",

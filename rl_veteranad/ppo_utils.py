@@ -41,6 +41,7 @@ from policies.veteranad_actor import (
 )
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.pools import single_threaded
+from rl_veteranad.anchors import AnchorsError, read_anchors
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
@@ -126,12 +127,12 @@ def restart_episodes(collector, seed: int) -> None:
 
 # ------------------------------------------------------------------ policy
 def load_anchors_file(path: str | Path) -> torch.Tensor:
-    """Anchors from a file: an rl_veteranad.anchors record, a checkpoint, or a bare (M, T, 3) tensor."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"anchors file {path} does not exist (anchors=null takes the --init checkpoint's)")
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    return (data["anchors"] if isinstance(data, dict) else data).float()
+    """The run's ``anchors`` file (``rl_veteranad.anchors.read_anchors``: an anchors record, a checkpoint or a
+    bare tensor); one it cannot use is a CheckpointError, which the PPO command reports like a bad --init."""
+    try:
+        return read_anchors(path)
+    except AnchorsError as error:
+        raise CheckpointError(f"{error} (anchors=null takes the --init checkpoint's)") from error
 
 
 def build_policy_from_init(cfg: dict, init: str | Path):

@@ -14,8 +14,10 @@ from rl_veteranad.anchors import (
     fit_anchors,
     load_anchors,
     plot_anchors,
+    read_anchors,
     save_anchors,
 )
+from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
 TIMES = np.arange(1, 9) * 0.5
 
@@ -121,11 +123,47 @@ def test_missing_corrupt_or_mismatched_anchor_files_are_clear_errors(tmp_path):
     with pytest.raises(AnchorsError, match="is corrupt or not an anchors file"):
         load_anchors(path)
     torch.save({"format_version": 1, "anchors": torch.zeros(4, 8, 2), "num_anchors": 4}, path)
-    with pytest.raises(AnchorsError, match=r"must be a \(M, 8, 3\) tensor, got \(4, 8, 2\)"):
+    with pytest.raises(AnchorsError, match=r"anchors have shape \(4, 8, 2\), expected .* = \(M, 8, 3\)"):
         load_anchors(path)
     torch.save({"weights": torch.zeros(3)}, path)
     with pytest.raises(AnchorsError, match="no 'anchors' entry"):
         load_anchors(path)
+
+
+def test_read_anchors_takes_a_record_a_checkpoint_or_a_bare_tensor_as_float32(tmp_path):
+    anchors, _ = fit_anchors(family_plans()[0], num_anchors=4, seed=0, n_init=1)
+    save_anchors(tmp_path / "anchors.pt", anchors, seed=0, n_init=1, num_plans=240, env_config_hash="h")
+    torch.save({"kind": "pretrain", "anchors": anchors}, tmp_path / "checkpoint.pt")
+    torch.save(anchors.double(), tmp_path / "bare.pt")
+    for name in ("anchors.pt", "checkpoint.pt", "bare.pt"):
+        read = read_anchors(tmp_path / name)
+        assert read.dtype == torch.float32 and torch.equal(read, anchors), name
+    assert torch.equal(read_anchors(tmp_path), anchors)  # a dataset directory names its anchors.pt
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    with pytest.raises(AnchorsError, match="has no 'anchors' entry"):
+        read_anchors(tmp_path / "other.pt")
+    torch.save(torch.zeros(4, 6, 3), tmp_path / "short.pt")
+    with pytest.raises(AnchorsError, match=r"short.pt: anchors have shape \(4, 6, 3\)"):
+        read_anchors(tmp_path / "short.pt")
+    with pytest.raises(AnchorsError, match="no anchors at"):
+        read_anchors(tmp_path / "absent.pt")
+
+
+def test_check_anchors_gives_a_float32_copy_of_a_finite_tensor_of_the_expected_shape():
+    anchors = torch.arange(48, dtype=torch.float64).reshape(2, 8, 3)
+    checked = check_anchors(anchors, 2, 8, "")
+    assert checked.dtype == torch.float32 and torch.equal(checked, anchors.float())
+    checked[0, 0, 0] = -1.0
+    assert anchors[0, 0, 0] == 0.0  # a copy, not a view
+    assert check_anchors(anchors, None, 8, "").shape == (2, 8, 3)  # modes None: any number of them
+    with pytest.raises(ModelInputError, match=r"shape \(2, 8, 3\), expected \(modes, steps, 3\) = \(3, 8, 3\); fix"):
+        check_anchors(anchors, 3, 8, "; fix")
+    for bad in (torch.zeros(0, 8, 3), torch.zeros(8, 3), [[0.0] * 3] * 8):
+        with pytest.raises(ModelInputError, match="anchors have shape"):
+            check_anchors(bad, None, 8, "")
+    anchors[1, 2, 0] = float("nan")
+    with pytest.raises(ModelInputError, match="NaN or infinite"):
+        check_anchors(anchors, 2, 8, "")
 
 
 def test_plot_is_written_to_the_run_dir(tmp_path):

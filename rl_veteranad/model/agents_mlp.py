@@ -25,7 +25,7 @@ from torch import nn
 
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.model.config import BOX_FIELDS, EGO_STATUS_FIELDS, PLAN_FIELDS
-from rl_veteranad.model.veteranad import ModelInputError
+from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
 VALID = BOX_FIELDS - 1  # the last field of an agents row: 1 for a real agent, 0 for padding
 AGENT_FEATURES = BOX_FIELDS  # x, y, cos heading, sin heading, length, width, vx, vy (valid is the mask)
@@ -69,14 +69,9 @@ class AgentsMLP(nn.Module):
         super().__init__()
         self.cfg = config
         self.config = asdict(config)  # plain data, for checkpoints
-        shape = (config.modes, config.steps, PLAN_FIELDS)
-        if not isinstance(anchors, torch.Tensor) or tuple(anchors.shape) != shape:
-            got = tuple(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
-            raise ModelInputError(f"anchors have shape {got}, expected (modes, steps, 3) = {shape} from the model "
-                                  "config (modes, steps); set modes / steps to the anchor file's")
-        if not torch.isfinite(anchors).all():
-            raise ModelInputError("anchors hold NaN or infinite values; recompute the anchor file")
-        self.register_buffer("anchors", anchors.detach().float().clone())
+        self.register_buffer("anchors", check_anchors(anchors, config.modes, config.steps,
+                                                      " from the model config (modes, steps); set modes / steps "
+                                                      "to the anchor file's"))
         C, H, L = config.channels, config.hidden, config.layers
         self.agent_encoder = mlp(AGENT_FEATURES, H, H, L)
         self.scene_encoder = mlp(H + EGO_STATUS_FIELDS, H, C, L)

@@ -14,7 +14,7 @@ construction, so a checkpoint carries the anchors its planner was trained with.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -37,7 +37,10 @@ class VeteranAD(nn.Module):
         super().__init__()
         self.cfg = config
         self.config = config.to_dict()  # plain data, for checkpoints
-        self.register_buffer("anchors", check_anchors(anchors, config))
+        self.register_buffer("anchors", check_anchors(
+            anchors, config.planning.modes, config.planning.steps,
+            " from the model config (planning.modes, planning.steps); cluster the anchors with the same modes and "
+            "steps, or set planning.modes / planning.steps to the anchor file's"))
         self.image_encoder = ImageEncoder(config)
         self.image_to_bev = ImageToBEV(config)
         self.bev_head = BEVSegmentationHead(config)
@@ -119,13 +122,16 @@ class VeteranAD(nn.Module):
                                       f"gives finite {key}) or drop the sample")
 
 
-def check_anchors(anchors: torch.Tensor, config: VeteranADConfig) -> torch.Tensor:
-    shape = (config.planning.modes, config.planning.steps, PLAN_FIELDS)
-    if not isinstance(anchors, torch.Tensor) or tuple(anchors.shape) != shape:
+def check_anchors(anchors: Any, modes: int | None, steps: int, shape_fix: str) -> torch.Tensor:
+    """The anchors as a model buffer (a detached float32 copy); ModelInputError unless they are a finite
+    (modes, steps, 3) tensor (``modes`` None: any number of them).  ``shape_fix`` ends the wrong-shape message:
+    where the expected shape comes from and how to make the two agree."""
+    expected = ("M" if modes is None else modes, steps, PLAN_FIELDS)
+    if (not isinstance(anchors, torch.Tensor) or anchors.ndim != 3 or not len(anchors)
+            or tuple(anchors.shape[1:]) != expected[1:] or modes is not None and len(anchors) != modes):
         got = tuple(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
-        raise ModelInputError(f"anchors have shape {got}, expected (modes, steps, 3) = {shape} from the model "
-                              "config (planning.modes, planning.steps); cluster the anchors with the same modes "
-                              "and steps, or set planning.modes / planning.steps to the anchor file's")
+        raise ModelInputError(f"anchors have shape {got}, expected (modes, steps, 3) = "
+                              f"({', '.join(map(str, expected))}){shape_fix}")
     if not torch.isfinite(anchors).all():
         raise ModelInputError("anchors hold NaN or infinite values; recompute the anchor file")
     return anchors.detach().float().clone()
