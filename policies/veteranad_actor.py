@@ -58,6 +58,7 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 
 from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.common.config import load_yaml
+from rl_veteranad.model.heads import MLP
 
 PACKED_KEY = "packed_action"
 ACTION_KEY = "action"
@@ -239,11 +240,12 @@ class RefinementHead(nn.Module):
     def __init__(self, channels: int, steps: int, hidden: int):
         super().__init__()
         self.steps = steps
-        layers: list[nn.Module] = [nn.Linear(channels, hidden), nn.GELU()] if hidden else []
-        self.out = nn.Linear(hidden or channels, steps * 3)
+        net = MLP(channels, *([hidden] if hidden else []), steps * 3, activation=nn.GELU)
+        # out is registered before net, so the parameters come in the order of saved optimizer states
+        self.out = net[-1]
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
-        self.net = nn.Sequential(*layers, self.out)
+        self.net = net
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features).unflatten(-1, (self.steps, 3))
@@ -288,8 +290,7 @@ class ValueHead(nn.Module):
 
     def __init__(self, channels: int, config: CriticConfig):
         super().__init__()
-        self.net = nn.Sequential(nn.LayerNorm(channels), nn.Linear(channels, config.hidden), nn.GELU(),
-                                 nn.Linear(config.hidden, 1))
+        self.net = nn.Sequential(nn.LayerNorm(channels), *MLP(channels, config.hidden, 1, activation=nn.GELU))
 
     def forward(self, scene_feature: torch.Tensor) -> torch.Tensor:
         return self.net(scene_feature)

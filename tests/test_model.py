@@ -11,11 +11,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from envs.sensors import load_rig
 from rl_veteranad.common.config import ConfigError, load_yaml
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
+from rl_veteranad.model.heads import MLP
 from rl_veteranad.model.losses import agent_loss, closest_mode, displacement, match_agents, mode_ade
 from rl_veteranad.model.perception import camera_projection, project_to_cameras
 
@@ -227,6 +229,19 @@ def test_guiding_points_project_where_the_env_camera_sees_them():
     assert visible.any(axis=0)[:3].all() and not visible[:, 3].any()  # behind the ego: in no camera
     expected = (torch.from_numpy(pixels).float() + 0.5) / torch.tensor([W, H]) * 2 - 1
     torch.testing.assert_close(grid[0][seen[0]], expected[seen[0]], atol=1e-4, rtol=0)
+
+
+def test_mlp_is_linear_layers_with_the_activation_between_and_none_after_the_last():
+    torch.manual_seed(0)
+    mlp = MLP(3, 5, 4, 2, activation=nn.GELU)
+    torch.manual_seed(0)
+    reference = nn.Sequential(nn.Linear(3, 5), nn.GELU(), nn.Linear(5, 4), nn.GELU(), nn.Linear(4, 2))
+    assert list(mlp.state_dict()) == list(reference.state_dict())  # the keys checkpoints hold
+    assert all(torch.equal(a, b) for a, b in zip(mlp.state_dict().values(), reference.state_dict().values()))
+    x = torch.randn(7, 3)
+    assert torch.equal(mlp(x), reference(x))
+    assert [type(m) for m in MLP(3, 2)] == [nn.Linear]
+    assert [type(m) for m in MLP(3, 4, 2)] == [nn.Linear, nn.ReLU, nn.Linear]  # ReLU unless told otherwise
 
 
 # -------------------------------------------------------------------- losses

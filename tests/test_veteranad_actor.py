@@ -299,3 +299,14 @@ def test_heads_state_loads_back_and_a_mismatched_one_is_refused_naming_the_key()
                                                   "bogus": torch.zeros(1)}}, "actor_state", "ckpt.pt")
     with pytest.raises(CheckpointError, match=r"its actor_state does not fit the actor/critic \(Error"):
         load_heads_state(params, {"actor_state": {**state, "log_std": torch.zeros(3)}}, "actor_state", "ckpt.pt")
+
+
+def test_heads_keep_the_parameter_names_and_order_of_saved_checkpoints():
+    actor, critic = make_actor_critic(make_model())
+    heads = [name for name, _ in actor_params(actor).named_parameters() if not name.startswith("model.")]
+    # optimizer states are saved by parameter position, so the order is part of the checkpoint format
+    assert heads == ["log_std", "refinement.out.weight", "refinement.out.bias", "refinement.net.0.weight",
+                     "refinement.net.0.bias"]
+    assert [name for name in critic.module.state_dict() if not name.startswith("model.")] == [
+        "net.0.weight", "net.0.bias", "net.1.weight", "net.1.bias", "net.3.weight", "net.3.bias"]
+    assert actor_params(actor).refinement.out.weight.abs().sum() == 0  # mu == 0 at initialization

@@ -15,7 +15,6 @@ renders them the images are simply not among its ``observation_shapes``.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -25,6 +24,7 @@ from torch import nn
 
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.model.config import BOX_FIELDS, EGO_STATUS_FIELDS, PLAN_FIELDS
+from rl_veteranad.model.heads import MLP
 from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
 VALID = BOX_FIELDS - 1  # the last field of an agents row: 1 for a real agent, 0 for padding
@@ -54,14 +54,6 @@ def load_agents_mlp_config(config: str | Path | dict | AgentsMLPConfig) -> Agent
     return load_config(AgentsMLPConfig, config, "model")
 
 
-def mlp(inputs: int, hidden: int, outputs: int, layers: int) -> nn.Sequential:
-    widths = [inputs] + [hidden] * layers
-    blocks: list[nn.Module] = []
-    for a, b in itertools.pairwise(widths):
-        blocks += [nn.Linear(a, b), nn.GELU()]
-    return nn.Sequential(*blocks, nn.Linear(widths[-1], outputs))
-
-
 class AgentsMLP(nn.Module):
     planner: ClassVar[str] = "agents_mlp"
 
@@ -72,10 +64,11 @@ class AgentsMLP(nn.Module):
         self.register_buffer("anchors", check_anchors(anchors, config.modes, config.steps,
                                                       " from the model config (modes, steps); set modes / steps "
                                                       "to the anchor file's"))
-        C, H, L = config.channels, config.hidden, config.layers
-        self.agent_encoder = mlp(AGENT_FEATURES, H, H, L)
-        self.scene_encoder = mlp(H + EGO_STATUS_FIELDS, H, C, L)
-        self.mode_encoder = mlp(C + config.steps * PLAN_FIELDS, H, C, L)
+        C, H = config.channels, config.hidden
+        hidden = [H] * config.layers
+        self.agent_encoder = MLP(AGENT_FEATURES, *hidden, H, activation=nn.GELU)
+        self.scene_encoder = MLP(H + EGO_STATUS_FIELDS, *hidden, C, activation=nn.GELU)
+        self.mode_encoder = MLP(C + config.steps * PLAN_FIELDS, *hidden, C, activation=nn.GELU)
         self.score = nn.Linear(C, 1)
 
     @classmethod

@@ -12,12 +12,13 @@ from rl_veteranad.model.config import BOX_FIELDS, VeteranADConfig
 
 
 class MLP(nn.Sequential):
-    """Linear layers of the given widths with ReLU between them (none after the last)."""
+    """Linear layers of the given widths with ``activation`` between them (none after the last): every MLP of the
+    planners and of the PPO heads."""
 
-    def __init__(self, *widths: int):
+    def __init__(self, *widths: int, activation: type[nn.Module] = nn.ReLU):
         layers = []
         for k, (a, b) in enumerate(pairwise(widths)):
-            layers += [nn.Linear(a, b)] + ([nn.ReLU()] if k < len(widths) - 2 else [])
+            layers += [nn.Linear(a, b)] + ([activation()] if k < len(widths) - 2 else [])
         super().__init__(*layers)
 
 
