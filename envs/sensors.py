@@ -36,7 +36,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from numbers import Integral, Real
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -476,7 +475,4 @@ def load_rig(name: str | dict | list = "tiny") -> CameraRig:
     """``configs/env/cameras/<name>.yaml`` (or a path to a YAML file, or an inline config) as a rig."""
     if isinstance(name, (dict, list)):
         return CameraRig.from_config(name)
-    path = Path(name)
-    if path.suffix not in (".yaml", ".yml"):
-        path = Path("env/cameras") / f"{name}.yaml"
-    return CameraRig.from_config(load_yaml(path))
+    return CameraRig.from_config(load_yaml(name, "env/cameras"))
