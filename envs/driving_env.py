@@ -391,7 +391,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         command = np.zeros(3, dtype=np.float32)
         command[self.driving_command()] = 1.0
         status = np.concatenate([[ego.speed, self.last_acceleration, self.last_yaw_rate], command]).astype(np.float32)
-        boxes, objects = self._object_boxes(self.config["perception_range"])
+        boxes, objects = self.object_boxes(self.config["perception_range"])
         observation = {"ego_status": status, "agents": self._agent_table(boxes)}
         if self.rig is not None:
             observation.update(self._camera_observation(boxes, objects))
@@ -399,7 +399,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
 
     def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""
-        return self._agent_table(self._object_boxes(reach, region)[0])
+        return self._agent_table(self.object_boxes(reach, region)[0])
 
     def _agent_table(self, boxes: np.ndarray) -> np.ndarray:
         """The nearest ``agents_max`` rows, zero-padded (valid = 0)."""
@@ -407,8 +407,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
         rows[: len(boxes)] = boxes[: len(rows)]
         return rows
 
-    def _object_boxes(self, reach: float, region: tuple[float, float, float, float] | None = None
-                      ) -> tuple[np.ndarray, list]:
+    def object_boxes(self, reach: float, region: tuple[float, float, float, float] | None = None
+                     ) -> tuple[np.ndarray, list]:
         """Ego-frame rows (N, 8) of all objects within ``reach`` (and region), nearest first, and the objects."""
         ego = self.vehicle
         objects = self._nearby_objects(reach)

@@ -112,9 +112,11 @@ class PDMClosedPlanner:
 
     @classmethod
     def for_env(cls, env) -> "PDMClosedPlanner":
-        planner = getattr(env, "_pdm_closed_planner", None)
+        """The default planner of an env (its reference plans), made at the first call and kept on the env as
+        ``env.pdm_closed_planner``: an env that has none yet is given one, so any env can ask."""
+        planner = getattr(env, "pdm_closed_planner", None)
         if planner is None:
-            planner = env._pdm_closed_planner = cls()
+            planner = env.pdm_closed_planner = cls()
         return planner
 
     # ------------------------------------------------------------------ plan

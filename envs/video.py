@@ -133,7 +133,7 @@ def scene_of(env, observation: dict, caption: str, plan=None, expert=None, modes
     view = View.of_env_config(env.config)
     ego = env.vehicle
     reach = float(np.hypot(max(-view.x_min, view.x_max), max(-view.y_min, view.y_max))) + 10.0
-    boxes, _ = env._object_boxes(reach)  # every object, not only the agents_max rows of the observation
+    boxes, _ = env.object_boxes(reach)  # every object, not only the agents_max rows of the observation
     order = np.argsort([-camera.yaw_deg for camera in env.rig.cameras])  # front-left, front, front-right
     return FrameScene(
         view=view,
