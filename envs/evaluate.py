@@ -124,6 +124,29 @@ def build_parser(defaults: dict) -> argparse.ArgumentParser:
     return parser
 
 
+def checked_policies_and_envs(args: argparse.Namespace, defaults: dict) -> tuple[dict, dict, dict[str, dict]]:
+    """The policies by spec (a checkpoint is loaded, so validated, here), the env overrides and each scenario's
+    resolved env config, every policy checked against every scenario's observation; ValueError on bad input."""
+    policies = {spec: make_policy(spec) for spec in args.policies}
+    env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
+    observation_spaces: dict = {}
+    env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
+    check_policies_fit(policies, observation_spaces, env_configs)
+    return policies, env_overrides, env_configs
+
+
+def write_run(run_dir: Path, results: dict, report: str, title: str, source: str, rows: tuple[str, str]) -> None:
+    """``metrics.json`` (``results``), the per-row CSV (``rows``: file name, text) and ``report.md`` (``title``,
+    the command, what it ran on: ``source``, and the table) into ``run_dir``; the table is printed too."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_atomic(run_dir / "metrics.json", json.dumps(results, indent=2))
+    write_atomic(run_dir / rows[0], rows[1])
+    write_atomic(run_dir / "report.md", f"# {title}\n\n`{' '.join(results['command'])}` at git revision "
+                                        f"{results['git_revision']}{source}\n\n{report}\n")
+    print(report)
+    print(f"\nwrote {run_dir}/metrics.json, report.md, {rows[0]}")
+
+
 def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.ArgumentParser,
                   labels: dict[str, str], name: str, command: list[str]) -> None:
     """--mode open-loop, the navtest analogue: every policy plans once per stored frame, each plan is scored
@@ -137,11 +160,7 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
     try:
         for spec in args.policies:  # before any frame is made
             check_open_loop_policy(spec)
-        policies = {spec: make_policy(spec) for spec in args.policies}
-        env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
-        observation_spaces: dict = {}
-        env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
-        check_policies_fit(policies, observation_spaces, env_configs)
+        policies, env_overrides, _ = checked_policies_and_envs(args, defaults)
         frames, set_configs, dataset = open_loop_test_set(args.open_loop_data, env_overrides, args.scenarios,
                                                           args.open_loop_episodes, args.split, args.workers)
     except ValueError as error:  # ConfigError, DatasetError, CheckpointError, rig mismatch, live-env policy, ...
@@ -150,8 +169,6 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
     reports = open_loop_benchmark(plans, frames, set_configs)
     summaries = {label: open_loop_summary(report) for label, report in reports.items()}
     report = policy_scenario_table(summaries, OPEN_LOOP_COLUMNS)
-    run_dir = Path(args.out) / name
-    run_dir.mkdir(parents=True, exist_ok=True)
     results = {
         "command": command,
         "git_revision": git_revision(),
@@ -165,13 +182,8 @@ def run_open_loop(args: argparse.Namespace, defaults: dict, parser: argparse.Arg
         },
         "aggregates": summaries,
     }
-    write_atomic(run_dir / "metrics.json", json.dumps(results, indent=2))
-    write_atomic(run_dir / "frames.csv", open_loop_csv(reports, frames))
-    write_atomic(run_dir / "report.md", f"# Open-loop evaluation: {name}\n\n"
-                                        f"`{' '.join(command)}` at git revision {results['git_revision']}, "
-                                        f"{len(frames)} frames of {args.open_loop_data}\n\n{report}\n")
-    print(report)
-    print(f"\nwrote {run_dir}/metrics.json, report.md, frames.csv")
+    write_run(Path(args.out) / name, results, report, f"Open-loop evaluation: {name}",
+              f", {len(frames)} frames of {args.open_loop_data}", ("frames.csv", open_loop_csv(reports, frames)))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -195,11 +207,7 @@ def main(argv: list[str] | None = None) -> None:
 
     # everything that can be wrong with the input is checked before the first episode
     try:
-        policies = {spec: make_policy(spec) for spec in args.policies}  # a checkpoint is loaded (validated) here
-        env_overrides = merge(defaults["env"], parse_overrides(args.overrides), strict=False)
-        observation_spaces: dict = {}
-        env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
-        check_policies_fit(policies, observation_spaces, env_configs)
+        policies, env_overrides, env_configs = checked_policies_and_envs(args, defaults)
         tasks = episode_tasks(args.policies, env_configs, args.episodes, args.split)
     except ValueError as error:  # ConfigError, CheckpointError, rig mismatch, unknown policy or split, ...
         parser.error(str(error))
@@ -211,8 +219,6 @@ def main(argv: list[str] | None = None) -> None:
     metrics_config = ClosedLoopMetricsConfig()
     summary = summarize(records, metrics_config)
     report = policy_scenario_table(summary, REPORT_COLUMNS) + failures_section(records)
-    run_dir = Path(args.out) / name
-    run_dir.mkdir(parents=True, exist_ok=True)
     results = {
         "command": command,
         "git_revision": git_revision(),
@@ -226,13 +232,8 @@ def main(argv: list[str] | None = None) -> None:
         "failures": [dataclasses.asdict(r) for r in records if r.failure is not None],
         "episodes": [dataclasses.asdict(r) for r in records],
     }
-    write_atomic(run_dir / "metrics.json", json.dumps(results, indent=2))
-    write_atomic(run_dir / "episodes.csv", episodes_csv(records))
-    write_atomic(run_dir / "report.md", f"# Closed-loop evaluation: {name}\n\n"
-                                        f"`{' '.join(command)}` at git revision {results['git_revision']}\n\n"
-                                        f"{report}\n")
-    print(report)
-    print(f"\nwrote {run_dir}/metrics.json, report.md, episodes.csv")
+    run_dir = Path(args.out) / name
+    write_run(run_dir, results, report, f"Closed-loop evaluation: {name}", "", ("episodes.csv", episodes_csv(records)))
     if args.plots:
         print("wrote " + ", ".join(str(path) for path in write_plots(summary, run_dir)))
     if args.video:
