@@ -47,18 +47,21 @@ def time_env(env: gym.Env, act: Callable, reset_hook: Callable, steps: int, warm
         reset_hook(env)
         return obs
 
+    def drive(count: int) -> int:
+        """``count`` policy steps, resetting where an episode ends; returns how many resets that took."""
+        nonlocal obs
+        resets = 0
+        for _ in range(count):
+            obs, _, terminated, truncated, _ = env.step(act(obs, env))
+            if terminated or truncated:
+                obs = reset()
+                resets += 1
+        return resets
+
     obs = reset()
-    for _ in range(warmup):
-        obs, _, terminated, truncated, _ = env.step(act(obs, env))
-        if terminated or truncated:
-            obs = reset()
-    resets = 0
+    drive(warmup)
     start = time.perf_counter()
-    for _ in range(steps):
-        obs, _, terminated, truncated, _ = env.step(act(obs, env))
-        if terminated or truncated:
-            obs = reset()
-            resets += 1
+    resets = drive(steps)
     wall = time.perf_counter() - start
     return {"steps_per_s": steps / wall, "resets": resets, "wall": wall}
 
