@@ -33,6 +33,7 @@ from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.data import DatasetError, collect, load_dataset
+from rl_veteranad.model.losses import displacement, mode_ade
 
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
@@ -44,15 +45,19 @@ def chosen_plan(trajectories: torch.Tensor, scores: torch.Tensor) -> torch.Tenso
 
 
 def l2_at_horizons(plan: torch.Tensor, future: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Summed over the batch: displacement [m] between plan and future at each horizon."""
-    error = (plan[..., :2] - future[..., :2]).norm(dim=-1)
+    """Summed over the batch: displacement [m] between plan and future at each horizon.
+
+    The benchmark's ``envs.open_loop.l2_errors`` is the same quantity in numpy float64 (torch's norm rounds
+    differently from numpy's, so one cannot serve both with the same numbers); this one runs on the model's
+    device during training.
+    """
+    error = displacement(plan, future)
     return {f"l2_{name}": error[:, k].sum() for name, k in L2_HORIZONS.items()}
 
 
 def min_ade(trajectories: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
     """Summed over the batch: mean displacement of the closest of the M modes."""
-    ade = (trajectories[..., :2] - future[:, None, :, :2]).norm(dim=-1).mean(dim=-1)
-    return ade.min(dim=1).values.sum()
+    return mode_ade(trajectories, future).min(dim=1).values.sum()
 
 
 def bev_confusion(logits: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,9 +177,11 @@ def frame_plans(spec: str, policy, frames) -> np.ndarray:
                      for i in range(len(frames))])
 
 
-OPEN_LOOP_COLUMNS = (("NC", "{:.3f}"), ("DAC", "{:.3f}"), ("TTC", "{:.3f}"), ("C", "{:.3f}"), ("EP", "{:.3f}"),
-                     ("PDMS", "{:.3f}"), ("L2_1s", "{:.2f}"), ("L2_2s", "{:.2f}"), ("L2_3s", "{:.2f}"),
-                     ("L2_4s", "{:.2f}"), ("L2_avg", "{:.2f}"), ("frames", "{}"))
+# the open-loop report (rl_veteranad.common.tables.policy_scenario_table): header = key of open_loop_summary, format
+OPEN_LOOP_COLUMNS = tuple((key, key, fmt) for key, fmt in (
+    ("NC", "{:.3f}"), ("DAC", "{:.3f}"), ("TTC", "{:.3f}"), ("C", "{:.3f}"), ("EP", "{:.3f}"), ("PDMS", "{:.3f}"),
+    ("L2_1s", "{:.2f}"), ("L2_2s", "{:.2f}"), ("L2_3s", "{:.2f}"), ("L2_4s", "{:.2f}"), ("L2_avg", "{:.2f}"),
+    ("frames", "{}")))
 
 
 def open_loop_summary(report: OpenLoopReport) -> dict[str, dict[str, float]]:
@@ -185,19 +192,6 @@ def open_loop_summary(report: OpenLoopReport) -> dict[str, dict[str, float]]:
 def open_loop_benchmark(plans: dict[str, np.ndarray], frames, env_configs: dict) -> dict[str, OpenLoopReport]:
     """Each policy's plans (F, 8, 3) scored non-reactively on the frames, EP against PDM-Closed's plan there."""
     return {label: score_dataset(frames, p, "expert_plan", env_configs) for label, p in plans.items()}
-
-
-def open_loop_markdown(summaries: dict[str, dict[str, dict[str, float]]]) -> str:
-    """Rows policy x scenario, then each policy's overall row."""
-    lines = ["| policy | scenario | " + " | ".join(name for name, _ in OPEN_LOOP_COLUMNS) + " |",
-             "|---|---|" + "---:|" * len(OPEN_LOOP_COLUMNS)]
-    for policy, rows in summaries.items():
-        for scenario, means in rows.items():
-            cells = ["n/a" if isinstance(means[k], float) and np.isnan(means[k]) else fmt.format(means[k])
-                     for k, fmt in OPEN_LOOP_COLUMNS]
-            name = f"**{scenario}**" if scenario == "overall" else scenario
-            lines.append(f"| {policy} | {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def open_loop_csv(reports: dict[str, OpenLoopReport], frames) -> str:

@@ -24,6 +24,7 @@ from envs.scenarios import resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
 from policies.veteranad_actor import actor_params, load_policy_state, make_actor_critic, policy_state
+from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
 from rl_veteranad.common.pools import single_threaded
@@ -115,12 +116,12 @@ def restart_episodes(collector, seed: int) -> None:
 
 # ------------------------------------------------------------------ policy
 def load_anchors_file(path: str | Path) -> torch.Tensor:
-    """Anchors from a file: an rl_veteranad.anchors record, a checkpoint, or a bare (M, T, 3) tensor."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"anchors file {path} does not exist (anchors=null takes the --init checkpoint's)")
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    return (data["anchors"] if isinstance(data, dict) else data).float()
+    """The run's ``anchors`` file (``rl_veteranad.anchors.read_anchors``: an anchors record, a checkpoint or a
+    bare tensor); one it cannot use is a CheckpointError, which the PPO command reports like a bad --init."""
+    try:
+        return read_anchors(path)
+    except AnchorsError as error:
+        raise CheckpointError(f"{error} (anchors=null takes the --init checkpoint's)") from error
 
 
 def make_policy_from_init(cfg: PPOConfig, init: str | Path):

@@ -11,12 +11,14 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from envs.sensors import load_rig
 from rl_veteranad.common.config import ConfigError, load_yaml
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
-from rl_veteranad.model.losses import agent_loss, match_agents
+from rl_veteranad.model.heads import MLP
+from rl_veteranad.model.losses import agent_loss, closest_mode, displacement, match_agents, mode_ade
 from rl_veteranad.model.perception import camera_projection, project_to_cameras
 
 torch.set_num_threads(1)
@@ -229,6 +231,19 @@ def test_guiding_points_project_where_the_env_camera_sees_them():
     torch.testing.assert_close(grid[0][seen[0]], expected[seen[0]], atol=1e-4, rtol=0)
 
 
+def test_mlp_is_linear_layers_with_the_activation_between_and_none_after_the_last():
+    torch.manual_seed(0)
+    mlp = MLP(3, 5, 4, 2, activation=nn.GELU)
+    torch.manual_seed(0)
+    reference = nn.Sequential(nn.Linear(3, 5), nn.GELU(), nn.Linear(5, 4), nn.GELU(), nn.Linear(4, 2))
+    assert list(mlp.state_dict()) == list(reference.state_dict())  # the keys checkpoints hold
+    assert all(torch.equal(a, b) for a, b in zip(mlp.state_dict().values(), reference.state_dict().values()))
+    x = torch.randn(7, 3)
+    assert torch.equal(mlp(x), reference(x))
+    assert [type(m) for m in MLP(3, 2)] == [nn.Linear]
+    assert [type(m) for m in MLP(3, 4, 2)] == [nn.Linear, nn.ReLU, nn.Linear]  # ReLU unless told otherwise
+
+
 # -------------------------------------------------------------------- losses
 def test_hungarian_matching_undoes_a_permutation():
     targets = torch.zeros(1, 16, 8)
@@ -261,6 +276,18 @@ def test_winner_takes_all_trains_the_closest_mode_only():
     grad, = torch.autograd.grad(losses["reg"], out["trajectories"])
     assert grad[:, 7].abs().sum() > 0 and grad[:, :7].abs().sum() == 0 and grad[:, 8:].abs().sum() == 0
     assert set(losses) == {"bev", "agent", "reg", "cls", "total"}
+
+
+def test_displacement_and_mode_ade_measure_x_y_only_in_metres():
+    plan = torch.zeros(1, 4, 3)
+    plan[0, :, 0] = torch.arange(1.0, 5.0)
+    modes = plan[:, None].repeat(1, 3, 1, 1)
+    modes[0, 0, :, 1] += 3.0  # 3 m to the side at every pose
+    modes[0, 1, 3, :2] += torch.tensor([3.0, 4.0])  # 5 m off at the last pose only
+    modes[0, 2, :, 2] += 1.0  # heading only: no displacement
+    assert displacement(modes[0, 1], plan[0]).tolist() == [0.0, 0.0, 0.0, 5.0]
+    assert mode_ade(modes, plan).tolist() == [[3.0, 1.25, 0.0]]
+    assert closest_mode(modes, plan).tolist() == [2]
 
 
 # ----------------------------------------------------------------- ablations

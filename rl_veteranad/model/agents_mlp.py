@@ -15,7 +15,6 @@ renders them the images are simply not among its ``observation_shapes``.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -25,7 +24,8 @@ from torch import nn
 
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.model.config import BOX_FIELDS, EGO_STATUS_FIELDS, PLAN_FIELDS
-from rl_veteranad.model.veteranad import ModelInputError
+from rl_veteranad.model.heads import MLP
+from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
 VALID = BOX_FIELDS - 1  # the last field of an agents row: 1 for a real agent, 0 for padding
 AGENT_FEATURES = BOX_FIELDS  # x, y, cos heading, sin heading, length, width, vx, vy (valid is the mask)
@@ -54,14 +54,6 @@ def load_agents_mlp_config(config: str | Path | dict | AgentsMLPConfig) -> Agent
     return load_config(AgentsMLPConfig, config, "model")
 
 
-def mlp(inputs: int, hidden: int, outputs: int, layers: int) -> nn.Sequential:
-    widths = [inputs] + [hidden] * layers
-    blocks: list[nn.Module] = []
-    for a, b in itertools.pairwise(widths):
-        blocks += [nn.Linear(a, b), nn.GELU()]
-    return nn.Sequential(*blocks, nn.Linear(widths[-1], outputs))
-
-
 class AgentsMLP(nn.Module):
     planner: ClassVar[str] = "agents_mlp"
 
@@ -69,18 +61,14 @@ class AgentsMLP(nn.Module):
         super().__init__()
         self.cfg = config
         self.config = asdict(config)  # plain data, for checkpoints
-        shape = (config.modes, config.steps, PLAN_FIELDS)
-        if not isinstance(anchors, torch.Tensor) or tuple(anchors.shape) != shape:
-            got = tuple(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
-            raise ModelInputError(f"anchors have shape {got}, expected (modes, steps, 3) = {shape} from the model "
-                                  "config (modes, steps); set modes / steps to the anchor file's")
-        if not torch.isfinite(anchors).all():
-            raise ModelInputError("anchors hold NaN or infinite values; recompute the anchor file")
-        self.register_buffer("anchors", anchors.detach().float().clone())
-        C, H, L = config.channels, config.hidden, config.layers
-        self.agent_encoder = mlp(AGENT_FEATURES, H, H, L)
-        self.scene_encoder = mlp(H + EGO_STATUS_FIELDS, H, C, L)
-        self.mode_encoder = mlp(C + config.steps * PLAN_FIELDS, H, C, L)
+        self.register_buffer("anchors", check_anchors(anchors, config.modes, config.steps,
+                                                      " from the model config (modes, steps); set modes / steps "
+                                                      "to the anchor file's"))
+        C, H = config.channels, config.hidden
+        hidden = [H] * config.layers
+        self.agent_encoder = MLP(AGENT_FEATURES, *hidden, H, activation=nn.GELU)
+        self.scene_encoder = MLP(H + EGO_STATUS_FIELDS, *hidden, C, activation=nn.GELU)
+        self.mode_encoder = MLP(C + config.steps * PLAN_FIELDS, *hidden, C, activation=nn.GELU)
         self.score = nn.Linear(C, 1)
 
     @classmethod
