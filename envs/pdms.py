@@ -507,7 +507,7 @@ def pdm_score(
     reference_progress: float | None = None,
     config: PDMConfig = DEFAULT_CONFIG,
 ) -> PDMResult:
-    """All sub-scores and PDMS = NC x DAC x (w_EP EP + w_TTC TTC + w_C C) / (w_EP + w_TTC + w_C)."""
+    """All sub-scores and PDMS (``combine``)."""
     ego = _validated_ego(ego)
     _check_agents(agents, ego.shape[1])
     geometry = _ego_geometry(ego, road_map, config)
@@ -517,8 +517,6 @@ def pdm_score(
     ep, progress = ego_progress(ego, route, reference_progress, multiplier, config)
     ttc = _time_to_collision(geometry, agents, road_map, config)
     c = comfort(ego, config)
-    weights = config.weight_progress + config.weight_ttc + config.weight_comfort
-    weighted = (config.weight_progress * ep + config.weight_ttc * ttc + config.weight_comfort * c) / weights
     return PDMResult(
         nc=collisions.nc,
         dac=dac,
@@ -526,6 +524,15 @@ def pdm_score(
         ttc=ttc,
         comfort=c,
         progress=progress,
-        score=multiplier * weighted,
+        score=combine(collisions.nc, dac, ep, ttc, c, config),
         collisions=collisions,
     )
+
+
+def combine(nc, dac, ep, ttc, c, config: PDMConfig = DEFAULT_CONFIG):
+    """PDMS = NC x DAC x (w_EP EP + w_TTC TTC + w_C C) / (w_EP + w_TTC + w_C) from the sub-scores (floats, or
+    arrays of any one shape)."""
+    weights = config.weight_progress + config.weight_ttc + config.weight_comfort
+    # NC x DAC (0, 0.5 or 1: zero or a power of two) scales exactly, so applying it before or after the division
+    # gives the same bits
+    return nc * dac * ((config.weight_progress * ep + config.weight_ttc * ttc + config.weight_comfort * c) / weights)

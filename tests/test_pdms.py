@@ -17,6 +17,7 @@ from envs.pdms import (
     AgentTracks,
     PDMConfig,
     collision_report,
+    combine,
     comfort,
     drivable_area_compliance,
     ego_progress,
@@ -310,6 +311,26 @@ def test_failing_only_comfort_scores_ten_twelfths(road):
     assert (result.nc[0], result.dac[0], result.ttc[0], result.comfort[0]) == (1.0, 1.0, 1.0, 0.0)
     assert result.ep[0] == pytest.approx(1.0)
     assert result.score[0] == pytest.approx(10.0 / 12.0)
+
+
+def test_one_weighting_serves_the_scorer_and_the_step_score_bit_for_bit(road):
+    """``combine`` is pdm_score's PDMS and the env's step PDMS; the env computed it as NC x DAC x (weighted sum)
+    / 12 in that order, pdm_score as (NC x DAC) x (weighted sum / 12): the bits must not depend on the order."""
+    rng = np.random.default_rng(0)
+    nc, dac, ttc, c = np.meshgrid([0.0, 0.5, 1.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0], indexing="ij")
+    nc, dac, ttc, c = (np.repeat(x.reshape(-1), 50) for x in (nc, dac, ttc, c))
+    ep = np.concatenate([[0.0, 1.0], rng.random(len(nc) - 2)])
+    combined = combine(nc, dac, ep, ttc, c)
+    assert np.array_equal(combined, nc * dac * (5.0 * ep + 5.0 * ttc + 2.0 * c) / 12.0)
+    scalars = [combine(*map(float, values)) for values in zip(nc, dac, ep, ttc, c)]
+    assert all(isinstance(x, float) for x in scalars) and np.array_equal(scalars, combined)
+    custom = PDMConfig(weight_progress=2.0, weight_ttc=1.0, weight_comfort=1.0)
+    assert combine(1.0, 1.0, 0.5, 1.0, 0.0, custom) == pytest.approx(0.5)
+    road_map, route = road
+    ego = np.stack([drive(50.0, 0.0, 20.0), drive(50.0, 0.0, 30.0, accel=-6.0), drive(50.0, 0.0, 5.0)])
+    result = pdm_score(ego, AgentTracks.empty(STATES), road_map, route, reference_progress=60.0)
+    assert np.array_equal(result.score, result.nc * result.dac * (5 * result.ep + 5 * result.ttc + 2 * result.comfort)
+                          / 12)
 
 
 def test_scene_without_agents_has_no_collision_and_passes_ttc(road):
