@@ -1,4 +1,4 @@
-"""Trajectory-action driving on highway-env: episode logic, observations, labels, reward.
+"""Trajectory-action driving on highway-env: the episode logic and observations.
 
 ``TrajectoryDrivingEnv`` is a mixin put in front of one of highway-env's scenario
 classes (see ``envs.scenarios``): it keeps highway-env's road networks and
@@ -7,15 +7,15 @@ IDM/MOBIL traffic and replaces its actions, observations and rewards.
 One ``step`` = one plan: an (8, 3) ego-frame trajectory (x, y, heading at
 0.5 .. 4.0 s) that the ego tracks at 10 Hz for 0.5 s, after which the executed
 segment is scored with the PDM sub-metrics and the step reward is formed
-(DESIGN.md section 5).  At-fault collisions and leaving the drivable area
-terminate; the time limit and route completion truncate.  A collision the ego
+(``envs.rewards``, DESIGN.md section 5); the labels come from ``envs.labels``.
+At-fault collisions and leaving the drivable area terminate; the time limit
+and route completion truncate.  A collision the ego
 is not at fault for also terminates (highway-env disables a crashed vehicle),
 but with NC = 1 and no penalty.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import gymnasium as gym
@@ -24,17 +24,16 @@ from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
-from envs import pdms
-from rl_veteranad.common.config import ConfigError, load_yaml, merge
-from envs.frames import box_corners, vector_world_to_ego, world_to_ego, ego_to_world
+from envs import labels, pdms, rewards
+from envs.frames import ego_to_world
+from envs.labels import AGENT_FIELDS
 from envs.pdm_closed import PDMClosedPlanner
+from rl_veteranad.common.config import ConfigError, load_yaml, merge
 from envs.road_map import RoadMap, Route, lanes_to
 from envs.sensors import load_rig
 from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
 
 EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
-AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "valid")
-BEV_CLASSES = ("background", "drivable", "lane_marking", "vehicle")
 ROUTE_END_TOLERANCE = 1.0  # [m]
 # per-step scores in ``info``: name -> dtype (all scalars)
 STEP_INFO_FIELDS = {
@@ -85,6 +84,13 @@ def _road_map_for(key: str, network) -> RoadMap:
     return _ROAD_MAPS[key]
 
 
+def object_states(objects: list) -> np.ndarray:
+    """(N, 4) x, y, heading, speed of each object, world frame: what the scorer and the recorder log."""
+    if not objects:
+        return np.zeros((0, 4))
+    return np.array([[o.position[0], o.position[1], o.heading, o.speed] for o in objects])
+
+
 class TrajectoryDrivingEnv(AbstractEnv):
     """Episode logic shared by the veteranad/* scenarios.
 
@@ -94,6 +100,10 @@ class TrajectoryDrivingEnv(AbstractEnv):
     """
 
     SCENARIO = ""  # configs/env/<SCENARIO>.yaml
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        self._reference_planner = PDMClosedPlanner()  # before AbstractEnv.__init__, whose reset plans
+        super().__init__(config, render_mode)
 
     # ------------------------------------------------------------ configuration
     @classmethod
@@ -196,15 +206,15 @@ class TrajectoryDrivingEnv(AbstractEnv):
         world_xy, _ = ego_to_world(plan[:, :2], None, ego.position, ego.heading)
         ego.follow(world_xy, self.substeps)
 
-        tracked = self._nearby_objects()
+        tracked = self.nearby_objects()
         ego_states = [ego.state]
-        agent_states = [self._object_states(tracked)]
+        agent_states = [object_states(tracked)]
         for _ in range(self.substeps):
             self.road.act()
             self.road.step(self.dt)
             self.steps += 1
             ego_states.append(ego.state)
-            agent_states.append(self._object_states(tracked))
+            agent_states.append(object_states(tracked))
             if ego.crashed:
                 break
         self.time += self.dt * (len(ego_states) - 1)
@@ -269,8 +279,9 @@ class TrajectoryDrivingEnv(AbstractEnv):
         return out
 
     # ---------------------------------------------------------------- scoring
-    def _nearby_objects(self, reach: float | None = None) -> list:
-        """Other vehicles and obstacles within ``reach`` (default: the perception range)."""
+    def nearby_objects(self, reach: float | None = None) -> list:
+        """Other vehicles and obstacles (landmarks left out) within ``reach`` [m] of the ego (default: the
+        perception range, the objects the step is scored against), in the road's order."""
         ego = self.vehicle
         reach = self.config["perception_range"] if reach is None else reach
         return [
@@ -279,78 +290,34 @@ class TrajectoryDrivingEnv(AbstractEnv):
             if o is not ego and not isinstance(o, Landmark) and np.linalg.norm(o.position - ego.position) < reach
         ]
 
-    @staticmethod
-    def _object_states(objects: list) -> np.ndarray:
-        if not objects:
-            return np.zeros((0, 4))
-        return np.array([[o.position[0], o.position[1], o.heading, o.speed] for o in objects])
-
-    def _agent_tracks(self, objects: list, states: np.ndarray) -> pdms.AgentTracks:
-        steps = states.shape[0]
-        return pdms.AgentTracks(
-            xy=states[..., :2].reshape(steps, len(objects), 2),
-            heading=states[..., 2].reshape(steps, len(objects)),
-            speed=states[..., 3].reshape(steps, len(objects)),
-            length=np.array([o.LENGTH for o in objects], dtype=np.float64),
-            width=np.array([o.WIDTH for o in objects], dtype=np.float64),
-            valid=np.ones((steps, len(objects)), dtype=bool),
-            static=np.array([not isinstance(o, Vehicle) for o in objects], dtype=bool),
-        )
-
     def _score_segment(self, segment: np.ndarray, objects: list, states: np.ndarray) -> dict:
-        """PDM sub-scores of the executed segment and the step reward.
-
-        Comfort is judged on the last ``reward.comfort_window`` ego states (a
-        0.5 s segment is too short for Savitzky-Golay derivatives); the 5 m
-        "nobody moved" EP threshold is for a 4 s horizon and is scaled to the
-        segment's duration.
-        """
-        cfg = self.pdm_config
+        """The step's scores and reward (``envs.rewards``) and the route progress of the executed segment."""
         duration = (segment.shape[1] - 1) * self.dt
-        segment_cfg = dataclasses.replace(cfg, progress_threshold=cfg.progress_threshold * duration / 4.0)
-        reference = self._reference_progress(duration)
-        result = pdms.pdm_score(segment, self._agent_tracks(objects, states), self.road_map, self.route, reference,
-                                segment_cfg)
-        comfort = float(pdms.comfort(np.array(self.ego_history)[None], cfg)[0])
+        reward_config = self.config["reward"]
+        reference = rewards.reference_progress(reward_config["progress_reference"], self.route, self.route_s,
+                                               duration, self._reference_plan, self.dt)
+        scores = rewards.segment_scores(segment, rewards.agent_tracks(objects, states),
+                                        np.array(self.ego_history)[None], self.road_map, self.route, reference,
+                                        self.pdm_config)
         new_s, _ = self.route.project(segment[0, -1, :2], near_s=self.route_s)
         progress = max(float(new_s) - self.route_s, 0.0)
         self.route_s = max(self.route_s, float(new_s))
-        nc, dac_, ep, ttc = (float(x[0]) for x in (result.nc, result.dac, result.ep, result.ttc))
-        weights = cfg.weight_progress + cfg.weight_ttc + cfg.weight_comfort
-        step_pdms = nc * dac_ * (cfg.weight_progress * ep + cfg.weight_ttc * ttc + cfg.weight_comfort * comfort) / weights
-        collisions = result.collisions
-        reward_cfg = self.config["reward"]
-        if reward_cfg["form"] == "pdms":
-            reward = step_pdms
-        elif reward_cfg["form"] == "progress":
-            reward = (
-                ep * nc * dac_
-                * (1.0 - reward_cfg["ttc_penalty"] * (1.0 - ttc))
-                * (1.0 - reward_cfg["comfort_penalty"] * (1.0 - comfort))
-            )
-        else:
-            raise ConfigError(f"reward.form must be 'pdms' or 'progress', got '{reward_cfg['form']}'")
-        at_fault = bool(collisions.at_fault[0])
-        if at_fault or dac_ == 0.0:
-            reward -= reward_cfg["terminal_penalty"]
-        collided = bool(collisions.any_collision[0] or self.vehicle.crashed)
-        static_hit = bool(at_fault and nc == 0.5)
         return {
-            "reward": reward,
-            "pdms": step_pdms,
-            "nc": nc,
-            "dac": dac_,
-            "ep": ep,
-            "ttc": ttc,
-            "comfort": comfort,
+            "reward": rewards.step_reward(scores, reward_config),
+            "pdms": scores.pdms,
+            "nc": scores.nc,
+            "dac": scores.dac,
+            "ep": scores.ep,
+            "ttc": scores.ttc,
+            "comfort": scores.comfort,
             "progress": progress,
             # a route counts as done within ROUTE_END_TOLERANCE of its end
             "route_progress": min(self.route_s / (self.route.length - ROUTE_END_TOLERANCE), 1.0),
             "route_completed": self.route_s >= self.route.length - ROUTE_END_TOLERANCE,
-            "collision": collided,
-            "at_fault_collision": at_fault,
-            "static_collision": static_hit,
-            "off_road": dac_ == 0.0,
+            "collision": bool(scores.any_collision or self.vehicle.crashed),
+            "at_fault_collision": scores.at_fault_collision,
+            "static_collision": scores.static_collision,
+            "off_road": scores.dac == 0.0,
             "speed": float(self.vehicle.speed),
             "distance": float(np.sum(np.linalg.norm(np.diff(segment[0, :, :2], axis=0), axis=1))),
         }
@@ -362,21 +329,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         """The PDM-Closed plan from the current state, when a label or the reward needs it (one plan serves both)."""
         self._reference_plan = None
         if self._needs_reference_plan():
-            self._reference_plan = PDMClosedPlanner.for_env(self).plan(self)
-
-    def _reference_progress(self, duration: float) -> float:
-        """Route progress [m] the reference makes over ``duration`` seconds from the segment's start."""
-        mode = self.config["reward"]["progress_reference"]
-        if mode == "speed_limit":
-            return float(self.route.speed_limit_at(self.route_s)) * duration
-        if mode == "pdm_closed":
-            plan = self._reference_plan
-            k = int(round(duration / self.dt))
-            s, _ = self.route.project(plan.rollouts[plan.best, k, :2], near_s=self.route_s)
-            # as NAVSIM, the reference's progress counts only if it is itself collision-free and on-road
-            valid = plan.scores.nc[plan.best] * plan.scores.dac[plan.best]
-            return max(float(s) - self.route_s, 0.0) * float(valid)
-        raise ConfigError(f"reward.progress_reference must be 'speed_limit' or 'pdm_closed', got '{mode}'")
+            self._reference_plan = self._reference_planner.plan(self)
 
     # ------------------------------------------------------- observations
     def driving_command(self) -> int:
@@ -392,42 +345,19 @@ class TrajectoryDrivingEnv(AbstractEnv):
         command[self.driving_command()] = 1.0
         status = np.concatenate([[ego.speed, self.last_acceleration, self.last_yaw_rate], command]).astype(np.float32)
         boxes, objects = self._object_boxes(self.config["perception_range"])
-        observation = {"ego_status": status, "agents": self._agent_table(boxes)}
+        observation = {"ego_status": status, "agents": labels.agent_table(boxes, self.config["agents_max"])}
         if self.rig is not None:
             observation.update(self._camera_observation(boxes, objects))
         return observation
 
     def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""
-        return self._agent_table(self._object_boxes(reach, region)[0])
-
-    def _agent_table(self, boxes: np.ndarray) -> np.ndarray:
-        """The nearest ``agents_max`` rows, zero-padded (valid = 0)."""
-        rows = np.zeros((self.config["agents_max"], len(AGENT_FIELDS)), dtype=np.float32)
-        rows[: len(boxes)] = boxes[: len(rows)]
-        return rows
+        return labels.agent_table(self._object_boxes(reach, region)[0], self.config["agents_max"])
 
     def _object_boxes(self, reach: float, region: tuple[float, float, float, float] | None = None
                       ) -> tuple[np.ndarray, list]:
         """Ego-frame rows (N, 8) of all objects within ``reach`` (and region), nearest first, and the objects."""
-        ego = self.vehicle
-        objects = self._nearby_objects(reach)
-        if not objects:
-            return np.zeros((0, len(AGENT_FIELDS)), dtype=np.float32), []
-        xy, heading = world_to_ego(np.array([o.position for o in objects]), np.array([o.heading for o in objects]),
-                                   ego.position, ego.heading)
-        velocity = vector_world_to_ego(np.array([o.velocity for o in objects]), ego.heading)
-        distance = np.linalg.norm(xy, axis=1)
-        keep = distance < reach
-        if region is not None:
-            x_min, x_max, y_min, y_max = region
-            keep &= (xy[:, 0] >= x_min) & (xy[:, 0] < x_max) & (xy[:, 1] >= y_min) & (xy[:, 1] < y_max)
-        order = [k for k in np.argsort(distance) if keep[k]]
-        rows = np.array(
-            [[xy[k, 0], xy[k, 1], heading[k], objects[k].LENGTH, objects[k].WIDTH, *velocity[k], 1.0] for k in order],
-            dtype=np.float32,
-        ).reshape(-1, len(AGENT_FIELDS))
-        return rows, [objects[k] for k in order]
+        return labels.object_rows(self.vehicle, self.nearby_objects(reach), reach, region)
 
     # ----------------------------------------------------------------- cameras
     def _camera_observation(self, boxes: np.ndarray, objects: list) -> dict:
@@ -443,64 +373,22 @@ class TrajectoryDrivingEnv(AbstractEnv):
     # ----------------------------------------------------------------- labels
     def bev_grid(self) -> np.ndarray:
         """Ego-frame centres (H, W, 2) of the BEV label cells."""
-        bev = self.config["bev"]
-        res = bev["resolution"]
-        xs = np.arange(bev["x_min"], bev["x_max"], res) + res / 2
-        ys = np.arange(bev["y_min"], bev["y_max"], res) + res / 2
-        return np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
+        return labels.bev_grid(self.config["bev"])
 
     def bev_semantics(self, agent_boxes: np.ndarray | None = None) -> np.ndarray:
         """(H, W) uint8: 0 background, 1 drivable, 2 lane marking, 3 vehicle (``agent_boxes``: the label rows,
         if already computed)."""
-        ego = self.vehicle
-        cells = self.bev_grid()
-        world, _ = ego_to_world(cells, None, ego.position, ego.heading)
-        res = self.config["bev"]["resolution"]
-        dilation = max(int(round(res / 2 / self.road_map.grid.resolution)), 0)
-        labels = np.where(self.road_map.is_drivable(world), 1, 0).astype(np.uint8)
-        labels[self.road_map.marking_at(world, dilation)] = 2
-        rows = self.agent_rows(np.inf, self._bev_region()) if agent_boxes is None else agent_boxes
-        rows = rows[rows[:, 7] > 0]
-        if len(rows):
-            corners = box_corners(rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4])  # (A, 4, 2) ego frame
-            inside = _points_in_boxes(cells.reshape(-1, 2), corners).any(axis=0)
-            labels.reshape(-1)[inside] = 3
-        return labels
-
-    def _bev_region(self) -> tuple[float, float, float, float]:
         bev = self.config["bev"]
-        return bev["x_min"], bev["x_max"], bev["y_min"], bev["y_max"]
+        rows = self.agent_rows(np.inf, labels.bev_region(bev)) if agent_boxes is None else agent_boxes
+        return labels.bev_semantics(self.road_map, self.vehicle, bev, rows)
 
     def label_shapes(self) -> dict[str, tuple[tuple[int, ...], type]]:
         """Shape and dtype of each label in ``info`` (empty when labels are off)."""
-        shapes = {"expert_plan": ((PLAN_STEPS, 3), np.float32)} if self.config["expert_plan_label"] else {}
-        if not self.config["compute_labels"]:
-            return shapes
-        bev = self.config["bev"]
-        size = (
-            int(round((bev["x_max"] - bev["x_min"]) / bev["resolution"])),
-            int(round((bev["y_max"] - bev["y_min"]) / bev["resolution"])),
-        )
-        return {
-            **shapes,
-            "bev_semantics": (size, np.uint8),
-            "agent_boxes": ((self.config["agents_max"], len(AGENT_FIELDS)), np.float32),
-        }
+        return labels.label_shapes(self.config)
 
     def _labels(self) -> dict:
-        labels = {"expert_plan": self._reference_plan.plan} if self.config["expert_plan_label"] else {}
+        out = {"expert_plan": self._reference_plan.plan} if self.config["expert_plan_label"] else {}
         if not self.config["compute_labels"]:
-            return labels
-        agent_boxes = self.agent_rows(np.inf, self._bev_region())
-        return {**labels, "bev_semantics": self.bev_semantics(agent_boxes), "agent_boxes": agent_boxes}
-
-
-def _points_in_boxes(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """(A, N) whether each point lies inside each box given by its 4 ordered corners."""
-    origin = corners[:, 3]  # the corner whose edges to corners 0 and 2 span the box
-    u = corners[:, 0] - origin
-    v = corners[:, 2] - origin
-    d = points[None, :, :] - origin[:, None, :]
-    pu = np.einsum("anK,aK->an", d, u) / np.sum(u * u, axis=1)[:, None]
-    pv = np.einsum("anK,aK->an", d, v) / np.sum(v * v, axis=1)[:, None]
-    return (pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)
+            return out
+        agent_boxes = self.agent_rows(np.inf, labels.bev_region(self.config["bev"]))
+        return {**out, "bev_semantics": self.bev_semantics(agent_boxes), "agent_boxes": agent_boxes}

@@ -110,13 +110,6 @@ class PDMClosedPlanner:
     def __init__(self, config: PDMClosedConfig | None = None):
         self.config = config or PDMClosedConfig()
 
-    @classmethod
-    def for_env(cls, env) -> "PDMClosedPlanner":
-        planner = getattr(env, "_pdm_closed_planner", None)
-        if planner is None:
-            planner = env._pdm_closed_planner = cls()
-        return planner
-
     # ------------------------------------------------------------------ plan
     def plan(self, env) -> PlanResult:
         ego = env.vehicle
@@ -151,20 +144,13 @@ class PDMClosedPlanner:
         proposals = np.concatenate([xy_ego, h_ego[..., None]], axis=-1).astype(np.float32)
         return PlanResult(proposals[best], proposals, scores, best, rolled)
 
-    def reference_progress(self, env, duration: float) -> float:
-        """Route progress [m] the chosen PDM-Closed proposal makes in its first ``duration`` seconds."""
-        result = self.plan(env)
-        k = int(round(duration / env.dt))
-        s, _ = env.route.project(result.rollouts[result.best, k, :2], near_s=env.route_s)
-        return max(float(s) - env.route_s, 0.0)
-
     # ------------------------------------------------------------- forecasts
     def forecast(self, env, times: np.ndarray) -> pdms.AgentTracks:
         """Constant-speed forecasts along each vehicle's (target) lane and route."""
         ego = env.vehicle
         network = env.road.network
         objects = [
-            o for o in env._nearby_objects() if np.linalg.norm(o.position - ego.position) < self.config.forecast_range
+            o for o in env.nearby_objects() if np.linalg.norm(o.position - ego.position) < self.config.forecast_range
         ]
         xy = np.zeros((len(times), len(objects), 2))
         heading = np.zeros((len(times), len(objects)))

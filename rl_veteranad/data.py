@@ -501,7 +501,7 @@ class TrafficLog:
 
     def _snapshot(self) -> dict[int, tuple[float, float, float, float]]:
         snapshot = {}
-        for o in self.base._nearby_objects(np.inf):  # everything but the ego and landmarks
+        for o in self.base.nearby_objects(np.inf):  # everything but the ego and landmarks
             self.objects[id(o)] = o
             snapshot[id(o)] = (float(o.position[0]), float(o.position[1]), float(o.heading), float(o.speed))
         return snapshot
@@ -576,7 +576,7 @@ def _drive(env, base, log: TrafficLog, observation, info, policy, scenario: str,
 
     def log_scene() -> None:
         log.refresh()
-        in_range = base._nearby_objects()
+        in_range = base.nearby_objects()
         scene.append((base.steps, base.vehicle.state.astype(np.float64), nearest(base, in_range, future_agents),
                       *route_window(base.route, base.route_s), len(in_range)))
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from envs.driving_env import BEV_CLASSES
+from envs.labels import BEV_CLASSES
 from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds

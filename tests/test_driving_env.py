@@ -15,13 +15,8 @@ import pytest
 from highway_env.vehicle.kinematics import Vehicle
 
 import envs  # noqa: F401  (registers the scenarios)
-from envs.driving_env import (
-    AGENT_FIELDS,
-    BEV_CLASSES,
-    EGO_STATUS_FIELDS,
-    STEP_INFO_FIELDS,
-    InvalidPlanError,
-)
+from envs.driving_env import EGO_STATUS_FIELDS, STEP_INFO_FIELDS, InvalidPlanError
+from envs.labels import AGENT_FIELDS, BEV_CLASSES
 from envs.scenarios import SCENARIOS, env_id, scenario_seeds
 from envs.tracker import PLAN_DT, PLAN_STEPS
 from policies import make_policy
@@ -446,3 +441,4 @@ def test_leaving_the_road_terminates():
     assert bool(info["off_road"]) and info["dac"] == 0.0 and not info["collision"]
     assert reward == pytest.approx(-1.0)
     env.close()
+
