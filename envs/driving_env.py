@@ -16,6 +16,7 @@ but with NC = 1 and no penalty.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -97,13 +98,28 @@ class TrajectoryDrivingEnv(AbstractEnv):
     Scenario hooks: ``_make_road()`` builds ``self.road``; ``_make_vehicles()``
     adds traffic and the ego (``self._spawn_ego``) and returns the route as
     (lanes, length or None); ``_after_step()`` runs after each plan (spawning).
+
+    Observers: ``add_substep_callback(callback)`` has ``callback()`` called after
+    every simulation sub-step of ``step`` (``substeps`` a plan, fewer when the ego
+    crashes), once the road has moved by ``dt`` and ``steps`` counts the sub-step;
+    ``time`` advances once at the end of the plan step.  A callback stays
+    registered across resets until ``remove_substep_callback``.
     """
 
     SCENARIO = ""  # configs/env/<SCENARIO>.yaml
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        self._substep_callbacks: list[Callable[[], None]] = []
         self._reference_planner = PDMClosedPlanner()  # before AbstractEnv.__init__, whose reset plans
         super().__init__(config, render_mode)
+
+    def add_substep_callback(self, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` after every simulation sub-step from now on (see the class docstring)."""
+        self._substep_callbacks.append(callback)
+
+    def remove_substep_callback(self, callback: Callable[[], None]) -> None:
+        """Stop calling ``callback``; ValueError if it is not registered."""
+        self._substep_callbacks.remove(callback)
 
     # ------------------------------------------------------------ configuration
     @classmethod
@@ -213,6 +229,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
             self.road.act()
             self.road.step(self.dt)
             self.steps += 1
+            for callback in self._substep_callbacks:
+                callback()
             ego_states.append(ego.state)
             agent_states.append(object_states(tracked))
             if ego.crashed:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
 import envs  # noqa: F401  (registers the scenarios)
@@ -442,3 +443,51 @@ def test_leaving_the_road_terminates():
     assert reward == pytest.approx(-1.0)
     env.close()
 
+
+# --------------------------------------------------------------- sub-step callbacks
+def test_substep_callbacks_see_every_simulation_step_and_stop_when_removed(highway, monkeypatch):
+    u = clear_scene(highway)
+    car = place(u, forward=30.0, left=4.0, speed=20.0)
+    seen = []  # (env.steps, ego state, the car's position) at each callback
+    stepped = []  # the same, read by a class-level wrapper of highway-env's Road.step as each road step ends
+    original = Road.step
+
+    def wrapped(road, dt):
+        original(road, dt)
+        stepped.append((u.steps + 1, u.vehicle.state, car.position.copy()))  # the env counts the step after
+
+    def callback():
+        seen.append((u.steps, u.vehicle.state, car.position.copy()))
+
+    monkeypatch.setattr(Road, "step", wrapped)
+    u.add_substep_callback(callback)
+    try:
+        for _ in range(2):
+            highway.step(constant_velocity(u.vehicle.speed))
+    finally:
+        u.remove_substep_callback(callback)
+    assert [steps for steps, *_ in seen] == list(range(1, 2 * u.substeps + 1)) and u.steps == 2 * u.substeps
+    for (steps, ego, other), (steps_, ego_, other_) in zip(seen, stepped, strict=True):
+        assert steps == steps_
+        np.testing.assert_array_equal(ego, ego_)
+        np.testing.assert_array_equal(other, other_)
+    highway.step(constant_velocity(u.vehicle.speed))
+    assert len(seen) == 2 * u.substeps  # removed: not called any more
+    with pytest.raises(ValueError):
+        u.remove_substep_callback(callback)
+
+
+def test_a_crash_ends_the_substeps_and_their_callbacks(highway):
+    u = clear_scene(highway)
+    place(u, forward=15.0, left=0.0, speed=0.0)
+    seen = []
+
+    def callback():
+        seen.append(u.steps)
+
+    u.add_substep_callback(callback)
+    try:
+        highway.step(constant_velocity(u.vehicle.speed))
+    finally:
+        u.remove_substep_callback(callback)
+    assert u.vehicle.crashed and seen == [1, 2, 3, 4] and u.steps == 4
