@@ -18,6 +18,8 @@ import torch
 from highway_env.road.road import Road
 
 import envs  # noqa: F401  (registers the scenarios)
+from envs import recording
+from envs.recording import kept_frames
 from envs.scenarios import SCENARIOS, env_id
 from policies import make_policy
 from rl_veteranad import data
@@ -25,7 +27,6 @@ from rl_veteranad.data import (
     DatasetError,
     collect,
     env_config_hash,
-    kept_frames,
     load_dataset,
     load_shard,
     write_shard,
@@ -241,8 +242,37 @@ def test_agent_futures_and_route_are_the_logged_simulator_states(clean, monkeypa
         np.testing.assert_array_equal(frames["route_speed_limit"][row].numpy(), np.full(111, 30.0))
 
 
+def test_the_traffic_log_sees_every_simulation_step_through_the_env_hook_and_patches_nothing(monkeypatch):
+    env = gym.make(env_id("merge"), config={**ENV, "cameras": None, "compute_labels": False})
+    observation, _ = env.reset(seed=0)
+    base = env.unwrapped
+    attributes = set(vars(base.road))
+    direct = []  # every object's state as each road step ends, read by a class-level wrapper of Road.step
+    original = Road.step
+
+    def wrapped(road, dt):
+        original(road, dt)
+        direct.append({id(o): (*o.position, o.heading, o.speed) for o in base.nearby_objects(np.inf)})
+
+    monkeypatch.setattr(Road, "step", wrapped)
+    log = recording.TrafficLog(base)
+    base.add_substep_callback(log.record)
+    expert = make_policy("idm")
+    expert.reset(base)
+    try:
+        for _ in range(3):
+            observation, *_ = env.step(expert.act(observation, base))
+            assert len(log.states) - 1 == base.steps
+            assert set(vars(base.road)) == attributes  # nothing shadows a method of the road
+    finally:
+        base.remove_substep_callback(log.record)
+    assert base.steps == 3 * base.substeps == len(direct)
+    assert [{k: tuple(v) for k, v in states.items()} for states in log.states[1:]] == direct
+    env.close()
+
+
 def test_an_object_that_leaves_stays_invalid_and_the_episode_end_is_invalid():
-    log = object.__new__(data.TrafficLog)  # only the states: no env needed
+    log = object.__new__(recording.TrafficLog)  # only the states: no env needed
     present = (1.0, 2.0, 0.1, 5.0)
     log.states = [{7: present, 8: present}, {7: present}, {7: present, 8: present}]
     states, valid = log.futures(0, [8, 7], 5)
@@ -436,7 +466,7 @@ def test_parallel_workers_write_the_same_dataset(clean, tmp_path):
 
 def test_frames_with_nobody_in_range_are_kept_with_empty_agent_futures():
     env = gym.make("veteranad/roundabout-v0", config={"vehicles_count": 0, "duration": 6})
-    frames, summary = data.run_expert_episode(env, make_policy("pdm-closed"), "roundabout", 0)
+    frames, summary = recording.run_expert_episode(env, make_policy("pdm-closed"), "roundabout", 0)
     assert summary["max_agents_in_range"] == 0 and summary["frames"] == len(frames["ego_state"]) > 0
     assert not frames["agent_valid"].any() and not frames["agent_futures"].any()
     assert np.isfinite(frames["route_xy"]).all() and (frames["route_speed_limit"] > 0).all()
