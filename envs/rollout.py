@@ -50,18 +50,35 @@ def episode_tasks(policies: list[str], env_configs: dict[str, dict], episodes: i
     ]
 
 
+class ScenarioEnvs(dict):
+    """scenario -> its env with the same config overrides, made on first use: making one costs more than an episode.
+
+    What a process that drives many episodes keeps (the benchmark's runner, a collection worker).
+    """
+
+    def __init__(self, overrides: dict):
+        super().__init__()
+        self.overrides = overrides
+
+    def __missing__(self, scenario: str) -> gym.Env:
+        env = self[scenario] = gym.make(env_id(scenario), config=self.overrides)
+        return env
+
+    def close(self) -> None:
+        for env in self.values():
+            env.close()
+        self.clear()
+
+
 class EpisodeRunner:
     """Runs episodes, keeping one env per scenario and one policy per spec: building them costs more than an episode."""
 
     def __init__(self, env_overrides: dict, build_policy: Callable[[str], object]):
-        self.env_overrides = env_overrides
         self.build_policy = build_policy
-        self.envs: dict[str, gym.Env] = {}
+        self.envs = ScenarioEnvs(env_overrides)
         self.policies: dict[str, object] = {}
 
     def env(self, scenario: str) -> gym.Env:
-        if scenario not in self.envs:
-            self.envs[scenario] = gym.make(env_id(scenario), config=self.env_overrides)
         return self.envs[scenario]
 
     def policy(self, spec: str):
@@ -92,9 +109,7 @@ class EpisodeRunner:
                               latencies_s, failure)
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-        self.envs.clear()
+        self.envs.close()
 
 
 _worker_runner: EpisodeRunner | None = None  # one per worker process, so its env and policy caches live there

@@ -64,7 +64,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -75,7 +74,8 @@ import policies
 from rl_veteranad.common.config import ConfigError, load_yaml, merge, parse_overrides
 from envs.recording import (FUTURE_AGENTS, FUTURE_HORIZON, ROUTE_AHEAD, ROUTE_BEHIND, ROUTE_POINTS, ROUTE_SPACING,
                              run_expert_episode)
-from envs.scenarios import SCENARIOS, env_id, resolve_env_configs, scenario_seeds
+from envs.rollout import ScenarioEnvs
+from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds
 from envs.tracker import PLAN_DT, PLAN_STEPS
 from policies import make_policy
 from rl_veteranad.common.files import write_atomic
@@ -398,26 +398,15 @@ class ShardTask:
     scenario: str
     seeds: tuple[int, ...]
     expert: str
-    env_overrides: dict
     shard_dir: str
     env_config_hash: str = ""
     code_hash: str = ""
     future_agents: int = FUTURE_AGENTS
 
 
-_ENVS: dict[tuple[str, str], gym.Env] = {}  # per process: building an env costs more than a short episode
-
-
-def _env_for(scenario: str, overrides: dict) -> gym.Env:
-    key = (scenario, json.dumps(overrides, sort_keys=True, default=_jsonable))
-    if key not in _ENVS:
-        _ENVS[key] = gym.make(env_id(scenario), config=overrides)
-    return _ENVS[key]
-
-
-def collect_shard(task: ShardTask) -> dict:
-    """Drive a shard's episodes and write it (complete or not at all); returns the marker."""
-    env = _env_for(task.scenario, task.env_overrides)
+def collect_shard(task: ShardTask, scenario_envs: ScenarioEnvs) -> dict:
+    """Drive a shard's episodes in its scenario's env and write it (complete or not at all); returns the marker."""
+    env = scenario_envs[task.scenario]
     policy = make_policy(task.expert)
     parts, episodes = [], []
     for seed in task.seeds:
@@ -433,6 +422,18 @@ def collect_shard(task: ShardTask) -> dict:
               "expert": task.expert, "env_config_hash": task.env_config_hash, "code_hash": task.code_hash,
               "future_agents": task.future_agents, "episodes": episodes}
     return write_shard(task.shard_dir, frames, marker)
+
+
+_worker_envs: ScenarioEnvs | None = None  # one per worker process, made by the pool's initializer
+
+
+def _start_worker(env_overrides: dict) -> None:
+    global _worker_envs
+    _worker_envs = ScenarioEnvs(env_overrides)
+
+
+def _collect_in_worker(task: ShardTask) -> dict:
+    return collect_shard(task, _worker_envs)
 
 
 # ---------------------------------------------------------------- collection
@@ -486,20 +487,18 @@ def _reconcile(data_dir: Path, manifest: dict) -> list[str]:
     return notes
 
 
-def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], env_overrides: dict, split: str,
-                seeds_per_scenario: int, shard_size: int, expert: str, future_agents: int = FUTURE_AGENTS
-                ) -> tuple[list[ShardTask], int]:
-    """Shards for the seeds no complete shard holds, interleaved across scenarios; and how many seeds are done."""
-    per_scenario, done = [], 0
+def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], split: str, seeds_per_scenario: int,
+                shard_size: int, expert: str, future_agents: int = FUTURE_AGENTS) -> list[ShardTask]:
+    """Shards for the seeds no complete shard holds, interleaved across scenarios."""
+    per_scenario = []
     for scenario, config in env_configs.items():
         wanted = scenario_seeds(config, split, seeds_per_scenario)
         covered = {s for r in manifest["shards"].values() if (r["split"], r["scenario"]) == (split, scenario)
                    for s in r["seeds"]}
         remaining = [s for s in wanted if s not in covered]
-        done += len(wanted) - len(remaining)
         chunks = [tuple(remaining[i: i + shard_size]) for i in range(0, len(remaining), shard_size)]
         per_scenario.append([
-            ShardTask(shard_name(split, scenario, c), split, scenario, c, expert, env_overrides,
+            ShardTask(shard_name(split, scenario, c), split, scenario, c, expert,
                       str(data_dir / SHARDS / shard_name(split, scenario, c)), manifest["env_config_hashes"][scenario],
                       future_agents=future_agents)
             for c in chunks
@@ -507,7 +506,7 @@ def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], en
     # round robin: long (highway) and short (roundabout) episodes share the workers evenly
     length = max((len(g) for g in per_scenario), default=0)
     tasks = [g[i] for i in range(length) for g in per_scenario if i < len(g)]
-    return tasks, done
+    return tasks
 
 
 @dataclass
@@ -584,8 +583,8 @@ def collect(
         for note in notes:
             print(f"[data] {note}", file=sys.stderr)
         _write_manifest(data_dir, manifest)
-        tasks, _ = _plan_tasks(data_dir, manifest, env_configs, env_overrides, split, seeds_per_scenario,
-                               shard_size, expert, future_agents)
+        tasks = _plan_tasks(data_dir, manifest, env_configs, split, seeds_per_scenario, shard_size, expert,
+                            future_agents)
         for task in tasks:
             task.code_hash = current_code
         skipped = sum(1 for r in manifest["shards"].values() if r["split"] == split and r["scenario"] in env_configs)
@@ -597,10 +596,12 @@ def collect(
             with contextlib.ExitStack() as stack:
                 stack.enter_context(bar)
                 if workers == 1:
-                    markers = map(collect_shard, tasks)
+                    scenario_envs = ScenarioEnvs(env_overrides)
+                    stack.callback(scenario_envs.close)
+                    markers = (collect_shard(task, scenario_envs) for task in tasks)
                 else:
-                    pool = stack.enter_context(spawn_pool(min(workers, len(tasks))))
-                    markers = pool.imap_unordered(collect_shard, tasks)
+                    pool = stack.enter_context(spawn_pool(min(workers, len(tasks)), _start_worker, (env_overrides,)))
+                    markers = pool.imap_unordered(_collect_in_worker, tasks)
                 for marker in markers:
                     record = _record(marker)
                     verify_shard(data_dir / SHARDS / marker["name"], record)
