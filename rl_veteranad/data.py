@@ -71,7 +71,7 @@ from tqdm import tqdm
 
 import envs  # registers the veteranad/* scenarios; code_hash reads its sources
 import policies
-from rl_veteranad.common.config import ConfigError, load_yaml, merge, parse_overrides
+from rl_veteranad.common.config import ConfigError, differences, load_yaml, merge, parse_overrides
 from envs.recording import (FUTURE_AGENTS, FUTURE_HORIZON, ROUTE_AHEAD, ROUTE_BEHIND, ROUTE_POINTS, ROUTE_SPACING,
                              run_expert_episode)
 from envs.rollout import ScenarioEnvs
@@ -159,28 +159,14 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _diff(old: Any, new: Any, path: str, out: list[str]) -> None:
-    if isinstance(old, dict) and isinstance(new, dict) and not {"name", "config"} <= set(old) | set(new):
-        for key in sorted(set(old) | set(new), key=str):
-            sub = f"{path}.{key}" if path else str(key)
-            if key not in old or key not in new:
-                out.append(f"{sub}: {_short(old.get(key, '<absent>'))} -> {_short(new.get(key, '<absent>'))}")
-            else:
-                _diff(old[key], new[key], sub, out)
-    elif isinstance(old, dict) and isinstance(new, dict) and old.get("name") == new.get("name") and old != new:
-        _diff(old.get("config"), new.get("config"), f"{path}.config", out)  # same rig name, other content
-    elif (isinstance(old, list) and isinstance(new, list) and len(old) == len(new)
-          and all(isinstance(x, dict) for x in old + new)):
-        for i, (a, b) in enumerate(zip(old, new)):
-            _diff(a, b, f"{path}[{i}]", out)
-    elif old != new:
-        out.append(f"{path}: {_short(old)} -> {_short(new)}")
+def _other_rigs(old: dict, new: dict) -> bool:
+    """Resolved rigs of different names differ as a whole (``rig tiny -> rig paper``); of one name, by content."""
+    return {"name", "config"} <= set(old) | set(new) and old.get("name") != new.get("name")
 
 
 def config_differences(old: dict, new: dict, limit: int = 8) -> list[str]:
     """``key: old -> new`` for each setting where two resolved env configs differ (``cameras`` first)."""
-    diffs: list[str] = []
-    _diff(old, new, "", diffs)
+    diffs = [f"{path}: {_short(a)} -> {_short(b)}" for path, a, b in differences(old, new, whole=_other_rigs)]
     diffs.sort(key=lambda d: not d.startswith("cameras"))
     if len(diffs) > limit:
         diffs = diffs[:limit] + [f"... {len(diffs) - limit} more"]

@@ -435,6 +435,9 @@ def test_env_config_hash_covers_the_rig_content_and_ignores_display_keys():
     diffs = data.config_differences(data.resolved_env_config({**config, "cameras": inline}),
                                     data.resolved_env_config({**config, "cameras": wider}))
     assert diffs == ["cameras.config.cameras[0].width: 128 -> 256"]
+    named = data.resolved_env_config(config)
+    renamed = {**named, "cameras": {**named["cameras"], "name": "paper"}, "extra": 1}
+    assert data.config_differences(named, renamed) == ["cameras: rig tiny -> rig paper", "extra: <absent> -> 1"]
 
 
 # ---------------------------------------------------------------- reading

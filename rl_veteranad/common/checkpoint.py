@@ -17,6 +17,8 @@ from typing import Any
 
 import torch
 
+from rl_veteranad.common.config import ABSENT, differences
+
 FORMAT_VERSION = 1
 REQUIRED_KEYS = ("format_version", "kind", "model_config", "model_state", "anchors")
 
@@ -70,9 +72,9 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]
 
 def check_matches(checkpoint: dict[str, Any], model_config: dict, anchors: torch.Tensor, where: str) -> None:
     """Refuse a checkpoint whose model config or anchors differ from the run's, naming the difference."""
-    differences = _differences(checkpoint["model_config"], model_config, "")
-    if differences:
-        raise CheckpointError(f"{where} was trained with another model config: " + "; ".join(differences[:6])
+    differing = [_difference(*d) for d in differences(checkpoint["model_config"], model_config)]
+    if differing:
+        raise CheckpointError(f"{where} was trained with another model config: " + "; ".join(differing[:6])
                               + " (pass the checkpoint's config, or start from scratch)")
     saved = checkpoint["anchors"]
     if tuple(saved.shape) != tuple(anchors.shape) or not torch.equal(saved.float(), anchors.float()):
@@ -81,17 +83,10 @@ def check_matches(checkpoint: dict[str, Any], model_config: dict, anchors: torch
                               f"{_max_difference(saved, anchors)}); use the anchors file it was trained with")
 
 
-def _differences(old: Any, new: Any, path: str) -> list[str]:
-    if isinstance(old, dict) and isinstance(new, dict):
-        out = []
-        for key in sorted(set(old) | set(new)):
-            where = f"{path}.{key}" if path else str(key)
-            if key not in old or key not in new:
-                out.append(f"{where} only in the {'run' if key not in old else 'checkpoint'}")
-            else:
-                out += _differences(old[key], new[key], where)
-        return out
-    return [] if old == new else [f"{path}: checkpoint {old!r}, run {new!r}"]
+def _difference(path: str, saved: Any, run: Any) -> str:
+    if saved is ABSENT or run is ABSENT:
+        return f"{path} only in the {'run' if saved is ABSENT else 'checkpoint'}"
+    return f"{path}: checkpoint {saved!r}, run {run!r}"
 
 
 def _max_difference(a: torch.Tensor, b: torch.Tensor) -> str:

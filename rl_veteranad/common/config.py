@@ -18,6 +18,7 @@ import copy
 import dataclasses
 import difflib
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -25,8 +26,8 @@ import yaml
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
-__all__ = ["CONFIG_DIR", "ConfigError", "config_path", "from_dict", "load_config", "load_yaml", "merge",
-           "parse_overrides"]
+__all__ = ["ABSENT", "CONFIG_DIR", "ConfigError", "config_path", "differences", "from_dict", "load_config",
+           "load_yaml", "merge", "parse_overrides"]
 
 
 class ConfigError(ValueError):
@@ -85,6 +86,34 @@ def merge(base: dict[str, Any], update: dict[str, Any], *, strict: bool = True, 
         else:
             out[key] = copy.deepcopy(value)
     return out
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "<absent>"
+
+
+ABSENT = _Absent()  # the side of a ``differences`` entry that lacks the key
+
+
+def differences(old: Any, new: Any, path: str = "", *, whole: Callable[[dict, dict], bool] = lambda old, new: False
+                ) -> list[tuple[str, Any, Any]]:
+    """``(key path, old value, new value)`` for every setting where two nested configs differ, in key order.
+
+    Mappings are compared key by key (a key only one side has gives ``ABSENT`` on the other), lists of mappings
+    of the same length item by item (``path[i]``), anything else as one value; so are two mappings that
+    ``whole(old, new)`` says differ as a whole.
+    """
+    if isinstance(old, dict) and isinstance(new, dict) and not whole(old, new):
+        out = []
+        for key in sorted(set(old) | set(new), key=str):
+            out += differences(old.get(key, ABSENT), new.get(key, ABSENT), f"{path}.{key}" if path else str(key),
+                               whole=whole)
+        return out
+    if (isinstance(old, list) and isinstance(new, list) and len(old) == len(new)
+            and all(isinstance(x, dict) for x in old + new)):
+        return [d for i, (a, b) in enumerate(zip(old, new)) for d in differences(a, b, f"{path}[{i}]", whole=whole)]
+    return [] if old == new else [(path, old, new)]
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
