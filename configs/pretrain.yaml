@@ -3,7 +3,7 @@
 run_dir: runs/pretrain        # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, anchor plot
 model: tiny                   # configs/model/<name>.yaml (paper: the GPU config)
 
-data:                         # rl_veteranad/data.py: collection into memory-mapped TensorDict shards (resumable)
+data:                         # rl_veteranad/data/: collection into memory-mapped TensorDict shards (resumable)
   root: data/demos            # dataset directory; one dataset per env config (another config is refused)
   expert: pdm-closed          # the demonstrator, a built-in policy
   scenarios: [highway, merge, roundabout, intersection]

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from envs.tracker import PLAN_STEPS
-from rl_veteranad.data import load_dataset
+from rl_veteranad.data.dataset import load_dataset
 
 FORMAT_VERSION = 1
 ANCHORS_FILE = "anchors.pt"

@@ -37,7 +37,8 @@ from rl_veteranad.anchors import build_anchors
 from rl_veteranad.common.checkpoint import check_matches, load_checkpoint, save_checkpoint
 from rl_veteranad.cli import StopRequest, config_parser, parse_config
 from rl_veteranad.common.files import git_revision
-from rl_veteranad.data import collect_from_config, load_dataset
+from rl_veteranad.data.collection import collect_from_config
+from rl_veteranad.data.dataset import load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss

@@ -1,4 +1,4 @@
-"""Demonstration storage (rl_veteranad.data): bit-exact shards, resumable collection, corruption detection,
+"""Demonstration storage (rl_veteranad.data) and recording (envs.recording): bit-exact shards, resumable collection, corruption detection,
 the future-plan target, config refusal and batched reading.
 
 Collections are tiny: two scenarios, three 6 s episodes each (12 plan steps, so 5 frames an episode),
@@ -22,15 +22,11 @@ from envs import recording
 from envs.recording import kept_frames
 from envs.scenarios import SCENARIOS, env_id
 from policies import make_policy
-from rl_veteranad import data
-from rl_veteranad.data import (
-    DatasetError,
-    collect,
-    env_config_hash,
-    load_dataset,
-    load_shard,
-    write_shard,
-)
+from rl_veteranad.data.collection import collect
+from rl_veteranad.data.dataset import load_dataset
+from rl_veteranad.data.identity import config_differences, env_config_hash, resolved_env_config, resolved_rig_config
+from rl_veteranad.data.layout import FORMAT_VERSION, DatasetError
+from rl_veteranad.data.shards import load_shard, write_shard
 
 ENV = {"duration": 6}
 RUN = {"env_overrides": ENV, "scenarios": ["highway", "merge"], "seeds_per_scenario": 3, "split": "train",
@@ -108,7 +104,7 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
     got = list(zip(everything["scenario"].tolist(), everything["seed"].tolist(), everything["step"].tolist()))
     assert got == expected
     manifest = json.loads((root / "manifest.json").read_text())
-    assert manifest["format_version"] == data.FORMAT_VERSION == 2 and manifest["expert"] == "pdm-closed"
+    assert manifest["format_version"] == FORMAT_VERSION == 2 and manifest["expert"] == "pdm-closed"
     assert manifest["future_agents"] == 24 and manifest["future_horizon"] == pytest.approx(4.9)
     assert sorted(manifest["shards"]) == ["train-highway-0000000-0000001", "train-highway-0000002-0000002",
                                           "train-merge-0000000-0000001", "train-merge-0000002-0000002"]
@@ -426,18 +422,18 @@ def test_env_config_hash_covers_the_rig_content_and_ignores_display_keys():
     base = env_config_hash(config)
     assert env_config_hash({**config, "screen_width": 1234, "offscreen_rendering": False}) == base
     assert env_config_hash({**config, "duration": 7}) != base
-    rig = data.resolved_rig_config("tiny")["config"]
+    rig = resolved_rig_config("tiny")["config"]
     inline = json.loads(json.dumps(rig))
     assert env_config_hash({**config, "cameras": inline}) != base  # the rig's name is part of its identity too
     wider = json.loads(json.dumps(rig))
     wider["cameras"][0]["width"] = 256
     assert env_config_hash({**config, "cameras": wider}) != env_config_hash({**config, "cameras": inline})
-    diffs = data.config_differences(data.resolved_env_config({**config, "cameras": inline}),
-                                    data.resolved_env_config({**config, "cameras": wider}))
+    diffs = config_differences(resolved_env_config({**config, "cameras": inline}),
+                               resolved_env_config({**config, "cameras": wider}))
     assert diffs == ["cameras.config.cameras[0].width: 128 -> 256"]
-    named = data.resolved_env_config(config)
+    named = resolved_env_config(config)
     renamed = {**named, "cameras": {**named["cameras"], "name": "paper"}, "extra": 1}
-    assert data.config_differences(named, renamed) == ["cameras: rig tiny -> rig paper", "extra: <absent> -> 1"]
+    assert config_differences(named, renamed) == ["cameras: rig tiny -> rig paper", "extra: <absent> -> 1"]
 
 
 # ---------------------------------------------------------------- reading
