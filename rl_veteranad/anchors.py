@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from envs.tracker import PLAN_STEPS
-from rl_veteranad.data import load_dataset
+from rl_veteranad.data.dataset import load_dataset
 from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
 FORMAT_VERSION = 1

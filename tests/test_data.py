@@ -1,4 +1,4 @@
-"""Demonstration storage (rl_veteranad.data): bit-exact shards, resumable collection, corruption detection,
+"""Demonstration storage (rl_veteranad.data) and recording (envs.recording): bit-exact shards, resumable collection, corruption detection,
 the future-plan target, config refusal and batched reading.
 
 Collections are tiny: two scenarios, three 6 s episodes each (12 plan steps, so 5 frames an episode),
@@ -18,18 +18,15 @@ import torch
 from highway_env.road.road import Road
 
 import envs  # noqa: F401  (registers the scenarios)
+from envs import recording
+from envs.recording import kept_frames
 from envs.scenarios import SCENARIOS, env_id
 from policies import make_policy
-from rl_veteranad import data
-from rl_veteranad.data import (
-    DatasetError,
-    collect,
-    env_config_hash,
-    kept_frames,
-    load_dataset,
-    load_shard,
-    write_shard,
-)
+from rl_veteranad.data.collection import collect
+from rl_veteranad.data.dataset import load_dataset
+from rl_veteranad.data.identity import config_differences, env_config_hash, resolved_env_config, resolved_rig_config
+from rl_veteranad.data.layout import FORMAT_VERSION, DatasetError
+from rl_veteranad.data.shards import load_shard, write_shard
 
 ENV = {"duration": 6}
 RUN = {"env_overrides": ENV, "scenarios": ["highway", "merge"], "seeds_per_scenario": 3, "split": "train",
@@ -107,7 +104,7 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
     got = list(zip(everything["scenario"].tolist(), everything["seed"].tolist(), everything["step"].tolist()))
     assert got == expected
     manifest = json.loads((root / "manifest.json").read_text())
-    assert manifest["format_version"] == data.FORMAT_VERSION == 2 and manifest["expert"] == "pdm-closed"
+    assert manifest["format_version"] == FORMAT_VERSION == 2 and manifest["expert"] == "pdm-closed"
     assert manifest["future_agents"] == 24 and manifest["future_horizon"] == pytest.approx(4.9)
     assert sorted(manifest["shards"]) == ["train-highway-0000000-0000001", "train-highway-0000002-0000002",
                                           "train-merge-0000000-0000001", "train-merge-0000002-0000002"]
@@ -241,8 +238,37 @@ def test_agent_futures_and_route_are_the_logged_simulator_states(clean, monkeypa
         np.testing.assert_array_equal(frames["route_speed_limit"][row].numpy(), np.full(111, 30.0))
 
 
+def test_the_traffic_log_sees_every_simulation_step_through_the_env_hook_and_patches_nothing(monkeypatch):
+    env = gym.make(env_id("merge"), config={**ENV, "cameras": None, "compute_labels": False})
+    observation, _ = env.reset(seed=0)
+    base = env.unwrapped
+    attributes = set(vars(base.road))
+    direct = []  # every object's state as each road step ends, read by a class-level wrapper of Road.step
+    original = Road.step
+
+    def wrapped(road, dt):
+        original(road, dt)
+        direct.append({id(o): (*o.position, o.heading, o.speed) for o in base.nearby_objects(np.inf)})
+
+    monkeypatch.setattr(Road, "step", wrapped)
+    log = recording.TrafficLog(base)
+    base.add_substep_callback(log.record)
+    expert = make_policy("idm")
+    expert.reset(base)
+    try:
+        for _ in range(3):
+            observation, *_ = env.step(expert.act(observation, base))
+            assert len(log.states) - 1 == base.steps
+            assert set(vars(base.road)) == attributes  # nothing shadows a method of the road
+    finally:
+        base.remove_substep_callback(log.record)
+    assert base.steps == 3 * base.substeps == len(direct)
+    assert [{k: tuple(v) for k, v in states.items()} for states in log.states[1:]] == direct
+    env.close()
+
+
 def test_an_object_that_leaves_stays_invalid_and_the_episode_end_is_invalid():
-    log = object.__new__(data.TrafficLog)  # only the states: no env needed
+    log = object.__new__(recording.TrafficLog)  # only the states: no env needed
     present = (1.0, 2.0, 0.1, 5.0)
     log.states = [{7: present, 8: present}, {7: present}, {7: present, 8: present}]
     states, valid = log.futures(0, [8, 7], 5)
@@ -396,15 +422,18 @@ def test_env_config_hash_covers_the_rig_content_and_ignores_display_keys():
     base = env_config_hash(config)
     assert env_config_hash({**config, "screen_width": 1234, "offscreen_rendering": False}) == base
     assert env_config_hash({**config, "duration": 7}) != base
-    rig = data.resolved_rig_config("tiny")["config"]
+    rig = resolved_rig_config("tiny")["config"]
     inline = json.loads(json.dumps(rig))
     assert env_config_hash({**config, "cameras": inline}) != base  # the rig's name is part of its identity too
     wider = json.loads(json.dumps(rig))
     wider["cameras"][0]["width"] = 256
     assert env_config_hash({**config, "cameras": wider}) != env_config_hash({**config, "cameras": inline})
-    diffs = data.config_differences(data.resolved_env_config({**config, "cameras": inline}),
-                                    data.resolved_env_config({**config, "cameras": wider}))
+    diffs = config_differences(resolved_env_config({**config, "cameras": inline}),
+                               resolved_env_config({**config, "cameras": wider}))
     assert diffs == ["cameras.config.cameras[0].width: 128 -> 256"]
+    named = resolved_env_config(config)
+    renamed = {**named, "cameras": {**named["cameras"], "name": "paper"}, "extra": 1}
+    assert config_differences(named, renamed) == ["cameras: rig tiny -> rig paper", "extra: <absent> -> 1"]
 
 
 # ---------------------------------------------------------------- reading
@@ -436,7 +465,7 @@ def test_parallel_workers_write_the_same_dataset(clean, tmp_path):
 
 def test_frames_with_nobody_in_range_are_kept_with_empty_agent_futures():
     env = gym.make("veteranad/roundabout-v0", config={"vehicles_count": 0, "duration": 6})
-    frames, summary = data.run_expert_episode(env, make_policy("pdm-closed"), "roundabout", 0)
+    frames, summary = recording.run_expert_episode(env, make_policy("pdm-closed"), "roundabout", 0)
     assert summary["max_agents_in_range"] == 0 and summary["frames"] == len(frames["ego_state"]) > 0
     assert not frames["agent_valid"].any() and not frames["agent_futures"].any()
     assert np.isfinite(frames["route_xy"]).all() and (frames["route_speed_limit"] > 0).all()
