@@ -29,7 +29,7 @@ from envs import labels, pdms, rewards
 from envs.frames import ego_to_world
 from envs.labels import AGENT_FIELDS
 from envs.pdm_closed import PDMClosedPlanner
-from rl_veteranad.common.config import ConfigError, load_yaml, merge
+from rl_veteranad.common.config import ConfigError, check_choices, load_yaml, merge
 from envs.road_map import RoadMap, Route, lanes_to
 from envs.sensors import load_rig
 from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
@@ -92,6 +92,11 @@ def object_states(objects: list) -> np.ndarray:
     return np.array([[o.position[0], o.position[1], o.heading, o.speed] for o in objects])
 
 
+# env-config keys that name one of a few choices (envs/rewards.py, the plan check below)
+CONFIG_CHOICES = {"reward.form": ("pdms", "progress"), "reward.progress_reference": ("speed_limit", "pdm_closed"),
+                  "plan.invalid": ("raise", "clip")}
+
+
 class TrajectoryDrivingEnv(AbstractEnv):
     """Episode logic shared by the veteranad/* scenarios.
 
@@ -129,8 +134,13 @@ class TrajectoryDrivingEnv(AbstractEnv):
         return merge(config, load_yaml(f"env/{cls.SCENARIO}.yaml"), strict=False)
 
     def configure(self, config: dict | None) -> None:
+        """Merge ``config`` over the scenario's defaults, strictly (unknown keys and values of another kind are
+        refused), and check the keys that name a choice: a bad env config fails when the env is made."""
         if config:
             self.config = merge(self.config, config, strict=True)
+        check_choices(self.config, CONFIG_CHOICES)
+        if self.config["simulation_frequency"] % self.config["policy_frequency"]:
+            raise ConfigError("simulation_frequency must be a multiple of policy_frequency")
         if self.config.get("offscreen_rendering") is None:
             self.config["offscreen_rendering"] = True
 
@@ -169,8 +179,6 @@ class TrajectoryDrivingEnv(AbstractEnv):
         gym.Env.reset(self, seed=seed)
         if options and "config" in options:
             self.configure(options["config"])
-        if self.config["simulation_frequency"] % self.config["policy_frequency"]:
-            raise ConfigError("simulation_frequency must be a multiple of policy_frequency")
         self.define_spaces()
         self.time = self.steps = 0
         self.done = False

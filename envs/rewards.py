@@ -16,7 +16,6 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from envs import pdms
 from envs.road_map import RoadMap, Route
-from rl_veteranad.common.config import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,13 +54,12 @@ def reference_progress(mode: str, route: Route, route_s: float, duration: float,
     """
     if mode == "speed_limit":
         return float(route.speed_limit_at(route_s)) * duration
-    if mode == "pdm_closed":
-        k = int(round(duration / dt))
-        s, _ = route.project(reference_plan.rollouts[reference_plan.best, k, :2], near_s=route_s)
-        # as NAVSIM, the reference's progress counts only if it is itself collision-free and on-road
-        valid = reference_plan.scores.nc[reference_plan.best] * reference_plan.scores.dac[reference_plan.best]
-        return max(float(s) - route_s, 0.0) * float(valid)
-    raise ConfigError(f"reward.progress_reference must be 'speed_limit' or 'pdm_closed', got '{mode}'")
+    # pdm_closed (the env config's choices are checked when it is set)
+    k = int(round(duration / dt))
+    s, _ = route.project(reference_plan.rollouts[reference_plan.best, k, :2], near_s=route_s)
+    # as NAVSIM, the reference's progress counts only if it is itself collision-free and on-road
+    valid = reference_plan.scores.nc[reference_plan.best] * reference_plan.scores.dac[reference_plan.best]
+    return max(float(s) - route_s, 0.0) * float(valid)
 
 
 def segment_scores(segment: np.ndarray, agents: pdms.AgentTracks, comfort_window: np.ndarray, road_map: RoadMap,
@@ -90,14 +88,12 @@ def step_reward(scores: SegmentScores, reward_config: dict) -> float:
     leaving the drivable area."""
     if reward_config["form"] == "pdms":
         reward = scores.pdms
-    elif reward_config["form"] == "progress":
+    else:  # progress (the env config's choices are checked when it is set)
         reward = (
             scores.ep * scores.nc * scores.dac
             * (1.0 - reward_config["ttc_penalty"] * (1.0 - scores.ttc))
             * (1.0 - reward_config["comfort_penalty"] * (1.0 - scores.comfort))
         )
-    else:
-        raise ConfigError(f"reward.form must be 'pdms' or 'progress', got '{reward_config['form']}'")
     if scores.at_fault_collision or scores.dac == 0.0:
         reward -= reward_config["terminal_penalty"]
     return reward

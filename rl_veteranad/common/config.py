@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import re
 import types
 import typing
 from collections.abc import Callable
@@ -26,8 +27,9 @@ from typing import Any, Literal
 import yaml
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+EXPONENT_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
-__all__ = ["ABSENT", "CONFIG_DIR", "ConfigError", "as_plain_data", "config_path", "differences", "from_dict",
+__all__ = ["ABSENT", "CONFIG_DIR", "ConfigError", "as_plain_data", "check_choices", "config_path", "differences", "from_dict",
            "load_config", "load_yaml", "merge", "merge_typed", "parse_overrides"]
 
 
@@ -133,6 +135,17 @@ def differences(old: Any, new: Any, path: str = "", *, whole: Callable[[dict, di
     return [] if old == new else [(path, old, new)]
 
 
+def check_choices(config: dict[str, Any], choices: dict[str, tuple], where: str = "") -> None:
+    """Refuse a value outside its choices, for the dotted keys of ``choices`` (``{"reward.form": ("pdms", ...)}``),
+    so that a config that names an unknown choice fails when it is set, not when the key is first read."""
+    for key, allowed in choices.items():
+        value = config
+        for part in key.split("."):
+            value = value[part]
+        if value not in allowed:
+            raise ConfigError(f"{where}{key} must be one of {list(allowed)}, got {value!r}{nearest(value, allowed)}")
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["a.b=1", "c=x"]`` -> ``{"a": {"b": 1}, "c": "x"}``."""
     nested: dict[str, Any] = {}
@@ -141,6 +154,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
             raise ConfigError(f"override '{item}' must look like key.sub=value")
         key, raw = item.split("=", 1)
         value = yaml.safe_load(raw) if raw != "" else ""
+        if isinstance(value, str) and EXPONENT_NUMBER.fullmatch(value):
+            value = float(value)  # YAML 1.1 reads 1e-3 (no dot) as a string; on a command line it is a number
         node = nested
         parts = key.split(".")
         for part in parts[:-1]:

@@ -1,0 +1,102 @@
+"""The one config system (rl_veteranad.common.config, rl_veteranad.run_configs): every file and override is typed
+and checked before any work, with one message that names the key and the nearest known one."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import pytest
+
+from envs.scenarios import env_id
+from rl_veteranad.common.config import (ConfigError, as_plain_data, check_choices, load_config, merge, merge_typed,
+                                        parse_overrides)
+from rl_veteranad.run_configs import EvalConfig, PPOConfig, PretrainConfig
+
+
+@pytest.mark.parametrize("cls, name", [(PPOConfig, "ppo.yaml"), (PretrainConfig, "pretrain.yaml"),
+                                       (EvalConfig, "eval.yaml")])
+def test_every_shipped_file_loads_typed_and_round_trips(cls, name):
+    config = load_config(cls, name)
+    assert isinstance(config, cls)
+    assert load_config(cls, as_plain_data(config)) == config  # what a checkpoint / config.yaml stores reloads
+
+
+def test_ppo_file_values_and_overrides():
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=["iterations=3", "optim.lr=1e-3", "env.duration=20",
+                                                        "actor.delta_max=0.5", "anchors=a.pt"])
+    assert (cfg.iterations, cfg.optim.lr, cfg.anchors) == (3, 1e-3, "a.pt")
+    assert cfg.actor.delta_max == [0.5, 0.5, 0.5]  # one bound for x, y and heading
+    # the env section is open: a new key joins the file's own, which stay
+    assert cfg.env == {"reward": {"form": "pdms"}, "plan": {"invalid": "clip"}, "compute_labels": False,
+                       "duration": 20}
+    assert isinstance(cfg.optim.lr, float) and cfg.regularization.kind == "kl"
+    assert parse_overrides(["a=1e-3", "b=2E5", "c=1.5", "d=abc", "e=1e"]) == {"a": 1e-3, "b": 2e5, "c": 1.5,
+                                                                               "d": "abc", "e": "1e"}
+
+
+@pytest.mark.parametrize("override, message", [
+    ("iterations=abc", "iterations must be an integer, got 'abc'"),
+    ("regularization.kind=kll", "regularization.kind must be one of ['kl', 'bc', 'none'], got 'kll' "
+                                "(did you mean 'kl'?)"),
+    ("optim.lr_schedul=linear", "unknown config key 'optim.lr_schedul' (did you mean 'lr_schedule'?)"),
+    ("iteration=3", "unknown config key 'iteration' (did you mean 'iterations'?)"),
+    ("scenarios=[highway,merg]", "scenarios[1] must be one of ['highway', 'merge', 'roundabout', 'intersection'], "
+                                 "got 'merg' (did you mean 'merge'?)"),
+    ("collector.workers=0", "collector.workers must be at least 1, got 0"),
+    ("scenarios=[]", "scenarios must be a non-empty list of distinct scenarios"),
+    ("anchors=3", "anchors must be a string, got 3"),
+    ("optim.freeze_encoder=1", "optim.freeze_encoder must be true or false, got 1"),
+])
+def test_a_bad_override_is_one_message_naming_the_key(override, message):
+    with pytest.raises(ConfigError) as error:
+        load_config(PPOConfig, "ppo.yaml", overrides=[override])
+    assert message in str(error.value)
+
+
+def test_a_missing_key_in_a_file_is_named(tmp_path):
+    data = as_plain_data(load_config(PretrainConfig, "pretrain.yaml"))
+    del data["training"]["grad_clip"]
+    with pytest.raises(ConfigError, match="missing config key 'training.grad_clip'"):
+        load_config(PretrainConfig, data)
+
+
+def test_merge_refuses_a_value_of_another_kind_than_the_default():
+    base = {"duration": 40, "compute_labels": True, "cameras": "tiny", "seed_splits": {"test": [0, 9]}}
+    assert merge(base, {"duration": 20.5, "cameras": None})["duration"] == 20.5
+    assert merge(base, {"cameras": {"name": "inline"}})["cameras"] == {"name": "inline"}  # a name -> inline rig
+    with pytest.raises(ConfigError, match="config key 'duration' must be a number like its default 40, got 'abc'"):
+        merge(base, {"duration": "abc"})
+    with pytest.raises(ConfigError, match="'compute_labels' must be true or false like its default True, got 1"):
+        merge(base, {"compute_labels": 1})
+    with pytest.raises(ConfigError, match="'seed_splits.test' must be a list"):
+        merge(base, {"seed_splits": {"test": 5}})
+    assert merge(base, {"compute_labels": 1}, strict=False)["compute_labels"] == 1  # an open mapping takes anything
+
+
+@dataclasses.dataclass
+class Inner:
+    x: int
+
+
+@dataclasses.dataclass
+class Outer:
+    inner: Inner
+    env: dict
+
+
+def test_merge_typed_opens_dict_fields_only():
+    base = {"inner": {"x": 1}, "env": {"a": 1}}
+    assert merge_typed(Outer, base, parse_overrides(["inner.x=2", "env.b.c=3"])) == {
+        "inner": {"x": 2}, "env": {"a": 1, "b": {"c": 3}}}
+    with pytest.raises(ConfigError, match="unknown config key 'inner.y'"):
+        merge_typed(Outer, base, {"inner": {"y": 1}})
+
+
+def test_env_choices_are_checked_when_the_env_is_made():
+    with pytest.raises(ConfigError, match=r"reward.form must be one of \['pdms', 'progress'\], got 'pdm' "
+                                          r"\(did you mean 'pdms'\?\)"):
+        gym.make(env_id("merge"), config={"reward": {"form": "pdm"}})
+    with pytest.raises(ConfigError, match=r"plan.invalid must be one of \['raise', 'clip'\], got 'clipp'"):
+        gym.make(env_id("merge"), config={"plan": {"invalid": "clipp"}})
+    check_choices({"a": {"b": "x"}}, {"a.b": ("x", "y")})  # a valid choice passes
