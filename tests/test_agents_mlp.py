@@ -8,13 +8,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import M, T, plausible_anchors
 from tensordict import TensorDict
-from test_veteranad_actor import (  # tests/ is on sys.path under pytest
-    M,
-    T,
-    make_model,
-    plausible_anchors,
-)
 
 import envs  # noqa: F401  (registers the veteranad/* scenarios)
 from envs.scenarios import env_id
@@ -23,11 +18,10 @@ from policies.checkpoint_policy import CheckpointPolicy, ObservationMismatchErro
 from rl_veteranad.model.planners import build_planner, model_from_checkpoint
 from policies.veteranad_actor import LOG_PROB_KEY, PACKED_KEY, make_actor
 from rl_veteranad import ppo
-from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
+from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import VeteranAD
 
-torch.set_num_threads(1)
 Q = 16
 
 
@@ -164,14 +158,13 @@ def test_resume_continues_the_mlp_run(mlp_run, tmp_path):
     assert (last["iteration"], last["frames"], last["planner"]) == (3, 48, "agents_mlp")
 
 
-def test_a_planner_mismatch_is_refused_and_old_veteranad_checkpoints_still_load(mlp_run, tmp_path, capsys):
+def test_a_planner_mismatch_is_refused_and_old_veteranad_checkpoints_still_load(mlp_run, tiny_checkpoint, tmp_path,
+                                                                                capsys):
     root, _ = mlp_run
     assert ppo.main(["--init", str(root / "run" / "last.pt"), "model=tiny", "regularization.kind=none",
                      f"run_dir={tmp_path / 'refused'}"]) == 2
     assert "holds a 'agents_mlp' planner, but the run's model config builds 'veteranad'" in capsys.readouterr().err
-    model = make_model()
-    save_checkpoint(tmp_path / "old.pt", {"kind": "pretrain", "model_config": model.config,  # no "planner" key
-                                          "model_state": model.state_dict(), "anchors": model.anchors})
-    assert "planner" not in load_checkpoint(tmp_path / "old.pt")
-    assert isinstance(CheckpointPolicy(tmp_path / "old.pt").model, VeteranAD)
-    assert isinstance(model_from_checkpoint(tmp_path / "old.pt"), VeteranAD)
+    old = tiny_checkpoint  # a VeteranAD checkpoint as they were written before checkpoints named their planner
+    assert "planner" not in load_checkpoint(old)
+    assert isinstance(CheckpointPolicy(old).model, VeteranAD)
+    assert isinstance(model_from_checkpoint(old), VeteranAD)

@@ -13,27 +13,15 @@ import json
 
 import numpy as np
 import pytest
+from helpers import SHORT, NanPlan, RaisesAtStepTwo, merge_tasks, record
 
 from envs.driving_env import ROUTE_END_TOLERANCE
 from envs import metrics
 from envs.evaluate import main
-from envs.rollout import EpisodeTask, episode_tasks, run_episodes
-from envs.scenarios import resolve_env_configs
+from envs.rollout import run_episodes
 from policies import make_policy
-from envs.metrics import EpisodeRecord, episode_record, summarize
+from envs.metrics import episode_record, summarize
 from policies import registry
-
-SHORT = {"duration": 3, "compute_labels": False}
-
-
-def record(**fields) -> EpisodeRecord:
-    """A clean, unfinished 100 m episode unless ``fields`` say otherwise."""
-    defaults = dict(policy="p", scenario="merge", seed=0, steps=10, duration=5.0, route_completion=0.5,
-                    completed=False, distance=100.0, at_fault_vehicle_collisions=0, static_collisions=0,
-                    collisions_not_at_fault=0, off_road=False, timed_out=True, mean_speed=20.0,
-                    comfort_violations=0, pdms=1.0, nc=1.0, dac=1.0, ep=1.0, ttc=1.0, comfort=1.0,
-                    planning_latency_ms=1.0, failure=None)
-    return EpisodeRecord(**(defaults | fields))
 
 
 # ------------------------------------------------------------ metric arithmetic
@@ -115,10 +103,6 @@ def test_episode_record_from_step_infos():
 
 
 # ------------------------------------------------------------------ real episodes
-def merge_tasks(policy: str, episodes: int) -> list[EpisodeTask]:
-    return episode_tasks([policy], resolve_env_configs(["merge"], SHORT), episodes, "test")
-
-
 def test_same_seeds_give_identical_records():
     tasks = merge_tasks("constant-velocity", 2)
     assert [t.seed for t in tasks] == [2000000, 2000001]  # the first seeds of the test split
@@ -129,25 +113,6 @@ def test_same_seeds_give_identical_records():
     assert (first.steps, first.duration, first.distance) == (6, pytest.approx(3.0), pytest.approx(60.0))
     assert first.route_completion == pytest.approx(60.0 / (390.0 - ROUTE_END_TOLERANCE), rel=1e-3)
     assert first.timed_out and not first.completed and first.failure is None
-
-
-class RaisesAtStepTwo:
-    def reset(self, env) -> None:
-        self.step = 0
-
-    def act(self, observation, env):
-        self.step += 1
-        if self.step > 2:
-            raise RuntimeError("planner blew up")
-        return make_policy("constant-velocity").act(observation, env)
-
-
-class NanPlan:
-    def reset(self, env) -> None:
-        pass
-
-    def act(self, observation, env):
-        return np.full((8, 3), np.nan, dtype=np.float32)
 
 
 @pytest.fixture
@@ -222,42 +187,11 @@ def test_cli_writes_metrics_report_and_episode_rows(tmp_path, capsys):
 
 
 # ------------------------------------------------------------ checkpoint policies
-def tiny_pretrain_checkpoint(path):
-    """A tiny random VeteranAD saved as a "pretrain" checkpoint (never runs/pretrain/best.pt)."""
-    import torch
-    from test_veteranad_actor import plausible_anchors  # tests/ is on sys.path under pytest
-
-    from rl_veteranad.common.checkpoint import save_checkpoint
-    from rl_veteranad.model import VeteranAD
-    from rl_veteranad.model.config import load_model_config
-
-    torch.manual_seed(0)
-    model = VeteranAD(load_model_config("tiny"), plausible_anchors(seed=0))
-    save_checkpoint(path, {"kind": "pretrain", "model_config": model.config, "model_state": model.state_dict(),
-                           "anchors": model.anchors})
-    return path
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    return tiny_pretrain_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
-
-
-def merge_observation():
-    import gymnasium as gym
-
-    from envs.scenarios import env_id
-
-    env = gym.make(env_id("merge"), config=SHORT)
-    observation, _ = env.reset(seed=2000000)
-    return env, observation
-
-
-def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint):
+def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint, merge_env):
     import torch
 
     policy = make_policy(f"checkpoint:{tiny_checkpoint}")
-    env, observation = merge_observation()
+    env, observation = merge_env
     policy.reset(env.unwrapped)
     plan = policy.act(observation, env.unwrapped)
     assert plan.shape == (8, 3) and plan.dtype == np.float32 and np.isfinite(plan).all()
@@ -266,7 +200,6 @@ def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint)
                             for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")})
     expected = out["trajectories"][0, out["scores"][0].argmax()].numpy()
     np.testing.assert_allclose(plan, expected, atol=1e-6)
-    env.close()
 
 
 def test_checkpoint_on_merge_drives_a_clean_episode_and_is_shown_by_its_path(tiny_checkpoint, tmp_path, capsys):
@@ -321,7 +254,7 @@ def test_no_policy_at_all_is_a_usage_error(tmp_path, capsys):
     assert "--policy NAME or --checkpoint PATH" in capsys.readouterr().err
 
 
-def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, tmp_path):
+def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, merge_env, tmp_path):
     import torch
 
     from policies.veteranad_actor import ActorConfig, actor_params, make_actor
@@ -340,11 +273,10 @@ def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, tmp_path):
     save_checkpoint(path, {**pretrain, "kind": "ppo", "actor_state": actor_state,
                            "critic_state": {}, "config": {"actor": {"delta_max": [0.8, 0.4, 0.04]}}})
     policy = make_policy(f"checkpoint:{path}")
-    env, observation = merge_observation()
+    env, observation = merge_env
     plan = policy.act(observation, env.unwrapped)
     with torch.no_grad():
         out = policy.model({k: torch.as_tensor(observation[k])[None]
                             for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")})
     expected = out["trajectories"][0, out["scores"][0].argmax()] + torch.tensor([0.8, 0.4, 0.04]) * np.tanh(0.5)
     np.testing.assert_allclose(plan, expected.numpy(), atol=1e-5)
-    env.close()

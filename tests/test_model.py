@@ -11,55 +11,16 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import RIG, camera_inputs, make_model, plausible_anchors, tiny_config
 
-from envs.sensors import load_rig
-from rl_veteranad.common.config import ConfigError, load_yaml
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
 from rl_veteranad.model.losses import agent_loss, match_agents
 from rl_veteranad.model.perception import camera_projection, project_to_cameras
 
-torch.set_num_threads(1)
-RIG = load_rig("tiny")
-
 
 # ------------------------------------------------------------------ helpers
-def plausible_anchors(modes: int = 20, steps: int = 8, seed: int = 0) -> torch.Tensor:
-    """TEST ONLY (real anchors are K-means centres of expert plans): constant speed-and-yaw-rate arcs,
-    (modes, steps, 3) ego-frame poses at 0.5 s."""
-    g = torch.Generator().manual_seed(seed)
-    speed = torch.rand(modes, 1, generator=g) * 25.0
-    yaw_rate = (torch.rand(modes, 1, generator=g) - 0.5) * 0.4 + 1e-3
-    t = torch.arange(1, steps + 1) * 0.5
-    heading = yaw_rate * t
-    x = speed * torch.sin(heading) / yaw_rate
-    y = speed * (1 - torch.cos(heading)) / yaw_rate
-    return torch.stack([x, y, heading], dim=-1)
-
-
-def tiny_config(**planning) -> dict:
-    cfg = load_yaml("tiny", "model")
-    cfg["planning"].update(planning)
-    return cfg
-
-
-def make_model(seed: int = 0, config: dict | None = None) -> VeteranAD:
-    torch.manual_seed(seed)
-    return VeteranAD.from_config(config or tiny_config(), plausible_anchors())
-
-
-def make_batch(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    N, _, H, W = RIG.image_shape
-    return {
-        "images": torch.randint(0, 256, (B, N, 3, H, W), dtype=torch.uint8, generator=g),
-        "camera_intrinsics": torch.from_numpy(RIG.intrinsics()).expand(B, -1, -1, -1).clone(),
-        "camera_to_ego": torch.from_numpy(RIG.camera_to_ego()).expand(B, -1, -1, -1).clone(),
-        "ego_status": torch.cat([torch.rand(B, 1, generator=g) * 25, torch.randn(B, 2, generator=g) * 0.3,
-                                 torch.eye(3)[torch.randint(0, 3, (B,), generator=g)]], dim=1),
-    }
-
-
 def make_targets(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
     """Labels with the env's shapes: a road with edge markings and vehicles ahead on it (on the tiny model's
     2 m cells, as a road behind the ego, which no camera sees, is the same in every sample), their boxes, an
@@ -88,7 +49,7 @@ def copy_shared_weights(source: torch.nn.Module, target: torch.nn.Module) -> Non
 # ---------------------------------------------------------------- contract
 def test_forward_contract_on_the_tiny_rig():
     model = make_model().eval()
-    batch = make_batch(B=2)
+    batch = camera_inputs(B=2)
     with torch.no_grad():
         out = model(batch)
         out_float = model({**batch, "images": batch["images"].float()})
@@ -119,7 +80,7 @@ def test_both_config_files_load():
 # ------------------------------------------------------------------- learning
 def test_gradients_reach_every_parameter():
     model = make_model()
-    out = model(make_batch(B=2))
+    out = model(camera_inputs(B=2))
     veteranad_loss(out, make_targets(B=2), model.cfg.loss)["total"].backward()
     dead = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not dead, f"no gradient reaches {dead}"
@@ -127,7 +88,7 @@ def test_gradients_reach_every_parameter():
 
 def test_overfits_a_batch_of_eight():
     model = make_model(seed=1)
-    batch, targets = make_batch(B=8, seed=1), make_targets(B=8, seed=1)
+    batch, targets = camera_inputs(B=8, seed=1), make_targets(B=8, seed=1)
     steps = 120
     optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3, weight_decay=0.0)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=5e-3, total_steps=steps, pct_start=0.2)
@@ -151,7 +112,7 @@ def test_zero_offset_head_gives_the_anchors_exactly(decoding):
     torch.nn.init.zeros_(last.weight)
     torch.nn.init.zeros_(last.bias)
     with torch.no_grad():
-        P_f = model(make_batch(B=2))["trajectories"]
+        P_f = model(camera_inputs(B=2))["trajectories"]
     assert torch.equal(P_f, model.anchors.expand_as(P_f))
 
 
@@ -159,7 +120,7 @@ def test_zero_offset_head_gives_the_anchors_exactly(decoding):
 def test_autoregressive_causality(t):
     """Perturbing the perception of step t+1 (0-based: call t+1) moves P_f at steps >= t+1 only."""
     model = make_model().eval()
-    batch = make_batch(B=2)
+    batch = camera_inputs(B=2)
     with torch.no_grad():
         reference = model(batch)["trajectories"]
     calls = []
@@ -253,7 +214,7 @@ def test_hungarian_matching_undoes_a_permutation():
 
 def test_winner_takes_all_trains_the_closest_mode_only():
     model = make_model().eval()
-    out = model(make_batch(B=2))
+    out = model(camera_inputs(B=2))
     targets = make_targets(B=2)
     targets["expert_plan"] = out["trajectories"][:, 7].detach() + 0.1  # mode 7 is the closest
     losses = veteranad_loss(out, targets, model.cfg.loss)
@@ -272,7 +233,7 @@ def test_every_ablation_switch_builds_runs_and_changes_the_output(switch):
     full = make_model().eval()
     ablated = make_model(config=tiny_config(**switch)).eval()
     copy_shared_weights(full, ablated)
-    batch = make_batch(B=2)
+    batch = camera_inputs(B=2)
     with torch.no_grad():
         a, b = full(batch), ablated(batch)
     assert b["trajectories"].shape == (2, 20, 8, 3) and torch.isfinite(b["trajectories"]).all()
@@ -286,7 +247,7 @@ def test_every_ablation_switch_builds_runs_and_changes_the_output(switch):
 # ---------------------------------------------------------------- bad inputs
 def test_bad_inputs_get_one_clear_error():
     model = make_model().eval()
-    batch = make_batch(B=1)
+    batch = camera_inputs(B=1)
     with pytest.raises(ModelInputError, match=r"images has shape \(1, 3, 3, 36, 64\).*expected \(1, 3, 3, 72, 128\)"):
         model({**batch, "images": batch["images"][..., ::2, ::2]})
     with pytest.raises(ModelInputError, match="without a batch dimension.*images\\[None\\]"):

@@ -10,12 +10,10 @@ import sys
 
 import pytest
 import torch
-from test_veteranad_actor import plausible_anchors  # tests/ is on sys.path under pytest (no __init__.py)
+from helpers import plausible_anchors, save_tiny_checkpoint
 
 from rl_veteranad import ppo
-from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
-from rl_veteranad.model import VeteranAD
-from rl_veteranad.model.config import load_model_config
+from rl_veteranad.common.checkpoint import load_checkpoint
 
 # 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
 TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
@@ -23,27 +21,10 @@ TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8
         "env={duration: 3}", "threads=1", "regularization.kind=kl", "regularization.coef=0.1"]
 
 
-def tiny_checkpoint(path, anchors_seed=0, **model_changes):
-    cfg = load_model_config("tiny")
-    torch.manual_seed(0)
-    model = VeteranAD(cfg, plausible_anchors(seed=anchors_seed))
-    config = model.config
-    for key, value in model_changes.items():  # e.g. encoder={"base_channels": 8}: in the saved config only
-        config = {**config, key: {**config[key], **value}}
-    save_checkpoint(path, {"kind": "pretrain", "model_config": config, "model_state": model.state_dict(),
-                           "anchors": model.anchors})
-    return path
-
-
 @pytest.fixture(scope="module")
-def init(tmp_path_factory):
-    return tiny_checkpoint(tmp_path_factory.mktemp("init") / "tiny.pt")
-
-
-@pytest.fixture(scope="module")
-def straight(init, tmp_path_factory):
+def straight(tiny_checkpoint, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("straight")
-    assert ppo.main(["--init", str(init), f"run_dir={run_dir}", *TINY]) == 0
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TINY]) == 0
     return run_dir
 
 
@@ -85,7 +66,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
 
 
-def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_path, monkeypatch):
+def test_interrupt_then_resume_matches_an_uninterrupted_run(tiny_checkpoint, straight, tmp_path, monkeypatch):
     update = ppo.ppo_update
     handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
 
@@ -94,7 +75,7 @@ def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_
         return update(*args, **kwargs)
 
     monkeypatch.setattr(ppo, "ppo_update", interrupting_update)
-    assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY]) == 130
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == 130
     cut = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (cut["iteration"], cut["frames"]) == (1, 16)
     monkeypatch.setattr(ppo, "ppo_update", update)
@@ -111,14 +92,13 @@ def test_interrupt_then_resume_matches_an_uninterrupted_run(init, straight, tmp_
             torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
 
 
-def test_mismatched_or_missing_init_is_refused_naming_the_difference(tmp_path, capsys):
-    other_model = tiny_checkpoint(tmp_path / "other_model.pt", encoder={"base_channels": 8})
+def test_mismatched_or_missing_init_is_refused_naming_the_difference(tiny_checkpoint, tmp_path, capsys):
+    other_model = save_tiny_checkpoint(tmp_path / "other_model.pt", encoder={"base_channels": 8})
     assert ppo.main(["--init", str(other_model), f"run_dir={tmp_path / 'a'}", *TINY]) == 2
     assert "encoder.base_channels: checkpoint 8, run 16" in capsys.readouterr().err
     # anchors the run names (anchors=<file>) that differ from the checkpoint's
-    own = tiny_checkpoint(tmp_path / "own.pt", anchors_seed=0)
-    torch.save({"anchors": plausible_anchors(seed=1)}, tmp_path / "anchors.pt")
-    assert ppo.main(["--init", str(own), f"anchors={tmp_path / 'anchors.pt'}", f"run_dir={tmp_path / 'b'}",
+    torch.save({"anchors": plausible_anchors(seed=1)}, tmp_path / "anchors.pt")  # the checkpoint's are seed 0's
+    assert ppo.main(["--init", str(tiny_checkpoint), f"anchors={tmp_path / 'anchors.pt'}", f"run_dir={tmp_path / 'b'}",
                      *TINY]) == 2
     assert "other anchors" in capsys.readouterr().err
     assert ppo.main(["--init", str(tmp_path / "absent.pt"), f"run_dir={tmp_path / 'c'}", *TINY]) == 2
@@ -129,10 +109,10 @@ def test_mismatched_or_missing_init_is_refused_naming_the_difference(tmp_path, c
     assert not (tmp_path / "a").exists()  # refused before anything was written
 
 
-def test_bc_regularization_and_frozen_encoder(init, tmp_path):
+def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path):
     extra = ["iterations=1", "optim.critic_warmup_iterations=0", "regularization.kind=bc", "optim.freeze_encoder=true"]
-    assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY, *extra]) == 0
-    last, start = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(init)
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra]) == 0
+    last, start = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(tiny_checkpoint)
     moved = lambda name: not torch.equal(last["model_state"][name], start["model_state"][name])
     encoder = [k for k in start["model_state"] if k.startswith(("image_encoder.", "image_to_bev."))
                and start["model_state"][k].is_floating_point() and "running" not in k]
@@ -142,16 +122,16 @@ def test_bc_regularization_and_frozen_encoder(init, tmp_path):
     assert history[0]["reg_bc"] >= 0.0 and "reg_kl" not in history[0]
 
 
-def test_ray_backend_without_ray_is_one_clear_error(init, tmp_path, capsys, monkeypatch):
+def test_ray_backend_without_ray_is_one_clear_error(tiny_checkpoint, tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed: `import ray` raises ImportError
     with pytest.raises(SystemExit):
-        ppo.main(["--init", str(init), f"run_dir={tmp_path}", "collector.backend=ray", *TINY])
+        ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", "collector.backend=ray", *TINY])
     assert "pip install ray / collector.backend=local" in capsys.readouterr().err
 
 
-def test_unknown_key_and_help(init, tmp_path, capsys):
+def test_unknown_key_and_help(tiny_checkpoint, tmp_path, capsys):
     with pytest.raises(SystemExit):
-        ppo.main(["--init", str(init), f"run_dir={tmp_path}", "optim.learning_rate=1"])
+        ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", "optim.learning_rate=1"])
     assert "unknown config key 'optim.learning_rate'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_:
         ppo.main(["--help"])
@@ -161,13 +141,13 @@ def test_unknown_key_and_help(init, tmp_path, capsys):
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
-def test_ray_backend_collects_on_a_local_two_cpu_instance(init, tmp_path):
+def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_path):
     import ray
 
     ray_run = ["collector.backend=ray", "collector.workers=2", "collector.ray.num_cpus=2",
                "collector.ray.memory_gb=0.5"]
     try:
-        assert ppo.main(["--init", str(init), f"run_dir={tmp_path}", *TINY, *ray_run]) == 0
+        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *ray_run]) == 0
     finally:
         ray.shutdown()
     last = load_checkpoint(tmp_path / "last.pt", kind="ppo")

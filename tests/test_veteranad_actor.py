@@ -10,6 +10,7 @@ import copy
 
 import pytest
 import torch
+from helpers import M, T, camera_inputs, make_model, save_tiny_checkpoint
 from tensordict import TensorDict
 from torch import distributions as D
 from torchrl.collectors import Collector
@@ -18,7 +19,6 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 import envs  # noqa: F401
-from envs.sensors import load_rig
 from envs.torchrl_env import make_torchrl_env
 from policies.veteranad_actor import (
     ACTION_KEY,
@@ -35,41 +35,11 @@ from policies.veteranad_actor import (
     make_critic,
     run_planner,
 )
-from rl_veteranad.common.config import load_yaml
-from rl_veteranad.model import VeteranAD
-
-torch.set_num_threads(1)
-RIG = load_rig("tiny")
-T, M = 8, 20
 
 
 # ------------------------------------------------------------------ helpers
-def plausible_anchors(modes: int = M, steps: int = T, seed: int = 0) -> torch.Tensor:
-    """TEST ONLY: constant speed-and-yaw-rate arcs, (modes, steps, 3) ego-frame poses at 0.5 s."""
-    g = torch.Generator().manual_seed(seed)
-    speed = torch.rand(modes, 1, generator=g) * 25.0
-    yaw_rate = (torch.rand(modes, 1, generator=g) - 0.5) * 0.4 + 1e-3
-    t = torch.arange(1, steps + 1) * 0.5
-    heading = yaw_rate * t
-    return torch.stack([speed * torch.sin(heading) / yaw_rate, speed * (1 - torch.cos(heading)) / yaw_rate,
-                        heading], dim=-1)
-
-
-def make_model(seed: int = 0) -> VeteranAD:
-    torch.manual_seed(seed)
-    return VeteranAD.from_config(load_yaml("tiny", "model"), plausible_anchors())
-
-
 def make_obs(B: int = 3, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    N, _, H, W = RIG.image_shape
-    return TensorDict({
-        "images": torch.randint(0, 256, (B, N, 3, H, W), dtype=torch.uint8, generator=g),
-        "camera_intrinsics": torch.from_numpy(RIG.intrinsics()).expand(B, -1, -1, -1).clone(),
-        "camera_to_ego": torch.from_numpy(RIG.camera_to_ego()).expand(B, -1, -1, -1).clone(),
-        "ego_status": torch.cat([torch.rand(B, 1, generator=g) * 25, torch.randn(B, 2, generator=g) * 0.3,
-                                 torch.eye(3)[torch.randint(0, 3, (B,), generator=g)]], dim=1),
-    }, batch_size=[B])
+    return TensorDict(camera_inputs(B, seed), batch_size=[B])
 
 
 def sample(actor, td: TensorDict, seed: int) -> TensorDict:
@@ -258,12 +228,9 @@ def test_config_file_and_refusals():
 
 def test_model_from_checkpoint_round_trip(tmp_path):
     from rl_veteranad.model.planners import model_from_checkpoint
-    from rl_veteranad.common.checkpoint import save_checkpoint
 
     model = make_model(4)
-    save_checkpoint(tmp_path / "tiny.pt", {"kind": "pretrain", "model_config": model.config,
-                                           "model_state": model.state_dict(), "anchors": model.anchors})
-    loaded = model_from_checkpoint(tmp_path / "tiny.pt")
+    loaded = model_from_checkpoint(save_tiny_checkpoint(tmp_path / "tiny.pt", model))
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
 

@@ -10,10 +10,11 @@ import json
 
 import numpy as np
 import pytest
+from helpers import SHORT, NanPlan, RaisesAtStepTwo, merge_tasks, record
 from PIL import Image
 
 from envs.evaluate import main
-from envs.rollout import episode_tasks, run_episodes
+from envs.rollout import run_episodes
 from envs.scenarios import resolve_env_configs
 from policies import make_policy
 from envs.metrics import summarize
@@ -27,7 +28,6 @@ from envs.video import (
     write_videos,
 )
 from policies import registry
-from test_evaluate import SHORT, NanPlan, RaisesAtStepTwo, merge_observation, record, tiny_pretrain_checkpoint
 
 CAMERAS = (3, 72, 128)  # the default rig, configs/env/cameras/tiny.yaml
 
@@ -57,7 +57,7 @@ def gif_frames(path) -> list[np.ndarray]:
 
 def film_merge(policy: str, tmp_path, overrides=SHORT):
     configs = resolve_env_configs(["merge"], overrides)
-    return write_videos(episode_tasks([policy], configs, 1, "test"), overrides, configs, tmp_path)
+    return write_videos(merge_tasks(policy, 1, overrides), overrides, configs, tmp_path)
 
 
 # ------------------------------------------------------------------ frames
@@ -105,8 +105,7 @@ def test_video_has_a_frame_per_plan_and_one_of_the_end_and_shows_the_benchmarked
     frames = gif_frames(video.path)
     assert len(frames) == video.frames == video.record.steps + 1 == 7
     # the filmed episode is the benchmark's: same seed, same simulation (the expert label and drawing change nothing)
-    (benchmarked,) = run_episodes(episode_tasks(["constant-velocity"], resolve_env_configs(["merge"], SHORT), 1,
-                                                "test"), SHORT, make_policy, workers=1)
+    (benchmarked,) = run_episodes(merge_tasks("constant-velocity", 1), SHORT, make_policy, workers=1)
     timing_free = lambda r: dataclasses.replace(r, planning_latency_ms=None)
     assert timing_free(video.record) == timing_free(benchmarked)
     renderer = FrameRenderer(View.of_env_config(resolve_env_configs(["merge"], SHORT)["merge"]), CAMERAS)
@@ -120,8 +119,7 @@ def test_a_benchmark_without_cameras_is_filmed_with_the_default_rig(tmp_path):
     (video,) = film_merge("constant-velocity", tmp_path, no_cameras)
     frames = gif_frames(video.path)
     assert len(frames) == 7 and frames[0].shape == (715, 729, 3)  # the same layout as with the tiny rig
-    (benchmarked,) = run_episodes(episode_tasks(["constant-velocity"], resolve_env_configs(["merge"], no_cameras),
-                                                1, "test"), no_cameras, make_policy, workers=1)
+    (benchmarked,) = run_episodes(merge_tasks("constant-velocity", 1, no_cameras), no_cameras, make_policy, workers=1)
     assert dataclasses.replace(video.record, planning_latency_ms=None) == dataclasses.replace(
         benchmarked, planning_latency_ms=None)  # cameras only look: the simulation is the same
 
@@ -136,14 +134,9 @@ def test_video_of_a_failing_policy_ends_with_the_state_it_failed_in(policy, step
     assert len(gif_frames(video.path)) == video.frames == steps + 1  # the plans it made, then where it stopped
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    return tiny_pretrain_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
-
-
-def test_checkpoint_policy_exposes_the_modes_its_plan_came_from(tiny_checkpoint):
+def test_checkpoint_policy_exposes_the_modes_its_plan_came_from(tiny_checkpoint, merge_env):
     policy = make_policy(f"checkpoint:{tiny_checkpoint}")
-    env, observation = merge_observation()
+    env, observation = merge_env
     policy.reset(env.unwrapped)
     assert policy.last_modes is None
     plan = policy.act(observation, env.unwrapped)
@@ -152,7 +145,6 @@ def test_checkpoint_policy_exposes_the_modes_its_plan_came_from(tiny_checkpoint)
     np.testing.assert_allclose(plan, modes.plans[modes.chosen], atol=1e-6)  # pretrain: no refinement
     policy.reset(env.unwrapped)
     assert policy.last_modes is None  # a new episode has planned nothing yet
-    env.close()
 
 
 def test_checkpoint_video_draws_its_modes(tiny_checkpoint, tmp_path):

@@ -1,0 +1,122 @@
+"""Helpers that several test files share; the fixtures are in conftest.py.
+
+pytest puts tests/ on sys.path (there is no __init__.py), so a test file imports these with ``from helpers import``.
+Everything here is test-only: random weights, hand-made anchors and records, never runs/ or data/.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs.metrics import EpisodeRecord
+from envs.rollout import EpisodeTask, episode_tasks
+from envs.scenarios import resolve_env_configs
+from envs.sensors import load_rig
+from policies import make_policy
+from rl_veteranad.common.checkpoint import save_checkpoint
+from rl_veteranad.common.config import load_yaml
+from rl_veteranad.model import VeteranAD
+
+# ------------------------------------------------------------------ a tiny VeteranAD
+torch.set_num_threads(1)  # the tiny models' tests time one learner thread, as on the two-core machines
+RIG = load_rig("tiny")  # the default camera rig (configs/env/cameras/tiny.yaml), the tiny model's
+T, M = 8, 20  # plan steps and modes of the tiny model
+
+
+def plausible_anchors(modes: int = M, steps: int = T, seed: int = 0) -> torch.Tensor:
+    """TEST ONLY (real anchors are K-means centres of expert plans): constant speed-and-yaw-rate arcs,
+    (modes, steps, 3) ego-frame poses at 0.5 s."""
+    g = torch.Generator().manual_seed(seed)
+    speed = torch.rand(modes, 1, generator=g) * 25.0
+    yaw_rate = (torch.rand(modes, 1, generator=g) - 0.5) * 0.4 + 1e-3
+    t = torch.arange(1, steps + 1) * 0.5
+    heading = yaw_rate * t
+    x = speed * torch.sin(heading) / yaw_rate
+    y = speed * (1 - torch.cos(heading)) / yaw_rate
+    return torch.stack([x, y, heading], dim=-1)
+
+
+def tiny_config(**planning) -> dict:
+    """configs/model/tiny.yaml as a plain mapping, with ``planning`` switches changed."""
+    cfg = load_yaml("tiny", "model")
+    cfg["planning"].update(planning)
+    return cfg
+
+
+def make_model(seed: int = 0, config: dict | None = None) -> VeteranAD:
+    """A tiny VeteranAD with random weights (torch seed ``seed``) and plausible_anchors()."""
+    torch.manual_seed(seed)
+    return VeteranAD.from_config(config or tiny_config(), plausible_anchors())
+
+
+def camera_inputs(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A batch of VeteranAD inputs with the env's shapes and the tiny rig's real calibration: random images,
+    a random speed, acceleration and yaw rate, a random one-hot driving command."""
+    g = torch.Generator().manual_seed(seed)
+    N, _, H, W = RIG.image_shape
+    return {
+        "images": torch.randint(0, 256, (B, N, 3, H, W), dtype=torch.uint8, generator=g),
+        "camera_intrinsics": torch.from_numpy(RIG.intrinsics()).expand(B, -1, -1, -1).clone(),
+        "camera_to_ego": torch.from_numpy(RIG.camera_to_ego()).expand(B, -1, -1, -1).clone(),
+        "ego_status": torch.cat([torch.rand(B, 1, generator=g) * 25, torch.randn(B, 2, generator=g) * 0.3,
+                                 torch.eye(3)[torch.randint(0, 3, (B,), generator=g)]], dim=1),
+    }
+
+
+def save_tiny_checkpoint(path, model: VeteranAD | None = None, **config_changes) -> Path:
+    """``model`` (make_model() unless given) saved as a "pretrain" checkpoint (never runs/pretrain/best.pt).
+
+    ``config_changes`` (e.g. encoder={"base_channels": 8}) change the saved config only, not the weights."""
+    model = make_model() if model is None else model
+    config = model.config
+    for key, value in config_changes.items():
+        config = {**config, key: {**config[key], **value}}
+    save_checkpoint(path, {"kind": "pretrain", "model_config": config, "model_state": model.state_dict(),
+                           "anchors": model.anchors})
+    return Path(path)
+
+
+# ------------------------------------------------------------------ short closed-loop episodes on merge
+# 3 s episodes (6 plans): constant velocity on merge drives 20 m/s for 3 s, 60 m of the 390 m route
+SHORT = {"duration": 3, "compute_labels": False}
+
+
+def merge_tasks(policy: str, episodes: int = 1, overrides: dict = SHORT) -> list[EpisodeTask]:
+    """The first ``episodes`` test-split seeds of merge for ``policy``."""
+    return episode_tasks([policy], resolve_env_configs(["merge"], overrides), episodes, "test")
+
+
+def record(**fields) -> EpisodeRecord:
+    """A clean, unfinished 100 m episode unless ``fields`` say otherwise."""
+    defaults = dict(policy="p", scenario="merge", seed=0, steps=10, duration=5.0, route_completion=0.5,
+                    completed=False, distance=100.0, at_fault_vehicle_collisions=0, static_collisions=0,
+                    collisions_not_at_fault=0, off_road=False, timed_out=True, mean_speed=20.0,
+                    comfort_violations=0, pdms=1.0, nc=1.0, dac=1.0, ep=1.0, ttc=1.0, comfort=1.0,
+                    planning_latency_ms=1.0, failure=None)
+    return EpisodeRecord(**(defaults | fields))
+
+
+class RaisesAtStepTwo:
+    """A policy that drives constant velocity for two plans, then raises."""
+
+    def reset(self, env) -> None:
+        self.step = 0
+
+    def act(self, observation, env):
+        self.step += 1
+        if self.step > 2:
+            raise RuntimeError("planner blew up")
+        return make_policy("constant-velocity").act(observation, env)
+
+
+class NanPlan:
+    """A policy whose every plan is NaN."""
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, observation, env):
+        return np.full((8, 3), np.nan, dtype=np.float32)
