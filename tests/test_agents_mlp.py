@@ -83,7 +83,7 @@ def test_gradients_reach_every_mlp_through_the_actor():
 
 def test_config_refusals():
     base = make_mlp().config
-    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['model.width'\]"):
+    with pytest.raises(ConfigError, match=r"unknown config key.*'model\.width'"):
         build_planner({**base, "width": 3}, plausible_anchors())
     with pytest.raises(ConfigError, match="unknown planner 'mlp'"):
         build_planner({**base, "planner": "mlp"}, plausible_anchors())

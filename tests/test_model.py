@@ -258,7 +258,7 @@ def test_bad_inputs_get_one_clear_error():
         model({**batch, "ego_status": nan_status})
     with pytest.raises(ModelInputError, match=r"anchors have shape \(16, 8, 3\), expected .* \(20, 8, 3\)"):
         VeteranAD.from_config("tiny", plausible_anchors(modes=16))
-    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['model.planning.decodng'\]"):
+    with pytest.raises(ConfigError, match=r"unknown config key.*'model\.planning\.decodng'"):
         VeteranAD.from_config({**tiny_config(), "planning": {**tiny_config()["planning"], "decodng": "ar"}},
                               plausible_anchors())
     with pytest.raises(ConfigError, match=r"model.planning.decoding must be one of \['ar', 'nar'\]"):
