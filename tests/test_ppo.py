@@ -10,9 +10,9 @@ import sys
 
 import pytest
 import torch
-from helpers import plausible_anchors, save_tiny_checkpoint
+from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 
-from rl_veteranad import ppo
+from rl_veteranad import ppo, ppo_utils
 from rl_veteranad.common.checkpoint import load_checkpoint
 
 # 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
@@ -60,8 +60,9 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     assert list((straight / "tensorboard").rglob("events*"))
     history = json.loads((straight / "history.json").read_text())["train"]
     assert [h["critic_only"] for h in history] == [1.0, 0.0]
-    assert all(0.0 <= h["pdms"] <= 1.0 and 0.0 <= h["clip_fraction"] <= 1.0 for h in history)
-    assert history[0]["kl_approx"] == 0.0 and history[0]["reg_kl"] == 0.0  # critic warm-up: the actor is still
+    assert all(0.0 <= h["pdms"] <= 1.0 for h in history)
+    # critic warm-up: the actor is still, so nothing is clipped and nothing drifts from the frozen policy
+    assert history[0]["clip_fraction"] == history[0]["kl_approx"] == history[0]["reg_kl"] == 0.0
     run_info = json.loads((straight / "run.json").read_text())
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
 
@@ -109,17 +110,36 @@ def test_mismatched_or_missing_init_is_refused_naming_the_difference(tiny_checkp
     assert not (tmp_path / "a").exists()  # refused before anything was written
 
 
-def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path):
+def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):
+    updates = []  # per update: the regularization ppo_update added, and the same L1 worked out here
+
+    def regularization(kind, loss, minibatch):
+        reg = original(kind, loss, minibatch)
+        dist, rows = loss.last_dist, torch.arange(minibatch.numel())
+        mode = dist.mode_logits.argmax(-1)  # the deterministic plan: the argmax mode, the mean refinement
+        plan = dist.mode_plans[rows, mode] + dist.delta_max * torch.tanh(dist.delta_loc[rows, mode])
+        updates.append((reg.item(), (plan - minibatch["frozen_plan"]).abs().mean().item()))
+        return reg
+
+    original = ppo_utils.regularization
+    monkeypatch.setattr(ppo_utils, "regularization", regularization)
     extra = ["iterations=1", "optim.critic_warmup_iterations=0", "regularization.kind=bc", "optim.freeze_encoder=true"]
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra]) == 0
     last, start = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(tiny_checkpoint)
     moved = lambda name: not torch.equal(last["model_state"][name], start["model_state"][name])
-    encoder = [k for k in start["model_state"] if k.startswith(("image_encoder.", "image_to_bev."))
-               and start["model_state"][k].is_floating_point() and "running" not in k]
-    assert encoder and not any(moved(k) for k in encoder)
+    # the encoder's state is weights only (GroupNorm keeps no running statistics), and none of them moved
+    encoder = [k for k in start["model_state"] if k.startswith(("image_encoder.", "image_to_bev."))]
+    assert encoder and set(encoder) <= {name for name, _ in make_model().named_parameters()}
+    assert not any(moved(k) for k in encoder)
     assert any(moved(k) for k in start["model_state"] if k.startswith("planning."))
+    # 2 epochs x 2 minibatches of 8: 4 updates.  The first starts from the frozen policy itself (its L1 is zero
+    # up to the rounding of a batch of 8 against the batch of 16 the frozen plans came from); later ones moved
+    assert len(updates) == 4
+    for reg, by_hand in updates:
+        assert reg == pytest.approx(by_hand, rel=1e-4, abs=1e-7)
+    assert updates[0][1] < 1e-5 < updates[-1][1], updates
     history = json.loads((tmp_path / "history.json").read_text())["train"]
-    assert history[0]["reg_bc"] >= 0.0 and "reg_kl" not in history[0]
+    assert history[0]["reg_bc"] == pytest.approx(sum(reg for reg, _ in updates) / 4) and "reg_kl" not in history[0]
 
 
 def test_ray_backend_without_ray_is_one_clear_error(tiny_checkpoint, tmp_path, capsys, monkeypatch):
