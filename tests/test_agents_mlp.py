@@ -45,7 +45,12 @@ def test_outputs_have_the_actor_contract_and_the_trajectories_are_the_anchors():
         "trajectories": (3, M, T, 3), "scores": (3, M), "features": (3, M, 64), "scene_feature": (3, 64)}
     assert all(torch.isfinite(v).all() for v in out.values())
     assert torch.equal(out["trajectories"], model.anchors.expand(3, -1, -1, -1))
-    assert model.config["planner"] == "agents_mlp" and AgentsMLP.from_config(model.config, model.anchors)
+    assert model.config["planner"] == "agents_mlp"
+    # its plain-dict config and state rebuild the same model (what a checkpoint stores)
+    rebuilt = AgentsMLP.from_config(model.config, model.anchors)
+    rebuilt.load_state_dict(model.state_dict())
+    for key, value in rebuilt(make_batch()).items():
+        assert torch.equal(value, out[key]), key
 
 
 def test_padded_rows_do_not_change_the_output_and_real_rows_do():

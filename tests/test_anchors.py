@@ -50,7 +50,10 @@ def test_anchors_are_reproducible_with_a_seed_and_shaped_m_8_3():
     b, _ = fit_anchors(plans, num_anchors=6, seed=3, n_init=4)
     c, _ = fit_anchors(plans, num_anchors=6, seed=4, n_init=1)  # another seed: allowed to differ
     assert a.shape == (6, 8, 3) and a.dtype == torch.float32 and c.shape == (6, 8, 3)
-    assert torch.equal(a, b) and inertia > 0
+    assert torch.equal(a, b)
+    # the inertia is the k-means objective: squared distances [m^2] of the plans' (x, y) to their nearest anchor
+    xy, centres = plans[:, :, :2].reshape(len(plans), 1, -1), a[:, :, :2].reshape(1, 6, -1)
+    assert inertia == pytest.approx(((xy - centres) ** 2).sum(-1).min(1).values.sum().item(), rel=1e-4)
     # sorted by final lateral offset, then forward distance
     final = a[:, -1].numpy()
     assert all((final[i, 1], final[i, 0]) <= (final[i + 1, 1], final[i + 1, 0]) for i in range(5))

@@ -204,7 +204,12 @@ def test_checkpoint_policy_plan_is_the_argmax_mode_of_the_model(tiny_checkpoint,
 
 def test_checkpoint_on_merge_drives_a_clean_episode_and_is_shown_by_its_path(tiny_checkpoint, tmp_path, capsys):
     (result,) = run_episodes(merge_tasks(f"checkpoint:{tiny_checkpoint}", 1), SHORT, make_policy, workers=1)
-    assert result.failure is None and 1 <= result.steps <= 6  # a random model may leave the road early
+    assert result.failure is None
+    # a random model may leave the road early: an episode ends at the time limit (6 plans), or earlier off the road
+    # or in a collision
+    collisions = result.at_fault_vehicle_collisions + result.static_collisions + result.collisions_not_at_fault
+    assert result.timed_out == (result.steps == 6)
+    assert result.timed_out or result.off_road or collisions > 0
     assert np.isfinite(result.pdms) and 0.0 <= result.pdms <= 1.0
 
     main(["--checkpoint", str(tiny_checkpoint), "--policy", "constant-velocity", "--scenarios", "merge",

@@ -77,6 +77,7 @@ def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, 
         torch.testing.assert_close(resumed["model_state"][key], value, rtol=1e-4, atol=1e-5)
     exp_avg = [s["exp_avg"] for s in straight["optimizer_state"]["state"].values()]
     resumed_avg = [s["exp_avg"] for s in resumed["optimizer_state"]["state"].values()]
+    assert len(resumed_avg) == len(exp_avg) > 0
     for a, b in zip(exp_avg, resumed_avg):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
 

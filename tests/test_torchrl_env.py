@@ -40,7 +40,7 @@ def test_rollout_carries_typed_scores_and_labels():
     env.set_seed(3)
     td = env.rollout(4, constant_velocity, break_when_any_done=True)
     steps = td.batch_size[0]
-    assert 1 <= steps <= 4
+    assert steps == 4 and not td["next", "done"].any()  # constant velocity on an open highway: no episode end
     for name, dtype in STEP_INFO_FIELDS.items():
         assert td["next", name].dtype == TORCH[dtype], name
         assert td["next", name].shape == (steps,), name

@@ -7,9 +7,12 @@ from the real merge env.
 from __future__ import annotations
 
 import copy
+import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from helpers import M, T, camera_inputs, make_model, save_tiny_checkpoint
 from tensordict import TensorDict
 from torch import distributions as D
@@ -211,8 +214,14 @@ def test_bad_packed_actions_are_refused_with_a_clear_error():
 
 def test_config_file_and_refusals():
     actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
-    assert actor_cfg.temperature > 0 and actor_cfg.init_sigma > 0 and len(actor_cfg.delta_max) == 3
-    assert critic_cfg.hidden > 0
+    sections = yaml.safe_load(Path("configs/ppo.yaml").read_text())
+    assert dataclasses.asdict(actor_cfg) == sections["actor"] and dataclasses.asdict(critic_cfg) == sections["critic"]
+    # a mapping sets what it names and keeps the defaults elsewhere; one bound is the bound of x, y and heading
+    actor_cfg, critic_cfg = load_policy_config({"actor": {"temperature": 0.5, "delta_max": 0.2},
+                                                "critic": {"hidden": 32}})
+    assert (actor_cfg.temperature, actor_cfg.delta_max, critic_cfg.hidden) == (0.5, [0.2, 0.2, 0.2], 32)
+    defaults = ActorConfig()
+    assert (actor_cfg.init_sigma, actor_cfg.refinement_hidden) == (defaults.init_sigma, defaults.refinement_hidden)
     with pytest.raises(ValueError, match="unknown actor keys"):
         load_policy_config({"actor": {"sigma": 0.1}})
     with pytest.raises(ValueError, match="temperature"):
@@ -223,7 +232,17 @@ def test_config_file_and_refusals():
     params = actor_params(make_actor(make_model(), ActorConfig(init_sigma=0.25)))
     torch.testing.assert_close(params.log_std.exp(), torch.full((T, 3), 0.25))
     assert params.refinement.out.weight.abs().sum() == 0 and params.refinement.out.bias.abs().sum() == 0
-    assert copy.deepcopy(params) is not None
+    # PPO's frozen reference policy is a deep copy: equal tensors at first, none of them shared
+    before = {k: v.clone() for k, v in params.state_dict().items()}
+    clone = copy.deepcopy(params)
+    assert clone is not params and clone.model is not params.model and clone.temperature == params.temperature
+    assert list(clone.state_dict()) == list(before)
+    assert all(torch.equal(clone.state_dict()[k], v) for k, v in before.items())
+    with torch.no_grad():
+        for p in clone.parameters():
+            p.add_(1.0)
+    assert all(torch.equal(params.state_dict()[k], v) for k, v in before.items())
+    assert not torch.equal(clone.log_std, params.log_std)
 
 
 def test_model_from_checkpoint_round_trip(tmp_path):
@@ -231,8 +250,10 @@ def test_model_from_checkpoint_round_trip(tmp_path):
 
     model = make_model(4)
     loaded = model_from_checkpoint(save_tiny_checkpoint(tmp_path / "tiny.pt", model))
-    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
-        assert torch.equal(a, b), name
+    state, loaded_state = model.state_dict(), loaded.state_dict()
+    assert list(loaded_state) == list(state)
+    for name, value in state.items():
+        assert torch.equal(loaded_state[name], value), name
 
 
 def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup):
