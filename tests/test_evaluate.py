@@ -160,6 +160,7 @@ def test_unknown_policy_is_one_clear_error_listing_the_valid_ones(tmp_path, caps
 
 
 # ------------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_cli_writes_metrics_report_and_episode_rows(tmp_path, capsys):
     main(["--episodes", "1", "--scenarios", "merge", "highway", "--policy", "constant-velocity", "duration=3",
           "--workers", "2", "--out", str(tmp_path)])

@@ -86,6 +86,7 @@ def test_gradients_reach_every_parameter():
     assert not dead, f"no gradient reaches {dead}"
 
 
+@pytest.mark.slow
 def test_overfits_a_batch_of_eight():
     model = make_model(seed=1)
     batch, targets = camera_inputs(B=8, seed=1), make_targets(B=8, seed=1)

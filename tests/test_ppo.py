@@ -28,6 +28,7 @@ def straight(tiny_checkpoint, tmp_path_factory):
     return run_dir
 
 
+@pytest.mark.slow
 def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     last, best = load_checkpoint(straight / "last.pt", kind="ppo"), load_checkpoint(straight / "best.pt", kind="ppo")
     assert last["iteration"] == 2 and last["frames"] == 32
@@ -67,6 +68,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
 
 
+@pytest.mark.slow
 def test_interrupt_then_resume_matches_an_uninterrupted_run(tiny_checkpoint, straight, tmp_path, monkeypatch):
     update = ppo.ppo_update
     handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
@@ -110,6 +112,7 @@ def test_mismatched_or_missing_init_is_refused_naming_the_difference(tiny_checkp
     assert not (tmp_path / "a").exists()  # refused before anything was written
 
 
+@pytest.mark.slow
 def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):
     updates = []  # per update: the regularization ppo_update added, and the same L1 worked out here
 
@@ -160,6 +163,7 @@ def test_unknown_key_and_help(tiny_checkpoint, tmp_path, capsys):
     assert "--init" in out and "--resume" in out and "key.sub=value" in out
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
 def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_path):
     import ray

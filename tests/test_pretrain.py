@@ -27,6 +27,7 @@ def run(data_root, run_dir, *extra, resume=False) -> int:
     return pretrain.main(argv)
 
 
+@pytest.mark.slow
 def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
     assert run(data_root, tmp_path / "run", "training.epochs=2") == 0
     summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
@@ -47,6 +48,7 @@ def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.pretrain"] and run_info["git_revision"]
 
 
+@pytest.mark.slow
 def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, monkeypatch):
     assert run(data_root, tmp_path / "straight", "training.epochs=2") == 0
     straight = load_checkpoint(tmp_path / "straight" / "last.pt")
@@ -82,12 +84,14 @@ def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, 
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_second_run_into_the_same_directory_is_refused(data_root, tmp_path):
     assert run(data_root, tmp_path / "run", "training.epochs=1") == 0
     with pytest.raises(SystemExit):
         run(data_root, tmp_path / "run", "training.epochs=1")
 
 
+@pytest.mark.slow
 def test_corrupt_missing_and_mismatched_checkpoints_are_refused(data_root, tmp_path):
     assert run(data_root, tmp_path / "run", "training.epochs=1") == 0
     good = load_checkpoint(tmp_path / "run" / "last.pt")

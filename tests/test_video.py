@@ -159,6 +159,7 @@ def test_checkpoint_video_draws_its_modes(tiny_checkpoint, tmp_path):
 
 
 # ------------------------------------------------------------------ plots
+@pytest.mark.slow
 def test_plots_write_readable_charts_with_undefined_metrics_marked(tmp_path):
     from envs.plots import write_plots
 
@@ -192,6 +193,7 @@ def test_plots_cli_redraws_a_run_and_refuses_a_foreign_file(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_metrics_are_identical_with_and_without_video_and_plots(tmp_path, capsys):
     common = ["--policy", "constant-velocity", "--scenarios", "merge", "--episodes", "1", "--workers", "1",
               "--out", str(tmp_path), "duration=3"]
