@@ -79,6 +79,12 @@ def save_tiny_checkpoint(path, model: VeteranAD | None = None, **config_changes)
     return Path(path)
 
 
+# ------------------------------------------------------------------ stored demonstrations
+def all_frames(dataset):
+    """Every frame of a rl_veteranad.data dataset as one batch (a TensorDict)."""
+    return dataset.get_batch(torch.arange(len(dataset)))
+
+
 # ------------------------------------------------------------------ short closed-loop episodes on merge
 # 3 s episodes (6 plans): constant velocity on merge drives 20 m/s for 3 s, 60 m of the 390 m route
 SHORT = {"duration": 3, "compute_labels": False}

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import all_frames
 from highway_env.road.road import Road
 
 import envs  # noqa: F401  (registers the scenarios)
@@ -35,10 +36,6 @@ ENV = {"duration": 6}
 RUN = {"env_overrides": ENV, "scenarios": ["highway", "merge"], "seeds_per_scenario": 3, "split": "train",
        "workers": 1, "shard_size": 2, "progress": False}
 FRAMES_PER_EPISODE = 12 - 7  # 6 s = 12 plan steps; the last 4 s (8 steps) have no full future: 12 - 8 + 1
-
-
-def all_frames(dataset):
-    return dataset.get_batch(torch.arange(len(dataset)))
 
 
 def assert_same_frames(a, b):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import all_frames
 
 from envs import open_loop
 from envs.open_loop import OpenLoopScene, l2_errors, score_dataset, score_plans
@@ -30,7 +31,7 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def frames(dataset):
-    return dataset.get_batch(torch.arange(len(dataset)))
+    return all_frames(dataset)
 
 
 def constant_velocity(frames) -> np.ndarray:
