@@ -7,9 +7,13 @@ from the real merge env.
 from __future__ import annotations
 
 import copy
+import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
+import yaml
+from helpers import M, T, camera_inputs, make_model, save_tiny_checkpoint
 from tensordict import TensorDict
 from torch import distributions as D
 from torchrl.collectors import Collector
@@ -18,7 +22,6 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 import envs  # noqa: F401
-from envs.sensors import load_rig
 from envs.torchrl_env import make_torchrl_env
 from policies.veteranad_actor import (
     ACTION_KEY,
@@ -35,41 +38,11 @@ from policies.veteranad_actor import (
     make_critic,
     run_planner,
 )
-from rl_veteranad.common.config import load_yaml
-from rl_veteranad.model import VeteranAD
-
-torch.set_num_threads(1)
-RIG = load_rig("tiny")
-T, M = 8, 20
 
 
 # ------------------------------------------------------------------ helpers
-def plausible_anchors(modes: int = M, steps: int = T, seed: int = 0) -> torch.Tensor:
-    """TEST ONLY: constant speed-and-yaw-rate arcs, (modes, steps, 3) ego-frame poses at 0.5 s."""
-    g = torch.Generator().manual_seed(seed)
-    speed = torch.rand(modes, 1, generator=g) * 25.0
-    yaw_rate = (torch.rand(modes, 1, generator=g) - 0.5) * 0.4 + 1e-3
-    t = torch.arange(1, steps + 1) * 0.5
-    heading = yaw_rate * t
-    return torch.stack([speed * torch.sin(heading) / yaw_rate, speed * (1 - torch.cos(heading)) / yaw_rate,
-                        heading], dim=-1)
-
-
-def make_model(seed: int = 0) -> VeteranAD:
-    torch.manual_seed(seed)
-    return VeteranAD.from_config(load_yaml("tiny", "model"), plausible_anchors())
-
-
 def make_obs(B: int = 3, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    N, _, H, W = RIG.image_shape
-    return TensorDict({
-        "images": torch.randint(0, 256, (B, N, 3, H, W), dtype=torch.uint8, generator=g),
-        "camera_intrinsics": torch.from_numpy(RIG.intrinsics()).expand(B, -1, -1, -1).clone(),
-        "camera_to_ego": torch.from_numpy(RIG.camera_to_ego()).expand(B, -1, -1, -1).clone(),
-        "ego_status": torch.cat([torch.rand(B, 1, generator=g) * 25, torch.randn(B, 2, generator=g) * 0.3,
-                                 torch.eye(3)[torch.randint(0, 3, (B,), generator=g)]], dim=1),
-    }, batch_size=[B])
+    return TensorDict(camera_inputs(B, seed), batch_size=[B])
 
 
 def sample(actor, td: TensorDict, seed: int) -> TensorDict:
@@ -241,8 +214,14 @@ def test_bad_packed_actions_are_refused_with_a_clear_error():
 
 def test_config_file_and_refusals():
     actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
-    assert actor_cfg.temperature > 0 and actor_cfg.init_sigma > 0 and len(actor_cfg.delta_max) == 3
-    assert critic_cfg.hidden > 0
+    sections = yaml.safe_load(Path("configs/ppo.yaml").read_text())
+    assert dataclasses.asdict(actor_cfg) == sections["actor"] and dataclasses.asdict(critic_cfg) == sections["critic"]
+    # a mapping sets what it names and keeps the defaults elsewhere; one bound is the bound of x, y and heading
+    actor_cfg, critic_cfg = load_policy_config({"actor": {"temperature": 0.5, "delta_max": 0.2},
+                                                "critic": {"hidden": 32}})
+    assert (actor_cfg.temperature, actor_cfg.delta_max, critic_cfg.hidden) == (0.5, [0.2, 0.2, 0.2], 32)
+    defaults = ActorConfig()
+    assert (actor_cfg.init_sigma, actor_cfg.refinement_hidden) == (defaults.init_sigma, defaults.refinement_hidden)
     with pytest.raises(ValueError, match="unknown config key .actor.sigma."):
         load_policy_config({"actor": {"sigma": 0.1}})
     with pytest.raises(ValueError, match="temperature"):
@@ -253,19 +232,28 @@ def test_config_file_and_refusals():
     params = actor_params(make_actor(make_model(), ActorConfig(init_sigma=0.25)))
     torch.testing.assert_close(params.log_std.exp(), torch.full((T, 3), 0.25))
     assert params.refinement.out.weight.abs().sum() == 0 and params.refinement.out.bias.abs().sum() == 0
-    assert copy.deepcopy(params) is not None
+    # PPO's frozen reference policy is a deep copy: equal tensors at first, none of them shared
+    before = {k: v.clone() for k, v in params.state_dict().items()}
+    clone = copy.deepcopy(params)
+    assert clone is not params and clone.model is not params.model and clone.temperature == params.temperature
+    assert list(clone.state_dict()) == list(before)
+    assert all(torch.equal(clone.state_dict()[k], v) for k, v in before.items())
+    with torch.no_grad():
+        for p in clone.parameters():
+            p.add_(1.0)
+    assert all(torch.equal(params.state_dict()[k], v) for k, v in before.items())
+    assert not torch.equal(clone.log_std, params.log_std)
 
 
 def test_model_from_checkpoint_round_trip(tmp_path):
     from rl_veteranad.model.planners import model_from_checkpoint
-    from rl_veteranad.common.checkpoint import save_checkpoint
 
     model = make_model(4)
-    save_checkpoint(tmp_path / "tiny.pt", {"kind": "pretrain", "model_config": model.config,
-                                           "model_state": model.state_dict(), "anchors": model.anchors})
-    loaded = model_from_checkpoint(tmp_path / "tiny.pt")
-    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
-        assert torch.equal(a, b), name
+    loaded = model_from_checkpoint(save_tiny_checkpoint(tmp_path / "tiny.pt", model))
+    state, loaded_state = model.state_dict(), loaded.state_dict()
+    assert list(loaded_state) == list(state)
+    for name, value in state.items():
+        assert torch.equal(loaded_state[name], value), name
 
 
 def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup):
