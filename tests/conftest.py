@@ -11,17 +11,6 @@ from __future__ import annotations
 
 import pytest
 
-# slow tests in files whose modules another change is rewriting: marked here rather than in the file, so that those
-# files keep only the lines that change with their modules (move these to @pytest.mark.slow when that has landed)
-SLOW_ELSEWHERE = {"test_data.py::test_parallel_workers_write_the_same_dataset"}
-
-
-def pytest_collection_modifyitems(items):
-    for item in items:
-        if f"{item.path.name}::{item.name}" in SLOW_ELSEWHERE:
-            item.add_marker(pytest.mark.slow)
-
-
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
     """A tiny random VeteranAD (helpers.make_model()) saved as a "pretrain" checkpoint; read it, never write it."""

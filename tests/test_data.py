@@ -454,6 +454,7 @@ def test_batched_access_matches_single_frames_across_shards(clean):
     assert plans.shape == (30, 8, 3) and torch.equal(plans, all_frames(dataset)["future_plan"])
 
 
+@pytest.mark.slow
 def test_parallel_workers_write_the_same_dataset(clean, tmp_path):
     summary = collect(tmp_path / "parallel", **{**RUN, "workers": 2})
     assert summary.shards_collected == 4

@@ -4,6 +4,7 @@ cycle between modules, fails here.  Imports inside functions count too, so no la
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -107,3 +108,15 @@ def test_the_network_layer_knows_nothing_of_the_simulator(graph):
         names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         assert not {n for n in names if n.split(".")[0] in ("highway_env", "gymnasium")}, module
+
+
+def test_the_readme_picture_names_every_application_module():
+    """README "What is here" draws the layers; its applications row must list what LAYERS calls an application."""
+    readme = (ROOT / "README.md").read_text()
+    picture = readme[readme.index("applications   "):readme.index("policies/      anything that drives")]
+    listed = set()
+    for folder, names in re.findall(r"(\w+)/\{([\w,]+)\}\.py", picture):
+        listed |= {f"{folder}.{name}" for name in names.split(",")}
+    listed |= {path.rstrip("/").replace("/", ".") for path in re.findall(r"(\w+/\w+)/(?=[,\s])", picture)}
+    applications = {m for m, level in LAYERS.items() if level == 4}
+    assert applications == listed
