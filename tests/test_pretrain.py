@@ -85,10 +85,14 @@ def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, 
 
 
 @pytest.mark.slow
-def test_a_second_run_into_the_same_directory_is_refused(data_root, tmp_path):
+def test_a_second_run_into_the_same_directory_is_refused(data_root, tmp_path, capsys):
     assert run(data_root, tmp_path / "run", "training.epochs=1") == 0
-    with pytest.raises(SystemExit):
+    before = (tmp_path / "run" / "last.pt").read_bytes()
+    with pytest.raises(SystemExit) as exit_:
         run(data_root, tmp_path / "run", "training.epochs=1")
+    assert exit_.value.code == 2
+    assert "already holds a run (last.pt); pass --resume to continue it" in capsys.readouterr().err
+    assert (tmp_path / "run" / "last.pt").read_bytes() == before  # refused before any work touched the run
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-# AgentsMLP (policies/agents_mlp.py): the PPO-from-scratch baseline on the PRIVILEGED agents table + ego_status,
+# AgentsMLP (rl_veteranad/model/agents_mlp.py): the PPO-from-scratch baseline on the PRIVILEGED agents table + ego_status,
 # no cameras.  Every knob of AgentsMLPConfig; a key it does not know is refused.
 planner: agents_mlp           # which planner class this config describes (absent: VeteranAD)
 agents: 16                    # rows of the agents table (the env's agents_max)
