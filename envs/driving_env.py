@@ -387,14 +387,17 @@ class TrajectoryDrivingEnv(AbstractEnv):
 
     # ----------------------------------------------------------------- cameras
     def _camera_observation(self, boxes: np.ndarray, objects: list) -> dict:
-        """Images of every object in perception range (not only the agents_max nearest), each in its own colour."""
+        """Images of every object in perception range (not only the agents_max nearest), each in its own colour;
+        with labels on, the ray caster's per-pixel depth is kept for the ``depth`` label of the same frame."""
         ids = np.array([self._object_ids.setdefault(id(o), len(self._object_ids)) for o in objects], dtype=np.int64)
         ego = self.vehicle
-        return {
-            "images": self.rig.render(self.road_map, ego.position, ego.heading, boxes, ids=ids),
-            "camera_intrinsics": self.rig.intrinsics(),
-            "camera_to_ego": self.rig.camera_to_ego(),
-        }
+        if self.config["compute_labels"]:
+            images, pixel_labels = self.rig.render(self.road_map, ego.position, ego.heading, boxes, ids=ids,
+                                                   return_labels=True)
+            self._depth = pixel_labels["depth"].astype(labels.DEPTH_DTYPE)
+        else:
+            images = self.rig.render(self.road_map, ego.position, ego.heading, boxes, ids=ids)
+        return {"images": images, "camera_intrinsics": self.rig.intrinsics(), "camera_to_ego": self.rig.camera_to_ego()}
 
     # ----------------------------------------------------------------- labels
     def bev_grid(self) -> np.ndarray:
@@ -410,11 +413,12 @@ class TrajectoryDrivingEnv(AbstractEnv):
 
     def label_shapes(self) -> dict[str, tuple[tuple[int, ...], type]]:
         """Shape and dtype of each label in ``info`` (empty when labels are off)."""
-        return labels.label_shapes(self.config)
+        return labels.label_shapes(self.config, None if self.rig is None else self.rig.image_shape)
 
     def _labels(self) -> dict:
         out = {"expert_plan": self._reference_plan.plan} if self.config["expert_plan_label"] else {}
         if not self.config["compute_labels"]:
             return out
         agent_boxes = self.agent_rows(np.inf, labels.bev_region(self.config["bev"]))
-        return {**out, "bev_semantics": self.bev_semantics(agent_boxes), "agent_boxes": agent_boxes}
+        out |= {"bev_semantics": self.bev_semantics(agent_boxes), "agent_boxes": agent_boxes}
+        return out | ({"depth": self._depth} if self.rig is not None else {})

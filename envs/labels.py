@@ -1,7 +1,8 @@
 """Labels and the privileged agent table: ego-frame boxes of the other objects, and the BEV semantics under the ego.
 
 ``TrajectoryDrivingEnv`` calls these with its current state: the ``agents`` rows of its observation, and the
-``bev_semantics`` and ``agent_boxes`` it puts in ``info`` (``label_shapes``).  A box row is
+``bev_semantics`` and ``agent_boxes`` it puts in ``info`` (``label_shapes``), beside the cameras' ``depth``, which
+the ray caster gives with the images.  A box row is
 ``AGENT_FIELDS``: ego-frame centre, heading, length, width, velocity and a valid flag (0 for padding).
 """
 
@@ -15,6 +16,9 @@ from envs.tracker import PLAN_STEPS
 
 AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "valid")
 BEV_CLASSES = ("background", "drivable", "lane_marking", "vehicle")
+# the per-camera depth label (envs.sensors.CameraRig.render): metres along the optical axis, inf for the sky; half
+# precision halves what a demonstration frame stores (0.05 % relative error, 0.03 m at 60 m)
+DEPTH_DTYPE = np.float16
 
 
 def object_rows(ego, objects: list, reach: float, region: tuple[float, float, float, float] | None = None
@@ -76,8 +80,10 @@ def bev_semantics(road_map: RoadMap, ego, bev: dict, agent_boxes: np.ndarray) ->
     return labels
 
 
-def label_shapes(config: dict) -> dict[str, tuple[tuple[int, ...], type]]:
-    """Shape and dtype of each label an env with this config puts in ``info`` (empty when labels are off)."""
+def label_shapes(config: dict, image_shape: tuple[int, int, int, int] | None = None
+                 ) -> dict[str, tuple[tuple[int, ...], type]]:
+    """Shape and dtype of each label an env with this config puts in ``info`` (empty when labels are off);
+    ``image_shape`` (N_cam, 3, H, W): the camera rig's, for the ``depth`` label (None: no cameras, no depth)."""
     shapes = {"expert_plan": ((PLAN_STEPS, 3), np.float32)} if config["expert_plan_label"] else {}
     if not config["compute_labels"]:
         return shapes
@@ -86,11 +92,14 @@ def label_shapes(config: dict) -> dict[str, tuple[tuple[int, ...], type]]:
         int(round((bev["x_max"] - bev["x_min"]) / bev["resolution"])),
         int(round((bev["y_max"] - bev["y_min"]) / bev["resolution"])),
     )
-    return {
-        **shapes,
+    shapes |= {
         "bev_semantics": (size, np.uint8),
         "agent_boxes": ((config["agents_max"], len(AGENT_FIELDS)), np.float32),
     }
+    if image_shape is not None:
+        cameras, _, height, width = image_shape
+        shapes["depth"] = ((cameras, height, width), DEPTH_DTYPE)
+    return shapes
 
 
 def _points_in_boxes(points: np.ndarray, corners: np.ndarray) -> np.ndarray:

@@ -11,7 +11,8 @@ env's sub-step callback (``TrajectoryDrivingEnv.add_substep_callback``).
   (N_cam, 3, 3), ``camera_to_ego`` (N_cam, 4, 4), ``ego_status`` (6,), and the
   privileged ``agents`` (N_max, 8) (whatever the env observes; no camera keys
   with ``cameras=null``);
-- labels: ``bev_semantics`` (H_bev, W_bev) uint8, ``agent_boxes`` (N_max, 8);
+- labels: ``bev_semantics`` (H_bev, W_bev) uint8, ``agent_boxes`` (N_max, 8), and with cameras ``depth``
+  (N_cam, H, W) float16: metres along each camera's optical axis, inf for the sky (``envs.labels``);
 - ``future_plan`` (8, 3) float32: the poses the expert *actually drove*
   0.5, 1.0, ..., 4.0 s after the frame (the ego's world poses after plan steps
   t+1 .. t+8), in the frame's ego frame (``envs.frames.world_to_ego``): the

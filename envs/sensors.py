@@ -28,7 +28,7 @@ The env (``TrajectoryDrivingEnv``, config key ``cameras``) renders every object
 in perception range, not only the ``agents_max`` rows of the observation, with
 a stable id per vehicle so that each car keeps its colour.
 
-A look at a scenario: ``python -m envs.sensors --scenario highway --seed 0 --out X.png``.
+A look at a scenario: ``python -m envs.sensors_preview --scenario highway --seed 0 --out X.png``.
 """
 
 from __future__ import annotations
@@ -322,8 +322,12 @@ class CameraRig:
 
         With ``return_labels`` also returns per-pixel ``semantics`` (N_cam, H, W)
         uint8 in the BEV classes (0 background, 1 drivable, 2 lane marking,
-        3 vehicle) and ``instance`` (N_cam, H, W) int16 (row index of the box
-        seen, -1 none).
+        3 vehicle), ``instance`` (N_cam, H, W) int16 (row index of the box
+        seen, -1 none) and ``depth`` (N_cam, H, W) float32: the distance along
+        the camera's optical axis (z of the OpenCV camera frame) to the surface
+        the pixel's centre ray meets, in metres, exact from the ray caster
+        (a ray's parameter is its z, the rays are scaled to z_cam = 1);
+        ``inf`` where it meets none (sky).
         """
         rows = np.asarray(boxes_ego, dtype=np.float64).reshape(-1, 8) if np.size(boxes_ego) else np.zeros((0, 8))
         row_index = np.flatnonzero(rows[:, 7] > 0)
@@ -350,7 +354,7 @@ class CameraRig:
         n_rows, n_cols = grid.shape
 
         images = np.empty(self.image_shape, dtype=np.uint8)  # raises if the cameras' resolutions differ
-        semantics, instances = [], []
+        semantics, instances, depths = [], [], []
         for c, cam in enumerate(self.cameras):
             rays = self._rays[c]
             h, w = cam.height, cam.width
@@ -369,7 +373,7 @@ class CameraRig:
             pix = np.full(h * w, _PIX_SKY, dtype=np.uint8)
             pix[rays["ground_flat"]] = ground_cls
 
-            instance, shade = self._cast_boxes(c, boxes, corners)
+            instance, shade, depth = self._cast_boxes(c, boxes, corners)
             instance, shade = instance.reshape(-1), shade.reshape(-1)
             hit = np.flatnonzero(instance >= 0)
             rgb = _PIX_RGB[:, pix]  # (3, h*w)
@@ -383,8 +387,10 @@ class CameraRig:
                 inst = np.full(h * w, -1, dtype=np.int16)
                 inst[hit] = row_index[instance[hit]]
                 instances.append(inst.reshape(h, w))
+                depths.append(depth.astype(np.float32))
         if return_labels:
-            return images, {"semantics": np.stack(semantics), "instance": np.stack(instances)}
+            return images, {"semantics": np.stack(semantics), "instance": np.stack(instances),
+                            "depth": np.stack(depths)}
         return images
 
     def _dilation_groups(self, c: int, resolution: float) -> list:
@@ -409,16 +415,18 @@ class CameraRig:
         top = np.concatenate([foot, np.full((len(boxes), 4, 1), self.vehicle_height)], axis=-1)
         return np.concatenate([bottom, top], axis=1)
 
-    def _cast_boxes(self, c: int, boxes: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per pixel of camera c: index (into ``boxes``) of the nearest box hit (-1 none) and its face shade."""
+    def _cast_boxes(self, c: int, boxes: np.ndarray, corners: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per pixel of camera c: index (into ``boxes``) of the nearest box hit (-1 none), its face shade, and the
+        depth (z_cam) of the surface seen: the nearest box, else the ground, else inf."""
         cam = self.cameras[c]
         rays = self._rays[c]
         h, w = cam.height, cam.width
         instance = np.full((h, w), -1, dtype=np.int64)
         shade = np.zeros((h, w), dtype=np.float32)
-        if not len(boxes):
-            return instance, shade
         depth = rays["t_ground"].copy()
+        if not len(boxes):
+            return instance, shade, depth
         K, R, origin = self._K[c], self._R[c], self._t[c]
         pc = (corners - origin) @ R  # (A, 8, 3) camera coordinates
         z = pc[..., 2]
@@ -436,7 +444,7 @@ class CameraRig:
                     continue
             self._slab(boxes[a], a, origin, rays["d"][r0:r1, q0:q1], depth[r0:r1, q0:q1],
                        instance[r0:r1, q0:q1], shade[r0:r1, q0:q1])
-        return instance, shade
+        return instance, shade, depth
 
     def _slab(self, box: np.ndarray, a: int, origin: np.ndarray, d: np.ndarray, depth: np.ndarray,
               instance: np.ndarray, shade: np.ndarray) -> None:

@@ -13,7 +13,7 @@ from torchrl.envs.gym_like import default_info_dict_reader
 from envs.driving_env import STEP_INFO_FIELDS
 from envs.scenarios import env_id
 
-_TORCH_DTYPES = {np.float32: torch.float32, np.bool_: torch.bool, np.uint8: torch.uint8}
+_TORCH_DTYPES = {np.float32: torch.float32, np.float16: torch.float16, np.bool_: torch.bool, np.uint8: torch.uint8}
 
 
 def make_torchrl_env(scenario: str, config: dict | None = None, info_keys: list[str] | None = None,

@@ -85,7 +85,8 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
     shapes = {k: tuple(frame[k].shape) for k in frame.keys()}  # noqa: SIM118
     assert shapes == {
         "images": (3, 3, 72, 128), "camera_intrinsics": (3, 3, 3), "camera_to_ego": (3, 4, 4), "ego_status": (6,),
-        "agents": (16, 8), "bev_semantics": (128, 64), "agent_boxes": (16, 8), "future_plan": (8, 3),
+        "agents": (16, 8), "bev_semantics": (128, 64), "agent_boxes": (16, 8), "depth": (3, 72, 128),
+        "future_plan": (8, 3),
         "expert_plan": (8, 3), "ego_pose": (3,), "scenario": (), "seed": (), "step": (),
         "ego_state": (4,), "agent_futures": (50, 24, 4), "agent_valid": (50, 24), "agent_size": (24, 2),
         "agent_static": (24,), "route_xy": (111, 2), "route_speed_limit": (111,),
@@ -94,6 +95,11 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
         "ego_pose", "ego_state", "agent_futures", "agent_size", "route_xy", "route_speed_limit"}
     assert frame["agent_valid"].dtype == torch.bool and frame["agent_static"].dtype == torch.bool
     assert frame["images"].dtype == torch.uint8 and frame["bev_semantics"].dtype == torch.uint8
+    # the depth label of the cameras, stored with the frame: as many pixels as the images, in metres or inf (sky)
+    assert frame["depth"].dtype == torch.float16 and frame["depth"].shape == frame["images"].shape[:1] + frame[
+        "images"].shape[2:]
+    finite = frame["depth"][torch.isfinite(frame["depth"])].float()
+    assert len(finite) and finite.min() > 0.1
     everything = all_frames(dataset)
     # ordered by scenario, seed, step; steps 0..4 of each episode (12 steps, the last 8 have no 4 s future)
     expected = [(SCENARIOS.index(s), seed, step) for s in ("highway", "merge") for seed in range(3)
@@ -101,7 +107,7 @@ def test_collection_stores_every_field_and_keeps_frames_with_a_full_future(clean
     got = list(zip(everything["scenario"].tolist(), everything["seed"].tolist(), everything["step"].tolist()))
     assert got == expected
     manifest = json.loads((root / "manifest.json").read_text())
-    assert manifest["format_version"] == FORMAT_VERSION == 2 and manifest["expert"] == "pdm-closed"
+    assert manifest["format_version"] == FORMAT_VERSION == 3 and manifest["expert"] == "pdm-closed"
     assert manifest["future_agents"] == 24 and manifest["future_horizon"] == pytest.approx(4.9)
     assert sorted(manifest["shards"]) == ["train-highway-0000000-0000001", "train-highway-0000002-0000002",
                                           "train-merge-0000000-0000001", "train-merge-0000002-0000002"]
@@ -279,12 +285,17 @@ def test_an_older_format_or_other_future_agents_is_refused(clean, tmp_path):
     with pytest.raises(DatasetError, match=r"keeps the logged futures of 24 agents a frame, this run asks for 8"):
         collect(root, **RUN, future_agents=8)
     (root / "manifest.json").write_text(json.dumps({**manifest, "format_version": 1}))
-    message = (r"has format version 1, this code reads version 2 \(version 2 added the fields open-loop PDMS "
-               r"scoring needs .*agent_futures.*\): collect it again into a new --data dir")
+    message = (r"has format version 1, this code reads version 3 \(version 2 added the fields open-loop PDMS "
+               r"scoring needs .*agent_futures.*; version 3 added the cameras' depth label .*\): collect it again "
+               r"into a new --data dir")
     with pytest.raises(DatasetError, match=message):
         load_dataset(root, "train")
     with pytest.raises(DatasetError, match=message):
         collect(root, **RUN)
+    (root / "manifest.json").write_text(json.dumps({**manifest, "format_version": 2}))  # before the depth label
+    with pytest.raises(DatasetError, match=r"format version 2, this code reads version 3 \(version 3 added the "
+                                           r"cameras' depth label"):
+        load_dataset(root, "train")
 
 
 # --------------------------------------------------------------- resumption

@@ -88,8 +88,9 @@ def test_scenario_makes_resets_and_steps(scenario):
     assert env.action_space.shape == (PLAN_STEPS, 3)
 
     shapes = u.label_shapes()
-    assert set(shapes) == {"bev_semantics", "agent_boxes"}
+    assert set(shapes) == {"bev_semantics", "agent_boxes", "depth"}
     assert shapes["bev_semantics"] == ((128, 64), np.uint8)
+    assert shapes["depth"] == ((3, 72, 128), np.float16)  # one per camera pixel
     for name, (shape, dtype) in shapes.items():
         assert info[name].shape == shape and info[name].dtype == dtype, name
     assert set(np.unique(info["bev_semantics"])) <= set(range(len(BEV_CLASSES)))

@@ -174,6 +174,28 @@ def test_shipped_rigs_load():
 
 
 # ------------------------------------------------------------------- rendering
+def test_depth_label_is_the_analytic_depth_of_the_car_the_ground_and_the_sky(road, rig):
+    """A level camera's optical axis is ego x: a car's rear face at x = 17.5 m (centre 20 m, length 5 m) lies at
+    depth 17.5 - 0.5 (the camera's x) for every pixel that sees it, the ground seen in row r at
+    1.6 * f_y / (r - c_y), and the sky rows at infinity."""
+    box = (20.0, 0.0, 0.0, 5.0, 2.0)
+    _, labels = rig.render(road, EGO_XY, EGO_HEADING, rows(box), return_labels=True)
+    depth, instance = labels["depth"], labels["instance"]
+    assert depth.shape == (3, 180, 320) and depth.dtype == np.float32
+    K = rig.intrinsics()[FRONT]
+    car = instance[FRONT] == 0
+    rear_face = car & (labels["semantics"][FRONT] == VEHICLE)
+    np.testing.assert_allclose(depth[FRONT][rear_face], 17.5 - 0.5, rtol=1e-6)
+    ground_rows = np.arange(180)[:, None] > K[1, 2]
+    ground = ground_rows & ~car
+    expected = np.broadcast_to(1.6 * K[1, 1] / (np.arange(180)[:, None] - K[1, 2]), (180, 320))
+    np.testing.assert_allclose(depth[FRONT][ground], expected[ground], rtol=1e-6)  # float32
+    assert np.isinf(depth[FRONT][np.arange(180) < K[1, 2]]).all()  # above the horizon: the sky
+    # a side camera's depth is along its own axis: the ground at the bottom row of the 55 deg camera as well
+    side = depth[FRONT_LEFT][179]
+    np.testing.assert_allclose(side, 1.6 * K[1, 1] / (179 - K[1, 2]), rtol=1e-6)
+
+
 def test_car_ahead_is_centred_where_the_calibration_predicts(road, rig):
     box = (20.0, 0.0, 0.0, 5.0, 2.0)
     images, labels = rig.render(road, EGO_XY, EGO_HEADING, rows(box), return_labels=True)

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-FORMAT_VERSION = 2  # 2: the open-loop scoring fields (ego_state, agent_*, route_*)
+FORMAT_VERSION = 3  # 2: the open-loop scoring fields (ego_state, agent_*, route_*); 3: the cameras' depth label
 FORMAT_CHANGES = {2: "version 2 added the fields open-loop PDMS scoring needs (ego_state, agent_futures, agent_valid, "
-                     "agent_size, agent_static, route_xy, route_speed_limit)"}
+                     "agent_size, agent_static, route_xy, route_speed_limit)",
+                  3: "version 3 added the cameras' depth label (depth: metres along each optical axis, the "
+                     "supervision of LSS's depth distribution)"}
 MANIFEST = "manifest.json"
 MARKER = "shard.json"
 SHARDS = "shards"
