@@ -33,7 +33,8 @@ from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.data import DatasetError, collect, load_dataset
-from rl_veteranad.model.losses import displacement, mode_ade
+from rl_veteranad.model.config import LSSConfig
+from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
 
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
@@ -83,9 +84,13 @@ def detection_counts(boxes: torch.Tensor, agent_boxes: torch.Tensor) -> tuple[in
 
 
 class OpenLoopAccumulator:
-    """Sums the metrics over batches; ``result()`` gives the epoch's means."""
+    """Sums the metrics over batches; ``result()`` gives the epoch's means.  With the model's ``lss`` config and
+    depth labels in the batches, also the depth AbsRel of LSS's expected depth per feature cell (mean
+    |d_pred - d| / d over the cells whose nearest surface lies within the depth bins)."""
 
-    def __init__(self):
+    def __init__(self, lss: LSSConfig | None = None):
+        self.lss = lss
+        self.depth_error = self.depth_cells = 0.0
         self.frames = 0
         self.sums: dict[str, float] = {}
         self.intersection = torch.zeros(len(BEV_CLASSES), dtype=torch.long)
@@ -102,6 +107,11 @@ class OpenLoopAccumulator:
         self.union += union
         tp, predicted, real = detection_counts(output["agent_boxes"], batch["agent_boxes"])
         self.tp, self.predicted, self.real = self.tp + tp, self.predicted + predicted, self.real + real
+        if self.lss is not None and "depth" in batch.keys():
+            nearest, valid = depth_targets(batch["depth"], output["depth_logits"].shape[-2:], self.lss)
+            predicted_depth = expected_depth(output["depth_logits"], self.lss)
+            self.depth_error += float(((predicted_depth - nearest).abs() / nearest)[valid].sum())
+            self.depth_cells += int(valid.sum())
         self.frames += len(future)
 
     def result(self) -> dict[str, float]:
@@ -111,6 +121,8 @@ class OpenLoopAccumulator:
             out[f"iou_{name}"] = float(self.intersection[k]) / max(int(self.union[k]), 1)
         out["detection_precision"] = self.tp / max(self.predicted, 1)
         out["detection_recall"] = self.tp / max(self.real, 1)
+        if self.depth_cells:
+            out["depth_abs_rel"] = self.depth_error / self.depth_cells
         return out
 
 

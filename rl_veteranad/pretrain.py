@@ -51,7 +51,7 @@ def model_inputs(batch) -> dict[str, torch.Tensor]:
 def targets(batch) -> dict[str, torch.Tensor]:
     # the imitation target is what the expert drove, not what it planned
     return {"bev_semantics": batch["bev_semantics"], "agent_boxes": batch["agent_boxes"],
-            "expert_plan": batch["future_plan"]}
+            "expert_plan": batch["future_plan"], **({"depth": batch["depth"]} if "depth" in batch.keys() else {})}
 
 
 def resolve_device(name: str, parser) -> torch.device:
@@ -63,17 +63,17 @@ def resolve_device(name: str, parser) -> torch.device:
 
 
 @torch.no_grad()
-def validate(model: VeteranAD, dataset, batch_size: int, loss_config, device: torch.device) -> dict[str, float]:
+def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device) -> dict[str, float]:
     """Val losses, the open-loop metrics, and the open-loop PDMS of the best-scored mode (NAVSIM's way: simulated
     non-reactively against the logged futures, EP normalized by the frame's PDM-Closed plan)."""
     model.eval()
-    metrics = OpenLoopAccumulator()
+    metrics = OpenLoopAccumulator(model.cfg.lss)
     loss_sums: dict[str, float] = {}
     chosen = []
     for start in range(0, len(dataset), batch_size):
         batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset)))).to(device)
         output = model(model_inputs(batch))
-        for name, value in veteranad_loss(output, targets(batch), loss_config).items():
+        for name, value in veteranad_loss(output, targets(batch), model.cfg).items():
             loss_sums[name] = loss_sums.get(name, 0.0) + float(value) * len(batch)
         metrics.add(output, batch)
         chosen.append(chosen_plan(output["trajectories"], output["scores"]).cpu())
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                     return 130
                 size = train_cfg.batch_size
                 batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size]).to(device)
-                losses = veteranad_loss(model(model_inputs(batch)), targets(batch), model_cfg.loss)
+                losses = veteranad_loss(model(model_inputs(batch)), targets(batch), model_cfg)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                     run.log({f"train/{k}": v.item() for k, v in losses.items()}
                         | {"train/lr": scheduler.get_last_lr()[0]}, global_step)
             epoch, batch_in_epoch = epoch + 1, 0
-            val = validate(model, val_set, train_cfg.batch_size, model_cfg.loss, device)
+            val = validate(model, val_set, train_cfg.batch_size, device)
             run.log({f"val/{k}": v for k, v in val.items()}, global_step)
             improved = val["l2_avg"] < best
             best = min(best, val["l2_avg"])

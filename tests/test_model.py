@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 from helpers import RIG, camera_inputs, make_model, plausible_anchors, tiny_config
 
@@ -18,7 +19,9 @@ from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
 from rl_veteranad.model.heads import MLP
-from rl_veteranad.model.losses import agent_loss, closest_mode, displacement, match_agents, mode_ade
+from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, depth_targets, displacement,
+                                       expected_depth, match_agents, mode_ade)
+from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
 from rl_veteranad.model.perception import camera_projection, project_to_cameras
 
 
@@ -38,7 +41,18 @@ def make_targets(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
             bev[b, i - 1: i + 2, j] = 3
             boxes[b, k] = torch.tensor([2.0 * i - 31.0, 2.0 * j - 31.0, 0.05 * k, 5.0, 2.0, 20.0 + k, 0.0, 1.0])
     bev = bev.repeat_interleave(2, dim=1).repeat_interleave(2, dim=2)
-    return {"bev_semantics": bev, "agent_boxes": boxes, "expert_plan": plausible_anchors(modes=B, seed=seed + 100)}
+    return {"bev_semantics": bev, "agent_boxes": boxes, "expert_plan": plausible_anchors(modes=B, seed=seed + 100),
+            "depth": ground_depth(B)}
+
+
+def ground_depth(B: int) -> torch.Tensor:
+    """The depth label (B, 3, 72, 128) of the tiny rig's level cameras over flat ground: 1.6 f_y / (v - c_y) below
+    the horizon row, the sky (inf) above it."""
+    K = torch.from_numpy(RIG.intrinsics()).float()
+    v = torch.arange(72, dtype=torch.float32)[None, :, None]
+    below = v > K[:, 1, 2][:, None, None]
+    depth = torch.where(below, 1.6 * K[:, 1, 1][:, None, None] / (v - K[:, 1, 2][:, None, None]), torch.inf)
+    return depth.expand(3, 72, 128)[None].expand(B, -1, -1, -1).to(torch.float16)
 
 
 def copy_shared_weights(source: torch.nn.Module, target: torch.nn.Module) -> None:
@@ -83,7 +97,7 @@ def test_both_config_files_load():
 def test_gradients_reach_every_parameter():
     model = make_model()
     out = model(camera_inputs(B=2))
-    veteranad_loss(out, make_targets(B=2), model.cfg.loss)["total"].backward()
+    veteranad_loss(out, make_targets(B=2), model.cfg)["total"].backward()
     dead = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not dead, f"no gradient reaches {dead}"
 
@@ -97,7 +111,7 @@ def test_overfits_a_batch_of_eight():
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=5e-3, total_steps=steps, pct_start=0.2)
     history = []
     for _ in range(steps):
-        loss = veteranad_loss(model(batch), targets, model.cfg.loss)
+        loss = veteranad_loss(model(batch), targets, model.cfg)
         optimizer.zero_grad()
         loss["total"].backward()
         optimizer.step()
@@ -233,11 +247,56 @@ def test_winner_takes_all_trains_the_closest_mode_only():
     out = model(camera_inputs(B=2))
     targets = make_targets(B=2)
     targets["expert_plan"] = out["trajectories"][:, 7].detach() + 0.1  # mode 7 is the closest
-    losses = veteranad_loss(out, targets, model.cfg.loss)
+    losses = veteranad_loss(out, targets, model.cfg)
     torch.testing.assert_close(losses["reg"], torch.tensor(0.1))
     grad, = torch.autograd.grad(losses["reg"], out["trajectories"])
     assert grad[:, 7].abs().sum() > 0 and grad[:, :7].abs().sum() == 0 and grad[:, 8:].abs().sum() == 0
-    assert set(losses) == {"bev", "agent", "reg", "cls", "total"}
+    assert set(losses) == {"bev", "agent", "reg", "cls", "depth", "total"}
+
+
+def test_depth_targets_take_each_cells_nearest_surface_and_skip_sky_and_far_ground():
+    lss = load_model_config("tiny").lss  # bin centres 2, 8, ..., 92 m (6 m apart)
+    depth = torch.full((1, 1, 16, 16), torch.inf)
+    depth[..., 8:, :8] = 30.0
+    depth[..., 9, 1] = 10.0  # one pixel of a nearer car in that cell: the cell is the car's
+    depth[..., 8:, 8:] = 200.0  # ground beyond the last bin (92 + 3 m)
+    depth[..., :8, 8:] = 94.0  # within half a bin of the last centre
+    nearest, valid = depth_targets(depth, (2, 2), lss)
+    assert nearest.tolist() == [[[[float("inf"), 94.0], [10.0, 200.0]]]]
+    assert valid.tolist() == [[[[False, True], [True, False]]]]
+    # the loss is the cross-entropy at the nearest bin (10 m -> the 8 m bin, 94 m -> the 92 m bin)
+    logits = torch.randn(1, 1, lss.depth_bins, 2, 2)
+    expected = (F.cross_entropy(logits[0, 0, :, 1, 0][None], torch.tensor([1]))
+                + F.cross_entropy(logits[0, 0, :, 0, 1][None], torch.tensor([15]))) / 2
+    torch.testing.assert_close(depth_loss(logits, depth, lss), expected)
+    # a distribution all on one bin expects that bin's centre
+    peaked = torch.full((1, 1, lss.depth_bins, 1, 1), -50.0)
+    peaked[:, :, 4] = 50.0
+    torch.testing.assert_close(expected_depth(peaked, lss), torch.full((1, 1, 1, 1), 26.0))
+    with pytest.raises(ValueError, match="do not tile the 3x3 feature grid"):
+        depth_targets(depth, (3, 3), lss)
+
+
+def test_depth_supervision_lowers_the_depth_error_in_a_few_steps():
+    model = make_model(seed=2)
+    batch, targets = camera_inputs(B=2), make_targets(B=2)
+    optimizer = torch.optim.Adam(model.image_to_bev.depth_net.parameters(), lr=1e-2)
+
+    def abs_rel() -> float:
+        metrics = OpenLoopAccumulator(model.cfg.lss)
+        with torch.no_grad():
+            out = model(batch)
+        metrics.add(out, {**targets, "future_plan": targets["expert_plan"], "depth": targets["depth"]})
+        return metrics.result()["depth_abs_rel"]
+
+    before = abs_rel()
+    for _ in range(30):
+        loss = veteranad_loss(model(batch), targets, model.cfg)["depth"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = abs_rel()
+    assert after < 0.5 * before, (before, after)
 
 
 def test_displacement_and_mode_ade_measure_x_y_only_in_metres():
@@ -268,7 +327,7 @@ def test_every_ablation_switch_builds_runs_and_changes_the_output(switch):
     assert not torch.allclose(a["trajectories"], b["trajectories"])
     assert not torch.allclose(a["scores"], b["scores"])
     torch.testing.assert_close(a["bev_logits"], b["bev_logits"])  # the switch acts on planning alone
-    loss = veteranad_loss(ablated(batch), make_targets(B=2), ablated.cfg.loss)["total"]
+    loss = veteranad_loss(ablated(batch), make_targets(B=2), ablated.cfg)["total"]
     assert torch.isfinite(loss)
 
 
@@ -297,12 +356,13 @@ def test_bad_inputs_get_one_clear_error():
         load_model_config(broken)
 
 
-ABLATION_SWITCHES = {"tiny_nar": ("decoding", "nar"),
-                     "tiny_no_position_guided_perception": ("position_guided_perception", False),
-                     "tiny_no_position_guided_planning": ("position_guided_planning", False),
-                     "tiny_no_image_attention": ("image_attention", False),
-                     "tiny_no_bev_attention": ("bev_attention", False),
-                     "tiny_no_agent_attention": ("agent_attention", False)}
+ABLATION_SWITCHES = {"tiny_nar": ("planning", "decoding", "nar"),
+                     "tiny_no_position_guided_perception": ("planning", "position_guided_perception", False),
+                     "tiny_no_position_guided_planning": ("planning", "position_guided_planning", False),
+                     "tiny_no_image_attention": ("planning", "image_attention", False),
+                     "tiny_no_bev_attention": ("planning", "bev_attention", False),
+                     "tiny_no_agent_attention": ("planning", "agent_attention", False),
+                     "tiny_no_depth_supervision": ("loss", "lambda_depth", 0.0)}
 
 
 def test_every_model_config_file_loads_and_each_ablation_differs_from_tiny_in_its_one_switch():
@@ -316,10 +376,10 @@ def test_every_model_config_file_loads_and_each_ablation_differs_from_tiny_in_it
                for path in sorted(root.rglob("*.yaml")) if path.name != "agents_mlp.yaml"}
     assert {"tiny.yaml", "paper.yaml"} | {f"ablations/{name}.yaml" for name in ABLATION_SWITCHES} <= set(configs)
     tiny = configs["tiny.yaml"]
-    for name, (switch, value) in ABLATION_SWITCHES.items():
+    for name, (section, switch, value) in ABLATION_SWITCHES.items():
         ablation = configs[f"ablations/{name}.yaml"]
-        assert ablation["planning"][switch] == value != tiny["planning"][switch], name
-        assert {**ablation, "planning": {**ablation["planning"], switch: tiny["planning"][switch]}} == tiny, name
+        assert ablation[section][switch] == value != tiny[section][switch], name
+        assert {**ablation, section: {**ablation[section], switch: tiny[section][switch]}} == tiny, name
 
 
 def test_a_config_with_base_refuses_a_misspelt_key_and_a_cycle(tmp_path):

@@ -47,6 +47,7 @@ loss:                         # paper: lambda_1..4 = 10 on NAVSIM, 1 on Bench2Dr
   lambda_cls: 1.0
   focal_alpha: 0.25
   focal_gamma: 2.0
+  lambda_depth: 1.0           # LSS depth distribution vs the rendered depth (BEVDepth); 0: off (ablation)
 channels: 256                 # C
 heads: 8
 ffn_channels: 1024

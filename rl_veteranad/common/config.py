@@ -176,11 +176,13 @@ def from_dict(cls: type, data: Any, where: str = ""):
     if unknown:
         raise ConfigError(f"unknown config key '{prefix}{unknown[0]}'{nearest(unknown[0], names)}; "
                           f"known keys of {section}: {names} (check the spelling, or remove the key)")
-    missing = [n for n in names if n not in data]
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [n for n in required if n not in data]
     if missing:
-        raise ConfigError(f"missing config key '{prefix}{missing[0]}'; {section} needs every one of {names}")
+        raise ConfigError(f"missing config key '{prefix}{missing[0]}'; {section} needs every one of {required}")
     hints = typing.get_type_hints(cls)
-    return cls(**{n: _typed(hints[n], data[n], f"{prefix}{n}") for n in names})
+    return cls(**{n: _typed(hints[n], data[n], f"{prefix}{n}") for n in names if n in data})
 
 
 def merge_typed(cls: type, base: dict[str, Any], update: dict[str, Any], where: str = "") -> dict[str, Any]:

@@ -1,7 +1,9 @@
 """VeteranAD's knobs (configs/model/*.yaml), one dataclass per paper section.
 
-Every field must be given in the YAML (no defaults hide here), so a config file
-is the whole description of a model and a checkpoint's ``config`` rebuilds it.
+Every field must be given in the YAML, so a config file is the whole description
+of a model and a checkpoint's ``config`` rebuilds it.  The one default is a
+field added later (``loss.lambda_depth``): its default is what a checkpoint
+written before the field existed was trained with.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
+
+import torch
 
 from rl_veteranad.common.config import ConfigError, load_config
 
@@ -61,6 +65,10 @@ class LSSConfig:
     context_channels: int
     blocks: int  # residual blocks on F_BEV after the splat
 
+    def depth_centres(self) -> torch.Tensor:
+        """(depth_bins,) the depth bin centres [m], evenly spaced from depth_min to depth_max."""
+        return torch.linspace(self.depth_min, self.depth_max, self.depth_bins)
+
 
 @dataclass(frozen=True)
 class AgentsConfig:
@@ -96,6 +104,9 @@ class LossConfig:
     lambda_cls: float
     focal_alpha: float
     focal_gamma: float
+    # LSS's depth distribution against the rendered depth (BEVDepth); 0 switches it off, as in the configs of
+    # checkpoints trained before it existed
+    lambda_depth: float = 0.0
 
 
 @dataclass(frozen=True)

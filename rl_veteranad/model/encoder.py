@@ -109,7 +109,7 @@ class ImageToBEV(nn.Module):
         self.bev, self.lss = bev, lss
         self.X, self.Y = config.bev_shape
         self.D, self.C_ctx = lss.depth_bins, lss.context_channels
-        self.register_buffer("depths", torch.linspace(lss.depth_min, lss.depth_max, lss.depth_bins), persistent=False)
+        self.register_buffer("depths", lss.depth_centres(), persistent=False)
         self.depth_net = nn.Conv2d(config.channels, self.D + self.C_ctx, 1)
         self.bev_encoder = nn.Sequential(
             nn.Conv2d(self.C_ctx, config.channels, 1, bias=False), norm(config.channels), nn.ReLU(),
@@ -120,12 +120,15 @@ class ImageToBEV(nn.Module):
         self._cache: tuple | None = None
 
     def forward(self, F_img: torch.Tensor, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor,
-                image_hw: tuple[int, int]) -> torch.Tensor:
-        """F_img (B, N, C, h, w) -> F_BEV (B, C, X, Y); X runs along ego x, Y along ego y."""
+                image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """F_img (B, N, C, h, w) -> F_BEV (B, C, X, Y) (X runs along ego x, Y along ego y) and the depth logits
+        (B, N, D, h, w) over the bin centres ``depths`` (what the depth loss supervises)."""
         out = self.depth_net(F_img.flatten(0, 1)).unflatten(0, F_img.shape[:2])
-        depth = out[:, :, : self.D].softmax(dim=2)
+        depth_logits = out[:, :, : self.D]
         context = out[:, :, self.D:]
-        return self.bev_encoder(self.splat(depth, context, intrinsics, camera_to_ego, image_hw)) + self.bev_pos
+        F_BEV = self.bev_encoder(self.splat(depth_logits.softmax(dim=2), context, intrinsics, camera_to_ego,
+                                            image_hw)) + self.bev_pos
+        return F_BEV, depth_logits
 
     def splat(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor,
               camera_to_ego: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """End-to-end learning (paper Sec. "End-to-end learning").
 
-    L_total = lambda_1 L_BEV + lambda_2 L_agent + lambda_3 L_reg + lambda_4 L_cls
+    L_total = lambda_1 L_BEV + lambda_2 L_agent + lambda_3 L_reg + lambda_4 L_cls + lambda_depth L_depth
 
 L_BEV: cross-entropy on the BEV segmentation.  L_agent: L1 on the boxes
 matched to the valid ground-truth rows by the Hungarian algorithm, plus
@@ -8,7 +8,8 @@ binary cross-entropy on every query's validity (1 for matched queries).
 L_reg: L1 between the expert plan and the mode closest to it (winner takes
 all: the closest *predicted* trajectory, so that the score learns which
 executed plan is best).  L_cls: sigmoid focal loss on S_f with the closest
-mode as the positive.
+mode as the positive.  L_depth (BEVDepth's lesson, not in the paper): cross-entropy of LSS's depth distribution
+per feature cell against the depth bin of the nearest surface the renderer saw in the cell's pixels.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
-from rl_veteranad.model.config import LossConfig
+from rl_veteranad.model.config import LSSConfig, VeteranADConfig
 
 BOX_REGRESSION = slice(0, 7)  # x, y, heading, length, width, vx, vy of an agent_boxes row
 
@@ -80,13 +81,47 @@ def focal_loss(logits: torch.Tensor, positive: torch.Tensor, alpha: float, gamma
     return (alpha_t * (1 - p_t) ** gamma * ce).sum() / logits.shape[0]
 
 
-def veteranad_loss(output: dict, targets: dict, config: LossConfig) -> dict[str, torch.Tensor]:
+def depth_targets(depth: torch.Tensor, cells: tuple[int, int], lss: LSSConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel depth (B, N, H, W) [m, inf: sky] -> the depth of the nearest surface in each feature cell
+    (B, N, h, w) (BEVDepth's min-pooling: a cell that holds a car's edge is the car's) and whether it lies within
+    half a bin of the bin centres (sky and far ground are not supervised)."""
+    h, w = cells
+    H, W = depth.shape[-2:]
+    if H % h or W % w:
+        raise ValueError(f"depth labels of {H}x{W} pixels do not tile the {h}x{w} feature grid; render at a "
+                         "multiple of the encoder's stride")
+    nearest = -F.max_pool2d(-depth.float().flatten(0, 1), (H // h, W // w)).unflatten(0, depth.shape[:2])
+    centres = lss.depth_centres().to(depth.device)
+    half_bin = (centres[1] - centres[0]) / 2 if len(centres) > 1 else torch.tensor(float("inf"))
+    valid = torch.isfinite(nearest) & (nearest >= centres[0] - half_bin) & (nearest <= centres[-1] + half_bin)
+    return nearest, valid
+
+
+def depth_loss(depth_logits: torch.Tensor, depth: torch.Tensor, lss: LSSConfig) -> torch.Tensor:
+    """Cross-entropy of the depth logits (B, N, D, h, w) against the bin nearest each cell's surface depth."""
+    nearest, valid = depth_targets(depth, depth_logits.shape[-2:], lss)
+    if not valid.any():
+        return depth_logits.sum() * 0.0
+    centres = lss.depth_centres().to(depth_logits.device)
+    bins = (nearest[..., None] - centres).abs().argmin(-1)
+    logits = depth_logits.movedim(2, -1)[valid]  # (cells, D)
+    return F.cross_entropy(logits, bins[valid])
+
+
+def expected_depth(depth_logits: torch.Tensor, lss: LSSConfig) -> torch.Tensor:
+    """The mean of each cell's depth distribution (B, N, h, w) [m]."""
+    return (depth_logits.softmax(2) * lss.depth_centres().to(depth_logits.device)[:, None, None]).sum(2)
+
+
+def veteranad_loss(output: dict, targets: dict, config: VeteranADConfig) -> dict[str, torch.Tensor]:
     """output of VeteranAD.forward; targets with bev_semantics (B, X, Y), agent_boxes (B, N_max, 8), expert_plan
-    (B, T, 3) -> {bev, agent, reg, cls, total}."""
-    missing = [k for k in ("bev_semantics", "agent_boxes", "expert_plan") if k not in targets]
+    (B, T, 3), and depth (B, N, H, W) when ``loss.lambda_depth`` > 0 -> {bev, agent, reg, cls, [depth,] total}."""
+    loss_cfg = config.loss
+    required = ("bev_semantics", "agent_boxes", "expert_plan") + (("depth",) if loss_cfg.lambda_depth > 0 else ())
+    missing = [k for k in required if k not in targets]
     if missing:
         raise KeyError(f"veteranad_loss: targets lack {missing}; collect demonstrations with labels on "
-                       "(env compute_labels: true, expert_plan_label: true)")
+                       "(env compute_labels: true, expert_plan_label: true, a camera rig for depth)")
     if targets["bev_semantics"].shape[-2:] != output["bev_logits"].shape[-2:]:
         raise ValueError(f"bev_semantics has shape {tuple(targets['bev_semantics'].shape)} but the model predicts "
                          f"{tuple(output['bev_logits'].shape[-2:])} cells; set the model's bev grid "
@@ -98,8 +133,11 @@ def veteranad_loss(output: dict, targets: dict, config: LossConfig) -> dict[str,
         "bev": F.cross_entropy(output["bev_logits"], targets["bev_semantics"].long()),
         "agent": agent_loss(output["agent_boxes"], output["agent_logits"], targets["agent_boxes"].to(P_f.dtype)),
         "reg": (P_f[torch.arange(len(best)), best] - expert_plan).abs().mean(),
-        "cls": focal_loss(S_f, best, config.focal_alpha, config.focal_gamma),
+        "cls": focal_loss(S_f, best, loss_cfg.focal_alpha, loss_cfg.focal_gamma),
     }
-    losses["total"] = (config.lambda_bev * losses["bev"] + config.lambda_agent * losses["agent"]
-                       + config.lambda_reg * losses["reg"] + config.lambda_cls * losses["cls"])
+    losses["total"] = (loss_cfg.lambda_bev * losses["bev"] + loss_cfg.lambda_agent * losses["agent"]
+                       + loss_cfg.lambda_reg * losses["reg"] + loss_cfg.lambda_cls * losses["cls"])
+    if "depth" in targets:
+        losses["depth"] = depth_loss(output["depth_logits"], targets["depth"], config.lss)
+        losses["total"] = losses["total"] + loss_cfg.lambda_depth * losses["depth"]
     return losses

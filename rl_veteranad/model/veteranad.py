@@ -64,6 +64,7 @@ class VeteranAD(nn.Module):
         camera_to_ego (B, N, 4, 4); ego_status (B, 6).  Returns
 
             bev_logits     (B, classes, X_label, Y_label)  on the label grid (first axis along ego x)
+            depth_logits   (B, N, D, h, w)  LSS's depth distribution per feature cell, over lss depth bins
             agent_boxes    (B, Q, 8)  x, y, heading, length, width, vx, vy, validity probability
             agent_logits   (B, Q)     validity logits
             trajectories   (B, M, T, 3)  P_f, ego-frame poses (x, y, heading) at 0.5 s spacing
@@ -76,7 +77,7 @@ class VeteranAD(nn.Module):
         intrinsics, camera_to_ego = batch["camera_intrinsics"].float(), batch["camera_to_ego"].float()
         image_hw = tuple(images.shape[-2:])
         F_img = self.image_encoder(images)
-        F_BEV = self.image_to_bev(F_img, intrinsics, camera_to_ego, image_hw)
+        F_BEV, depth_logits = self.image_to_bev(F_img, intrinsics, camera_to_ego, image_hw)
         bev_tokens = F_BEV.flatten(2).transpose(1, 2)  # (B, X Y, C), positions included
         F_agent, agent_boxes, agent_logits = self.agent_decoder(bev_tokens)
         # the planner reads where the agents are; it must not move the boxes to suit its plan
@@ -85,6 +86,7 @@ class VeteranAD(nn.Module):
         P_f, S_f, Q_traj = self.planning(self.anchors, batch["ego_status"].float(), scene)
         return {
             "bev_logits": self.bev_head(F_BEV),
+            "depth_logits": depth_logits,
             "agent_boxes": agent_boxes,
             "agent_logits": agent_logits,
             "trajectories": P_f,
