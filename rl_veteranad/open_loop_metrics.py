@@ -9,7 +9,9 @@ can be accumulated batch by batch (``OpenLoopAccumulator``):
 - BEV segmentation IoU per class;
 - agent detection precision / recall: a predicted box (validity > 0.5) is a
   true positive when Hungarian matching pairs it with a real agent within
-  ``DETECTION_RADIUS``.
+  ``DETECTION_RADIUS``; the true positives' position and heading errors;
+- LSS depth AbsRel per feature cell against the rendered depth;
+- the perception metrics also per distance band from the ego (``DISTANCE_BANDS``).
 
 The open-loop benchmark (``python -m envs.evaluate --mode open-loop``, the navtest analogue) lives here too:
 ``open_loop_test_set`` makes (once) and reopens the stored expert drives of the test seeds, a
@@ -33,7 +35,7 @@ from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.data import DatasetError, collect, load_dataset
-from rl_veteranad.model.config import LSSConfig
+from rl_veteranad.model.config import VeteranADConfig
 from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
 
 DETECTION_RADIUS = 2.0  # [m]
@@ -61,68 +63,128 @@ def min_ade(trajectories: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
     return mode_ade(trajectories, future).min(dim=1).values.sum()
 
 
-def bev_confusion(logits: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-class intersection and union cell counts."""
+# distance bands [m) from the ego for the perception metrics: near, mid, far, and "within 40 m" as one
+DISTANCE_BANDS = {"0-20m": (0.0, 20.0), "20-40m": (20.0, 40.0), "40-80m": (40.0, 80.0), "0-40m": (0.0, 40.0)}
+
+
+def band_masks(distance: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per band, which entries of ``distance`` [m] lie in it."""
+    return {band: (distance >= lo) & (distance < hi) for band, (lo, hi) in DISTANCE_BANDS.items()}
+
+
+def bev_confusion(logits: torch.Tensor, labels: torch.Tensor, where: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-class intersection and union cell counts (over the cells ``where`` is true, (X, Y), if given)."""
     predicted = logits.argmax(dim=1)
-    classes = torch.arange(len(BEV_CLASSES))[:, None, None, None]
+    classes = torch.arange(len(BEV_CLASSES), device=logits.device)[:, None, None, None]
     pred, true = predicted[None] == classes, labels.long()[None] == classes
-    return (pred & true).flatten(1).sum(1), (pred | true).flatten(1).sum(1)
+    if where is not None:
+        pred, true = pred & where, true & where
+    return (pred & true).flatten(1).sum(1).cpu(), (pred | true).flatten(1).sum(1).cpu()
 
 
-def detection_counts(boxes: torch.Tensor, agent_boxes: torch.Tensor) -> tuple[int, int, int]:
-    """(true positives, predicted, real) over the batch."""
-    tp = predicted = real = 0
+def bev_cell_distance(bev) -> torch.Tensor:
+    """(X_label, Y_label) distance [m] of each BEV label cell's centre from the ego (the model's ``bev`` config)."""
+    x = bev.x_min + (torch.arange(round((bev.x_max - bev.x_min) / bev.label_resolution)) + 0.5) * bev.label_resolution
+    y = bev.y_min + (torch.arange(round((bev.y_max - bev.y_min) / bev.label_resolution)) + 0.5) * bev.label_resolution
+    return torch.hypot(x[:, None], y[None, :])
+
+
+def detections(boxes: torch.Tensor, agent_boxes: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per sample: the predicted boxes (P, 8) above the validity threshold, the real ones (G, 8), and the true
+    positives as (pred index, real index) pairs (K, 2): Hungarian matching on centre distance, kept within
+    DETECTION_RADIUS."""
+    out = []
     for pred, target in zip(boxes.detach().cpu().numpy(), agent_boxes.cpu().numpy()):
-        pred = pred[pred[:, 7] > DETECTION_THRESHOLD, :2]
-        target = target[target[:, 7] > 0, :2]
-        predicted, real = predicted + len(pred), real + len(target)
+        pred, target = pred[pred[:, 7] > DETECTION_THRESHOLD], target[target[:, 7] > 0]
+        pairs = np.zeros((0, 2), dtype=np.int64)
         if len(pred) and len(target):
-            distance = np.linalg.norm(pred[:, None] - target[None], axis=-1)
+            distance = np.linalg.norm(pred[:, None, :2] - target[None, :, :2], axis=-1)
             rows, cols = linear_sum_assignment(distance)
-            tp += int((distance[rows, cols] <= DETECTION_RADIUS).sum())
-    return tp, predicted, real
+            hit = distance[rows, cols] <= DETECTION_RADIUS
+            pairs = np.stack([rows[hit], cols[hit]], axis=1)
+        out.append((pred, target, pairs))
+    return out
 
 
 class OpenLoopAccumulator:
-    """Sums the metrics over batches; ``result()`` gives the epoch's means.  With the model's ``lss`` config and
-    depth labels in the batches, also the depth AbsRel of LSS's expected depth per feature cell (mean
-    |d_pred - d| / d over the cells whose nearest surface lies within the depth bins)."""
+    """Sums the metrics over batches; ``result()`` gives the epoch's means.
 
-    def __init__(self, lss: LSSConfig | None = None):
-        self.lss = lss
-        self.depth_error = self.depth_cells = 0.0
+    Planning: L2 of the best-scored mode at 1-4 s, minADE.  Perception, over the whole grid and per distance band
+    (``DISTANCE_BANDS``, suffix ``_0-20m`` etc.; a box by its centre's distance from the ego, a BEV cell by its
+    centre's, a depth cell by its true depth): BEV IoU per class, detection precision and recall at
+    DETECTION_RADIUS, the matched boxes' position and heading errors, and, with the model's config and depth labels
+    in the batches, the depth AbsRel of LSS's expected depth per feature cell (mean |d_pred - d| / d over the cells
+    whose nearest surface lies within the depth bins).  Without the model's config: the whole-grid BEV and
+    detection metrics only.
+    """
+
+    def __init__(self, config: VeteranADConfig | None = None):
+        self.config = config
+        self.cell_masks = band_masks(bev_cell_distance(config.bev)) if config is not None else {}
         self.frames = 0
         self.sums: dict[str, float] = {}
-        self.intersection = torch.zeros(len(BEV_CLASSES), dtype=torch.long)
-        self.union = torch.zeros(len(BEV_CLASSES), dtype=torch.long)
-        self.tp = self.predicted = self.real = 0
+        self.counts: dict[str, float] = {}  # numerators and denominators of the ratio metrics, by name
+        self.intersection = {band: torch.zeros(len(BEV_CLASSES), dtype=torch.long) for band in ["", *self.cell_masks]}
+        self.union = {band: torch.zeros(len(BEV_CLASSES), dtype=torch.long) for band in ["", *self.cell_masks]}
+
+    def count(self, name: str, value: float) -> None:
+        self.counts[name] = self.counts.get(name, 0.0) + float(value)
 
     def add(self, output: dict, batch) -> None:
         future = batch["future_plan"].float()
         plan = chosen_plan(output["trajectories"], output["scores"])
         for name, value in {**l2_at_horizons(plan, future), "min_ade": min_ade(output["trajectories"], future)}.items():
             self.sums[name] = self.sums.get(name, 0.0) + float(value)
-        inter, union = bev_confusion(output["bev_logits"], batch["bev_semantics"])
-        self.intersection += inter
-        self.union += union
-        tp, predicted, real = detection_counts(output["agent_boxes"], batch["agent_boxes"])
-        self.tp, self.predicted, self.real = self.tp + tp, self.predicted + predicted, self.real + real
-        if self.lss is not None and "depth" in batch.keys():
-            nearest, valid = depth_targets(batch["depth"], output["depth_logits"].shape[-2:], self.lss)
-            predicted_depth = expected_depth(output["depth_logits"], self.lss)
-            self.depth_error += float(((predicted_depth - nearest).abs() / nearest)[valid].sum())
-            self.depth_cells += int(valid.sum())
+        for band, where in {"": None, **self.cell_masks}.items():
+            inter, union = bev_confusion(output["bev_logits"], batch["bev_semantics"],
+                                         None if where is None else where.to(output["bev_logits"].device))
+            self.intersection[band] += inter
+            self.union[band] += union
+        self.add_detections(output, batch)
+        if self.config is not None and "depth" in batch.keys():
+            nearest, valid = depth_targets(batch["depth"], output["depth_logits"].shape[-2:], self.config.lss)
+            error = (expected_depth(output["depth_logits"], self.config.lss) - nearest).abs() / nearest
+            for suffix, where in {"": valid, **{f"_{b}": valid & m for b, m in band_masks(nearest).items()}}.items():
+                self.count(f"depth_error{suffix}", error[where].sum())
+                self.count(f"depth_cells{suffix}", where.sum())
         self.frames += len(future)
+
+    def add_detections(self, output: dict, batch) -> None:
+        bands = {"": (0.0, np.inf), **(DISTANCE_BANDS if self.config is not None else {})}
+        for pred, target, pairs in detections(output["agent_boxes"], batch["agent_boxes"]):
+            pred_distance = np.linalg.norm(pred[:, :2], axis=1)
+            real_distance = np.linalg.norm(target[:, :2], axis=1)
+            matched_pred, matched_real = pred[pairs[:, 0]], target[pairs[:, 1]]
+            position_error = np.linalg.norm(matched_pred[:, :2] - matched_real[:, :2], axis=1)
+            heading_error = np.abs(np.remainder(matched_pred[:, 2] - matched_real[:, 2] + np.pi, 2 * np.pi) - np.pi)
+            for band, (lo, hi) in bands.items():
+                suffix = f"_{band}" if band else ""
+                in_pred = (pred_distance >= lo) & (pred_distance < hi)
+                in_real = (real_distance >= lo) & (real_distance < hi)
+                tp_real = in_real[pairs[:, 1]]
+                self.count(f"predicted{suffix}", in_pred.sum())
+                self.count(f"real{suffix}", in_real.sum())
+                self.count(f"tp_predicted{suffix}", in_pred[pairs[:, 0]].sum())
+                self.count(f"tp_real{suffix}", tp_real.sum())
+                self.count(f"position_error{suffix}", position_error[tp_real].sum())
+                self.count(f"heading_error{suffix}", heading_error[tp_real].sum())
 
     def result(self) -> dict[str, float]:
         out = {name: value / max(self.frames, 1) for name, value in self.sums.items()}
         out["l2_avg"] = float(np.mean([out[f"l2_{name}"] for name in L2_HORIZONS]))
-        for k, name in enumerate(BEV_CLASSES):
-            out[f"iou_{name}"] = float(self.intersection[k]) / max(int(self.union[k]), 1)
-        out["detection_precision"] = self.tp / max(self.predicted, 1)
-        out["detection_recall"] = self.tp / max(self.real, 1)
-        if self.depth_cells:
-            out["depth_abs_rel"] = self.depth_error / self.depth_cells
+        ratio = lambda num, den: self.counts.get(num, 0.0) / max(self.counts.get(den, 0.0), 1.0)  # noqa: E731
+        for band in self.intersection:
+            suffix = f"_{band}" if band else ""
+            for k, name in enumerate(BEV_CLASSES):
+                out[f"iou_{name}{suffix}"] = float(self.intersection[band][k]) / max(int(self.union[band][k]), 1)
+        for suffix in [""] + ([f"_{b}" for b in DISTANCE_BANDS] if self.config is not None else []):
+            out[f"detection_precision{suffix}"] = ratio(f"tp_predicted{suffix}", f"predicted{suffix}")
+            out[f"detection_recall{suffix}"] = ratio(f"tp_real{suffix}", f"real{suffix}")
+            out[f"box_position_error{suffix}"] = ratio(f"position_error{suffix}", f"tp_real{suffix}")
+            out[f"box_heading_error{suffix}"] = ratio(f"heading_error{suffix}", f"tp_real{suffix}")
+            if self.counts.get(f"depth_cells{suffix}"):
+                out[f"depth_abs_rel{suffix}"] = ratio(f"depth_error{suffix}", f"depth_cells{suffix}")
         return out
 
 

@@ -8,8 +8,9 @@ Three stages, each reusing what exists: collection (resumable shards,
 ``rl_veteranad.data``), anchors (``rl_veteranad.anchors``, refitted only when the
 data changed), training: AdamW on the four losses of the paper's "End-to-end
 learning" (BEV cross-entropy, agent L1 + BCE with Hungarian matching, planning
-L1 on the closest mode, focal classification), a cosine learning-rate schedule,
-validation with the open-loop metrics every epoch, ``last.pt`` and ``best.pt``
+L1 on the closest mode, focal classification) plus LSS's depth against the
+rendered depth, a cosine learning-rate schedule, validation with the open-loop
+metrics every epoch (perception also per distance band), ``last.pt`` and ``best.pt``
 (lowest val average L2) written atomically.  Ctrl-C saves ``last.pt`` at the
 current batch and exits; ``--resume`` continues the same schedule from there
 (each epoch's shuffle is seeded by the epoch, so a resumed epoch sees the same
@@ -67,7 +68,7 @@ def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device) -
     """Val losses, the open-loop metrics, and the open-loop PDMS of the best-scored mode (NAVSIM's way: simulated
     non-reactively against the logged futures, EP normalized by the frame's PDM-Closed plan)."""
     model.eval()
-    metrics = OpenLoopAccumulator(model.cfg.lss)
+    metrics = OpenLoopAccumulator(model.cfg)
     loss_sums: dict[str, float] = {}
     chosen = []
     for start in range(0, len(dataset), batch_size):
@@ -174,11 +175,12 @@ def main(argv: list[str] | None = None) -> int:
             save_checkpoint(run.last, checkpoint_now())
             if improved:
                 save_checkpoint(run.best, checkpoint_now() | {"val_metrics": val})
+            depth = f", depth AbsRel {val['depth_abs_rel_0-40m']:.2f}" if "depth_abs_rel_0-40m" in val else ""
             tqdm.write(f"epoch {epoch}: val L2 1/2/3/4 s {val['l2_1s']:.2f}/{val['l2_2s']:.2f}/"
-                       f"{val['l2_3s']:.2f}/{val['l2_4s']:.2f} m, minADE {val['min_ade']:.2f} m, "
-                       f"BEV IoU vehicle {val['iou_vehicle']:.2f}, detection P/R "
-                       f"{val['detection_precision']:.2f}/{val['detection_recall']:.2f}, open-loop PDMS "
-                       f"{val['open_loop_pdms']:.3f}{' (best)' if improved else ''}")
+                       f"{val['l2_3s']:.2f}/{val['l2_4s']:.2f} m, minADE {val['min_ade']:.2f} m; within 40 m: "
+                       f"BEV IoU vehicle {val['iou_vehicle_0-40m']:.2f}, drivable {val['iou_drivable_0-40m']:.2f}, "
+                       f"detection P/R {val['detection_precision_0-40m']:.2f}/{val['detection_recall_0-40m']:.2f}"
+                       f"{depth}; open-loop PDMS {val['open_loop_pdms']:.3f}{' (best)' if improved else ''}")
     timings["training_s"] = time.perf_counter() - t0
     summary = {"timings": timings, "train_frames": len(train_set), "val_frames": len(val_set),
                "best_val_l2_avg": best, "final_val": val, "val_baselines": baseline_scores(val_set)}

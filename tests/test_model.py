@@ -283,7 +283,7 @@ def test_depth_supervision_lowers_the_depth_error_in_a_few_steps():
     optimizer = torch.optim.Adam(model.image_to_bev.depth_net.parameters(), lr=1e-2)
 
     def abs_rel() -> float:
-        metrics = OpenLoopAccumulator(model.cfg.lss)
+        metrics = OpenLoopAccumulator(model.cfg)
         with torch.no_grad():
             out = model(batch)
         metrics.add(out, {**targets, "future_plan": targets["expert_plan"], "depth": targets["depth"]})

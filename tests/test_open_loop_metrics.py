@@ -1,0 +1,92 @@
+"""Validation metrics of rl_veteranad.open_loop_metrics on constructed cases: detections per distance band (a miss,
+a false positive, a far car), BEV IoU per band and the depth AbsRel."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from rl_veteranad.model.config import load_model_config
+from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, bev_cell_distance
+
+CFG = load_model_config("tiny")
+
+
+def box(x, y, heading=0.0, valid=1.0):
+    return [x, y, heading, 4.5, 1.9, 0.0, 0.0, valid]
+
+
+def case(predicted, real, bev_logits=None, bev_labels=None, depth_logits=None, depth=None):
+    """One frame: the model's outputs and the labels, everything not under test a constant."""
+    pred, target = torch.zeros(1, 16, 8), torch.zeros(1, 16, 8)
+    pred[0, : len(predicted)] = torch.tensor(predicted).reshape(-1, 8)
+    target[0, : len(real)] = torch.tensor(real).reshape(-1, 8)
+    output = {"trajectories": torch.zeros(1, 20, 8, 3), "scores": torch.zeros(1, 20), "agent_boxes": pred,
+              "bev_logits": torch.zeros(1, 4, 128, 64) if bev_logits is None else bev_logits,
+              "depth_logits": torch.zeros(1, 3, 16, 9, 16) if depth_logits is None else depth_logits}
+    batch = {"future_plan": torch.zeros(1, 8, 3), "agent_boxes": target,
+             "bev_semantics": torch.zeros(1, 128, 64, dtype=torch.uint8) if bev_labels is None else bev_labels}
+    if depth is not None:
+        batch["depth"] = depth
+    return output, batch
+
+
+def test_detections_per_band_a_hit_near_a_miss_in_the_middle_a_false_positive_and_a_far_car():
+    metrics = OpenLoopAccumulator(CFG)
+    # hits: a car 10 m ahead found 0.5 m off with a 0.1 rad heading error, a car 60 m ahead found 1.5 m off;
+    # a miss: the car 30 m ahead; a false positive 15 m to the left
+    metrics.add(*case(predicted=[box(10.5, 0.0, 0.1), box(61.5, 0.0), box(0.0, 15.0)],
+                      real=[box(10.0, 0.0), box(30.0, 0.0), box(60.0, 0.0)]))
+    result = metrics.result()
+    assert (result["detection_precision"], result["detection_recall"]) == (pytest.approx(2 / 3), pytest.approx(2 / 3))
+    assert (result["detection_precision_0-20m"], result["detection_recall_0-20m"]) == (0.5, 1.0)
+    assert result["detection_recall_20-40m"] == 0.0 and result["detection_precision_20-40m"] == 0.0  # none shown
+    assert (result["detection_precision_40-80m"], result["detection_recall_40-80m"]) == (1.0, 1.0)
+    assert result["detection_recall_0-40m"] == 0.5 and result["detection_precision_0-40m"] == 0.5
+    assert result["box_position_error_0-20m"] == pytest.approx(0.5)
+    assert result["box_position_error_40-80m"] == pytest.approx(1.5)
+    assert result["box_position_error"] == pytest.approx(1.0)
+    assert result["box_heading_error_0-20m"] == pytest.approx(0.1) and result["box_heading_error_40-80m"] == 0.0
+
+
+def test_a_box_beyond_the_match_radius_or_below_the_validity_threshold_is_not_a_detection():
+    metrics = OpenLoopAccumulator(CFG)
+    metrics.add(*case(predicted=[box(12.5, 0.0), box(20.0, 3.0, valid=0.4)], real=[box(10.0, 0.0)]))
+    result = metrics.result()
+    assert result["detection_recall"] == 0.0 and result["detection_precision"] == 0.0
+    assert metrics.counts["predicted"] == 1  # the 0.4-valid box is no prediction at all
+
+
+def test_bev_iou_per_band_counts_only_the_band_cells():
+    distance = bev_cell_distance(CFG.bev)
+    assert distance.shape == (128, 64)
+    assert distance[32, 32] == pytest.approx(math.hypot(0.5, 0.5))  # the cell at the ego (x_min = y_min = -32)
+    labels = torch.ones(1, 128, 64, dtype=torch.uint8)  # drivable everywhere
+    logits = torch.zeros(1, 4, 128, 64)
+    logits[0, 1] = 1.0  # predicted drivable everywhere ...
+    far = (distance >= 40) & (distance < 80)
+    logits[0, 0][far] = 2.0  # ... but background in the far band
+    metrics = OpenLoopAccumulator(CFG)
+    metrics.add(*case([], [], bev_logits=logits, bev_labels=labels))
+    result = metrics.result()
+    assert result["iou_drivable_0-20m"] == 1.0 and result["iou_drivable_0-40m"] == 1.0
+    assert result["iou_drivable_40-80m"] == 0.0
+    assert result["iou_drivable"] == pytest.approx(1 - float(far.sum()) / far.numel())
+
+
+def test_depth_abs_rel_per_band_of_the_true_depth():
+    depth = torch.full((1, 3, 72, 128), torch.inf)
+    depth[:, :, 36:] = 14.0  # ground 14 m away in the lower half of every camera
+    depth[:, :, :36, :64] = 50.0  # something 50 m away in the upper left quarter
+    logits = torch.full((1, 3, 16, 9, 16), -50.0)
+    logits[:, :, 2] = 50.0  # every cell predicts 14 m (bin centres 2, 8, 14, ...)
+    metrics = OpenLoopAccumulator(CFG)
+    metrics.add(*case([], [], depth_logits=logits, depth=depth))
+    result = metrics.result()
+    assert result["depth_abs_rel_0-20m"] == pytest.approx(0.0, abs=1e-6)
+    assert result["depth_abs_rel_40-80m"] == pytest.approx(36 / 50)
+    near_cells, far_cells = 3 * 5 * 16, 3 * 4 * 8  # rows 36.. are feature rows 4.5..: the half row at 4 sees 14 m
+    assert result["depth_abs_rel"] == pytest.approx(far_cells * 36 / 50 / (near_cells + far_cells))
+    assert "depth_abs_rel_20-40m" not in result  # no cell's surface lies there
