@@ -20,7 +20,7 @@ from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, ve
 from rl_veteranad.model.encoder import ImageToBEV
 from rl_veteranad.model.heads import MLP
 from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, depth_targets, displacement,
-                                       expected_depth, match_agents, mode_ade)
+                                       expected_depth, focal_loss, match_agents, mode_ade)
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
 from rl_veteranad.model.perception import camera_projection, project_to_cameras
 
@@ -254,6 +254,21 @@ def test_winner_takes_all_trains_the_closest_mode_only():
     assert set(losses) == {"bev", "agent", "reg", "cls", "depth", "total"}
 
 
+def test_the_classification_loss_is_the_papers_focal_loss_or_a_softmax_over_the_modes():
+    model = make_model().eval()
+    with torch.no_grad():
+        out = model(camera_inputs(B=2))
+    targets = make_targets(B=2)
+    targets["expert_plan"] = out["trajectories"][:, 3] + 0.05  # mode 3 is the closest
+    softmax = veteranad_loss(out, targets, model.cfg)["cls"]  # tiny's
+    torch.testing.assert_close(softmax, F.cross_entropy(out["scores"], torch.tensor([3, 3])))
+    with_loss = lambda **loss: {**tiny_config(), "loss": {**tiny_config()["loss"], **loss}}  # noqa: E731
+    focal = veteranad_loss(out, targets, load_model_config(with_loss(classification="focal")))["cls"]
+    torch.testing.assert_close(focal, focal_loss(out["scores"], torch.tensor([3, 3]), 0.25, 2.0))
+    with pytest.raises(ConfigError, match=r"model.loss.classification must be one of \['focal', 'cross_entropy'\]"):
+        load_model_config(with_loss(classification="softmax"))
+
+
 def test_depth_targets_take_each_cells_nearest_surface_and_skip_sky_and_far_ground():
     lss = load_model_config("tiny").lss  # bin centres 2, 8, ..., 92 m (6 m apart)
     depth = torch.full((1, 1, 16, 16), torch.inf)
@@ -362,7 +377,8 @@ ABLATION_SWITCHES = {"tiny_nar": ("planning", "decoding", "nar"),
                      "tiny_no_image_attention": ("planning", "image_attention", False),
                      "tiny_no_bev_attention": ("planning", "bev_attention", False),
                      "tiny_no_agent_attention": ("planning", "agent_attention", False),
-                     "tiny_no_depth_supervision": ("loss", "lambda_depth", 0.0)}
+                     "tiny_no_depth_supervision": ("loss", "lambda_depth", 0.0),
+                     "tiny_focal_classification": ("loss", "classification", "focal")}
 
 
 def test_every_model_config_file_loads_and_each_ablation_differs_from_tiny_in_its_one_switch():

@@ -48,6 +48,7 @@ loss:                         # paper: lambda_1..4 = 10 on NAVSIM, 1 on Bench2Dr
   focal_alpha: 0.25
   focal_gamma: 2.0
   lambda_depth: 1.0           # LSS depth distribution vs the rendered depth (BEVDepth); 0: off (ablation)
+  classification: cross_entropy  # L_cls on S_f: cross_entropy (softmax over the M modes) | focal (sigmoid, the paper)
 channels: 256                 # C
 heads: 8
 ffn_channels: 1024

@@ -46,6 +46,7 @@ loss:                         # paper lambda_1..4: 10 on NAVSIM, 1 on Bench2Driv
   focal_alpha: 0.25
   focal_gamma: 2.0
   lambda_depth: 1.0           # LSS depth distribution vs the rendered depth (BEVDepth); 0: off (ablation)
+  classification: cross_entropy  # L_cls on S_f: cross_entropy (softmax over the M modes) | focal (sigmoid, the paper)
 channels: 64                  # C
 heads: 4
 ffn_channels: 128

@@ -107,6 +107,9 @@ class LossConfig:
     # LSS's depth distribution against the rendered depth (BEVDepth); 0 switches it off, as in the configs of
     # checkpoints trained before it existed
     lambda_depth: float = 0.0
+    # L_cls: the paper's sigmoid focal loss on S_f, or a softmax cross-entropy over the M modes (the closest mode
+    # the class); the default is what checkpoints written before the choice existed were trained with
+    classification: Literal["focal", "cross_entropy"] = "focal"
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,8 @@ binary cross-entropy on every query's validity (1 for matched queries).
 L_reg: L1 between the expert plan and the mode closest to it (winner takes
 all: the closest *predicted* trajectory, so that the score learns which
 executed plan is best).  L_cls: sigmoid focal loss on S_f with the closest
-mode as the positive.  L_depth (BEVDepth's lesson, not in the paper): cross-entropy of LSS's depth distribution
+mode as the positive (the paper), or ``loss.classification: cross_entropy``,
+a softmax over the M modes with the closest one as the class.  L_depth (BEVDepth's lesson, not in the paper): cross-entropy of LSS's depth distribution
 per feature cell against the depth bin of the nearest surface the renderer saw in the cell's pixels.
 """
 
@@ -133,7 +134,8 @@ def veteranad_loss(output: dict, targets: dict, config: VeteranADConfig) -> dict
         "bev": F.cross_entropy(output["bev_logits"], targets["bev_semantics"].long()),
         "agent": agent_loss(output["agent_boxes"], output["agent_logits"], targets["agent_boxes"].to(P_f.dtype)),
         "reg": (P_f[torch.arange(len(best)), best] - expert_plan).abs().mean(),
-        "cls": focal_loss(S_f, best, loss_cfg.focal_alpha, loss_cfg.focal_gamma),
+        "cls": (focal_loss(S_f, best, loss_cfg.focal_alpha, loss_cfg.focal_gamma)
+                if loss_cfg.classification == "focal" else F.cross_entropy(S_f, best)),
     }
     losses["total"] = (loss_cfg.lambda_bev * losses["bev"] + loss_cfg.lambda_agent * losses["agent"]
                        + loss_cfg.lambda_reg * losses["reg"] + loss_cfg.lambda_cls * losses["cls"])
