@@ -45,8 +45,10 @@ from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_la
 from rl_veteranad.common.config import load_config, merge, parse_overrides
 from rl_veteranad.common.files import git_revision, run_name, write_atomic
 from rl_veteranad.common.tables import policy_scenario_table
-from rl_veteranad.open_loop_metrics import (OPEN_LOOP_COLUMNS, check_open_loop_policy, frame_plans, open_loop_benchmark,
-                                            open_loop_csv, open_loop_summary, open_loop_test_set)
+from rl_veteranad.model.veteranad import VeteranAD
+from rl_veteranad.open_loop_metrics import (OPEN_LOOP_COLUMNS, PERCEPTION_COLUMNS, check_open_loop_policy, frame_plans,
+                                            open_loop_benchmark, open_loop_csv, open_loop_summary, open_loop_test_set,
+                                            perception_metrics)
 from rl_veteranad.run_configs import EvalConfig
 
 
@@ -170,6 +172,12 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
     reports = open_loop_benchmark(plans, frames, set_configs)
     summaries = {label: open_loop_summary(report) for label, report in reports.items()}
     report = policy_scenario_table(summaries, OPEN_LOOP_COLUMNS)
+    # what a camera planner perceived on the same frames, against their labels, per distance band
+    perception = {labels[spec]: perception_metrics(policy.model, frames) for spec, policy in policies.items()
+                  if isinstance(getattr(policy, "model", None), VeteranAD)}
+    if perception:
+        report += ("\n\nPerception on the same frames (whole grid, then per distance band from the ego):\n\n"
+                   + policy_scenario_table(perception, PERCEPTION_COLUMNS, header="band"))
     results = {
         "command": command,
         "git_revision": git_revision(),
@@ -182,6 +190,7 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
                               "expert": dataset.manifest["expert"], "env": dataset.manifest["env_configs"]},
         },
         "aggregates": summaries,
+        "perception": perception,
     }
     write_run(Path(args.out) / name, results, report, f"Open-loop evaluation: {name}",
               f", {len(frames)} frames of {args.open_loop_data}", ("frames.csv", open_loop_csv(reports, frames)))

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.data import DatasetError, collect, load_dataset
 from rl_veteranad.model.config import VeteranADConfig
 from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
+from rl_veteranad.model.veteranad import VeteranAD
 
 DETECTION_RADIUS = 2.0  # [m]
 DETECTION_THRESHOLD = 0.5  # validity probability
@@ -181,11 +183,44 @@ class OpenLoopAccumulator:
         for suffix in [""] + ([f"_{b}" for b in DISTANCE_BANDS] if self.config is not None else []):
             out[f"detection_precision{suffix}"] = ratio(f"tp_predicted{suffix}", f"predicted{suffix}")
             out[f"detection_recall{suffix}"] = ratio(f"tp_real{suffix}", f"real{suffix}")
-            out[f"box_position_error{suffix}"] = ratio(f"position_error{suffix}", f"tp_real{suffix}")
-            out[f"box_heading_error{suffix}"] = ratio(f"heading_error{suffix}", f"tp_real{suffix}")
+            matched = self.counts.get(f"tp_real{suffix}", 0.0) > 0  # the box errors of no match are undefined
+            out[f"box_position_error{suffix}"] = ratio(f"position_error{suffix}", f"tp_real{suffix}") if matched \
+                else math.nan
+            out[f"box_heading_error{suffix}"] = ratio(f"heading_error{suffix}", f"tp_real{suffix}") if matched \
+                else math.nan
             if self.counts.get(f"depth_cells{suffix}"):
                 out[f"depth_abs_rel{suffix}"] = ratio(f"depth_error{suffix}", f"depth_cells{suffix}")
         return out
+
+
+PERCEPTION_PREFIXES = ("iou_", "detection_", "box_", "depth_")
+
+
+@torch.no_grad()
+def perception_metrics(model: VeteranAD, frames, batch_size: int = 32) -> dict[str, dict[str, float]]:
+    """A VeteranAD's perception on stored frames with labels, per distance band and over the whole grid
+    (``"all"``): ``{band: {metric: value}}`` with the OpenLoopAccumulator's perception metrics."""
+    was_training = model.training
+    model.eval()
+    metrics = OpenLoopAccumulator(model.cfg)
+    for start in range(0, len(frames), batch_size):
+        batch = frames[start:start + batch_size]
+        metrics.add(model({k: batch[k] for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")}),
+                    batch)
+    model.train(was_training)
+    result = {k: v for k, v in metrics.result().items() if k.startswith(PERCEPTION_PREFIXES)}
+    out: dict[str, dict[str, float]] = {"all": {}}
+    for key, value in result.items():
+        band = next((b for b in DISTANCE_BANDS if key.endswith(f"_{b}")), None)
+        out.setdefault(band or "all", {})[key.removesuffix(f"_{band}") if band else key] = value
+    return out
+
+
+# the perception report (rows policy x distance band): header, metric, format
+PERCEPTION_COLUMNS = (("IoU vehicle", "iou_vehicle", "{:.2f}"), ("IoU drivable", "iou_drivable", "{:.2f}"),
+                      ("IoU marking", "iou_lane_marking", "{:.2f}"), ("det. P", "detection_precision", "{:.2f}"),
+                      ("det. R", "detection_recall", "{:.2f}"), ("box pos. m", "box_position_error", "{:.2f}"),
+                      ("box heading rad", "box_heading_error", "{:.2f}"), ("depth AbsRel", "depth_abs_rel", "{:.3f}"))
 
 
 # ------------------------------------------------------------ open-loop benchmark

@@ -104,3 +104,20 @@ def test_the_experts_logged_future_scores_above_0_9_on_its_frames(run):
     assert means["NC"] == 1.0 and means["L2_avg"] == 0.0
     assert means["DAC"] == 1.0 and means["TTC"] == 1.0, means  # it stays on the road and yields in time
     assert means["PDMS"] > 0.9, means
+
+
+def test_a_camera_checkpoint_reports_its_perception_per_band(tiny_checkpoint, tmp_path):
+    argv = ["--mode", "open-loop", "--open-loop-data", str(tmp_path / "set"), "--open-loop-episodes", "1",
+            "--workers", "1", "--out", str(tmp_path), "--name", "cams", "duration=6", "--checkpoint",
+            str(tiny_checkpoint), "--policy", "constant-velocity", "--scenarios", "merge"]
+    main(argv)
+    results = json.loads((tmp_path / "cams" / "metrics.json").read_text())
+    perception = results["perception"]
+    assert list(perception) == [str(tiny_checkpoint)]  # constant velocity perceives nothing
+    bands = perception[str(tiny_checkpoint)]
+    assert list(bands) == ["all", "0-20m", "20-40m", "40-80m", "0-40m"]
+    for values in bands.values():
+        assert 0.0 <= values["iou_drivable"] <= 1.0 and 0.0 <= values["detection_recall"] <= 1.0
+    assert bands["all"]["depth_abs_rel"] > 0  # the set stores the depth label; a random model's depth is off
+    report = (tmp_path / "cams" / "report.md").read_text()
+    assert "Perception on the same frames" in report and "| policy | band | IoU vehicle |" in report

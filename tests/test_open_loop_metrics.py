@@ -57,6 +57,7 @@ def test_a_box_beyond_the_match_radius_or_below_the_validity_threshold_is_not_a_
     result = metrics.result()
     assert result["detection_recall"] == 0.0 and result["detection_precision"] == 0.0
     assert metrics.counts["predicted"] == 1  # the 0.4-valid box is no prediction at all
+    assert math.isnan(result["box_position_error"]) and math.isnan(result["box_heading_error"])  # no match
 
 
 def test_bev_iou_per_band_counts_only_the_band_cells():

@@ -28,10 +28,11 @@ def format_cell(value, fmt: str) -> str:
 
 
 def policy_scenario_table(summaries: Mapping[str, Mapping[str, Mapping]],
-                          columns: Sequence[tuple[str, str, str]]) -> str:
+                          columns: Sequence[tuple[str, str, str]], header: str = "scenario") -> str:
     """Rows policy x scenario (``{policy: {scenario: values}}``, the ``overall`` row in bold), one column per
-    (header, key of the values, format)."""
+    (header, key of the values, format); ``header`` names the second column (what the rows split by: scenario,
+    distance band).  A key a row lacks is MISSING."""
     rows = [[policy, f"**{scenario}**" if scenario == "overall" else scenario,
-             *(format_cell(values[key], fmt) for _, key, fmt in columns)]
+             *(format_cell(values.get(key), fmt) for _, key, fmt in columns)]
             for policy, by_scenario in summaries.items() for scenario, values in by_scenario.items()]
-    return "\n".join(pipe_table(["policy", "scenario", *(header for header, _, _ in columns)], rows, left=2))
+    return "\n".join(pipe_table(["policy", header, *(title for title, _, _ in columns)], rows, left=2))
