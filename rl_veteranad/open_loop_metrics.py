@@ -205,8 +205,7 @@ def perception_metrics(model: VeteranAD, frames, batch_size: int = 32) -> dict[s
     metrics = OpenLoopAccumulator(model.cfg)
     for start in range(0, len(frames), batch_size):
         batch = frames[start:start + batch_size]
-        metrics.add(model({k: batch[k] for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")}),
-                    batch)
+        metrics.add(model({k: batch[k] for k in model.observation_shapes}), batch)
     model.train(was_training)
     result = {k: v for k, v in metrics.result().items() if k.startswith(PERCEPTION_PREFIXES)}
     out: dict[str, dict[str, float]] = {"all": {}}

@@ -235,7 +235,7 @@ def evaluate_closed_loop(cfg: PPOConfig, actor) -> dict:
     overrides = eval_env_overrides(cfg)
     policy = ActorPolicy(actor)
     runner = EpisodeRunner(overrides, lambda spec: policy)
-    configs = resolve_env_configs(cfg.scenarios, overrides)
+    configs = {scenario: runner.env(scenario).unwrapped.config for scenario in cfg.scenarios}  # the seed splits
     records = [runner.run(EpisodeTask("ppo", scenario, seed))
                for scenario, config in configs.items()
                for seed in scenario_seeds(config, "val", cfg.eval.episodes)]

@@ -42,11 +42,8 @@ from rl_veteranad.model.losses import veteranad_loss
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan, frame_plans
 from rl_veteranad.run_configs import PretrainConfig
 
-MODEL_INPUTS = ("images", "camera_intrinsics", "camera_to_ego", "ego_status")
-
-
-def model_inputs(batch) -> dict[str, torch.Tensor]:
-    return {k: batch[k] for k in MODEL_INPUTS}
+def model_inputs(model: VeteranAD, batch) -> dict[str, torch.Tensor]:
+    return {k: batch[k] for k in model.observation_shapes}
 
 
 def targets(batch) -> dict[str, torch.Tensor]:
@@ -73,7 +70,7 @@ def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device) -
     chosen = []
     for start in range(0, len(dataset), batch_size):
         batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset)))).to(device)
-        output = model(model_inputs(batch))
+        output = model(model_inputs(model, batch))
         for name, value in veteranad_loss(output, targets(batch), model.cfg).items():
             loss_sums[name] = loss_sums.get(name, 0.0) + float(value) * len(batch)
         metrics.add(output, batch)
@@ -103,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- stage 1: demonstrations
     t0 = time.perf_counter()
-    collection = collect_from_config(as_plain_data(cfg.data))
+    collection = collect_from_config(cfg.data)
     timings = {"collection_s": time.perf_counter() - t0}
     train_set = load_dataset(cfg.data.root, "train")
     val_set = load_dataset(cfg.data.root, "val")
@@ -156,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                     return 130
                 size = train_cfg.batch_size
                 batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size]).to(device)
-                losses = veteranad_loss(model(model_inputs(batch)), targets(batch), model_cfg)
+                losses = veteranad_loss(model(model_inputs(model, batch)), targets(batch), model_cfg)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)

@@ -43,6 +43,17 @@ def nearest(key: str, known) -> str:
     return f" (did you mean '{close[0]}'?)" if close else ""
 
 
+def unknown_key(path: str, key: str, known) -> ConfigError:
+    """The error for a key ``path`` that the config does not have, naming the nearest known key."""
+    return ConfigError(f"unknown config key '{path}'{nearest(key, known)}; known keys here: {sorted(known)}")
+
+
+def check_choice(where: str, value: Any, allowed: tuple) -> None:
+    """Refuse a value outside its choices, naming the nearest one."""
+    if value not in allowed or isinstance(value, bool) != isinstance(allowed[0], bool):
+        raise ConfigError(f"{where} must be one of {list(allowed)}, got {value!r}{nearest(value, allowed)}")
+
+
 def config_path(name: str | Path, folder: str = "") -> Path:
     """``configs/<folder>/<name>.yaml`` for a bare name (``"tiny"``), else the path as given (relative paths that
     do not exist from the working directory are looked up under ``configs/``)."""
@@ -93,7 +104,7 @@ def merge(base: dict[str, Any], update: dict[str, Any], *, strict: bool = True, 
         path = f"{where}{key}"
         if key not in out:
             if strict:
-                raise ConfigError(f"unknown config key '{path}'{nearest(key, out)}; known keys here: {sorted(out)}")
+                raise unknown_key(path, key, out)
             out[key] = copy.deepcopy(value)
         elif isinstance(out[key], dict) and isinstance(value, dict):
             # an empty mapping in the base is an open one (e.g. env overrides): any key may go in
@@ -142,8 +153,7 @@ def check_choices(config: dict[str, Any], choices: dict[str, tuple], where: str 
         value = config
         for part in key.split("."):
             value = value[part]
-        if value not in allowed:
-            raise ConfigError(f"{where}{key} must be one of {list(allowed)}, got {value!r}{nearest(value, allowed)}")
+        check_choice(f"{where}{key}", value, allowed)
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
@@ -174,8 +184,7 @@ def from_dict(cls: type, data: Any, where: str = ""):
     prefix = f"{where}." if where else ""
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ConfigError(f"unknown config key '{prefix}{unknown[0]}'{nearest(unknown[0], names)}; "
-                          f"known keys of {section}: {names} (check the spelling, or remove the key)")
+        raise unknown_key(f"{prefix}{unknown[0]}", unknown[0], names)
     required = [f.name for f in dataclasses.fields(cls)
                 if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
     missing = [n for n in required if n not in data]
@@ -194,7 +203,7 @@ def merge_typed(cls: type, base: dict[str, Any], update: dict[str, Any], where: 
     for key, value in update.items():
         path = f"{where}{key}"
         if key not in hints:
-            raise ConfigError(f"unknown config key '{path}'{nearest(key, hints)}; known keys here: {sorted(hints)}")
+            raise unknown_key(path, key, hints)
         kind = hints[key]
         if dataclasses.is_dataclass(kind) and isinstance(value, dict) and isinstance(out.get(key), dict):
             out[key] = merge_typed(kind, out[key], value, f"{path}.")
@@ -240,8 +249,7 @@ def _typed(kind: Any, value: Any, where: str) -> Any:
                 errors.append(str(error).removeprefix(f"{where} must be "))
         raise ConfigError(f"{where} must be {' or '.join(errors)}")
     if origin is Literal:
-        if value not in args or isinstance(value, bool) != isinstance(args[0], bool):
-            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}{nearest(value, args)}")
+        check_choice(where, value, args)
         return value
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):

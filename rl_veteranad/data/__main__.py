@@ -7,36 +7,33 @@ import sys
 
 from envs.recording import FUTURE_AGENTS
 from envs.scenarios import SCENARIOS
-from rl_veteranad.common.config import load_yaml, merge, parse_overrides
-from rl_veteranad.data.collection import DEFAULT_EXPERT, collect
+from rl_veteranad.common.config import load_config, merge, parse_overrides
+from rl_veteranad.data.collection import collect
+from rl_veteranad.run_configs import PretrainConfig
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = load_yaml("pretrain.yaml")["data"]
+    defaults = load_config(PretrainConfig, "pretrain.yaml").data
     parser = argparse.ArgumentParser(prog="python -m rl_veteranad.data",
                                      description="Collect expert demonstrations (resumable) into a dataset directory.")
-    parser.add_argument("--data", default=defaults["root"], help="dataset directory (default: %(default)s)")
+    parser.add_argument("--data", default=defaults.root, help="dataset directory (default: %(default)s)")
     parser.add_argument("--split", choices=("train", "val", "both"), default="both")
-    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=defaults["scenarios"])
-    parser.add_argument("--train-seeds", type=int, default=defaults["train_seeds"], help="episodes per scenario")
-    parser.add_argument("--val-seeds", type=int, default=defaults["val_seeds"], help="episodes per scenario")
-    parser.add_argument("--shard-size", type=int, default=defaults["shard_size"], help="episodes per shard")
-    parser.add_argument("--workers", type=int, default=defaults["workers"])
-    parser.add_argument("--expert", default=defaults.get("expert", DEFAULT_EXPERT))
-    parser.add_argument("--future-agents", type=int, default=defaults.get("future_agents", FUTURE_AGENTS),
+    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=defaults.scenarios)
+    parser.add_argument("--train-seeds", type=int, default=defaults.train_seeds, help="episodes per scenario")
+    parser.add_argument("--val-seeds", type=int, default=defaults.val_seeds, help="episodes per scenario")
+    parser.add_argument("--shard-size", type=int, default=defaults.shard_size, help="episodes per shard")
+    parser.add_argument("--workers", type=int, default=defaults.workers)
+    parser.add_argument("--expert", default=defaults.expert)
+    parser.add_argument("--future-agents", type=int, default=FUTURE_AGENTS,
                         help="objects per frame whose logged futures are kept, for open-loop scoring")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value", help="env-config overrides")
     args = parser.parse_intermixed_args(argv)
-    config = {**defaults, "root": args.data, "scenarios": args.scenarios, "train_seeds": args.train_seeds,
-              "val_seeds": args.val_seeds, "shard_size": args.shard_size, "workers": args.workers,
-              "expert": args.expert, "future_agents": args.future_agents}
+    seeds = {"train": args.train_seeds, "val": args.val_seeds}
     try:
-        config["env"] = merge(defaults.get("env") or {}, parse_overrides(args.overrides), strict=False)
-        splits = ("train", "val") if args.split == "both" else (args.split,)
-        for split in splits:
-            summary = collect(config["root"], config["env"], config["scenarios"], config[f"{split}_seeds"], split,
-                              config["workers"], config["shard_size"], config["expert"],
-                              future_agents=config["future_agents"])
+        env = merge(defaults.env, parse_overrides(args.overrides), strict=False)
+        for split in ("train", "val") if args.split == "both" else (args.split,):
+            summary = collect(args.data, env, args.scenarios, seeds[split], split, args.workers, args.shard_size,
+                              args.expert, future_agents=args.future_agents)
             print(f"{split}: {summary.frames_total} frames in {args.data} ({summary.shards_collected} shards "
                   f"collected, {summary.shards_skipped} already complete; {summary.frames_collected} frames in "
                   f"{summary.seconds:.1f} s = {summary.frames_per_second:.1f} frames/s)")

@@ -25,6 +25,7 @@ from rl_veteranad.data.identity import check_env_configs, code_hash
 from rl_veteranad.data.layout import FORMAT_VERSION, MANIFEST, SHARDS, TMP_SUFFIX, DatasetError, shard_name
 from rl_veteranad.data.manifest import collection_lock, new_manifest, read_manifest, write_manifest
 from rl_veteranad.data.shards import verify_shard, write_shard
+from rl_veteranad.run_configs import DataConfig
 
 DEFAULT_EXPERT = "pdm-closed"
 
@@ -259,14 +260,11 @@ def collect(
                              time.perf_counter() - start, notes)
 
 
-def collect_from_config(data_config: dict, progress: bool = True) -> dict[str, CollectionSummary]:
+def collect_from_config(data: DataConfig, progress: bool = True) -> dict[str, CollectionSummary]:
     """Collect the train and val splits as configs/pretrain.yaml's ``data`` section says."""
     out = {}
-    for split, count in (("train", data_config["train_seeds"]), ("val", data_config["val_seeds"])):
-        out[split] = collect(
-            data_config["root"], env_overrides=data_config.get("env") or {}, scenarios=data_config["scenarios"],
-            seeds_per_scenario=count, split=split, workers=data_config["workers"],
-            shard_size=data_config["shard_size"], expert=data_config.get("expert", DEFAULT_EXPERT), progress=progress,
-            future_agents=data_config.get("future_agents", FUTURE_AGENTS),
-        )
+    for split, count in (("train", data.train_seeds), ("val", data.val_seeds)):
+        out[split] = collect(data.root, env_overrides=data.env, scenarios=data.scenarios, seeds_per_scenario=count,
+                             split=split, workers=data.workers, shard_size=data.shard_size, expert=data.expert,
+                             progress=progress)
     return out
