@@ -8,9 +8,13 @@ grey boxes and the ego in red, and the plans drawn as in the VeteranAD paper's f
 - orange: the plan the policy chose and the env executed,
 - green (under the orange): the PDM-Closed expert's plan from the same state (the env's ``expert_plan`` label),
 
-and beside it the observation's camera images (front-left, front, front-right).  After the last plan one more
-frame shows the state the episode ended in, captioned with how it ended (route completed, collision, off road,
-time limit, or the failure), so a video has ``steps + 1`` frames, one per 0.5 s of simulated time.
+and over the truth what a VeteranAD checkpoint policy perceived in the forward pass of that plan (its
+``last_perception``): its detected agent boxes (validity above the model's DETECTION_THRESHOLD) as magenta
+outlines on the grey true vehicles, and the BEV cells it classed vehicle as a translucent cyan overlay (built-in
+policies perceive nothing, so nothing more is drawn).  Beside the top view are the observation's camera images
+(front-left, front, front-right).  After the last plan one more frame shows the state the episode ended in,
+captioned with how it ended (route completed, collision, off road, time limit, or the failure), so a video has
+``steps + 1`` frames, one per 0.5 s of simulated time.
 
 The episodes run through ``envs.rollout.EpisodeRunner``, the benchmark's own episode loop, in the main process
 after the benchmark, on the same seeds and with the same env overrides plus ``expert_plan_label=true`` (and the
@@ -34,9 +38,10 @@ import gymnasium as gym
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Polygon
+from matplotlib.patches import Patch, Polygon
 from PIL import Image
 
 from envs.frames import box_corners, ego_to_world
@@ -46,6 +51,7 @@ from envs.scenarios import env_id
 from envs.sensors import MARKING
 from envs.tracker import PLAN_DT
 from policies import make_policy, policy_label
+from policies.checkpoint_policy import Perception
 from rl_veteranad.common.config import merge
 from rl_veteranad.common.files import run_name
 
@@ -54,12 +60,14 @@ CHOSEN_COLOUR = "#ff7f0e"
 EXPERT_COLOUR = "#2ca02c"
 EGO_COLOUR = "#d62728"
 VEHICLE_COLOUR = "#6b6b6b"
+DETECTION_COLOUR = "#cc00cc"  # magenta and cyan: apart from every other colour of the frame
+BEV_VEHICLE_RGBA = to_rgba("#00b7c7", alpha=0.5)  # translucent: the road and the true vehicles show through
 OFF_ROAD_RGB = np.array([242, 242, 236], dtype=np.uint8)
 ROAD_RGB = np.array([178, 178, 182], dtype=np.uint8)
 VIEW_RESOLUTION = 0.2  # [m] ground sampling of the top view, the RoadMap's own raster resolution
 DPI = 100  # the top view is one pixel per ground sample: VIEW_RESOLUTION x DPI metres per inch
 CAPTION_IN = 0.45  # [in] above the panels
-LEGEND_IN = 0.3  # [in] below them: a legend inside the top view would hide part of the scene
+LEGEND_IN = 0.45  # [in] below them, two rows: a legend inside the top view would hide part of the scene
 DEFAULT_RIG = "tiny"  # cameras for the video when the benchmark ran without any
 
 
@@ -77,6 +85,11 @@ class View(NamedTuple):
         bev = config["bev"]
         return cls(float(bev["x_min"]), float(bev["x_max"]), float(bev["y_min"]), float(bev["y_max"]))
 
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """The region in top-view axes coordinates (left, right, bottom, top), as imshow takes it."""
+        return -self.y_max, -self.y_min, self.x_min, self.x_max
+
     def cell_centres(self, resolution: float = VIEW_RESOLUTION) -> np.ndarray:
         """(H, W, 2) ego-frame (x, y) of the top-view pixels: row 0 at x_min (drawn at the bottom), column 0 at
         y_max (the left edge)."""
@@ -89,6 +102,20 @@ def _screen(xy_ego: np.ndarray) -> np.ndarray:
     """Ego-frame (x forward, y left) -> top-view axes coordinates (right, up) = (-y, x)."""
     xy_ego = np.asarray(xy_ego, dtype=np.float64)
     return np.stack([-xy_ego[..., 1], xy_ego[..., 0]], axis=-1)
+
+
+def _outlines(rows: np.ndarray) -> np.ndarray:
+    """Box corners (N, 4, 2) of rows (N, >= 5) laid out x, y, heading, length, width (the env's object boxes and
+    the model's agent_boxes)."""
+    return box_corners(rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4])
+
+
+def _vehicle_cell_image(cells: np.ndarray) -> np.ndarray:
+    """RGBA image (X, Y, 4) of BEV cells (X, Y) bool (first axis x, second y from y_min) for imshow with
+    origin="lower" over View.extent: the columns reversed, since +y is drawn on the left."""
+    image = np.zeros(cells.shape + (4,))
+    image[cells] = BEV_VEHICLE_RGBA
+    return image[:, ::-1]
 
 
 def _path(plan: np.ndarray) -> np.ndarray:
@@ -112,6 +139,7 @@ class FrameScene:
     plan: np.ndarray | None = None  # (T, 3) the executed plan; None on the end frame
     expert: np.ndarray | None = None  # (T, 3) the PDM-Closed plan from this state
     modes: np.ndarray | None = None  # (M, T, 3) P_f of a multi-mode policy
+    perception: Perception | None = None  # what a VeteranAD policy perceived, planning from this state
 
 
 @functools.lru_cache(maxsize=8)
@@ -128,7 +156,8 @@ def ground_image(road_map, ego_position: np.ndarray, ego_heading: float, cells: 
     return image
 
 
-def scene_of(env, observation: dict, caption: str, plan=None, expert=None, modes=None) -> FrameScene:
+def scene_of(env, observation: dict, caption: str, plan=None, expert=None, modes=None,
+             perception=None) -> FrameScene:
     """The scene of the env's current state (``env``: the unwrapped TrajectoryDrivingEnv)."""
     view = View.of_env_config(env.config)
     ego = env.vehicle
@@ -138,11 +167,11 @@ def scene_of(env, observation: dict, caption: str, plan=None, expert=None, modes
     return FrameScene(
         view=view,
         ground=ground_image(env.road_map, ego.position, ego.heading, _cell_centres(view)),
-        vehicles=box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]),
+        vehicles=_outlines(boxes),
         ego=box_corners(np.zeros((1, 2)), np.zeros(1), np.array([ego.LENGTH]), np.array([ego.WIDTH]))[0],
         images=np.asarray(observation["images"])[order],
         camera_names=[env.rig.names[k] for k in order],
-        caption=caption, plan=plan, expert=expert, modes=modes,
+        caption=caption, plan=plan, expert=expert, modes=modes, perception=perception,
     )
 
 
@@ -178,16 +207,22 @@ class FrameRenderer:
 
     def _build_top_view(self) -> None:
         v, ax = self.view, self.top
-        extent = (-v.y_max, -v.y_min, v.x_min, v.x_max)
+        extent = v.extent
         shape = _cell_centres(v).shape[:2] + (3,)
         # one ground sample per screen pixel: nothing to resample
         self.ground = ax.imshow(np.zeros(shape, np.uint8), extent=extent, origin="lower", interpolation="nearest",
                                 zorder=0)
+        # the perception lies over the truth: the BEV cells over the road, the detected outlines over the vehicles
+        self.vehicle_cells = ax.imshow(np.zeros((1, 1, 4)), extent=extent, origin="lower", interpolation="nearest",
+                                       zorder=1)
         self.vehicles = PolyCollection([], facecolors=VEHICLE_COLOUR, edgecolors="black", linewidths=0.5, zorder=2)
+        self.detections = PolyCollection([], facecolors="none", edgecolors=DETECTION_COLOUR, linewidths=1.5,
+                                         zorder=2.5)
         self.ego = Polygon(np.zeros((4, 2)), closed=True, facecolor=EGO_COLOUR, edgecolor="black", linewidth=0.8,
                            zorder=3)
         self.modes = LineCollection([], colors=MODE_COLOUR, linewidths=1.0, alpha=0.7, zorder=4)
         ax.add_collection(self.vehicles)
+        ax.add_collection(self.detections)
         ax.add_patch(self.ego)
         ax.add_collection(self.modes)
         # the expert is drawn wide under the chosen plan, so a plan that follows the expert shows a green rim
@@ -202,7 +237,12 @@ class FrameRenderer:
         self.figure.legend(handles=[Line2D([], [], color=MODE_COLOUR, linewidth=1.0, label="modes P_f"),
                                     Line2D([], [], color=CHOSEN_COLOUR, linewidth=2.5, label="chosen plan"),
                                     Line2D([], [], color=EXPERT_COLOUR, linewidth=5.0, label="expert (PDM-Closed)"),
-                                    Polygon(np.zeros((4, 2)), facecolor=EGO_COLOUR, edgecolor="black", label="ego")],
+                                    Polygon(np.zeros((4, 2)), facecolor=EGO_COLOUR, edgecolor="black", label="ego"),
+                                    Polygon(np.zeros((4, 2)), facecolor=VEHICLE_COLOUR, edgecolor="black",
+                                            label="vehicles"),
+                                    Polygon(np.zeros((4, 2)), facecolor="none", edgecolor=DETECTION_COLOUR,
+                                            linewidth=1.5, label="detected boxes"),
+                                    Patch(facecolor=BEV_VEHICLE_RGBA, label="BEV vehicle cells")],
                            loc="lower center", bbox_to_anchor=(0.5, 0.0), ncols=4, fontsize=7, frameon=False)
 
     def render(self, scene: FrameScene) -> np.ndarray:
@@ -215,6 +255,13 @@ class FrameRenderer:
         self.vehicles.set_verts(list(_screen(scene.vehicles)))
         self.ego.set_xy(_screen(scene.ego))
         self.modes.set_segments([] if scene.modes is None else list(_path(scene.modes)))
+        perception = scene.perception
+        self.detections.set_verts([] if perception is None else list(_screen(_outlines(perception.boxes))))
+        self.vehicle_cells.set_visible(perception is not None)
+        if perception is not None:
+            grid = perception.grid
+            self.vehicle_cells.set_data(_vehicle_cell_image(perception.vehicle_cells))
+            self.vehicle_cells.set_extent(View(grid.x_min, grid.x_max, grid.y_min, grid.y_max).extent)
         for line, plan in ((self.plan, scene.plan), (self.expert, scene.expert)):
             line.set_data(*(_path(plan).T if plan is not None else ([], [])))
         for image, title, pixels, name in zip(self.camera_images, self.camera_titles, scene.images,
@@ -259,8 +306,9 @@ class FilmingEnv(gym.Wrapper):
     """Draws a frame of every state a plan is executed from, with that plan, and one of the final state.
 
     The plan is drawn before the step (the simulator then still shows the state it was planned from); the
-    policy's modes are read from its ``last_modes`` if it has them.  ``start`` names the next episode's policy
-    and caption; ``finish`` draws the state a failed episode stopped in (an ended one is drawn in ``step``).
+    policy's modes and perception are read from its ``last_modes`` and ``last_perception`` if it has them.
+    ``start`` names the next episode's policy and caption; ``finish`` draws the state a failed episode stopped in
+    (an ended one is drawn in ``step``).
     """
 
     def __init__(self, env: gym.Env):
@@ -284,7 +332,8 @@ class FilmingEnv(gym.Wrapper):
         plan = self.env.unwrapped.validate_plan(action)
         modes = getattr(self.policy, "last_modes", None)
         detail = "" if modes is None else f" | mode {modes.chosen} of {len(modes.plans)}"
-        self._draw(detail, plan=plan, modes=None if modes is None else modes.plans)
+        self._draw(detail, plan=plan, modes=None if modes is None else modes.plans,
+                   perception=getattr(self.policy, "last_perception", None))
         result = self.env.step(action)
         observation, _, terminated, truncated, info = result
         self._pending = (observation, info["expert_plan"])
@@ -298,12 +347,12 @@ class FilmingEnv(gym.Wrapper):
         if self._pending is not None:
             self._draw(f" | {outcome}")
 
-    def _draw(self, detail: str, plan=None, modes=None) -> None:
+    def _draw(self, detail: str, plan=None, modes=None, perception=None) -> None:
         observation, expert = self._pending
         self._pending = None
         env = self.env.unwrapped
         caption = f"{self.title} | t = {env.time:.1f} s | {env.vehicle.speed:.1f} m/s{detail}"
-        scene = scene_of(env, observation, caption, plan=plan, expert=expert, modes=modes)
+        scene = scene_of(env, observation, caption, plan=plan, expert=expert, modes=modes, perception=perception)
         key = (scene.view, scene.images.shape)
         if key not in self.renderers:
             n, _, height, width = scene.images.shape

@@ -12,7 +12,10 @@ A ppo checkpoint also restores the actor's refinement head and log_std (``actor_
 it was trained with (the ``actor`` section of its saved ``config``).
 
 After each ``act``, ``last_modes`` holds what the plan was chosen from (for envs.video's pictures): the M modes
-P_f (M, T, 3) and the index of the chosen one; it is None before the first ``act`` of an episode.
+P_f (M, T, 3) and the index of the chosen one; ``last_perception`` what a VeteranAD planner perceived in the same
+forward pass: its detected agent boxes (validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle,
+on its model config's ``bev`` grid (None for AgentsMLP, which perceives nothing).  Both are None before the first
+``act`` of an episode.
 
 VeteranAD takes one camera rig (model config ``cameras``); ``check_observation_space`` refuses an env whose
 observation does not carry it (e.g. env config ``cameras: null``) with one message naming both rigs.  AgentsMLP
@@ -30,6 +33,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from envs.labels import BEV_CLASSES
+from rl_veteranad.model.config import BEVConfig
+from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.planners import checkpoint_planner, planner_from_checkpoint
 from policies.veteranad_actor import (
     ACTION_KEY,
@@ -44,11 +50,20 @@ from policies.veteranad_actor import (
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 
 CHECKPOINT_KINDS = ("pretrain", "ppo")
+VEHICLE_CLASS = BEV_CLASSES.index("vehicle")  # the channel of bev_logits
 
 
 class PlannedModes(NamedTuple):
     plans: np.ndarray  # (M, T, 3) float32 ego-frame P_f, before the refinement
     chosen: int  # the mode the executed plan refines
+
+
+class Perception(NamedTuple):
+    """What a VeteranAD planner perceived in the forward pass its plan came from."""
+
+    boxes: np.ndarray  # (D, 8) float32 the detected rows of its agent_boxes, ego frame
+    vehicle_cells: np.ndarray  # (X_label, Y_label) bool: the BEV cells whose most likely class is vehicle
+    grid: BEVConfig  # the model's BEV grid: vehicle_cells' first axis spans x_min..x_max, the second y_min..y_max
 
 
 class ObservationMismatchError(ValueError):
@@ -61,15 +76,20 @@ class RigMismatchError(ObservationMismatchError):
 
 class ActorPolicy:
     """A make_actor actor as an envs.evaluate policy: the argmax mode with the mean refinement, one frame at a
-    time; ``last_modes`` after each ``act``."""
+    time; ``last_modes`` after each ``act``, and ``last_perception`` if the actor keeps the planner's perception."""
 
     def __init__(self, actor):
         self.actor = actor
-        self.keys = observation_keys(actor_params(actor).model)
+        params = actor_params(actor)
+        self.keys = observation_keys(params.model)
+        # the grid of the planner's BEV cells, if the actor keeps its perception
+        self.perception_grid: BEVConfig | None = params.model.cfg.bev if params.perception_keys else None
         self.last_modes: PlannedModes | None = None
+        self.last_perception: Perception | None = None
 
     def reset(self, env) -> None:
         self.last_modes = None
+        self.last_perception = None
 
     @torch.no_grad()
     def act(self, observation: dict, env=None) -> np.ndarray:
@@ -79,6 +99,11 @@ class ActorPolicy:
             out = self.actor(batch)
         # the actor's own outputs, not a second forward: the modes are exactly those the plan came from
         self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]))
+        if self.perception_grid is not None:
+            boxes = out["agent_boxes"][0].numpy().astype(np.float32)
+            self.last_perception = Perception(boxes[boxes[:, 7] > DETECTION_THRESHOLD],
+                                              (out["bev_logits"][0].argmax(0) == VEHICLE_CLASS).numpy(),
+                                              self.perception_grid)
         return out[ACTION_KEY][0].numpy().astype(np.float32)
 
 
@@ -99,10 +124,11 @@ class CheckpointPolicy(ActorPolicy):
             raise CheckpointError(f"checkpoint {self.path}: its model cannot be rebuilt from its model_config, "
                                   f"anchors and model_state ({type(error).__name__}: {str(error)[:300]})") from error
         if self.kind == "ppo":
-            super().__init__(make_actor(model, self._ppo_actor_config(checkpoint)))
+            super().__init__(make_actor(model, self._ppo_actor_config(checkpoint), keep_perception=True))
             load_heads_state(actor_params(self.actor), checkpoint, "actor_state", f"ppo checkpoint {self.path}")
         else:
-            super().__init__(make_actor(model, ActorConfig()))  # zero refinement: P_f[argmax S_f]
+            # zero refinement: P_f[argmax S_f]
+            super().__init__(make_actor(model, ActorConfig(), keep_perception=True))
         self.actor.eval()
         self.model = model.eval()
         cams = getattr(model.cfg, "cameras", None)

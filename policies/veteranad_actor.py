@@ -267,11 +267,13 @@ def run_planner(model: nn.Module, *observations: torch.Tensor) -> dict[str, torc
 
 
 class ActorParams(nn.Module):
-    """Observations -> the distribution params: mode logits S_f / temperature, P_f, mu, sigma."""
+    """Observations -> the distribution params: mode logits S_f / temperature, P_f, mu, sigma; then the scene
+    feature and the planner's outputs named in ``perception_keys`` (``make_actor(keep_perception=True)``)."""
 
-    def __init__(self, model: nn.Module, config: ActorConfig):
+    def __init__(self, model: nn.Module, config: ActorConfig, perception_keys: tuple[str, ...] = ()):
         super().__init__()
         self.model = model
+        self.perception_keys = perception_keys
         self.temperature = config.temperature
         steps = model.anchors.shape[-2]
         self.refinement = RefinementHead(model.cfg.channels, steps, config.refinement_hidden)
@@ -281,7 +283,7 @@ class ActorParams(nn.Module):
         out = run_planner(self.model, *observations)
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         return (out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale,
-                out["scene_feature"].detach())
+                out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 
 
 class ValueHead(nn.Module):
@@ -318,13 +320,19 @@ def add_next_scene_features(batch: TensorDictBase, actor: ProbabilisticActor, ch
     batch["next", FEATURE_KEY] = next_feature
 
 
-def make_actor(model: nn.Module, config: ActorConfig | None = None) -> ProbabilisticActor:
+def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_perception: bool = False
+               ) -> ProbabilisticActor:
     """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
     plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
-    the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement."""
+    the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement.
+
+    ``keep_perception`` also writes the planner's ``perception_keys`` outputs (VeteranAD's agent_boxes and
+    bev_logits) from the same forward, for a driving policy's pictures; PPO leaves them out, since they would
+    fill every collected frame."""
     config = config or ActorConfig()
-    params = TensorDictModule(ActorParams(model, config), in_keys=observation_keys(model),
-                              out_keys=[*DIST_KEYS, FEATURE_KEY])
+    perception_keys = tuple(model.perception_keys) if keep_perception else ()
+    params = TensorDictModule(ActorParams(model, config, perception_keys), in_keys=observation_keys(model),
+                              out_keys=[*DIST_KEYS, FEATURE_KEY, *perception_keys])
     return ProbabilisticActor(
         params,
         in_keys=list(DIST_KEYS),

@@ -37,11 +37,11 @@ from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.data import DatasetError, collect, load_dataset
 from rl_veteranad.model.config import VeteranADConfig
+from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
 from rl_veteranad.model.veteranad import VeteranAD
 
 DETECTION_RADIUS = 2.0  # [m]
-DETECTION_THRESHOLD = 0.5  # validity probability
 
 
 def chosen_plan(trajectories: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:

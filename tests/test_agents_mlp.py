@@ -144,6 +144,7 @@ def test_checkpoint_drives_an_env_with_cameras_and_refuses_one_without_agents(ml
     policy.reset(env.unwrapped)
     plan = policy.act(observation, env.unwrapped)
     assert plan.shape == (8, 3) and plan.dtype == np.float32 and np.isfinite(plan).all()
+    assert policy.last_modes is not None and policy.last_perception is None  # it reads the true agents
     env.step(plan)
     env.close()
     with pytest.raises(ObservationMismatchError, match=r"agents_mlp planner\) reads agents \(16, 8\).* lacks "

@@ -10,39 +10,60 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from helpers import SHORT, NanPlan, RaisesAtStepTwo, merge_tasks, record
 from PIL import Image
 
 from envs.evaluate import main
+from envs.labels import BEV_CLASSES
 from envs.rollout import run_episodes
 from envs.scenarios import resolve_env_configs
 from policies import make_policy
 from envs.metrics import summarize
 from envs.video import (
+    BEV_VEHICLE_RGBA,
     CHOSEN_COLOUR,
+    DETECTION_COLOUR,
     EXPERT_COLOUR,
     OFF_ROAD_RGB,
+    VEHICLE_COLOUR,
     FrameRenderer,
     FrameScene,
     View,
     write_videos,
 )
 from policies import registry
+from policies.checkpoint_policy import ActorPolicy, Perception
+from policies.veteranad_actor import make_actor
+from rl_veteranad.model.config import BEVConfig
 
 CAMERAS = (3, 72, 128)  # the default rig, configs/env/cameras/tiny.yaml
+VEHICLE = BEV_CLASSES.index("vehicle")
 
 
 def rgb(hex_colour: str) -> np.ndarray:
     return np.array([int(hex_colour[k:k + 2], 16) for k in (1, 3, 5)])
 
 
-def blue_pixels(frame: np.ndarray, renderer: FrameRenderer) -> int:
-    """Pixels of the top view where blue clearly dominates: only mode lines are drawn blue there."""
+def top_view(frame: np.ndarray, renderer: FrameRenderer) -> np.ndarray:
+    """The top view's pixels (int), inside its frame line."""
     (left, bottom), (right, top) = renderer.top.get_window_extent().get_points()
     height = renderer.figure.bbox.height
-    top_view = frame[int(height - top) + 1:int(height - bottom) - 1, int(left) + 1:int(right) - 1].astype(int)
-    r, g, b = top_view[..., 0], top_view[..., 1], top_view[..., 2]
+    return frame[int(height - top) + 1:int(height - bottom) - 1, int(left) + 1:int(right) - 1].astype(int)
+
+
+def blue_pixels(frame: np.ndarray, renderer: FrameRenderer) -> int:
+    """Pixels of the top view where blue clearly dominates: only mode lines are drawn blue there."""
+    pixels = top_view(frame, renderer)
+    r, g, b = pixels[..., 0], pixels[..., 1], pixels[..., 2]
     return int(np.sum((b > r + 60) & (b > g + 20)))
+
+
+def magenta_pixels(frame: np.ndarray, renderer: FrameRenderer) -> int:
+    """Pixels of the top view where red and blue both clearly exceed green: only detected boxes are drawn so."""
+    pixels = top_view(frame, renderer)
+    r, g, b = pixels[..., 0], pixels[..., 1], pixels[..., 2]
+    return int(np.sum((r > g + 60) & (b > g + 60)))
 
 
 def gif_frames(path) -> list[np.ndarray]:
@@ -92,6 +113,40 @@ def test_frame_draws_the_chosen_plan_orange_the_expert_green_and_the_modes_blue(
     np.testing.assert_allclose(bare[renderer.pixel((20.0, 0.0))], rgb(CHOSEN_COLOUR), atol=8)
 
 
+def test_frame_draws_the_perception_over_the_truth_and_nothing_without_it():
+    """A true vehicle 8 x 4 m at (30, -15), detected 1 m to its left; one BEV cell classed vehicle, centred at
+    (20.5, 10.5) on the tiny model's 1 m grid."""
+    truth = np.array([[30.0, -15.0, 0.0, 8.0, 4.0, 0.0, 0.0, 1.0]])
+    detected = truth + np.array([0.0, 1.0, 0, 0, 0, 0, 0, -0.1])
+    grid = BEVConfig(x_min=-32.0, x_max=96.0, y_min=-32.0, y_max=32.0, resolution=2.0, label_resolution=1.0,
+                     classes=4)
+    cells = np.zeros((128, 64), dtype=bool)
+    cells[52, 42] = True  # x = -32 + 52.5, y = -32 + 42.5
+    plain = dataclasses.replace(constructed_scene(modes=False), plan=None,
+                                vehicles=np.array([[[34.0, -13.0], [34.0, -17.0], [26.0, -17.0], [26.0, -13.0]]]))
+    perceived = dataclasses.replace(plain, perception=Perception(detected.astype(np.float32), cells, grid))
+    renderer = FrameRenderer(View(-32.0, 96.0, -32.0, 32.0), CAMERAS)
+    frame = renderer.render(perceived)
+    colour_at = lambda x, y: frame[renderer.pixel((x, y))].astype(int)
+    # the detection's outline: its left side on the ground, its right side over the true vehicle; not filled
+    np.testing.assert_allclose(colour_at(30.0, -12.0), rgb(DETECTION_COLOUR), atol=40)
+    np.testing.assert_allclose(colour_at(30.0, -16.0), rgb(DETECTION_COLOUR), atol=40)
+    np.testing.assert_allclose(colour_at(30.0, -14.5), rgb(VEHICLE_COLOUR), atol=2)
+    # the vehicle cell, blended half and half over the ground; not mirrored (y) nor transposed, nor one cell off
+    overlay, alpha = 255 * np.array(BEV_VEHICLE_RGBA[:3]), BEV_VEHICLE_RGBA[3]
+    np.testing.assert_allclose(colour_at(20.5, 10.5), alpha * overlay + (1 - alpha) * OFF_ROAD_RGB, atol=3)
+    for x, y in ((20.5, -10.5), (10.5, 20.5), (21.5, 10.5), (20.5, 11.5)):
+        np.testing.assert_allclose(colour_at(x, y), OFF_ROAD_RGB, atol=2)
+    assert magenta_pixels(frame, renderer) > 50  # the outline: 24 m at 5 px per m
+
+    # the same figure redrawn without perception (a built-in policy) is the frame of a figure that never had any
+    bare = renderer.render(plain)
+    np.testing.assert_array_equal(bare, FrameRenderer(View(-32.0, 96.0, -32.0, 32.0), CAMERAS).render(plain))
+    assert magenta_pixels(bare, renderer) == 0
+    np.testing.assert_allclose(bare[renderer.pixel((20.5, 10.5))], OFF_ROAD_RGB, atol=2)
+    np.testing.assert_allclose(bare[renderer.pixel((30.0, -16.0))], rgb(VEHICLE_COLOUR), atol=2)
+
+
 def test_renderer_refuses_a_scene_of_another_layout():
     renderer = FrameRenderer(View(-32.0, 96.0, -32.0, 32.0), (3, 36, 64))
     with pytest.raises(ValueError, match=r"drawn by a renderer for"):
@@ -110,6 +165,7 @@ def test_video_has_a_frame_per_plan_and_one_of_the_end_and_shows_the_benchmarked
     assert timing_free(video.record) == timing_free(benchmarked)
     renderer = FrameRenderer(View.of_env_config(resolve_env_configs(["merge"], SHORT)["merge"]), CAMERAS)
     assert blue_pixels(frames[0], renderer) == 0  # a built-in policy has no modes
+    assert magenta_pixels(frames[0], renderer) == 0  # nor perception
     # constant velocity at 20 m/s: its plan reaches 80 m straight ahead, the ego's lane is road (grey) beside it
     np.testing.assert_allclose(frames[0][renderer.pixel((40.0, 0.0))], rgb(CHOSEN_COLOUR), atol=30)
 
@@ -118,7 +174,7 @@ def test_a_benchmark_without_cameras_is_filmed_with_the_default_rig(tmp_path):
     no_cameras = SHORT | {"cameras": None}
     (video,) = film_merge("constant-velocity", tmp_path, no_cameras)
     frames = gif_frames(video.path)
-    assert len(frames) == 7 and frames[0].shape == (715, 729, 3)  # the same layout as with the tiny rig
+    assert len(frames) == 7 and frames[0].shape == (730, 729, 3)  # the same layout as with the tiny rig
     (benchmarked,) = run_episodes(merge_tasks("constant-velocity", 1, no_cameras), no_cameras, make_policy, workers=1)
     assert dataclasses.replace(video.record, planning_latency_ms=None) == dataclasses.replace(
         benchmarked, planning_latency_ms=None)  # cameras only look: the simulation is the same
@@ -134,17 +190,39 @@ def test_video_of_a_failing_policy_ends_with_the_state_it_failed_in(policy, step
     assert len(gif_frames(video.path)) == video.frames == steps + 1  # the plans it made, then where it stopped
 
 
-def test_checkpoint_policy_exposes_the_modes_its_plan_came_from(tiny_checkpoint, merge_env):
+def test_checkpoint_policy_exposes_the_modes_and_the_perception_its_plan_came_from(tiny_checkpoint, merge_env):
     policy = make_policy(f"checkpoint:{tiny_checkpoint}")
     env, observation = merge_env
+    batch = {k: torch.as_tensor(np.asarray(observation[k]))[None] for k in policy.keys}
+    with torch.no_grad():  # the random model classes no cell vehicle: shift its vehicle logit so that half are
+        logits = policy.model(batch)["bev_logits"][0]
+        others = logits[[c for c in range(len(BEV_CLASSES)) if c != VEHICLE]].amax(0)
+        policy.model.bev_head.mlp[-1].bias[VEHICLE] += (others - logits[VEHICLE]).median()
+        expected = policy.model(batch)
+    forwards = []
+    hook = policy.model.register_forward_hook(lambda *_: forwards.append(1))
     policy.reset(env.unwrapped)
-    assert policy.last_modes is None
+    assert policy.last_modes is None and policy.last_perception is None
     plan = policy.act(observation, env.unwrapped)
+    hook.remove()
+    assert len(forwards) == 1  # modes and perception come from the forward pass the plan came from
     modes = policy.last_modes
     assert modes.plans.shape == (20, 8, 3) and modes.plans.dtype == np.float32
     np.testing.assert_allclose(plan, modes.plans[modes.chosen], atol=1e-6)  # pretrain: no refinement
+    perception = policy.last_perception
+    boxes = expected["agent_boxes"][0].numpy()
+    detected = boxes[:, 7] > 0.5
+    assert 0 < detected.sum() < len(boxes)
+    np.testing.assert_allclose(perception.boxes, boxes[detected], atol=1e-5)
+    np.testing.assert_array_equal(perception.vehicle_cells, expected["bev_logits"][0].argmax(0).numpy() == VEHICLE)
+    assert perception.vehicle_cells.shape == (128, 64) and 0.3 < perception.vehicle_cells.mean() < 0.7
+    assert perception.grid == policy.model.cfg.bev
     policy.reset(env.unwrapped)
-    assert policy.last_modes is None  # a new episode has planned nothing yet
+    assert policy.last_modes is None and policy.last_perception is None  # a new episode has planned nothing yet
+    # PPO's actor does not keep the perception (it would fill every collected frame): its policy has none
+    ppo_policy = ActorPolicy(make_actor(policy.model))
+    ppo_policy.act(observation, env.unwrapped)
+    assert ppo_policy.last_modes is not None and ppo_policy.last_perception is None
 
 
 def test_checkpoint_video_draws_its_modes(tiny_checkpoint, tmp_path):
@@ -155,7 +233,9 @@ def test_checkpoint_video_draws_its_modes(tiny_checkpoint, tmp_path):
     assert len(frames) == video.record.steps + 1
     renderer = FrameRenderer(View.of_env_config(resolve_env_configs(["merge"], overrides)["merge"]), CAMERAS)
     assert blue_pixels(frames[0], renderer) > 100  # 20 modes of 4 s each
+    assert magenta_pixels(frames[0], renderer) > 0  # the random model's detections: small boxes near the ego
     assert blue_pixels(frames[-1], renderer) == 0  # the end state has no plan
+    assert magenta_pixels(frames[-1], renderer) == 0  # nor perception
 
 
 # ------------------------------------------------------------------ plots

@@ -56,6 +56,7 @@ def load_agents_mlp_config(config: str | Path | dict | AgentsMLPConfig) -> Agent
 
 class AgentsMLP(nn.Module):
     planner: ClassVar[str] = "agents_mlp"
+    perception_keys: ClassVar[tuple[str, ...]] = ()  # it perceives nothing: it reads the true agents
 
     def __init__(self, config: AgentsMLPConfig, anchors: torch.Tensor):
         super().__init__()

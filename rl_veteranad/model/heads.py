@@ -10,6 +10,8 @@ from torch import nn
 
 from rl_veteranad.model.config import BOX_FIELDS, VeteranADConfig
 
+DETECTION_THRESHOLD = 0.5  # a query whose validity probability exceeds it is a detected agent
+
 
 class MLP(nn.Sequential):
     """Linear layers of the given widths with ``activation`` between them (none after the last): every MLP of the

@@ -5,8 +5,10 @@ is VeteranAD's (configs/model/tiny.yaml, paper.yaml).  A checkpoint records its 
 key ``planner``; one without it (written before AgentsMLP existed, or by rl_veteranad.pretrain) holds VeteranAD.
 
 Every planner has ``planner`` (its name), ``config`` (plain data), ``cfg.channels`` (C of its features),
-``anchors`` (M, T, 3), ``observation_shapes`` (observation key -> shape of one observation) and a forward
-returning ``scores``, ``trajectories``, ``features`` and ``scene_feature`` (policies/veteranad_actor.py).
+``anchors`` (M, T, 3), ``observation_shapes`` (observation key -> shape of one observation), a forward
+returning ``scores``, ``trajectories``, ``features`` and ``scene_feature`` (policies/veteranad_actor.py), and
+``perception_keys``, the further outputs of that forward that show what it perceived (VeteranAD's agent_boxes
+and bev_logits; none for AgentsMLP).
 """
 
 from __future__ import annotations

@@ -32,6 +32,8 @@ class ModelInputError(ValueError):
 
 class VeteranAD(nn.Module):
     planner: ClassVar[str] = "veteranad"  # its name in checkpoints and model configs (rl_veteranad/model/planners.py)
+    # the outputs that show what it perceived, kept for a driving policy's pictures (policies.checkpoint_policy)
+    perception_keys: ClassVar[tuple[str, ...]] = ("agent_boxes", "bev_logits")
 
     def __init__(self, config: VeteranADConfig, anchors: torch.Tensor):
         super().__init__()
