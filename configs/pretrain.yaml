@@ -7,7 +7,7 @@ data:                         # rl_veteranad/data/: collection into memory-mappe
   root: data/demos            # dataset directory; one dataset per env config (another config is refused)
   expert: pdm-closed          # the demonstrator, a built-in policy
   scenarios: [highway, merge, roundabout, intersection]
-  train_seeds: 24             # episodes per scenario, the first seeds of the train split
+  train_seeds: 40             # episodes per scenario, the first seeds of the train split
   val_seeds: 4                # episodes per scenario, the first seeds of the val split
   shard_size: 4               # episodes per shard (one worker task, held in memory: ~135 KB a frame)
   workers: 2                  # collection worker processes; 1 runs in-process
@@ -19,9 +19,10 @@ anchors:                      # rl_veteranad/anchors.py: K-means over the train 
   n_init: 10                  # KMeans restarts; the best inertia wins
 
 training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, batch 32, 16 epochs (on GPUs)
-  epochs: 8
+  epochs: 6
   batch_size: 16
-  lr: 2.0e-4                  # AdamW, cosine-annealed to 0 over the run
+  lr: 2.0e-3                  # AdamW, cosine-annealed to 0 over the run after the warmup (README: perception)
+  warmup_steps: 100           # optimizer steps of linear warmup from 0
   weight_decay: 1.0e-4
   grad_clip: 1.0              # max gradient norm
   seed: 0                     # model init and the per-epoch shuffles

@@ -40,7 +40,7 @@ class Recipe:
 RECIPES = {
     "full": Recipe(
         root="runs/demo",
-        pretrain=["training.epochs=4"],  # configs/pretrain.yaml's 24 + 4 expert episodes per scenario
+        pretrain=["data.train_seeds=24", "training.epochs=4"],  # 24 + 4 expert episodes per scenario
         ppo=["iterations=8", "eval.every=4"],  # 8 x 1024 env steps
         evaluate=["--episodes", "5"],
         minutes=20,

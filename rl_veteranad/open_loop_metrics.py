@@ -11,7 +11,10 @@ can be accumulated batch by batch (``OpenLoopAccumulator``):
   true positive when Hungarian matching pairs it with a real agent within
   ``DETECTION_RADIUS``; the true positives' position and heading errors;
 - LSS depth AbsRel per feature cell against the rendered depth;
-- the perception metrics also per distance band from the ego (``DISTANCE_BANDS``).
+- the perception metrics also per distance band from the ego (``DISTANCE_BANDS``), counting only what a camera
+  sees: the BEV cells, boxes and depth cells whose ground point projects into one of the images (what lies
+  behind the ego or beside the rig's field of view cannot be asked of a camera-only model; the whole-grid
+  figures count it).
 
 The open-loop benchmark (``python -m envs.evaluate --mode open-loop``, the navtest analogue) lives here too:
 ``open_loop_test_set`` makes (once) and reopens the stored expert drives of the test seeds, a
@@ -39,6 +42,7 @@ from rl_veteranad.data import DatasetError, collect, load_dataset
 from rl_veteranad.model.config import VeteranADConfig
 from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
+from rl_veteranad.model.geometry import camera_projection, project_to_cameras
 from rl_veteranad.model.veteranad import VeteranAD
 
 DETECTION_RADIUS = 2.0  # [m]
@@ -85,11 +89,24 @@ def bev_confusion(logits: torch.Tensor, labels: torch.Tensor, where: torch.Tenso
     return (pred & true).flatten(1).sum(1).cpu(), (pred | true).flatten(1).sum(1).cpu()
 
 
-def bev_cell_distance(bev) -> torch.Tensor:
-    """(X_label, Y_label) distance [m] of each BEV label cell's centre from the ego (the model's ``bev`` config)."""
+def bev_cell_centres(bev) -> torch.Tensor:
+    """(X_label, Y_label, 2) ego x, y [m] of each BEV label cell's centre (the model's ``bev`` config)."""
     x = bev.x_min + (torch.arange(round((bev.x_max - bev.x_min) / bev.label_resolution)) + 0.5) * bev.label_resolution
     y = bev.y_min + (torch.arange(round((bev.y_max - bev.y_min) / bev.label_resolution)) + 0.5) * bev.label_resolution
-    return torch.hypot(x[:, None], y[None, :])
+    return torch.stack(torch.meshgrid(x, y, indexing="ij"), dim=-1)
+
+
+def bev_cell_distance(bev) -> torch.Tensor:
+    """(X_label, Y_label) distance [m] of each BEV label cell's centre from the ego."""
+    return bev_cell_centres(bev).norm(dim=-1)
+
+
+def seen_by_cameras(xy: torch.Tensor, batch, image_hw: tuple[int, int]) -> torch.Tensor:
+    """(B, S) whether the ground point (x, y, 0) of each of the ego-frame positions xy (B, S, 2) projects into
+    one of the sample's camera images (its camera_intrinsics and camera_to_ego)."""
+    ego_to_pixel = camera_projection(batch["camera_intrinsics"].float(), batch["camera_to_ego"].float())
+    points = torch.cat([xy.float(), torch.zeros_like(xy[..., :1], dtype=torch.float32)], dim=-1)
+    return project_to_cameras(points, ego_to_pixel.to(points.device), image_hw)[1].any(dim=1)
 
 
 def detections(boxes: torch.Tensor, agent_boxes: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -114,7 +131,8 @@ class OpenLoopAccumulator:
 
     Planning: L2 of the best-scored mode at 1-4 s, minADE.  Perception, over the whole grid and per distance band
     (``DISTANCE_BANDS``, suffix ``_0-20m`` etc.; a box by its centre's distance from the ego, a BEV cell by its
-    centre's, a depth cell by its true depth): BEV IoU per class, detection precision and recall at
+    centre's, a depth cell by its true depth; boxes and cells only where a camera sees their ground point, so the
+    batches need the rig's camera_intrinsics and camera_to_ego): BEV IoU per class, detection precision and recall at
     DETECTION_RADIUS, the matched boxes' position and heading errors, and, with the model's config and depth labels
     in the batches, the depth AbsRel of LSS's expected depth per feature cell (mean |d_pred - d| / d over the cells
     whose nearest surface lies within the depth bins).  Without the model's config: the whole-grid BEV and
@@ -124,6 +142,7 @@ class OpenLoopAccumulator:
     def __init__(self, config: VeteranADConfig | None = None):
         self.config = config
         self.cell_masks = band_masks(bev_cell_distance(config.bev)) if config is not None else {}
+        self.image_hw = (config.cameras.height, config.cameras.width) if config is not None else None
         self.frames = 0
         self.sums: dict[str, float] = {}
         self.counts: dict[str, float] = {}  # numerators and denominators of the ratio metrics, by name
@@ -138,9 +157,13 @@ class OpenLoopAccumulator:
         plan = chosen_plan(output["trajectories"], output["scores"])
         for name, value in {**l2_at_horizons(plan, future), "min_ade": min_ade(output["trajectories"], future)}.items():
             self.sums[name] = self.sums.get(name, 0.0) + float(value)
+        if self.config is not None:
+            centres = bev_cell_centres(self.config.bev)
+            seen = seen_by_cameras(centres.flatten(0, 1).expand(len(future), -1, -1), batch,
+                                   self.image_hw).view(len(future), *centres.shape[:2])
         for band, where in {"": None, **self.cell_masks}.items():
             inter, union = bev_confusion(output["bev_logits"], batch["bev_semantics"],
-                                         None if where is None else where.to(output["bev_logits"].device))
+                                         None if where is None else (where & seen).to(output["bev_logits"].device))
             self.intersection[band] += inter
             self.union[band] += union
         self.add_detections(output, batch)
@@ -153,10 +176,15 @@ class OpenLoopAccumulator:
         self.frames += len(future)
 
     def add_detections(self, output: dict, batch) -> None:
-        bands = {"": (0.0, np.inf), **(DISTANCE_BANDS if self.config is not None else {})}
-        for pred, target, pairs in detections(output["agent_boxes"], batch["agent_boxes"]):
+        bands = {"": (-np.inf, np.inf), **(DISTANCE_BANDS if self.config is not None else {})}
+        for b, (pred, target, pairs) in enumerate(detections(output["agent_boxes"], batch["agent_boxes"])):
             pred_distance = np.linalg.norm(pred[:, :2], axis=1)
             real_distance = np.linalg.norm(target[:, :2], axis=1)
+            if self.config is not None:  # the bands count the boxes a camera sees: an unseen one is in none of them
+                sample = {k: batch[k][b:b + 1] for k in ("camera_intrinsics", "camera_to_ego")}
+                for box_set, distance in ((pred, pred_distance), (target, real_distance)):
+                    seen = seen_by_cameras(torch.as_tensor(box_set[None, :, :2]), sample, self.image_hw)[0]
+                    distance[~seen.numpy()] = -1.0
             matched_pred, matched_real = pred[pairs[:, 0]], target[pairs[:, 1]]
             position_error = np.linalg.norm(matched_pred[:, :2] - matched_real[:, :2], axis=1)
             heading_error = np.abs(np.remainder(matched_pred[:, 2] - matched_real[:, 2] + np.pi, 2 * np.pi) - np.pi)

@@ -8,9 +8,9 @@ Three stages, each reusing what exists: collection (resumable shards,
 ``rl_veteranad.data``), anchors (``rl_veteranad.anchors``, refitted only when the
 data changed), training: AdamW on the four losses of the paper's "End-to-end
 learning" (BEV cross-entropy, agent L1 + BCE with Hungarian matching, planning
-L1 on the closest mode, focal classification) plus LSS's depth against the
-rendered depth, a cosine learning-rate schedule, validation with the open-loop
-metrics every epoch (perception also per distance band), ``last.pt`` and ``best.pt``
+L1 on the closest mode, the mode classification) plus LSS's depth against the
+rendered depth, a linear warmup then a cosine learning-rate schedule, validation with the
+open-loop metrics every epoch (perception also per distance band), ``last.pt`` and ``best.pt``
 (lowest val average L2) written atomically.  Ctrl-C saves ``last.pt`` at the
 current batch and exits; ``--resume`` continues the same schedule from there
 (each epoch's shuffle is seeded by the epoch, so a resumed epoch sees the same
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 
@@ -50,6 +51,17 @@ def targets(batch) -> dict[str, torch.Tensor]:
     # the imitation target is what the expert drove, not what it planned
     return {"bev_semantics": batch["bev_semantics"], "agent_boxes": batch["agent_boxes"],
             "expert_plan": batch["future_plan"], **({"depth": batch["depth"]} if "depth" in batch.keys() else {})}
+
+
+def warmup_cosine(warmup_steps: int, total_steps: int):
+    """The learning-rate factor after optimizer step s: linear from 1 / warmup_steps to 1 over the warmup (a
+    high learning rate from random weights diverges), then a cosine from 1 to 0 at total_steps."""
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        progress = min((step - warmup_steps) / max(total_steps - warmup_steps, 1), 1.0)
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
+    return factor
 
 
 def resolve_device(name: str, parser) -> torch.device:
@@ -116,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     model = VeteranAD(model_cfg, anchors).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     steps_per_epoch = max(len(train_set) // train_cfg.batch_size, 1)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=train_cfg.epochs * steps_per_epoch)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, warmup_cosine(train_cfg.warmup_steps, train_cfg.epochs * steps_per_epoch))
     epoch, batch_in_epoch, global_step, best = 0, 0, 0, float("inf")
     if args.resume:
         checkpoint = load_checkpoint(run.last, kind="pretrain")

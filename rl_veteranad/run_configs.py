@@ -64,17 +64,19 @@ class AnchorsConfig:
 class TrainingConfig:
     epochs: int
     batch_size: int
-    lr: float                      # AdamW, cosine-annealed to 0
+    lr: float                      # AdamW, cosine-annealed to 0 after the warmup
     weight_decay: float
     grad_clip: float               # max gradient norm
     seed: int
     threads: int                   # torch CPU threads
     device: str                    # auto | cpu | cuda[:N]
     log_every: int                 # optimizer steps between training-loss log lines
+    warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
 
     def __post_init__(self):
         _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
                         "training.threads": self.threads, "training.log_every": self.log_every})
+        _at_least(0, **{"training.warmup_steps": self.warmup_steps})
         if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
             raise ConfigError(f"training.device must be auto, cpu or cuda[:N], got {self.device!r}")
 

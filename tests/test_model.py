@@ -6,6 +6,7 @@ Inputs are synthetic but have the env's real shapes and the tiny rig's real cali
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -20,9 +21,10 @@ from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, ve
 from rl_veteranad.model.encoder import ImageToBEV
 from rl_veteranad.model.heads import MLP
 from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, depth_targets, displacement,
+                                       heatmap_loss, heatmap_targets,
                                        expected_depth, focal_loss, match_agents, mode_ade)
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
-from rl_veteranad.model.perception import camera_projection, project_to_cameras
+from rl_veteranad.model.geometry import camera_projection, project_to_cameras
 
 
 # ------------------------------------------------------------------ helpers
@@ -194,6 +196,34 @@ def test_lss_splat_puts_a_pixel_at_known_depth_on_the_calibrated_cell():
     torch.testing.assert_close(mixed, torch.stack([bev, moved]))
 
 
+def test_the_cell_sample_weights_each_cells_context_by_the_depth_probability_at_its_distance():
+    cfg = tiny_config()
+    cfg["lss"].update(pooling="sample", depth_bins=48, depth_min=2.0, depth_max=92.0, depth_spacing="linear",
+                      sample_heights=[0.0, 0.5, 1.0, 1.5])
+    cfg = load_model_config(cfg)
+    lss = ImageToBEV(cfg)
+    N, h, w, D, C = 3, 9, 16, 48, cfg.lss.context_channels
+    K, E = torch.from_numpy(RIG.intrinsics())[None], torch.from_numpy(RIG.camera_to_ego())[None]
+    # the front camera (level, 0.5 m ahead of the ego centre) is sure that everything lies 21.15 m away (bin 10 of
+    # 2 + k 90 / 47 m) and sees the same context everywhere; the side cameras see nothing
+    depth_probs = torch.zeros(1, N, D, h, w)
+    depth_probs[0, 1, 10] = 1.0
+    context = torch.zeros(1, N, C, h, w)
+    context[0, 1] = torch.arange(1.0, C + 1)[:, None, None]
+    bev = lss.sample(depth_probs, context, K, E, RIG.image_shape[-2:])[0]
+    assert bev.shape == (C, 64, 32)
+    # along the ego's axis (cells y 0 - 2 m): a level camera's depth of a column point is x - 0.5 m at every
+    # height, so only the cells centred at x = 21 m (20.5 m deep, 0.66 of a bin from bin 10's centre away from
+    # bin 9) and 23 m (22.5 m: 0.30) hold features, from all four heights
+    axis = bev[:, :, 16]
+    assert (axis.abs().sum(0) > 0).nonzero().flatten().tolist() == [26, 27]
+    step = 90 / 47
+    for cell, depth in ((26, 20.5), (27, 22.5)):
+        weight = 1 - abs((depth - 2) / step - 10)
+        torch.testing.assert_close(axis[:, cell], 4 * weight * torch.arange(1.0, C + 1), rtol=1e-4, atol=1e-4)
+    assert bev[:, :16].abs().sum() == 0  # nothing behind the ego
+
+
 def test_guiding_points_project_where_the_env_camera_sees_them():
     points = np.array([[20.0, 0.0, 0.75], [12.0, 9.0, 0.75], [10.0, -10.0, 0.0], [-5.0, 0.0, 0.75]])
     pixels, visible = RIG.project(points)
@@ -251,7 +281,7 @@ def test_winner_takes_all_trains_the_closest_mode_only():
     torch.testing.assert_close(losses["reg"], torch.tensor(0.1))
     grad, = torch.autograd.grad(losses["reg"], out["trajectories"])
     assert grad[:, 7].abs().sum() > 0 and grad[:, :7].abs().sum() == 0 and grad[:, 8:].abs().sum() == 0
-    assert set(losses) == {"bev", "agent", "reg", "cls", "depth", "total"}
+    assert set(losses) == {"bev", "agent", "reg", "cls", "heatmap", "depth", "total"}
 
 
 def test_the_classification_loss_is_the_papers_focal_loss_or_a_softmax_over_the_modes():
@@ -270,7 +300,8 @@ def test_the_classification_loss_is_the_papers_focal_loss_or_a_softmax_over_the_
 
 
 def test_depth_targets_take_each_cells_nearest_surface_and_skip_sky_and_far_ground():
-    lss = load_model_config("tiny").lss  # bin centres 2, 8, ..., 92 m (6 m apart)
+    lss = dataclasses.replace(load_model_config("tiny").lss, depth_min=2.0, depth_max=92.0, depth_bins=16,
+                              depth_spacing="linear")  # bin centres 2, 8, ..., 92 m (6 m apart)
     depth = torch.full((1, 1, 16, 16), torch.inf)
     depth[..., 8:, :8] = 30.0
     depth[..., 9, 1] = 10.0  # one pixel of a nearer car in that cell: the cell is the car's
@@ -292,6 +323,20 @@ def test_depth_targets_take_each_cells_nearest_surface_and_skip_sky_and_far_grou
         depth_targets(depth, (3, 3), lss)
 
 
+def test_log_spaced_depth_bins_keep_a_constant_ratio_and_supervise_from_half_the_first_to_half_the_last_gap():
+    lss = dataclasses.replace(load_model_config("tiny").lss, depth_min=2.0, depth_max=64.0, depth_bins=6,
+                              depth_spacing="log")
+    centres = lss.depth_centres()
+    torch.testing.assert_close(centres, torch.tensor([2.0, 4.0, 8.0, 16.0, 32.0, 64.0]))
+    depth = torch.tensor([1.0, 1.2, 5.5, 80.0, 81.0])  # the bins reach from 2 - 1 to 64 + 16 m
+    nearest, valid = depth_targets(depth.view(1, 1, 1, 5), (1, 5), lss)
+    assert valid.flatten().tolist() == [True, True, True, True, False]
+    logits = torch.zeros(1, 1, 6, 1, 5, requires_grad=True)
+    depth_loss(logits, depth.view(1, 1, 1, 5), lss).backward()
+    # each supervised cell's target is its nearest centre (5.5 m -> 4 m, 80 m -> 64 m): a negative gradient there
+    assert (logits.grad[0, 0].argmin(0).flatten()[:4] == torch.tensor([0, 0, 1, 5])).all()
+
+
 def test_depth_supervision_lowers_the_depth_error_in_a_few_steps():
     model = make_model(seed=2)
     batch, targets = camera_inputs(B=2), make_targets(B=2)
@@ -301,7 +346,7 @@ def test_depth_supervision_lowers_the_depth_error_in_a_few_steps():
         metrics = OpenLoopAccumulator(model.cfg)
         with torch.no_grad():
             out = model(batch)
-        metrics.add(out, {**targets, "future_plan": targets["expert_plan"], "depth": targets["depth"]})
+        metrics.add(out, {**targets, **batch, "future_plan": targets["expert_plan"], "depth": targets["depth"]})
         return metrics.result()["depth_abs_rel"]
 
     before = abs_rel()
@@ -408,3 +453,101 @@ def test_a_config_with_base_refuses_a_misspelt_key_and_a_cycle(tmp_path):
     (tmp_path / "b.yaml").write_text(f"base: {tmp_path / 'a.yaml'}\nchannels: 16\n")
     with pytest.raises(ConfigError, match="is a cycle"):
         load_model_config(tmp_path / "a.yaml")
+
+
+# --------------------------------------------------------------- agent queries
+class FixedHeatmap(nn.Module):
+    """An agent-centre heatmap head that returns the given (1, X, Y) logits whatever the BEV tokens."""
+
+    def __init__(self, logits: torch.Tensor):
+        super().__init__()
+        self.logits = logits
+
+    def forward(self, bev_tokens: torch.Tensor) -> torch.Tensor:
+        return self.logits.flatten(1)[..., None]
+
+
+def test_heatmap_queries_start_at_the_highest_local_maxima_of_the_agent_centre_heatmap():
+    cfg = tiny_config()
+    cfg["agents"]["query_init"] = "heatmap_peaks"
+    decoder = make_model(config=cfg).agent_decoder.eval()
+    X, Y = load_model_config(cfg).bev_shape  # 2 m cells from x = -32, y = -32 m
+    heatmap = torch.full((1, X, Y), -5.0)
+    heatmap[0, 21, 16] = 3.0  # x 10 - 12 m, y 0 - 2 m: a car ...
+    heatmap[0, 22, 16] = 2.5  # ... that spills into the next cell: not a peak of its own
+    heatmap[0, 30, 10] = 1.0  # a second car at x 28 - 30, y -12 - -10 m
+    decoder.heatmap = FixedHeatmap(heatmap)
+    last = decoder.box_head.mlp[-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)  # no offsets: each box sits on its query's cell centre
+    tokens = torch.randn(1, X * Y, 64)
+    with torch.no_grad():
+        F_agent, boxes, _, logits = decoder(tokens)
+    assert torch.equal(logits, heatmap)
+    assert boxes.shape == (1, 16, 8) and F_agent.shape == (1, 16, 64)
+    assert boxes[0, 0, :2].tolist() == [11.0, 1.0] and boxes[0, 1, :2].tolist() == [29.0, -11.0]
+    assert [11.0, 1.0] not in boxes[0, 2:, :2].tolist() and [13.0, 1.0] not in boxes[0, :, :2].tolist()
+
+
+def test_the_heatmap_target_is_one_at_each_agent_centre_cell_and_the_loss_falls_as_the_heatmap_finds_it():
+    cfg = load_model_config(tiny_config())
+    agents = torch.zeros(1, 16, 8)
+    agents[0, 0] = torch.tensor([11.5, 1.0, 0.0, 4.5, 1.9, 0.0, 0.0, 1.0])  # centre cell (21, 16)
+    agents[0, 1] = torch.tensor([500.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, 1.0])  # beyond the grid: no target
+    agents[0, 2] = torch.tensor([-20.0, 5.0, 0.0, 4.5, 1.9, 0.0, 0.0, 0.0])  # not a valid row
+    target = heatmap_targets(agents, cfg)
+    assert target.shape == (1, 64, 32) and target[0, 21, 16] == 1.0 and (target == 1.0).sum() == 1
+    assert target[0, 22, 16] == pytest.approx(math.exp(-2)) and target[0, 22, 17] == pytest.approx(math.exp(-4))
+    assert target[0, 6, 18] == 0.0  # where the invalid row would be
+    right = torch.full((1, 64, 32), -6.0)
+    right[0, 21, 16] = 6.0
+    wrong = torch.full((1, 64, 32), -6.0)
+    wrong[0, 40, 5] = 6.0
+    assert heatmap_loss(right, agents, cfg) < 0.01 < heatmap_loss(wrong, agents, cfg)
+
+
+def test_a_config_without_query_init_builds_the_learned_queries_of_older_checkpoints():
+    cfg = tiny_config()
+    cfg["agents"].pop("query_init", None)
+    model = make_model(config=cfg)
+    assert model.cfg.agents.query_init == "learned" and "agent_decoder.queries" in model.state_dict()
+
+
+# ------------------------------------------------------------------ splat coverage
+def corridor_coverage(model_cfg: dict) -> dict[str, float]:
+    """Per band ahead of the ego, the share of the F_BEV cells in the corridor |y| < 8 m whose ground centre one
+    of the env's cameras sees that the splat's frustum points reach."""
+    cfg = load_model_config(model_cfg)
+    covered = ImageToBEV(cfg).covered_cells(torch.as_tensor(RIG.intrinsics()), torch.as_tensor(RIG.camera_to_ego()),
+                                            (cfg.cameras.height, cfg.cameras.width))
+    b, (X, Y) = cfg.bev, cfg.bev_shape
+    x = b.x_min + (np.arange(X) + 0.5) * b.resolution
+    y = b.y_min + (np.arange(Y) + 0.5) * b.resolution
+    xx, yy = np.meshgrid(x, y, indexing="ij")
+    _, seen = RIG.project(np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1))
+    visible = torch.as_tensor(seen.any(0).reshape(X, Y)) & torch.as_tensor(np.abs(yy) < 8)
+    return {band: float(covered[visible & torch.as_tensor((xx >= lo) & (xx < hi))].float().mean())
+            for band, (lo, hi) in {"0-20m": (0, 20), "20-40m": (20, 40)}.items()}
+
+
+def test_the_tiny_splat_reaches_every_visible_corridor_cell_within_40_m():
+    coverage = corridor_coverage(tiny_config())
+    assert min(coverage.values()) >= 0.95, coverage
+    # LSS's splat from the rays of the 9 x 16 feature grid, at 16 depth bins, leaves most of the road 20 - 40 m
+    # ahead dark
+    splat = tiny_config()
+    splat["lss"].update(pooling="splat", depth_bins=16, depth_spacing="linear")
+    assert corridor_coverage(splat)["20-40m"] < 0.5
+
+
+def test_bev_class_weights_weight_the_cross_entropy_and_a_wrong_count_is_refused():
+    cfg = tiny_config()
+    cfg["loss"]["bev_class_weights"] = [1.0, 1.0, 1.0, 3.0]
+    model = make_model(config=cfg)
+    out, targets = model(camera_inputs(B=1)), make_targets(B=1)
+    expected = F.cross_entropy(out["bev_logits"], targets["bev_semantics"].long(),
+                               weight=torch.tensor([1.0, 1.0, 1.0, 3.0]))
+    torch.testing.assert_close(veteranad_loss(out, targets, model.cfg)["bev"], expected)
+    cfg["loss"]["bev_class_weights"] = [1.0, 3.0]
+    with pytest.raises(ConfigError, match="bev_class_weights must be 4 positive numbers"):
+        load_model_config(cfg)

@@ -19,14 +19,18 @@ bev:                          # the env's label grid (configs/env/common.yaml be
 lss:                          # lift-splat image-to-BEV
   depth_min: 2.0              # [m] depth bin centres, along the optical axis
   depth_max: 92.0
-  depth_bins: 16
-  z_min: -1.0                 # [m] frustum points splatted only between these heights
+  depth_bins: 48
+  depth_spacing: log          # linear | log: 8.5 % apart, as fine in AbsRel near as far
+  z_min: -1.0                 # [m] frustum points splatted only between these heights (pooling: splat)
   z_max: 3.0
   context_channels: 32
-  blocks: 0                   # residual blocks on F_BEV after the splat
+  blocks: 0                   # residual blocks on F_BEV after the pooling
+  pooling: sample             # splat (LSS) | sample: every BEV cell reads the cameras at its column's points,
+  sample_heights: [0.0, 0.5, 1.0, 1.5]  # [m]  weighted by the depth probability there (README: perception)
 agents:
   queries: 16                 # as many as the env's agents_max rows
   blocks: 1                   # Transformer blocks over the BEV tokens
+  query_init: heatmap_peaks   # learned (DETR) | heatmap_peaks: the queries start at the peaks of an agent-centre heatmap
 planning:
   modes: 20                   # M anchored trajectories
   steps: 8                    # T poses at 0.5 s
@@ -47,6 +51,8 @@ loss:                         # paper lambda_1..4: 10 on NAVSIM, 1 on Bench2Driv
   focal_gamma: 2.0
   lambda_depth: 1.0           # LSS depth distribution vs the rendered depth (BEVDepth); 0: off (ablation)
   classification: cross_entropy  # L_cls on S_f: cross_entropy (softmax over the M modes) | focal (sigmoid, the paper)
+  lambda_heatmap: 1.0         # the agent-centre heatmap (CenterNet focal loss) of query_init heatmap_peaks
+  bev_class_weights: [1.0, 1.0, 1.0, 3.0]  # L_BEV per class: background, drivable, marking, vehicle (<1 % of cells)
 channels: 64                  # C
 heads: 4
 ffn_channels: 128

@@ -2,13 +2,15 @@
 
 Every field must be given in the YAML, so a config file is the whole description
 of a model and a checkpoint's ``config`` rebuilds it.  The one default is a
-field added later (``loss.lambda_depth``): its default is what a checkpoint
+field added later (``loss.lambda_depth``, ``loss.classification``, ``lss.depth_spacing``,
+``lss.pooling``, ``lss.sample_heights``, ``agents.query_init``, ``loss.lambda_heatmap``, ``loss.bev_class_weights``): its default is what a checkpoint
 written before the field existed was trained with.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -64,9 +66,31 @@ class LSSConfig:
     z_max: float
     context_channels: int
     blocks: int  # residual blocks on F_BEV after the splat
+    # bin centres evenly spaced in depth, or in log depth (a constant relative step: as fine near as far in
+    # AbsRel); the default is what checkpoints written before the choice existed were built with
+    depth_spacing: Literal["linear", "log"] = "linear"
+    # how the lifted features (depth distribution x context) reach F_BEV: LSS's splat of every frustum point into
+    # the cell it falls in, or the cells' own sample: each cell's column, at sample_heights above the ground,
+    # projected into the cameras, the context read there bilinearly and weighted by the depth distribution's
+    # probability at that point's depth (LSS evaluated at the cells instead of at the pixels, as FB-BEV's
+    # depth-aware backward projection: every cell a camera sees gets features)
+    pooling: Literal["splat", "sample"] = "splat"
+    sample_heights: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)  # [m] above the ground, for pooling: sample
+
+    def depth_index(self, depth: torch.Tensor) -> torch.Tensor:
+        """Depths [m] -> their position on the bin axis: 0 at the first centre, 1 at the second, ... (linear in
+        depth or in log depth between centres, as the spacing)."""
+        if self.depth_bins == 1:
+            return torch.zeros_like(depth)
+        if self.depth_spacing == "log":
+            step = math.log(self.depth_max / self.depth_min) / (self.depth_bins - 1)
+            return torch.log(depth.clamp(min=1e-3) / self.depth_min) / step
+        return (depth - self.depth_min) / ((self.depth_max - self.depth_min) / (self.depth_bins - 1))
 
     def depth_centres(self) -> torch.Tensor:
-        """(depth_bins,) the depth bin centres [m], evenly spaced from depth_min to depth_max."""
+        """(depth_bins,) the depth bin centres [m] from depth_min to depth_max, ``depth_spacing`` apart."""
+        if self.depth_spacing == "log":
+            return torch.logspace(math.log10(self.depth_min), math.log10(self.depth_max), self.depth_bins)
         return torch.linspace(self.depth_min, self.depth_max, self.depth_bins)
 
 
@@ -76,6 +100,10 @@ class AgentsConfig:
 
     queries: int
     blocks: int
+    # where the queries start: learned embeddings (DETR), or the F_BEV cells at the highest peaks of an agent-centre
+    # heatmap, each box an offset from its cell (CenterPoint's heatmap, TransFusion's query initialization); the
+    # default is what checkpoints written before the choice existed were built with
+    query_init: Literal["learned", "heatmap_peaks"] = "learned"
 
 
 @dataclass(frozen=True)
@@ -110,6 +138,12 @@ class LossConfig:
     # L_cls: the paper's sigmoid focal loss on S_f, or a softmax cross-entropy over the M modes (the closest mode
     # the class); the default is what checkpoints written before the choice existed were trained with
     classification: Literal["focal", "cross_entropy"] = "focal"
+    # the agent-centre heatmap of agents.query_init heatmap_peaks: CenterNet's penalty-reduced focal loss against a
+    # Gaussian around each agent's centre cell (0 where the queries are learned)
+    lambda_heatmap: float = 0.0
+    # L_BEV's cross-entropy weight of each class (bev.classes of them): vehicles are under 1 % of the cells, and
+    # unweighted they are never predicted; empty: all 1, as checkpoints written before the weights existed
+    bev_class_weights: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -153,6 +187,10 @@ class VeteranADConfig:
                 if hi <= lo or abs(cells - round(cells)) > 1e-6:
                     raise ConfigError(f"bev {axis} extent [{lo}, {hi}] must be a positive whole number of "
                                       f"bev.{key} = {res} m cells")
+        weights = self.loss.bev_class_weights
+        if weights and (len(weights) != bev.classes or min(weights) <= 0):
+            raise ConfigError(f"loss.bev_class_weights must be {bev.classes} positive numbers (one per bev class) "
+                              f"or empty, got {list(weights)}")
         factor = bev.resolution / bev.label_resolution
         if factor < 1 or abs(factor - round(factor)) > 1e-6:
             raise ConfigError(f"bev.resolution ({bev.resolution} m) must be a whole multiple of bev.label_resolution "
@@ -163,6 +201,11 @@ class VeteranADConfig:
         """(X, Y) cells of F_BEV; the first axis runs along ego x, as the bev_semantics label."""
         b = self.bev
         return round((b.x_max - b.x_min) / b.resolution), round((b.y_max - b.y_min) / b.resolution)
+
+    @property
+    def feature_stride(self) -> int:
+        """Image pixels per F_img cell: the stem's 4, then 2 per stage after the first, up to the second-to-last."""
+        return 4 * 2 ** (self.encoder.num_stages - 2)
 
     @property
     def label_shape(self) -> tuple[int, int]:

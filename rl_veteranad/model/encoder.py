@@ -12,14 +12,18 @@ ratio differ from 1 before any update).  Nothing is pretrained (no torchvision).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from rl_veteranad.model.config import VeteranADConfig
-from rl_veteranad.model.heads import BoxHead
+from rl_veteranad.model.geometry import camera_projection, pixel_rays, project_to_cameras, project_with_depth
+from rl_veteranad.model.heads import MLP, BoxHead
 
 STAGE_BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
+HEATMAP_PRIOR_LOGIT = -math.log((1 - 0.1) / 0.1)  # CenterNet's start: every cell an agent centre with p = 0.1
 
 
 def norm(channels: int) -> nn.GroupNorm:
@@ -77,36 +81,23 @@ class ImageEncoder(nn.Module):
         return F_img.unflatten(0, (B, N))
 
 
-def pixel_rays(intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, h: int, w: int, image_hw: tuple[int, int]
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rays through the centres of an (h, w) feature grid laid over (H, W) images.
-
-    intrinsics (..., 3, 3), camera_to_ego (..., 4, 4) -> camera origins (..., 3) and ray directions
-    (..., h, w, 3) in the ego frame, scaled so that a ray reaches depth d (along the optical axis) at
-    origin + d * ray.  Pixel centres follow OpenCV: feature cell (i, j) covers image pixels whose
-    centre is at u = (j + 0.5) W / w - 0.5, v = (i + 0.5) H / h - 0.5.
-    """
-    H, W = image_hw
-    device, dtype = intrinsics.device, intrinsics.dtype
-    v = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (H / h) - 0.5
-    u = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (W / w) - 0.5
-    uv1 = torch.stack([*torch.meshgrid(u, v, indexing="xy"), torch.ones(h, w, device=device, dtype=dtype)], -1)
-    rays_cam = uv1 @ torch.linalg.inv(intrinsics).unsqueeze(-3).transpose(-1, -2)  # (..., h, w, 3), z_cam = 1
-    rotation = camera_to_ego[..., :3, :3].unsqueeze(-3)
-    return camera_to_ego[..., :3, 3], rays_cam @ rotation.transpose(-1, -2)
-
-
 class ImageToBEV(nn.Module):
     """Lift-Splat-Shoot: a depth distribution per pixel times its context feature, summed into BEV cells.
 
     Which BEV cell each (camera, depth bin, pixel) frustum point falls into depends only on the
     calibration, so it is computed once per rig and cached, keyed by the calibration tensors.
+
+    ``lss.pooling: sample`` pools the other way round (FB-BEV's depth-aware backward projection): each BEV
+    cell's column, at ``lss.sample_heights``, is projected into the cameras, and the context there is summed,
+    weighted by the depth distribution's probability at the point's depth.  The splat's frustum points thin out
+    with distance (9 x 16 feature rays per camera leave two thirds of the road 20-40 m ahead without a single
+    point); the sample reaches every cell a camera sees, at a fraction of the splat's cost.
     """
 
     def __init__(self, config: VeteranADConfig):
         super().__init__()
         lss, bev = config.lss, config.bev
-        self.bev, self.lss = bev, lss
+        self.bev, self.lss, self.stride = bev, lss, config.feature_stride
         self.X, self.Y = config.bev_shape
         self.D, self.C_ctx = lss.depth_bins, lss.context_channels
         self.register_buffer("depths", lss.depth_centres(), persistent=False)
@@ -118,17 +109,54 @@ class ImageToBEV(nn.Module):
         # attentions that read F_BEV as a set of tokens need to know where each token lies
         self.bev_pos = nn.Parameter(torch.randn(config.channels, self.X, self.Y) * 0.02)
         self._cache: tuple | None = None
+        if lss.pooling == "sample":
+            x = bev.x_min + (torch.arange(self.X) + 0.5) * bev.resolution
+            y = bev.y_min + (torch.arange(self.Y) + 0.5) * bev.resolution
+            z = torch.tensor(lss.sample_heights, dtype=torch.float32)
+            self.register_buffer("column_points", torch.stack(torch.meshgrid(x, y, z, indexing="ij"), -1).flatten(0, 2),
+                                 persistent=False)  # (X Y Z, 3) ego points, cell by cell
 
     def forward(self, F_img: torch.Tensor, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor,
                 image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """F_img (B, N, C, h, w) -> F_BEV (B, C, X, Y) (X runs along ego x, Y along ego y) and the depth logits
         (B, N, D, h, w) over the bin centres ``depths`` (what the depth loss supervises)."""
-        out = self.depth_net(F_img.flatten(0, 1)).unflatten(0, F_img.shape[:2])
-        depth_logits = out[:, :, : self.D]
-        context = out[:, :, self.D:]
-        F_BEV = self.bev_encoder(self.splat(depth_logits.softmax(dim=2), context, intrinsics, camera_to_ego,
-                                            image_hw)) + self.bev_pos
-        return F_BEV, depth_logits
+        out = self.depth_net(F_img.flatten(0, 1))
+        views = F_img.shape[:2]  # (B, N)
+        depth, context = out[:, : self.D].softmax(dim=1).unflatten(0, views), out[:, self.D:].unflatten(0, views)
+        pool = self.sample if self.lss.pooling == "sample" else self.splat
+        F_BEV = self.bev_encoder(pool(depth, context, intrinsics, camera_to_ego, image_hw)) + self.bev_pos
+        return F_BEV, out[:, : self.D].unflatten(0, views)
+
+    def sample(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor,
+               camera_to_ego: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+        """depth (B, N, D, h, w) probabilities, context (B, N, C_ctx, h, w) -> (B, C_ctx, X, Y): per cell, the sum
+        over its column's points and the cameras that see them of p(the point's depth | its pixel) x context."""
+        B, N, D, h, w = depth.shape
+        S = self.column_points.shape[0]
+        grid, z, visible = project_with_depth(self.column_points.expand(B, -1, -1),
+                                              camera_projection(intrinsics, camera_to_ego), image_hw)
+        # the depth axis as grid_sample's third coordinate (align_corners=False: bin k's centre at (k + 0.5) / D):
+        # trilinear in the depth x pixel volume reads 8 values per point, not all D bins
+        bin_axis = (self.lss.depth_index(z) + 0.5) / D * 2 - 1
+        volume_grid = torch.cat([grid, bin_axis[..., None]], dim=-1).view(B * N, S, 1, 1, 3)
+        probability = F.grid_sample(depth.flatten(0, 1)[:, None], volume_grid, align_corners=False).view(B, N, 1, S)
+        features = F.grid_sample(context.flatten(0, 1), grid.reshape(B * N, S, 1, 2), align_corners=False)
+        weighted = features.view(B, N, -1, S) * probability * visible[:, :, None].to(features.dtype)
+        return weighted.sum(1).view(B, -1, self.X, self.Y, len(self.lss.sample_heights)).sum(-1)
+
+    def covered_cells(self, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, image_hw: tuple[int, int]
+                      ) -> torch.Tensor:
+        """(X, Y) bool: the F_BEV cells that at least one frustum point of the rig (N, 3, 3), (N, 4, 4) falls into,
+        the cells that can receive image features at all."""
+        if self.lss.pooling == "sample":
+            _, visible = project_to_cameras(self.column_points[None], camera_projection(intrinsics, camera_to_ego)[None],
+                                            image_hw)
+            return visible[0].any(0).view(self.X, self.Y, -1).any(-1)
+        cells = self._frustum_cells(intrinsics, camera_to_ego, image_hw[0] // self.stride,
+                                    image_hw[1] // self.stride, image_hw)
+        hit = torch.zeros(self.X * self.Y + 1, dtype=torch.bool, device=cells.device)
+        hit[cells.flatten()] = True
+        return hit[:-1].view(self.X, self.Y)
 
     def splat(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor,
               camera_to_ego: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
@@ -170,21 +198,49 @@ class ImageToBEV(nn.Module):
 
 
 class AgentDecoder(nn.Module):
-    """Agent queries attend to the BEV tokens through Transformer blocks -> F_agent, decoded into boxes."""
+    """Agent queries attend to the BEV tokens through Transformer blocks -> F_agent, decoded into boxes.
+
+    ``agents.query_init``: the queries are learned embeddings (DETR), or the BEV tokens at the ``queries`` highest
+    local maxima (3x3) of an agent-centre heatmap read from every BEV token (CenterPoint), each box an offset from
+    its cell (TransFusion): a query starts where an agent probably is instead of having to find it through
+    attention alone, and the heatmap learns from a dense per-cell target instead of from the matched queries only.
+    """
 
     def __init__(self, config: VeteranADConfig):
         super().__init__()
-        self.queries = nn.Parameter(torch.randn(config.agents.queries, config.channels))  # N(0, 1) as nn.Embedding
+        self.num_queries = config.agents.queries
+        self.from_heatmap = config.agents.query_init == "heatmap_peaks"
+        if self.from_heatmap:
+            self.bev_shape = config.bev_shape
+            self.heatmap = MLP(config.channels, config.channels, 1)
+            nn.init.constant_(self.heatmap[-1].bias, HEATMAP_PRIOR_LOGIT)
+            bev, (X, Y) = config.bev, config.bev_shape
+            x = bev.x_min + (torch.arange(X) + 0.5) * bev.resolution
+            y = bev.y_min + (torch.arange(Y) + 0.5) * bev.resolution
+            self.register_buffer("cell_xy", torch.stack(torch.meshgrid(x, y, indexing="ij"), -1).flatten(0, 1),
+                                 persistent=False)  # (X Y, 2), in bev_tokens' order
+        else:
+            self.queries = nn.Parameter(torch.randn(config.agents.queries, config.channels))  # N(0, 1) as nn.Embedding
         # dropout 0: PPO needs a deterministic policy given its weights
         self.blocks = nn.ModuleList([
             nn.TransformerDecoderLayer(config.channels, config.heads, config.ffn_channels, dropout=0.0,
                                        batch_first=True) for _ in range(config.agents.blocks)])
         self.box_head = BoxHead(config)
 
-    def forward(self, bev_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """bev_tokens (B, X Y, C) -> F_agent (B, Q, C), boxes (B, Q, 8), logits (B, Q)."""
-        F_agent = self.queries.expand(bev_tokens.shape[0], -1, -1)
+    def forward(self, bev_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """bev_tokens (B, X Y, C) -> F_agent (B, Q, C), boxes (B, Q, 8), logits (B, Q), and the heatmap logits
+        (B, X, Y) (None for learned queries)."""
+        reference_xy = heatmap = None
+        if self.from_heatmap:
+            heatmap = self.heatmap(bev_tokens).view(-1, *self.bev_shape)
+            score = heatmap.detach()
+            peaks = torch.where(score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0], score, score.new_tensor(-1e4))
+            cells = peaks.flatten(1).topk(self.num_queries, dim=1).indices  # (B, Q)
+            F_agent = bev_tokens.gather(1, cells[..., None].expand(-1, -1, bev_tokens.shape[-1]))
+            reference_xy = self.cell_xy[cells]
+        else:
+            F_agent = self.queries.expand(bev_tokens.shape[0], -1, -1)
         for block in self.blocks:
             F_agent = block(F_agent, bev_tokens)
-        boxes, logits = self.box_head(F_agent)
-        return F_agent, boxes, logits
+        boxes, logits = self.box_head(F_agent, reference_xy)
+        return F_agent, boxes, logits, heatmap

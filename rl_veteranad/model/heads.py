@@ -43,7 +43,8 @@ class BEVSegmentationHead(nn.Module):
 class BoxHead(nn.Module):
     """F_agent -> boxes laid out as the env's agent_boxes rows, and a validity logit per query.
 
-    Rows: x, y, heading, length, width, vx, vy (ego frame, m, rad, m/s), then the validity probability.
+    Rows: x, y, heading, length, width, vx, vy (ego frame, m, rad, m/s), then the validity probability.  Queries
+    with a reference position (their BEV cell) predict x, y as an offset from it, in cells.
     """
 
     def __init__(self, config: VeteranADConfig):
@@ -51,9 +52,15 @@ class BoxHead(nn.Module):
         self.mlp = MLP(config.channels, config.channels, BOX_FIELDS)
         p, v = config.position_scale, config.speed_scale
         self.register_buffer("scale", torch.tensor([p, p, 1.0, 1.0, 1.0, v, v]), persistent=False)
+        self.cell_size = config.bev.resolution
 
-    def forward(self, F_agent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, F_agent: torch.Tensor, reference_xy: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """F_agent (B, Q, C), reference_xy (B, Q, 2) or None -> boxes (B, Q, 8), validity logits (B, Q)."""
         out = self.mlp(F_agent)
         logits = out[..., -1]
-        boxes = torch.cat([out[..., :-1] * self.scale, torch.sigmoid(logits)[..., None]], dim=-1)
-        return boxes, logits
+        if reference_xy is None:
+            fields = out[..., :-1] * self.scale
+        else:
+            fields = torch.cat([reference_xy + out[..., :2] * self.cell_size, out[..., 2:-1] * self.scale[2:]], -1)
+        return torch.cat([fields, torch.sigmoid(logits)[..., None]], dim=-1), logits

@@ -2,7 +2,7 @@
 
     L_total = lambda_1 L_BEV + lambda_2 L_agent + lambda_3 L_reg + lambda_4 L_cls + lambda_depth L_depth
 
-L_BEV: cross-entropy on the BEV segmentation.  L_agent: L1 on the boxes
+L_BEV: cross-entropy on the BEV segmentation (class-weighted by ``loss.bev_class_weights``).  L_agent: L1 on the boxes
 matched to the valid ground-truth rows by the Hungarian algorithm, plus
 binary cross-entropy on every query's validity (1 for matched queries).
 L_reg: L1 between the expert plan and the mode closest to it (winner takes
@@ -10,7 +10,9 @@ all: the closest *predicted* trajectory, so that the score learns which
 executed plan is best).  L_cls: sigmoid focal loss on S_f with the closest
 mode as the positive (the paper), or ``loss.classification: cross_entropy``,
 a softmax over the M modes with the closest one as the class.  L_depth (BEVDepth's lesson, not in the paper): cross-entropy of LSS's depth distribution
-per feature cell against the depth bin of the nearest surface the renderer saw in the cell's pixels.
+per feature cell against the depth bin of the nearest surface the renderer saw in the cell's pixels.  L_heatmap
+(CenterPoint's, where the agent queries start at heatmap peaks): penalty-reduced focal loss of the agent-centre
+heatmap against Gaussians around the agents' centre cells.
 """
 
 from __future__ import annotations
@@ -57,6 +59,34 @@ def agent_loss(boxes: torch.Tensor, logits: torch.Tensor, agent_boxes: torch.Ten
     return l1 / max(matched, 1) + F.binary_cross_entropy_with_logits(logits, label)
 
 
+HEATMAP_SIGMA = 0.5  # [cells] of the Gaussian around an agent's centre cell: its 4-neighbours get exp(-2) = 0.14
+
+
+def heatmap_targets(agent_boxes: torch.Tensor, config: VeteranADConfig) -> torch.Tensor:
+    """agent_boxes (B, N_max, 8) labels -> (B, X, Y) CenterNet targets on F_BEV's cells: 1 at the cell holding each
+    valid agent's centre, a Gaussian of HEATMAP_SIGMA cells around it, the maximum where agents overlap."""
+    bev, (X, Y) = config.bev, config.bev_shape
+    ix = torch.floor((agent_boxes[..., 0] - bev.x_min) / bev.resolution)
+    iy = torch.floor((agent_boxes[..., 1] - bev.y_min) / bev.resolution)
+    valid = (agent_boxes[..., 7] > 0.5) & (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y)
+    gx = torch.arange(X, device=agent_boxes.device, dtype=agent_boxes.dtype)
+    gy = torch.arange(Y, device=agent_boxes.device, dtype=agent_boxes.dtype)
+    squared = (gx[:, None] - ix[..., None, None]) ** 2 + (gy[None, :] - iy[..., None, None]) ** 2  # (B, N, X, Y)
+    gaussian = torch.exp(-squared / (2 * HEATMAP_SIGMA ** 2)) * valid[..., None, None]
+    return gaussian.amax(dim=1) if gaussian.shape[1] else gaussian.new_zeros(len(agent_boxes), X, Y)
+
+
+def heatmap_loss(logits: torch.Tensor, agent_boxes: torch.Tensor, config: VeteranADConfig,
+                 alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss of the heatmap logits (B, X, Y), normalized by the agent count."""
+    target = heatmap_targets(agent_boxes.to(logits.dtype), config)
+    positive = target == 1.0
+    log_p, log_not_p = F.logsigmoid(logits), F.logsigmoid(-logits)
+    p = torch.sigmoid(logits)
+    loss = torch.where(positive, (1 - p) ** alpha * -log_p, (1 - target) ** beta * p ** alpha * -log_not_p)
+    return loss.sum() / positive.sum().clamp(min=1)
+
+
 def displacement(poses: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """(..., T) distance [m] in x, y between poses (..., T, 3) and targets (broadcast): the L2 error."""
     return (poses[..., :2] - targets[..., :2]).norm(dim=-1)
@@ -93,8 +123,11 @@ def depth_targets(depth: torch.Tensor, cells: tuple[int, int], lss: LSSConfig) -
                          "multiple of the encoder's stride")
     nearest = -F.max_pool2d(-depth.float().flatten(0, 1), (H // h, W // w)).unflatten(0, depth.shape[:2])
     centres = lss.depth_centres().to(depth.device)
-    half_bin = (centres[1] - centres[0]) / 2 if len(centres) > 1 else torch.tensor(float("inf"))
-    valid = torch.isfinite(nearest) & (nearest >= centres[0] - half_bin) & (nearest <= centres[-1] + half_bin)
+    if len(centres) > 1:  # half the first and half the last gap (they differ when the bins are log-spaced)
+        low, high = centres[0] - (centres[1] - centres[0]) / 2, centres[-1] + (centres[-1] - centres[-2]) / 2
+    else:
+        low, high = -float("inf"), float("inf")
+    valid = torch.isfinite(nearest) & (nearest >= low) & (nearest <= high)
     return nearest, valid
 
 
@@ -114,11 +147,17 @@ def expected_depth(depth_logits: torch.Tensor, lss: LSSConfig) -> torch.Tensor:
     return (depth_logits.softmax(2) * lss.depth_centres().to(depth_logits.device)[:, None, None]).sum(2)
 
 
-def veteranad_loss(output: dict, targets: dict, config: VeteranADConfig) -> dict[str, torch.Tensor]:
-    """output of VeteranAD.forward; targets with bev_semantics (B, X, Y), agent_boxes (B, N_max, 8), expert_plan
-    (B, T, 3), and depth (B, N, H, W) when ``loss.lambda_depth`` > 0 -> {bev, agent, reg, cls, [depth,] total}."""
+# each loss's weight in the loss config (the paper's lambda_1..4, then ours)
+LOSS_WEIGHTS = {"bev": "lambda_bev", "agent": "lambda_agent", "reg": "lambda_reg", "cls": "lambda_cls",
+                "heatmap": "lambda_heatmap", "depth": "lambda_depth"}
+
+
+def perception_losses(output: dict, targets: dict, config: VeteranADConfig) -> dict[str, torch.Tensor]:
+    """The perception's losses of VeteranAD.perceive's (or forward's) output: {bev, agent, [heatmap,] [depth]};
+    targets with bev_semantics (B, X, Y), agent_boxes (B, N_max, 8), and depth (B, N, H, W) when
+    ``loss.lambda_depth`` > 0."""
     loss_cfg = config.loss
-    required = ("bev_semantics", "agent_boxes", "expert_plan") + (("depth",) if loss_cfg.lambda_depth > 0 else ())
+    required = ("bev_semantics", "agent_boxes") + (("depth",) if loss_cfg.lambda_depth > 0 else ())
     missing = [k for k in required if k not in targets]
     if missing:
         raise KeyError(f"veteranad_loss: targets lack {missing}; collect demonstrations with labels on "
@@ -127,19 +166,36 @@ def veteranad_loss(output: dict, targets: dict, config: VeteranADConfig) -> dict
         raise ValueError(f"bev_semantics has shape {tuple(targets['bev_semantics'].shape)} but the model predicts "
                          f"{tuple(output['bev_logits'].shape[-2:])} cells; set the model's bev grid "
                          "(x/y extent, label_resolution) to the env's bev config")
+    bev_logits = output["bev_logits"]
+    weights = bev_logits.new_tensor(loss_cfg.bev_class_weights) if loss_cfg.bev_class_weights else None
+    agent_boxes = targets["agent_boxes"].to(bev_logits.dtype)
+    losses = {"bev": F.cross_entropy(bev_logits, targets["bev_semantics"].long(), weight=weights),
+              "agent": agent_loss(output["agent_boxes"], output["agent_logits"], agent_boxes)}
+    if "agent_heatmap" in output:
+        losses["heatmap"] = heatmap_loss(output["agent_heatmap"], agent_boxes, config)
+    if "depth" in targets:
+        losses["depth"] = depth_loss(output["depth_logits"], targets["depth"], config.lss)
+    return losses
+
+
+def weighted_total(losses: dict[str, torch.Tensor], config: VeteranADConfig) -> torch.Tensor:
+    """Sum of the losses, each times its weight in the loss config (LOSS_WEIGHTS)."""
+    return sum(getattr(config.loss, LOSS_WEIGHTS[name]) * value for name, value in losses.items())
+
+
+def veteranad_loss(output: dict, targets: dict, config: VeteranADConfig) -> dict[str, torch.Tensor]:
+    """output of VeteranAD.forward; targets as perception_losses' and expert_plan (B, T, 3) -> {bev, agent, reg,
+    cls, [heatmap,] [depth,] total}."""
+    if "expert_plan" not in targets:
+        raise KeyError("veteranad_loss: targets lack ['expert_plan']; collect demonstrations with labels on "
+                       "(env compute_labels: true, expert_plan_label: true, a camera rig for depth)")
+    losses = perception_losses(output, targets, config)
     P_f, S_f = output["trajectories"], output["scores"]
     expert_plan = targets["expert_plan"].to(P_f.dtype)
     best = closest_mode(P_f, expert_plan)
-    losses = {
-        "bev": F.cross_entropy(output["bev_logits"], targets["bev_semantics"].long()),
-        "agent": agent_loss(output["agent_boxes"], output["agent_logits"], targets["agent_boxes"].to(P_f.dtype)),
-        "reg": (P_f[torch.arange(len(best)), best] - expert_plan).abs().mean(),
-        "cls": (focal_loss(S_f, best, loss_cfg.focal_alpha, loss_cfg.focal_gamma)
-                if loss_cfg.classification == "focal" else F.cross_entropy(S_f, best)),
-    }
-    losses["total"] = (loss_cfg.lambda_bev * losses["bev"] + loss_cfg.lambda_agent * losses["agent"]
-                       + loss_cfg.lambda_reg * losses["reg"] + loss_cfg.lambda_cls * losses["cls"])
-    if "depth" in targets:
-        losses["depth"] = depth_loss(output["depth_logits"], targets["depth"], config.lss)
-        losses["total"] = losses["total"] + loss_cfg.lambda_depth * losses["depth"]
+    loss_cfg = config.loss
+    losses["reg"] = (P_f[torch.arange(len(best)), best] - expert_plan).abs().mean()
+    losses["cls"] = (focal_loss(S_f, best, loss_cfg.focal_alpha, loss_cfg.focal_gamma)
+                     if loss_cfg.classification == "focal" else F.cross_entropy(S_f, best))
+    losses["total"] = weighted_total(losses, config)
     return losses

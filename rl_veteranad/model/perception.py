@@ -25,11 +25,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from rl_veteranad.model.config import BEVConfig, VeteranADConfig
-from rl_veteranad.model.encoder import pixel_rays
+from rl_veteranad.model.geometry import pixel_rays, project_to_cameras
 from rl_veteranad.model.heads import MLP
-
-NEAR = 0.1  # [m] a point must be this far in front of a camera to be seen (the env rig's near plane)
-
 
 class Scene(NamedTuple):
     """What the encoder saw, read by the perception at every planning step."""
@@ -48,27 +45,6 @@ class Scene(NamedTuple):
 def pose_features(P: torch.Tensor, position_scale: float) -> torch.Tensor:
     """Poses (..., 3) as x, y, heading -> (..., 4) MLP inputs x / s, y / s, sin, cos."""
     return torch.cat([P[..., :2] / position_scale, torch.sin(P[..., 2:]), torch.cos(P[..., 2:])], dim=-1)
-
-
-def camera_projection(intrinsics: torch.Tensor, camera_to_ego: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3, 4) = K [R | t]^-1: homogeneous ego points -> (u z, v z, z), z the depth along the optical axis."""
-    return intrinsics @ torch.linalg.inv(camera_to_ego)[..., :3, :]
-
-
-def project_to_cameras(points: torch.Tensor, ego_to_pixel: torch.Tensor, image_hw: tuple[int, int]
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ego points (B, S, 3) -> grid_sample coordinates (B, N, S, 2) in every camera, and visibility (B, N, S).
-
-    Points behind a camera (or nearer than NEAR) and points outside its image are not visible.
-    """
-    H, W = image_hw
-    p = points[:, None] @ ego_to_pixel[..., :3].transpose(-1, -2) + ego_to_pixel[..., None, :, 3]  # (B, N, S, 3)
-    z = p[..., 2]
-    uv = p[..., :2] / z.clamp(min=NEAR)[..., None]
-    # OpenCV pixel centres at integer (u, v): pixel q spans [q - 0.5, q + 0.5]; align_corners=False
-    grid = torch.stack([(uv[..., 0] + 0.5) / W, (uv[..., 1] + 0.5) / H], dim=-1) * 2 - 1
-    visible = (z > NEAR) & (grid.abs() <= 1).all(dim=-1)
-    return grid, visible
 
 
 def project_to_bev(points: torch.Tensor, bev: BEVConfig) -> tuple[torch.Tensor, torch.Tensor]:

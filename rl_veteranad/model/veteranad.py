@@ -3,7 +3,8 @@
     F_img            = ImageEncoder(I)                         encoder.py
     F_BEV            = ImageToBEV(F_img | calibration)         encoder.py (LSS)
     bev_logits       = MLP(F_BEV)                              heads.py
-    F_agent, boxes   = AgentDecoder(F_BEV)                     encoder.py
+    F_agent, boxes   = AgentDecoder(F_BEV)                     encoder.py (queries from learned embeddings or
+                                                               from the peaks of an agent-centre heatmap)
     P_f, S_f, Q_traj = TrajectoryPlanner(anchors, ego status,  planning.py, with the
                                          scene)                planning-aware perception of perception.py
 
@@ -22,7 +23,8 @@ from torch import nn
 from rl_veteranad.model.config import EGO_STATUS_FIELDS, PLAN_FIELDS, VeteranADConfig, load_model_config
 from rl_veteranad.model.encoder import AgentDecoder, ImageEncoder, ImageToBEV
 from rl_veteranad.model.heads import BEVSegmentationHead
-from rl_veteranad.model.perception import Scene, camera_projection
+from rl_veteranad.model.geometry import camera_projection
+from rl_veteranad.model.perception import Scene
 from rl_veteranad.model.planning import TrajectoryPlanner
 
 
@@ -69,11 +71,20 @@ class VeteranAD(nn.Module):
             depth_logits   (B, N, D, h, w)  LSS's depth distribution per feature cell, over lss depth bins
             agent_boxes    (B, Q, 8)  x, y, heading, length, width, vx, vy, validity probability
             agent_logits   (B, Q)     validity logits
+            agent_heatmap  (B, X, Y)  agent-centre logits on F_BEV's cells (agents.query_init heatmap_peaks only)
             trajectories   (B, M, T, 3)  P_f, ego-frame poses (x, y, heading) at 0.5 s spacing
             scores         (B, M)     S_f logits
             features       (B, M, C)  Q_traj after the last planning step
             scene_feature  (B, C)     Q_traj averaged over the modes: the whole scene, ego status included
         """
+        scene, perception = self.perceive(batch)
+        P_f, S_f, Q_traj = self.planning(self.anchors, batch["ego_status"].float(), scene)
+        return {**perception, "trajectories": P_f, "scores": S_f, "features": Q_traj,
+                "scene_feature": Q_traj.mean(dim=1)}
+
+    def perceive(self, batch: dict[str, torch.Tensor]) -> tuple[Scene, dict[str, torch.Tensor]]:
+        """The image encoding alone (forward's first half): the Scene the planner reads, and forward's perception
+        outputs (bev_logits, depth_logits, agent_boxes, agent_logits, [agent_heatmap])."""
         self.check_batch(batch)
         images = batch["images"]
         intrinsics, camera_to_ego = batch["camera_intrinsics"].float(), batch["camera_to_ego"].float()
@@ -81,21 +92,13 @@ class VeteranAD(nn.Module):
         F_img = self.image_encoder(images)
         F_BEV, depth_logits = self.image_to_bev(F_img, intrinsics, camera_to_ego, image_hw)
         bev_tokens = F_BEV.flatten(2).transpose(1, 2)  # (B, X Y, C), positions included
-        F_agent, agent_boxes, agent_logits = self.agent_decoder(bev_tokens)
+        F_agent, agent_boxes, agent_logits, agent_heatmap = self.agent_decoder(bev_tokens)
         # the planner reads where the agents are; it must not move the boxes to suit its plan
         scene = Scene(F_img, F_BEV, bev_tokens, F_agent, agent_boxes[..., :2].detach(), intrinsics, camera_to_ego,
                       camera_projection(intrinsics, camera_to_ego), image_hw)
-        P_f, S_f, Q_traj = self.planning(self.anchors, batch["ego_status"].float(), scene)
-        return {
-            "bev_logits": self.bev_head(F_BEV),
-            "depth_logits": depth_logits,
-            "agent_boxes": agent_boxes,
-            "agent_logits": agent_logits,
-            "trajectories": P_f,
-            "scores": S_f,
-            "features": Q_traj,
-            "scene_feature": Q_traj.mean(dim=1),
-        }
+        perception = {"bev_logits": self.bev_head(F_BEV), "depth_logits": depth_logits, "agent_boxes": agent_boxes,
+                      "agent_logits": agent_logits}
+        return scene, perception | ({} if agent_heatmap is None else {"agent_heatmap": agent_heatmap})
 
     def check_batch(self, batch: dict[str, torch.Tensor]) -> None:
         cams = self.cfg.cameras
