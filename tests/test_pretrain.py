@@ -141,3 +141,17 @@ def test_unknown_override_is_one_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         pretrain.main([f"run_dir={tmp_path}", "training.epoch=3"])
     assert "unknown config key 'training.epoch'" in capsys.readouterr().err
+
+
+def test_the_learning_rate_warms_up_linearly_then_follows_a_cosine_to_zero():
+    factor = pretrain.warmup_cosine(warmup_steps=4, total_steps=14)
+    assert [factor(s) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert factor(9) == pytest.approx(0.5) and factor(14) == pytest.approx(0.0) and factor(20) == pytest.approx(0.0)
+    # without a warmup it is torch's cosine annealing over the run
+    plain = pretrain.warmup_cosine(0, 10)
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    cosine = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=10)
+    for step in range(1, 11):
+        optimizer.step()
+        cosine.step()
+        assert plain(step) == pytest.approx(cosine.get_last_lr()[0], abs=1e-9)

@@ -19,16 +19,20 @@ bev:                          # the env's label grid (configs/env/common.yaml be
   label_resolution: 1.0
   classes: 4                  # background, drivable, lane marking, vehicle
 lss:
-  depth_min: 2.0              # [m] depth bin centres every 2 m up to the BEV's far edge
+  depth_min: 2.0              # [m] depth bin centres up to the BEV's far edge
   depth_max: 96.0
-  depth_bins: 48
+  depth_bins: 64
+  depth_spacing: log          # 6 % apart (tiny: 48 bins, 8.5 %)
   z_min: -1.0
   z_max: 3.0
   context_channels: 64        # as LSS
   blocks: 2
+  pooling: sample             # as tiny: every BEV cell a camera sees gets features (README: perception)
+  sample_heights: [0.0, 0.5, 1.0, 1.5]
 agents:
   queries: 16                 # the env's agents_max rows
   blocks: 3
+  query_init: heatmap_peaks   # as tiny: the queries start at the peaks of an agent-centre heatmap
 planning:
   modes: 20                   # M = 20 as in the paper
   steps: 8                    # T: 4 s at 0.5 s (NAVSIM)
@@ -49,6 +53,8 @@ loss:                         # paper: lambda_1..4 = 10 on NAVSIM, 1 on Bench2Dr
   focal_gamma: 2.0
   lambda_depth: 1.0           # LSS depth distribution vs the rendered depth (BEVDepth); 0: off (ablation)
   classification: cross_entropy  # L_cls on S_f: cross_entropy (softmax over the M modes) | focal (sigmoid, the paper)
+  lambda_heatmap: 1.0         # the agent-centre heatmap (CenterNet focal loss)
+  bev_class_weights: [1.0, 1.0, 1.0, 3.0]  # background, drivable, marking, vehicle
 channels: 256                 # C
 heads: 8
 ffn_channels: 1024

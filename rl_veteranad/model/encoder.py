@@ -91,7 +91,7 @@ class ImageToBEV(nn.Module):
     cell's column, at ``lss.sample_heights``, is projected into the cameras, and the context there is summed,
     weighted by the depth distribution's probability at the point's depth.  The splat's frustum points thin out
     with distance (9 x 16 feature rays per camera leave two thirds of the road 20-40 m ahead without a single
-    point); the sample reaches every cell a camera sees, at a fraction of the splat's cost.
+    point); the sample reaches every cell a camera sees.
     """
 
     def __init__(self, config: VeteranADConfig):
@@ -146,8 +146,8 @@ class ImageToBEV(nn.Module):
 
     def covered_cells(self, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, image_hw: tuple[int, int]
                       ) -> torch.Tensor:
-        """(X, Y) bool: the F_BEV cells that at least one frustum point of the rig (N, 3, 3), (N, 4, 4) falls into,
-        the cells that can receive image features at all."""
+        """(X, Y) bool: the F_BEV cells that can receive image features at all from the rig (N, 3, 3), (N, 4, 4):
+        those a frustum point falls into (splat), or whose column a camera sees (sample)."""
         if self.lss.pooling == "sample":
             _, visible = project_to_cameras(self.column_points[None], camera_projection(intrinsics, camera_to_ego)[None],
                                             image_hw)
