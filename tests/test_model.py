@@ -222,6 +222,13 @@ def test_the_cell_sample_weights_each_cells_context_by_the_depth_probability_at_
         weight = 1 - abs((depth - 2) / step - 10)
         torch.testing.assert_close(axis[:, cell], 4 * weight * torch.arange(1.0, C + 1), rtol=1e-4, atol=1e-4)
     assert bev[:, :16].abs().sum() == 0  # nothing behind the ego
+    # a batch mixing rigs: each sample with its own (the rig moved 4 m forward: the cells 2 further ahead)
+    E_moved = E.clone()
+    E_moved[..., 0, 3] += 4.0
+    mixed = lss.sample(depth_probs.expand(2, -1, -1, -1, -1), context.expand(2, -1, -1, -1, -1),
+                       K.expand(2, -1, -1, -1), torch.cat([E, E_moved]), RIG.image_shape[-2:])
+    torch.testing.assert_close(mixed[0], bev)
+    assert (mixed[1, :, :, 16].abs().sum(0) > 0).nonzero().flatten().tolist() == [28, 29]
 
 
 def test_guiding_points_project_where_the_env_camera_sees_them():

@@ -81,17 +81,23 @@ class ImageEncoder(nn.Module):
         return F_img.unflatten(0, (B, N))
 
 
+def one_rig(intrinsics: torch.Tensor, camera_to_ego: torch.Tensor) -> bool:
+    """Whether every sample of the batch (B, N, 3, 3), (B, N, 4, 4) has the same calibration (the rule)."""
+    return bool((intrinsics == intrinsics[:1]).all() and (camera_to_ego == camera_to_ego[:1]).all())
+
+
 class ImageToBEV(nn.Module):
     """Lift-Splat-Shoot: a depth distribution per pixel times its context feature, summed into BEV cells.
 
     Which BEV cell each (camera, depth bin, pixel) frustum point falls into depends only on the
-    calibration, so it is computed once per rig and cached, keyed by the calibration tensors.
+    calibration, so it is computed once per rig and cached, keyed by the calibration tensors (``per_rig``).
 
     ``lss.pooling: sample`` pools the other way round (FB-BEV's depth-aware backward projection): each BEV
     cell's column, at ``lss.sample_heights``, is projected into the cameras, and the context there is summed,
     weighted by the depth distribution's probability at the point's depth.  The splat's frustum points thin out
     with distance (9 x 16 feature rays per camera leave two thirds of the road 20-40 m ahead without a single
-    point); the sample reaches every cell a camera sees.
+    point); the sample reaches every cell a camera sees.  Which points each camera sees, where, and at which
+    depth, is again the rig's alone and cached: only those are sampled.
     """
 
     def __init__(self, config: VeteranADConfig):
@@ -108,7 +114,7 @@ class ImageToBEV(nn.Module):
         # learned cell positions: cells no camera sees (behind the ego) would otherwise all look alike, and the
         # attentions that read F_BEV as a set of tokens need to know where each token lies
         self.bev_pos = nn.Parameter(torch.randn(config.channels, self.X, self.Y) * 0.02)
-        self._cache: tuple | None = None
+        self._cache: dict[str, tuple] = {}  # per_rig's
         if lss.pooling == "sample":
             x = bev.x_min + (torch.arange(self.X) + 0.5) * bev.resolution
             y = bev.y_min + (torch.arange(self.Y) + 0.5) * bev.resolution
@@ -131,18 +137,44 @@ class ImageToBEV(nn.Module):
                camera_to_ego: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
         """depth (B, N, D, h, w) probabilities, context (B, N, C_ctx, h, w) -> (B, C_ctx, X, Y): per cell, the sum
         over its column's points and the cameras that see them of p(the point's depth | its pixel) x context."""
-        B, N, D, h, w = depth.shape
-        S = self.column_points.shape[0]
-        grid, z, visible = project_with_depth(self.column_points.expand(B, -1, -1),
-                                              camera_projection(intrinsics, camera_to_ego), image_hw)
+        B = depth.shape[0]
+        if not one_rig(intrinsics, camera_to_ego):
+            return torch.cat([self.sample(depth[b:b + 1], context[b:b + 1], intrinsics[b:b + 1],
+                                          camera_to_ego[b:b + 1], image_hw) for b in range(B)])
+        K, E = intrinsics[0], camera_to_ego[0]
+        plan = self.per_rig("sample", K, E, (tuple(image_hw), K.device), lambda: self._sample_plan(K, E, image_hw))
+        pooled = context.new_zeros(B, context.shape[2], self.X * self.Y)
+        for camera, (grid, volume_grid, cells) in enumerate(plan):
+            features = F.grid_sample(context[:, camera], grid.expand(B, -1, -1, -1), align_corners=False)[..., 0]
+            probability = F.grid_sample(depth[:, camera, None], volume_grid.expand(B, -1, -1, -1, -1),
+                                        align_corners=False).view(B, 1, -1)
+            pooled.index_add_(2, cells, features * probability)
+        return pooled.view(B, -1, self.X, self.Y)
+
+    def _sample_plan(self, K: torch.Tensor, E: torch.Tensor, image_hw: tuple[int, int]) -> list[tuple]:
+        """Per camera of the rig (N, 3, 3), (N, 4, 4): where its visible column points are, as grid_sample grids
+        on F_img (1, S_n, 1, 2) and on the depth x pixel volume (1, S_n, 1, 1, 3), and their cells (S_n,)."""
+        grid, z, visible = project_with_depth(self.column_points[None], camera_projection(K[None], E[None]), image_hw)
+        position = self.lss.depth_index(z[0])  # (N, S) on the bin axis; over half a bin beyond the ends: unsampled
+        keep = visible[0] & (position > -0.5) & (position < self.D - 0.5)
         # the depth axis as grid_sample's third coordinate (align_corners=False: bin k's centre at (k + 0.5) / D):
         # trilinear in the depth x pixel volume reads 8 values per point, not all D bins
-        bin_axis = (self.lss.depth_index(z) + 0.5) / D * 2 - 1
-        volume_grid = torch.cat([grid, bin_axis[..., None]], dim=-1).view(B * N, S, 1, 1, 3)
-        probability = F.grid_sample(depth.flatten(0, 1)[:, None], volume_grid, align_corners=False).view(B, N, 1, S)
-        features = F.grid_sample(context.flatten(0, 1), grid.reshape(B * N, S, 1, 2), align_corners=False)
-        weighted = features.view(B, N, -1, S) * probability * visible[:, :, None].to(features.dtype)
-        return weighted.sum(1).view(B, -1, self.X, self.Y, len(self.lss.sample_heights)).sum(-1)
+        bin_axis = (position + 0.5) / self.D * 2 - 1
+        plan = []
+        for camera in range(len(K)):
+            points = keep[camera].nonzero()[:, 0]
+            camera_grid = grid[0, camera, points]
+            plan.append((camera_grid[None, :, None], torch.cat([camera_grid, bin_axis[camera, points, None]], -1)
+                         .view(1, -1, 1, 1, 3), torch.div(points, len(self.lss.sample_heights), rounding_mode="floor")))
+        return plan
+
+    def per_rig(self, name: str, K: torch.Tensor, E: torch.Tensor, key: tuple, compute):
+        """``compute()`` for the rig K (N, 3, 3), E (N, 4, 4), cached under ``name`` until the calibration or
+        ``key`` changes: what depends on the rig alone is computed once, whatever the batch size."""
+        cache = self._cache.get(name)
+        if cache is None or cache[0] != key or not (torch.equal(cache[1], K) and torch.equal(cache[2], E)):
+            self._cache[name] = cache = (key, K.clone(), E.clone(), compute())
+        return cache[3]
 
     def covered_cells(self, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, image_hw: tuple[int, int]
                       ) -> torch.Tensor:
@@ -174,16 +206,13 @@ class ImageToBEV(nn.Module):
     def frustum_cells(self, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, h: int, w: int,
                       image_hw: tuple[int, int]) -> torch.Tensor:
         """(B, N D h w) long: the flat BEV cell of every frustum point, X Y where it falls outside the grid."""
-        B = intrinsics.shape[0]
-        if not ((intrinsics == intrinsics[:1]).all() and (camera_to_ego == camera_to_ego[:1]).all()):
+        if not one_rig(intrinsics, camera_to_ego):
             return self._frustum_cells(intrinsics, camera_to_ego, h, w, image_hw)  # a batch mixing rigs
         # one rig for the whole batch (the rule): cached by its calibration, whatever the batch size
         K, E = intrinsics[0], camera_to_ego[0]
-        key = (h, w, tuple(image_hw), K.device)
-        cache = self._cache
-        if cache is None or cache[0] != key or not (torch.equal(cache[1], K) and torch.equal(cache[2], E)):
-            self._cache = cache = (key, K.clone(), E.clone(), self._frustum_cells(K, E, h, w, image_hw))
-        return cache[3].expand(B, -1)
+        cells = self.per_rig("splat", K, E, (h, w, tuple(image_hw), K.device),
+                             lambda: self._frustum_cells(K, E, h, w, image_hw))
+        return cells.expand(intrinsics.shape[0], -1)
 
     def _frustum_cells(self, intrinsics, camera_to_ego, h, w, image_hw) -> torch.Tensor:
         """intrinsics (..., N, 3, 3), camera_to_ego (..., N, 4, 4) -> (..., N D h w) cells."""
