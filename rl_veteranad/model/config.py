@@ -2,7 +2,7 @@
 
 Every field must be given in the YAML, so a config file is the whole description
 of a model and a checkpoint's ``config`` rebuilds it.  The one default is a
-field added later (``loss.lambda_depth``, ``loss.classification``, ``lss.depth_spacing``,
+field added later (``loss.lambda_depth``, ``loss.classification``, ``lss.depth_spacing``, ``bev.label_upsampling``,
 ``lss.pooling``, ``lss.sample_heights``, ``agents.query_init``, ``loss.lambda_heatmap``, ``loss.bev_class_weights``): its default is what a checkpoint
 written before the field existed was trained with.
 """
@@ -53,6 +53,11 @@ class BEVConfig:
     resolution: float  # [m] of F_BEV cells
     label_resolution: float  # [m] of the bev_semantics label; bev_logits are upsampled to it
     classes: int
+    # how the logits reach the finer label grid: bilinear upsampling of one prediction per F_BEV cell, or one
+    # prediction per label cell inside it ("subcells": the head's MLP gives (resolution / label_resolution)^2
+    # logits per class, laid out by pixel shuffle), so that a 2 m cell can tell a 1 m lane marking from the road
+    # beside it; the default is what checkpoints written before the choice existed were built with
+    label_upsampling: Literal["bilinear", "subcells"] = "bilinear"
 
 
 @dataclass(frozen=True)

@@ -25,16 +25,21 @@ class MLP(nn.Sequential):
 
 
 class BEVSegmentationHead(nn.Module):
-    """Per-cell MLP on F_BEV; logits upsampled to the label grid when F_BEV is coarser."""
+    """Per-cell MLP on F_BEV; where F_BEV is coarser than the label grid, its logits are upsampled bilinearly, or
+    (``bev.label_upsampling: subcells``) the MLP predicts every label cell inside its F_BEV cell."""
 
     def __init__(self, config: VeteranADConfig):
         super().__init__()
-        self.mlp = MLP(config.channels, config.channels, config.bev.classes)
+        bev = config.bev
+        self.subcells = round(bev.resolution / bev.label_resolution) if bev.label_upsampling == "subcells" else 1
+        self.mlp = MLP(config.channels, config.channels, bev.classes * self.subcells ** 2)
         self.label_shape = config.label_shape
 
     def forward(self, F_BEV: torch.Tensor) -> torch.Tensor:
         """F_BEV (B, C, X, Y) -> logits (B, classes, X_label, Y_label)."""
         logits = self.mlp(F_BEV.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        if self.subcells > 1:
+            logits = F.pixel_shuffle(logits, self.subcells)
         if logits.shape[-2:] != self.label_shape:
             logits = F.interpolate(logits, size=self.label_shape, mode="bilinear", align_corners=False)
         return logits
