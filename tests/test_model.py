@@ -558,3 +558,18 @@ def test_bev_class_weights_weight_the_cross_entropy_and_a_wrong_count_is_refused
     cfg["loss"]["bev_class_weights"] = [1.0, 3.0]
     with pytest.raises(ConfigError, match="bev_class_weights must be 4 positive numbers"):
         load_model_config(cfg)
+
+
+def test_subcell_bev_logits_give_each_label_cell_its_own_prediction_inside_a_model_cell():
+    cfg = tiny_config()
+    cfg["bev"]["label_upsampling"] = "subcells"
+    head = make_model(config=cfg).bev_head
+    last = head.mlp[-1]
+    torch.nn.init.zeros_(last.weight)
+    with torch.no_grad():
+        last.bias.copy_(torch.arange(16.0))  # class k, sub-cell (i along ego x, j along ego y): 4 k + 2 i + j
+        logits = head(torch.randn(1, 64, 64, 32))
+    assert logits.shape == (1, 4, 128, 64)
+    k, i, j = torch.meshgrid(torch.arange(4), torch.arange(2), torch.arange(2), indexing="ij")
+    for x, y in ((0, 0), (21, 16), (63, 31)):
+        torch.testing.assert_close(logits[0, :, 2 * x:2 * x + 2, 2 * y:2 * y + 2], (4 * k + 2 * i + j).float())

@@ -198,6 +198,9 @@ def test_checkpoint_policy_exposes_the_modes_and_the_perception_its_plan_came_fr
         logits = policy.model(batch)["bev_logits"][0]
         others = logits[[c for c in range(len(BEV_CLASSES)) if c != VEHICLE]].amax(0)
         policy.model.bev_head.mlp[-1].bias[VEHICLE] += (others - logits[VEHICLE]).median()
+        # likewise the validity logit, so that some boxes are detected and some not
+        validity = policy.model(batch)["agent_logits"][0]
+        policy.model.agent_decoder.box_head.mlp[-1].bias[-1] -= validity.median()
         expected = policy.model(batch)
     forwards = []
     hook = policy.model.register_forward_hook(lambda *_: forwards.append(1))
