@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 from helpers import RIG, camera_inputs, make_model, plausible_anchors, tiny_config
 
+from envs.sensors import load_rig
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
@@ -521,25 +522,27 @@ def test_a_config_without_query_init_builds_the_learned_queries_of_older_checkpo
 
 
 # ------------------------------------------------------------------ splat coverage
-def corridor_coverage(model_cfg: dict) -> dict[str, float]:
+def corridor_coverage(model_cfg: dict | str, rig=RIG) -> dict[str, float]:
     """Per band ahead of the ego, the share of the F_BEV cells in the corridor |y| < 8 m whose ground centre one
-    of the env's cameras sees that the splat's frustum points reach."""
+    of the rig's cameras sees that can receive image features (``ImageToBEV.covered_cells``)."""
     cfg = load_model_config(model_cfg)
-    covered = ImageToBEV(cfg).covered_cells(torch.as_tensor(RIG.intrinsics()), torch.as_tensor(RIG.camera_to_ego()),
+    covered = ImageToBEV(cfg).covered_cells(torch.as_tensor(rig.intrinsics()), torch.as_tensor(rig.camera_to_ego()),
                                             (cfg.cameras.height, cfg.cameras.width))
     b, (X, Y) = cfg.bev, cfg.bev_shape
     x = b.x_min + (np.arange(X) + 0.5) * b.resolution
     y = b.y_min + (np.arange(Y) + 0.5) * b.resolution
     xx, yy = np.meshgrid(x, y, indexing="ij")
-    _, seen = RIG.project(np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1))
+    _, seen = rig.project(np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1))
     visible = torch.as_tensor(seen.any(0).reshape(X, Y)) & torch.as_tensor(np.abs(yy) < 8)
     return {band: float(covered[visible & torch.as_tensor((xx >= lo) & (xx < hi))].float().mean())
             for band, (lo, hi) in {"0-20m": (0, 20), "20-40m": (20, 40)}.items()}
 
 
-def test_the_tiny_splat_reaches_every_visible_corridor_cell_within_40_m():
+def test_the_lift_reaches_every_visible_corridor_cell_within_40_m_in_tiny_and_paper():
     coverage = corridor_coverage(tiny_config())
     assert min(coverage.values()) >= 0.95, coverage
+    paper = corridor_coverage("paper", load_rig("paper"))
+    assert min(paper.values()) >= 0.95, paper
     # LSS's splat from the rays of the 9 x 16 feature grid, at 16 depth bins, leaves most of the road 20 - 40 m
     # ahead dark
     splat = tiny_config()
