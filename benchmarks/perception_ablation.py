@@ -88,10 +88,11 @@ def main(argv: list[str] | None = None) -> int:
               "lr": args.lr, "detection": args.detection, "train_s": train_s, "metrics": metrics}
     for band in ("all", "0-20m", "20-40m", "40-80m", "0-40m"):
         m = metrics.get(band, {})
+        detection = (f"  det. P/R {m.get('detection_precision', float('nan')):.3f}/"
+                     f"{m.get('detection_recall', float('nan')):.3f}" if args.detection else "")
         print(f"{band:>7}: IoU vehicle {m.get('iou_vehicle', float('nan')):.3f} drivable "
               f"{m.get('iou_drivable', float('nan')):.3f} marking {m.get('iou_lane_marking', float('nan')):.3f}"
-              f"  det. P/R {m.get('detection_precision', float('nan')):.3f}/{m.get('detection_recall', float('nan')):.3f}"
-              f"  depth AbsRel {m.get('depth_abs_rel', float('nan')):.3f}")
+              f"{detection}  depth AbsRel {m.get('depth_abs_rel', float('nan')):.3f}")
     print(f"training {train_s:.0f} s for {args.steps} steps")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,10 +11,10 @@ can be accumulated batch by batch (``OpenLoopAccumulator``):
   true positive when Hungarian matching pairs it with a real agent within
   ``DETECTION_RADIUS``; the true positives' position and heading errors;
 - LSS depth AbsRel per feature cell against the rendered depth;
-- the perception metrics also per distance band from the ego (``DISTANCE_BANDS``), counting only what a camera
-  sees: the BEV cells, boxes and depth cells whose ground point projects into one of the images (what lies
-  behind the ego or beside the rig's field of view cannot be asked of a camera-only model; the whole-grid
-  figures count it).
+- the perception metrics also per distance band from the ego (``DISTANCE_BANDS``), the BEV cells and boxes
+  counting only where a camera sees them: their ground point projects into one of the images (what lies behind
+  the ego or beside the rig's field of view cannot be asked of a camera-only model; the whole-grid figures count
+  it); depth cells, which a camera sees by definition, by their true depth.
 
 The open-loop benchmark (``python -m envs.evaluate --mode open-loop``, the navtest analogue) lives here too:
 ``open_loop_test_set`` makes (once) and reopens the stored expert drives of the test seeds, a
@@ -80,7 +80,8 @@ def band_masks(distance: torch.Tensor) -> dict[str, torch.Tensor]:
 
 def bev_confusion(logits: torch.Tensor, labels: torch.Tensor, where: torch.Tensor | None = None
                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-class intersection and union cell counts (over the cells ``where`` is true, (X, Y), if given)."""
+    """Per-class intersection and union cell counts (over the cells ``where`` is true, (X, Y) or (B, X, Y), if
+    given)."""
     predicted = logits.argmax(dim=1)
     classes = torch.arange(len(BEV_CLASSES), device=logits.device)[:, None, None, None]
     pred, true = predicted[None] == classes, labels.long()[None] == classes

@@ -7,9 +7,9 @@
 Three stages, each reusing what exists: collection (resumable shards,
 ``rl_veteranad.data``), anchors (``rl_veteranad.anchors``, refitted only when the
 data changed), training: AdamW on the four losses of the paper's "End-to-end
-learning" (BEV cross-entropy, agent L1 + BCE with Hungarian matching, planning
-L1 on the closest mode, the mode classification) plus LSS's depth against the
-rendered depth, a linear warmup then a cosine learning-rate schedule, validation with the
+learning" (BEV cross-entropy, class-weighted, agent L1 + BCE with Hungarian
+matching, planning L1 on the closest mode, the mode classification) plus LSS's
+depth against the rendered depth and the agent-centre heatmap's focal loss, a linear warmup then a cosine learning-rate schedule, validation with the
 open-loop metrics every epoch (perception also per distance band), ``last.pt`` and ``best.pt``
 (lowest val average L2) written atomically.  Ctrl-C saves ``last.pt`` at the
 current batch and exits; ``--resume`` continues the same schedule from there

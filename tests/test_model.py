@@ -512,13 +512,24 @@ def test_the_heatmap_target_is_one_at_each_agent_centre_cell_and_the_loss_falls_
     wrong = torch.full((1, 64, 32), -6.0)
     wrong[0, 40, 5] = 6.0
     assert heatmap_loss(right, agents, cfg) < 0.01 < heatmap_loss(wrong, agents, cfg)
+    # CenterNet's terms: p = 0.5 at the centre costs (1 - p)^2 log(1 / p); at a shoulder cell (target y = e^-2)
+    # (1 - y)^4 p^2 log(1 / (1 - p)); every other cell, at p ~ 0, nothing
+    unsure = torch.full((1, 64, 32), -30.0)
+    unsure[0, 21, 16] = unsure[0, 22, 16] = 0.0
+    expected = 0.25 * math.log(2) * (1 + (1 - math.exp(-2)) ** 4)
+    assert heatmap_loss(unsure, agents, cfg).item() == pytest.approx(expected, rel=1e-5)
 
 
 def test_a_config_without_query_init_builds_the_learned_queries_of_older_checkpoints():
     cfg = tiny_config()
     cfg["agents"].pop("query_init", None)
+    cfg["loss"].pop("lambda_heatmap", None)
     model = make_model(config=cfg)
     assert model.cfg.agents.query_init == "learned" and "agent_decoder.queries" in model.state_dict()
+    # heatmap queries without the heatmap's loss (or the loss without them) would train nothing: refused
+    cfg["loss"]["lambda_heatmap"] = 1.0
+    with pytest.raises(ConfigError, match="query_init learned with loss.lambda_heatmap 1.0"):
+        load_model_config(cfg)
 
 
 # ------------------------------------------------------------------ splat coverage

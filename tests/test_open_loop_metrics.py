@@ -11,7 +11,7 @@ import torch
 
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, bev_cell_centres, bev_cell_distance, seen_by_cameras
-from tests.helpers import RIG
+from helpers import RIG
 
 CFG = load_model_config("tiny")
 CALIBRATION = {"camera_intrinsics": torch.as_tensor(RIG.intrinsics(), dtype=torch.float32)[None],

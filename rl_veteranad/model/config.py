@@ -1,10 +1,12 @@
 """VeteranAD's knobs (configs/model/*.yaml), one dataclass per paper section.
 
 Every field must be given in the YAML, so a config file is the whole description
-of a model and a checkpoint's ``config`` rebuilds it.  The one default is a
-field added later (``loss.lambda_depth``, ``loss.classification``, ``lss.depth_spacing``, ``bev.label_upsampling``,
-``lss.pooling``, ``lss.sample_heights``, ``agents.query_init``, ``loss.lambda_heatmap``, ``loss.bev_class_weights``): its default is what a checkpoint
-written before the field existed was trained with.
+of a model and a checkpoint's ``config`` rebuilds it.  The defaults are of
+fields added later (``loss.lambda_depth``, ``loss.classification``,
+``loss.lambda_heatmap``, ``loss.bev_class_weights``, ``lss.depth_spacing``,
+``lss.pooling``, ``lss.sample_heights``, ``bev.label_upsampling``,
+``agents.query_init``): each default is what a checkpoint written before the
+field existed was built and trained with.
 """
 
 from __future__ import annotations
@@ -67,10 +69,10 @@ class LSSConfig:
     depth_min: float  # [m] along the optical axis, first depth bin centre
     depth_max: float  # [m] last depth bin centre
     depth_bins: int
-    z_min: float  # [m] frustum points outside [z_min, z_max) above the ground are not splatted
+    z_min: float  # [m] frustum points outside [z_min, z_max) above the ground are not splatted (pooling: splat)
     z_max: float
     context_channels: int
-    blocks: int  # residual blocks on F_BEV after the splat
+    blocks: int  # residual blocks on F_BEV after the pooling
     # bin centres evenly spaced in depth, or in log depth (a constant relative step: as fine near as far in
     # AbsRel); the default is what checkpoints written before the choice existed were built with
     depth_spacing: Literal["linear", "log"] = "linear"
@@ -192,6 +194,13 @@ class VeteranADConfig:
                 if hi <= lo or abs(cells - round(cells)) > 1e-6:
                     raise ConfigError(f"bev {axis} extent [{lo}, {hi}] must be a positive whole number of "
                                       f"bev.{key} = {res} m cells")
+        if (self.agents.query_init == "heatmap_peaks") != (self.loss.lambda_heatmap > 0):
+            raise ConfigError(f"agents.query_init {self.agents.query_init} with loss.lambda_heatmap "
+                              f"{self.loss.lambda_heatmap}: the heatmap the queries start from is trained only with "
+                              "lambda_heatmap > 0, and exists only for query_init heatmap_peaks; set both or neither")
+        if self.lss.pooling == "sample" and not self.lss.sample_heights:
+            raise ConfigError("lss.pooling sample needs lss.sample_heights, the heights [m] of each cell's column "
+                              "points (e.g. [0.0, 0.5, 1.0, 1.5])")
         weights = self.loss.bev_class_weights
         if weights and (len(weights) != bev.classes or min(weights) <= 0):
             raise ConfigError(f"loss.bev_class_weights must be {bev.classes} positive numbers (one per bev class) "

@@ -1,8 +1,10 @@
 """Image encoding (paper Sec. "Image encoding").
 
     F_img   = ImageEncoder(I)                                 ResNet + neck
-    F_BEV   = ImageToBEV(F_img)                               LSS with the rig's calibration
-    F_agent = Transformer(Q = F_agent, K, V = F_BEV)          agent queries over BEV tokens
+    F_BEV   = ImageToBEV(F_img)                               LSS with the rig's calibration (splatted, or
+                                                              sampled at the BEV cells: lss.pooling)
+    F_agent = Transformer(Q = F_agent, K, V = F_BEV)          agent queries over BEV tokens (learned, or
+                                                              started at agent-heatmap peaks: agents.query_init)
 
 Normalization is GroupNorm, not ResNet's BatchNorm: the model is fine-tuned by
 PPO, where the same weights must give the same output in the rollout and in
@@ -19,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rl_veteranad.model.config import VeteranADConfig
-from rl_veteranad.model.geometry import camera_projection, pixel_rays, project_to_cameras, project_with_depth
+from rl_veteranad.model.geometry import camera_projection, pixel_rays, project_with_depth
 from rl_veteranad.model.heads import MLP, BoxHead
 
 STAGE_BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -137,12 +139,17 @@ class ImageToBEV(nn.Module):
                camera_to_ego: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
         """depth (B, N, D, h, w) probabilities, context (B, N, C_ctx, h, w) -> (B, C_ctx, X, Y): per cell, the sum
         over its column's points and the cameras that see them of p(the point's depth | its pixel) x context."""
-        B = depth.shape[0]
-        if not one_rig(intrinsics, camera_to_ego):
-            return torch.cat([self.sample(depth[b:b + 1], context[b:b + 1], intrinsics[b:b + 1],
-                                          camera_to_ego[b:b + 1], image_hw) for b in range(B)])
+        if not one_rig(intrinsics, camera_to_ego):  # each sample with its own rig's plan, not cached
+            return torch.cat([self.pool_sampled(depth[b:b + 1], context[b:b + 1],
+                                                self._sample_plan(intrinsics[b], camera_to_ego[b], image_hw))
+                              for b in range(depth.shape[0])])
         K, E = intrinsics[0], camera_to_ego[0]
-        plan = self.per_rig("sample", K, E, (tuple(image_hw), K.device), lambda: self._sample_plan(K, E, image_hw))
+        return self.pool_sampled(depth, context, self.per_rig("sample", K, E, (tuple(image_hw), K.device),
+                                                              lambda: self._sample_plan(K, E, image_hw)))
+
+    def pool_sampled(self, depth: torch.Tensor, context: torch.Tensor, plan: list[tuple]) -> torch.Tensor:
+        """sample() with one rig's plan for the whole batch."""
+        B = depth.shape[0]
         pooled = context.new_zeros(B, context.shape[2], self.X * self.Y)
         for camera, (grid, volume_grid, cells) in enumerate(plan):
             features = F.grid_sample(context[:, camera], grid.expand(B, -1, -1, -1), align_corners=False)[..., 0]
@@ -173,21 +180,22 @@ class ImageToBEV(nn.Module):
         ``key`` changes: what depends on the rig alone is computed once, whatever the batch size."""
         cache = self._cache.get(name)
         if cache is None or cache[0] != key or not (torch.equal(cache[1], K) and torch.equal(cache[2], E)):
-            self._cache[name] = cache = (key, K.clone(), E.clone(), compute())
+            # normal tensors even when first met under inference_mode, so that a later training step can use them
+            with torch.inference_mode(False):
+                self._cache[name] = cache = (key, K.clone(), E.clone(), compute())
         return cache[3]
 
     def covered_cells(self, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, image_hw: tuple[int, int]
                       ) -> torch.Tensor:
         """(X, Y) bool: the F_BEV cells that can receive image features at all from the rig (N, 3, 3), (N, 4, 4):
-        those a frustum point falls into (splat), or whose column a camera sees (sample)."""
+        those a frustum point falls into (splat), or those with a column point that sample() reads."""
         if self.lss.pooling == "sample":
-            _, visible = project_to_cameras(self.column_points[None], camera_projection(intrinsics, camera_to_ego)[None],
-                                            image_hw)
-            return visible[0].any(0).view(self.X, self.Y, -1).any(-1)
-        cells = self._frustum_cells(intrinsics, camera_to_ego, image_hw[0] // self.stride,
-                                    image_hw[1] // self.stride, image_hw)
+            cells = torch.cat([cells for *_, cells in self._sample_plan(intrinsics, camera_to_ego, image_hw)])
+        else:
+            cells = self._frustum_cells(intrinsics, camera_to_ego, image_hw[0] // self.stride,
+                                        image_hw[1] // self.stride, image_hw).flatten()
         hit = torch.zeros(self.X * self.Y + 1, dtype=torch.bool, device=cells.device)
-        hit[cells.flatten()] = True
+        hit[cells] = True
         return hit[:-1].view(self.X, self.Y)
 
     def splat(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor,

@@ -1,6 +1,7 @@
 """End-to-end learning (paper Sec. "End-to-end learning").
 
-    L_total = lambda_1 L_BEV + lambda_2 L_agent + lambda_3 L_reg + lambda_4 L_cls + lambda_depth L_depth
+    L_total = lambda_1 L_BEV + lambda_2 L_agent + lambda_3 L_reg + lambda_4 L_cls
+              + lambda_depth L_depth + lambda_heatmap L_heatmap
 
 L_BEV: cross-entropy on the BEV segmentation (class-weighted by ``loss.bev_class_weights``).  L_agent: L1 on the boxes
 matched to the valid ground-truth rows by the Hungarian algorithm, plus
@@ -78,7 +79,8 @@ def heatmap_targets(agent_boxes: torch.Tensor, config: VeteranADConfig) -> torch
 
 def heatmap_loss(logits: torch.Tensor, agent_boxes: torch.Tensor, config: VeteranADConfig,
                  alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
-    """CenterNet's penalty-reduced focal loss of the heatmap logits (B, X, Y), normalized by the agent count."""
+    """CenterNet's penalty-reduced focal loss of the heatmap logits (B, X, Y), normalized by the number of agent
+    centre cells (agents sharing a cell count once; agents beyond the grid not at all)."""
     target = heatmap_targets(agent_boxes.to(logits.dtype), config)
     positive = target == 1.0
     log_p, log_not_p = F.logsigmoid(logits), F.logsigmoid(-logits)
@@ -160,7 +162,7 @@ def perception_losses(output: dict, targets: dict, config: VeteranADConfig) -> d
     required = ("bev_semantics", "agent_boxes") + (("depth",) if loss_cfg.lambda_depth > 0 else ())
     missing = [k for k in required if k not in targets]
     if missing:
-        raise KeyError(f"veteranad_loss: targets lack {missing}; collect demonstrations with labels on "
+        raise KeyError(f"perception_losses: targets lack {missing}; collect demonstrations with labels on "
                        "(env compute_labels: true, expert_plan_label: true, a camera rig for depth)")
     if targets["bev_semantics"].shape[-2:] != output["bev_logits"].shape[-2:]:
         raise ValueError(f"bev_semantics has shape {tuple(targets['bev_semantics'].shape)} but the model predicts "
