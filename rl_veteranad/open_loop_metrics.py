@@ -42,7 +42,7 @@ from rl_veteranad.data import DatasetError, collect, load_dataset
 from rl_veteranad.model.config import VeteranADConfig
 from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
-from rl_veteranad.model.geometry import camera_projection, project_to_cameras
+from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
 from rl_veteranad.model.veteranad import VeteranAD
 
 DETECTION_RADIUS = 2.0  # [m]
@@ -92,9 +92,7 @@ def bev_confusion(logits: torch.Tensor, labels: torch.Tensor, where: torch.Tenso
 
 def bev_cell_centres(bev) -> torch.Tensor:
     """(X_label, Y_label, 2) ego x, y [m] of each BEV label cell's centre (the model's ``bev`` config)."""
-    x = bev.x_min + (torch.arange(round((bev.x_max - bev.x_min) / bev.label_resolution)) + 0.5) * bev.label_resolution
-    y = bev.y_min + (torch.arange(round((bev.y_max - bev.y_min) / bev.label_resolution)) + 0.5) * bev.label_resolution
-    return torch.stack(torch.meshgrid(x, y, indexing="ij"), dim=-1)
+    return cell_centres(bev, bev.label_resolution)
 
 
 def bev_cell_distance(bev) -> torch.Tensor:

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rl_veteranad.model.config import VeteranADConfig
-from rl_veteranad.model.geometry import camera_projection, pixel_rays, project_with_depth
+from rl_veteranad.model.geometry import camera_projection, cell_centres, pixel_rays, project_with_depth
 from rl_veteranad.model.heads import MLP, BoxHead
 
 STAGE_BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -118,10 +118,9 @@ class ImageToBEV(nn.Module):
         self.bev_pos = nn.Parameter(torch.randn(config.channels, self.X, self.Y) * 0.02)
         self._cache: dict[str, tuple] = {}  # per_rig's
         if lss.pooling == "sample":
-            x = bev.x_min + (torch.arange(self.X) + 0.5) * bev.resolution
-            y = bev.y_min + (torch.arange(self.Y) + 0.5) * bev.resolution
-            z = torch.tensor(lss.sample_heights, dtype=torch.float32)
-            self.register_buffer("column_points", torch.stack(torch.meshgrid(x, y, z, indexing="ij"), -1).flatten(0, 2),
+            xy = cell_centres(bev, bev.resolution)[:, :, None].expand(-1, -1, len(lss.sample_heights), -1)
+            z = torch.tensor(lss.sample_heights, dtype=torch.float32).expand(*xy.shape[:3])
+            self.register_buffer("column_points", torch.cat([xy, z[..., None]], -1).flatten(0, 2),
                                  persistent=False)  # (X Y Z, 3) ego points, cell by cell
 
     def forward(self, F_img: torch.Tensor, intrinsics: torch.Tensor, camera_to_ego: torch.Tensor,
@@ -251,10 +250,7 @@ class AgentDecoder(nn.Module):
             self.bev_shape = config.bev_shape
             self.heatmap = MLP(config.channels, config.channels, 1)
             nn.init.constant_(self.heatmap[-1].bias, HEATMAP_PRIOR_LOGIT)
-            bev, (X, Y) = config.bev, config.bev_shape
-            x = bev.x_min + (torch.arange(X) + 0.5) * bev.resolution
-            y = bev.y_min + (torch.arange(Y) + 0.5) * bev.resolution
-            self.register_buffer("cell_xy", torch.stack(torch.meshgrid(x, y, indexing="ij"), -1).flatten(0, 1),
+            self.register_buffer("cell_xy", cell_centres(config.bev, config.bev.resolution).flatten(0, 1),
                                  persistent=False)  # (X Y, 2), in bev_tokens' order
         else:
             self.queries = nn.Parameter(torch.randn(config.agents.queries, config.channels))  # N(0, 1) as nn.Embedding

@@ -12,6 +12,14 @@ import torch
 NEAR = 0.1  # [m] a point must be this far in front of a camera to be seen (the env rig's near plane)
 
 
+def cell_centres(bev, resolution: float) -> torch.Tensor:
+    """(X, Y, 2) ego x, y [m] of the centres of the cells of ``resolution`` metres over a ``bev`` config's extent
+    (F_BEV's cells at bev.resolution, the labels' at bev.label_resolution); X along ego x."""
+    x = bev.x_min + (torch.arange(round((bev.x_max - bev.x_min) / resolution)) + 0.5) * resolution
+    y = bev.y_min + (torch.arange(round((bev.y_max - bev.y_min) / resolution)) + 0.5) * resolution
+    return torch.stack(torch.meshgrid(x, y, indexing="ij"), dim=-1)
+
+
 def pixel_rays(intrinsics: torch.Tensor, camera_to_ego: torch.Tensor, h: int, w: int, image_hw: tuple[int, int]
                ) -> tuple[torch.Tensor, torch.Tensor]:
     """Rays through the centres of an (h, w) feature grid laid over (H, W) images.
