@@ -19,7 +19,7 @@ anchors:                      # rl_veteranad/anchors.py: K-means over the train 
   n_init: 10                  # KMeans restarts; the best inertia wins
 
 training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, batch 32, 16 epochs (on GPUs)
-  epochs: 8
+  epochs: 6
   batch_size: 16
   lr: 2.0e-3                  # AdamW, cosine-annealed to 0 over the run after the warmup (README: perception)
   warmup_steps: 100           # optimizer steps of linear warmup from 0
