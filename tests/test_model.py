@@ -232,6 +232,35 @@ def test_the_cell_sample_weights_each_cells_context_by_the_depth_probability_at_
     assert (mixed[1, :, :, 16].abs().sum(0) > 0).nonzero().flatten().tolist() == [28, 29]
 
 
+def test_the_cell_sample_reads_each_feature_cell_where_the_env_camera_sees_the_cells_points():
+    cfg = load_model_config("tiny")  # log-spaced bins, sampling
+    lss = ImageToBEV(cfg)
+    N, h, w, D, C = 3, 9, 16, cfg.lss.depth_bins, cfg.lss.context_channels
+    K, E = torch.from_numpy(RIG.intrinsics())[None], torch.from_numpy(RIG.camera_to_ego())[None]
+    H, W = RIG.image_shape[-2:]
+    stride = H // h
+    torch.testing.assert_close(cfg.lss.depth_index(cfg.lss.depth_centres()), torch.arange(D, dtype=torch.float32))
+    for camera, (i, j) in [(1, (6, 8)), (0, (7, 3)), (2, (5, 12))]:
+        context = torch.zeros(1, N, C, h, w)
+        context[0, camera, :, i, j] = 1.0  # one lit feature cell, every depth as likely
+        bev = lss.sample(torch.full((1, N, D, h, w), 1.0 / D), context, K, E, (H, W))[0, 0]
+        lit = bev > 0
+        assert lit.any()
+        # each lit cell has a column point that the env's camera puts within one feature cell of the lit one
+        # (bilinear reads reach the neighbouring cells' centres)
+        u_c, v_c = (j + 0.5) * stride - 0.5, (i + 0.5) * stride - 0.5
+        points = lss.column_points.numpy()
+        pixels, visible = RIG.project(points)
+        near = visible[camera] & (np.abs(pixels[camera, :, 0] - u_c) < stride) & (np.abs(pixels[camera, :, 1] - v_c)
+                                                                                  < stride)
+        cells_near = torch.zeros(64 * 32, dtype=torch.bool)
+        cells_near[torch.as_tensor(np.nonzero(near)[0] // len(cfg.lss.sample_heights))] = True
+        assert (lit.flatten() <= cells_near).all(), (camera, i, j)
+        # and the point the camera puts nearest the lit cell's centre is read
+        offset = np.where(visible[camera], np.hypot(pixels[camera, :, 0] - u_c, pixels[camera, :, 1] - v_c), np.inf)
+        assert lit.flatten()[int(np.argmin(offset)) // len(cfg.lss.sample_heights)], (camera, i, j)
+
+
 def test_guiding_points_project_where_the_env_camera_sees_them():
     points = np.array([[20.0, 0.0, 0.75], [12.0, 9.0, 0.75], [10.0, -10.0, 0.0], [-5.0, 0.0, 0.75]])
     pixels, visible = RIG.project(points)
