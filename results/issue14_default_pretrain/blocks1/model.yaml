@@ -1,0 +1,3 @@
+base: tiny
+lss:
+  blocks: 1
