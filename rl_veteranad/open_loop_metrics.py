@@ -95,11 +95,6 @@ def bev_cell_centres(bev) -> torch.Tensor:
     return cell_centres(bev, bev.label_resolution)
 
 
-def bev_cell_distance(bev) -> torch.Tensor:
-    """(X_label, Y_label) distance [m] of each BEV label cell's centre from the ego."""
-    return bev_cell_centres(bev).norm(dim=-1)
-
-
 def seen_by_cameras(xy: torch.Tensor, batch, image_hw: tuple[int, int]) -> torch.Tensor:
     """(B, S) whether the ground point (x, y, 0) of each of the ego-frame positions xy (B, S, 2) projects into
     one of the sample's camera images (its camera_intrinsics and camera_to_ego)."""
@@ -140,7 +135,8 @@ class OpenLoopAccumulator:
 
     def __init__(self, config: VeteranADConfig | None = None):
         self.config = config
-        self.cell_masks = band_masks(bev_cell_distance(config.bev)) if config is not None else {}
+        self.cell_centres = bev_cell_centres(config.bev) if config is not None else None  # (X, Y, 2)
+        self.cell_masks = band_masks(self.cell_centres.norm(dim=-1)) if config is not None else {}
         self.image_hw = (config.cameras.height, config.cameras.width) if config is not None else None
         self.frames = 0
         self.sums: dict[str, float] = {}
@@ -157,7 +153,7 @@ class OpenLoopAccumulator:
         for name, value in {**l2_at_horizons(plan, future), "min_ade": min_ade(output["trajectories"], future)}.items():
             self.sums[name] = self.sums.get(name, 0.0) + float(value)
         if self.config is not None:
-            centres = bev_cell_centres(self.config.bev)
+            centres = self.cell_centres
             seen = seen_by_cameras(centres.flatten(0, 1).expand(len(future), -1, -1), batch,
                                    self.image_hw).view(len(future), *centres.shape[:2])
         for band, where in {"": None, **self.cell_masks}.items():

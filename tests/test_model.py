@@ -25,7 +25,7 @@ from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, dep
                                        heatmap_loss, heatmap_targets,
                                        expected_depth, focal_loss, match_agents, mode_ade)
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
-from rl_veteranad.model.geometry import camera_projection, project_to_cameras
+from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
 
 
 # ------------------------------------------------------------------ helpers
@@ -568,13 +568,11 @@ def corridor_coverage(model_cfg: dict | str, rig=RIG) -> dict[str, float]:
     cfg = load_model_config(model_cfg)
     covered = ImageToBEV(cfg).covered_cells(torch.as_tensor(rig.intrinsics()), torch.as_tensor(rig.camera_to_ego()),
                                             (cfg.cameras.height, cfg.cameras.width))
-    b, (X, Y) = cfg.bev, cfg.bev_shape
-    x = b.x_min + (np.arange(X) + 0.5) * b.resolution
-    y = b.y_min + (np.arange(Y) + 0.5) * b.resolution
-    xx, yy = np.meshgrid(x, y, indexing="ij")
-    _, seen = rig.project(np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1))
-    visible = torch.as_tensor(seen.any(0).reshape(X, Y)) & torch.as_tensor(np.abs(yy) < 8)
-    return {band: float(covered[visible & torch.as_tensor((xx >= lo) & (xx < hi))].float().mean())
+    centres = cell_centres(cfg.bev, cfg.bev.resolution)  # (X, Y, 2)
+    xx, yy = centres.unbind(-1)
+    _, seen = rig.project(torch.cat([centres.flatten(0, 1), torch.zeros(xx.numel(), 1)], 1).numpy())
+    visible = torch.as_tensor(seen.any(0)).view(xx.shape) & (yy.abs() < 8)
+    return {band: float(covered[visible & (xx >= lo) & (xx < hi)].float().mean())
             for band, (lo, hi) in {"0-20m": (0, 20), "20-40m": (20, 40)}.items()}
 
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rl_veteranad.model.config import load_model_config
-from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, bev_cell_centres, bev_cell_distance, seen_by_cameras
+from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, bev_cell_centres, seen_by_cameras
 from helpers import RIG
 
 CFG = load_model_config("tiny")
@@ -66,7 +66,7 @@ def test_a_box_beyond_the_match_radius_or_below_the_validity_threshold_is_not_a_
 
 
 def test_bev_iou_per_band_counts_only_the_band_cells():
-    distance = bev_cell_distance(CFG.bev)
+    distance = bev_cell_centres(CFG.bev).norm(dim=-1)
     assert distance.shape == (128, 64)
     assert distance[32, 32] == pytest.approx(math.hypot(0.5, 0.5))  # the cell at the ego (x_min = y_min = -32)
     labels = torch.ones(1, 128, 64, dtype=torch.uint8)  # drivable everywhere
