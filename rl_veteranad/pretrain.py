@@ -36,7 +36,7 @@ from rl_veteranad.common.checkpoint import check_matches, load_checkpoint, save_
 from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
 from rl_veteranad.common.config import as_plain_data
 from rl_veteranad.data.collection import collect_from_config
-from rl_veteranad.data.dataset import load_dataset
+from rl_veteranad.data.dataset import DemonstrationDataset, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss
@@ -100,6 +100,17 @@ def baseline_scores(dataset) -> dict[str, dict[str, float]]:
     return {name: score_dataset(dataset, p).means() for name, p in plans.items()}
 
 
+def epoch_order(dataset: DemonstrationDataset, sampling: str, generator: torch.Generator) -> torch.Tensor:
+    """The frame indices of one epoch, len(dataset) of them: a permutation (``shuffle``), or drawn with
+    replacement so that every scenario is equally likely (``balanced``: the short intersection and roundabout
+    episodes would otherwise be a third of the frames, and they are where the closed loop fails)."""
+    if sampling == "shuffle":
+        return torch.randperm(len(dataset), generator=generator)
+    scenario = dataset.column("scenario")
+    weights = 1.0 / torch.bincount(scenario)[scenario].double()
+    return torch.multinomial(weights, len(dataset), replacement=True, generator=generator)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = config_parser("python -m rl_veteranad.pretrain", __doc__.split("\n")[0], "pretrain.yaml",
                            "training.epochs=2 data.train_seeds=8 model=paper")
@@ -155,8 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     model.train()
     with StopRequest() as stop:
         while epoch < train_cfg.epochs:
-            shuffle = torch.Generator().manual_seed(train_cfg.seed + epoch)
-            order = torch.randperm(len(train_set), generator=shuffle)
+            order = epoch_order(train_set, train_cfg.sampling, torch.Generator().manual_seed(train_cfg.seed + epoch))
             bar = tqdm(range(batch_in_epoch, steps_per_epoch), desc=f"epoch {epoch + 1}/{train_cfg.epochs}",
                        initial=batch_in_epoch, total=steps_per_epoch)
             for batch_in_epoch in bar:

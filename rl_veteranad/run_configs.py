@@ -10,12 +10,14 @@ checks them against its own config (``envs.scenarios.resolve_env_configs``), als
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 from envs.scenarios import SCENARIOS
 from policies.veteranad_actor import ActorConfig, CriticConfig
 from rl_veteranad.common.config import ConfigError
+
+SAMPLINGS = ("shuffle", "balanced")
 
 Scenario = Literal[SCENARIOS]
 
@@ -43,11 +45,26 @@ class DataConfig:
     shard_size: int                # episodes per shard
     workers: int                   # collection processes; 1 runs in-process
     env: dict                      # env-config overrides for collection, part of the dataset's identity
+    train_seeds_by_scenario: dict = field(default_factory=dict)  # {scenario: episodes} instead of train_seeds
 
     def __post_init__(self):
         _some_scenarios("data.scenarios", self.scenarios)
         _at_least(0, **{"data.train_seeds": self.train_seeds, "data.val_seeds": self.val_seeds})
         _at_least(1, **{"data.shard_size": self.shard_size, "data.workers": self.workers})
+        for scenario, count in self.train_seeds_by_scenario.items():
+            if scenario not in self.scenarios:
+                raise ConfigError(f"data.train_seeds_by_scenario names {scenario!r}, which is not in data.scenarios "
+                                  f"{self.scenarios}")
+            if not isinstance(count, int) or count < 0:
+                raise ConfigError(f"data.train_seeds_by_scenario.{scenario} must be a whole number of episodes >= 0, "
+                                  f"got {count!r}")
+
+    def seeds_per_scenario(self, split: str, scenarios: list[str] | None = None) -> dict[str, int]:
+        """Episodes to collect for ``split`` of each of ``scenarios`` (default: ``data.scenarios``)."""
+        scenarios = self.scenarios if scenarios is None else scenarios
+        if split == "val":
+            return dict.fromkeys(scenarios, self.val_seeds)
+        return {s: self.train_seeds_by_scenario.get(s, self.train_seeds) for s in scenarios}
 
 
 @dataclass
@@ -72,6 +89,7 @@ class TrainingConfig:
     device: str                    # auto | cpu | cuda[:N]
     log_every: int                 # optimizer steps between training-loss log lines
     warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
+    sampling: str = "shuffle"      # shuffle | balanced: every scenario drawn equally often (pretrain.epoch_order)
 
     def __post_init__(self):
         _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
@@ -79,6 +97,8 @@ class TrainingConfig:
         _at_least(0, **{"training.warmup_steps": self.warmup_steps})
         if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
             raise ConfigError(f"training.device must be auto, cpu or cuda[:N], got {self.device!r}")
+        if self.sampling not in SAMPLINGS:
+            raise ConfigError(f"training.sampling must be one of {', '.join(SAMPLINGS)}, got {self.sampling!r}")
 
 
 @dataclass

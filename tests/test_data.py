@@ -23,6 +23,7 @@ from envs import recording
 from envs.recording import kept_frames
 from envs.scenarios import SCENARIOS, env_id
 from policies import make_policy
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.data.collection import collect
 from rl_veteranad.data.dataset import load_dataset
 from rl_veteranad.data.identity import config_differences, env_config_hash, resolved_env_config, resolved_rig_config
@@ -478,3 +479,15 @@ def test_frames_with_nobody_in_range_are_kept_with_empty_agent_futures():
     assert summary["max_agents_in_range"] == 0 and summary["frames"] == len(frames["ego_state"]) > 0
     assert not frames["agent_valid"].any() and not frames["agent_futures"].any()
     assert np.isfinite(frames["route_xy"]).all() and (frames["route_speed_limit"] > 0).all()
+
+
+def test_more_episodes_of_one_scenario_extend_a_dataset_by_that_scenario_only(clean, tmp_path):
+    root = copy_dataset(clean[0], tmp_path)
+    summary = collect(root, **{**RUN, "seeds_per_scenario": {"highway": 3, "merge": 4}})
+    assert (summary.episodes_collected, summary.frames_collected) == (1, FRAMES_PER_EPISODE)  # merge seed 3 alone
+    for scenario, seeds in (("highway", [0, 1, 2]), ("merge", [0, 1, 2, 3])):
+        frames = all_frames(load_dataset(root, "train", scenarios=[scenario]))
+        assert sorted(set(frames["seed"].tolist())) == seeds
+    with pytest.raises(ConfigError, match=r"seeds_per_scenario names \['highway'\], the scenarios are "
+                                          r"\['highway', 'merge'\]"):
+        collect(root, **{**RUN, "seeds_per_scenario": {"highway": 3}})

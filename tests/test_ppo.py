@@ -12,8 +12,12 @@ import pytest
 import torch
 from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 
+from policies.veteranad_actor import actor_params
 from rl_veteranad import ppo
 from rl_veteranad.common.checkpoint import load_checkpoint
+from rl_veteranad.common.config import load_config
+from rl_veteranad.ppo_utils import make_collector, make_policy_from_init
+from rl_veteranad.run_configs import PPOConfig
 
 # 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
 TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
@@ -180,3 +184,50 @@ def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_p
     # the two remote collectors' batches (one scenario each) were both used: every ended-or-not step was scored
     assert all(0.0 <= h["pdms"] <= 1.0 for h in history) and history[1]["kl_approx"] != 0.0
     assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
+
+
+def collected_log_probs_match_the_learner(batch, actor) -> bool:
+    """Whether the log-probs the collector stored equal the learner's actor's log-probs of the same actions."""
+    flat = batch.reshape(-1)
+    with torch.no_grad():
+        recomputed = actor.get_dist(flat.clone()).log_prob(flat["packed_action"])
+    return torch.allclose(flat["sample_log_prob"], recomputed, atol=1e-4, rtol=1e-4)
+
+
+def check_weight_sync(tiny_checkpoint, *backend):
+    """Collect, move the learner's weights as an update does, sync, collect again: the second batch must have been
+    sampled with the moved weights (its stored log-probs are the learner's), the first must not match them."""
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TINY, "collector.workers=2", *backend])
+    _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
+    collector = make_collector(cfg, actor)
+    try:
+        collector.update_policy_weights_()
+        stream = iter(collector)
+        before = next(stream)
+        assert collected_log_probs_match_the_learner(before, actor)
+        with torch.no_grad():  # what an optimizer step does to the refinement and its std
+            actor_params(actor).refinement.out.weight.add_(0.05)
+            actor_params(actor).log_std.sub_(0.5)
+        assert not collected_log_probs_match_the_learner(before, actor)
+        collector.update_policy_weights_()
+        after = next(stream)
+        assert collected_log_probs_match_the_learner(after, actor)
+    finally:
+        collector.shutdown()
+
+
+@pytest.mark.slow
+def test_after_an_update_the_local_worker_processes_sample_with_the_learners_weights(tiny_checkpoint):
+    check_weight_sync(tiny_checkpoint)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
+def test_after_an_update_every_remote_ray_collector_samples_with_the_learners_weights(tiny_checkpoint):
+    import ray
+
+    try:
+        check_weight_sync(tiny_checkpoint, "collector.backend=ray", "collector.ray.num_cpus=2",
+                          "collector.ray.memory_gb=0.5")
+    finally:
+        ray.shutdown()

@@ -141,6 +141,12 @@ def test_unknown_override_is_one_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         pretrain.main([f"run_dir={tmp_path}", "training.epoch=3"])
     assert "unknown config key 'training.epoch'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        pretrain.main([f"run_dir={tmp_path}", "training.sampling=uniform"])
+    assert "training.sampling must be one of shuffle, balanced, got 'uniform'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        pretrain.main([f"run_dir={tmp_path}", "data.train_seeds_by_scenario={roundabot: 5}"])
+    assert "data.train_seeds_by_scenario names 'roundabot', which is not in data.scenarios" in capsys.readouterr().err
 
 
 def test_the_learning_rate_warms_up_linearly_then_follows_a_cosine_to_zero():
@@ -155,3 +161,30 @@ def test_the_learning_rate_warms_up_linearly_then_follows_a_cosine_to_zero():
         optimizer.step()
         cosine.step()
         assert plain(step) == pytest.approx(cosine.get_last_lr()[0], abs=1e-9)
+
+
+class ScenarioColumn:
+    """The two things epoch_order reads of a dataset: its length and its frames' scenario column."""
+
+    def __init__(self, scenarios: list[int]):
+        self.scenario = torch.tensor(scenarios)
+
+    def __len__(self) -> int:
+        return len(self.scenario)
+
+    def column(self, key: str) -> torch.Tensor:
+        assert key == "scenario"
+        return self.scenario.clone()
+
+
+def test_balanced_epochs_draw_every_scenario_equally_often_and_shuffled_ones_each_frame_once():
+    dataset = ScenarioColumn([0] * 900 + [3] * 100)  # highway-heavy, as the intersection's short episodes make it
+    shuffled = pretrain.epoch_order(dataset, "shuffle", torch.Generator().manual_seed(0))
+    assert sorted(shuffled.tolist()) == list(range(1000))
+    balanced = pretrain.epoch_order(dataset, "balanced", torch.Generator().manual_seed(0))
+    assert balanced.shape == (1000,) and 0 <= int(balanced.min()) and int(balanced.max()) < 1000
+    share_of_rare = (dataset.scenario[balanced] == 3).float().mean().item()
+    assert share_of_rare == pytest.approx(0.5, abs=0.05)  # 0.1 of the frames, half of the draws
+    assert len(set(balanced[dataset.scenario[balanced] == 3].tolist())) > 90  # spread over the rare frames
+    again = pretrain.epoch_order(dataset, "balanced", torch.Generator().manual_seed(0))
+    assert torch.equal(balanced, again)  # a resumed epoch draws the same order

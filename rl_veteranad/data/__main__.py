@@ -19,7 +19,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", default=defaults.root, help="dataset directory (default: %(default)s)")
     parser.add_argument("--split", choices=("train", "val", "both"), default="both")
     parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=defaults.scenarios)
-    parser.add_argument("--train-seeds", type=int, default=defaults.train_seeds, help="episodes per scenario")
+    parser.add_argument("--train-seeds", type=int, help="episodes per scenario (default: configs/pretrain.yaml's "
+                        f"{defaults.train_seeds}, or its train_seeds_by_scenario {defaults.train_seeds_by_scenario})")
     parser.add_argument("--val-seeds", type=int, default=defaults.val_seeds, help="episodes per scenario")
     parser.add_argument("--shard-size", type=int, default=defaults.shard_size, help="episodes per shard")
     parser.add_argument("--workers", type=int, default=defaults.workers)
@@ -28,7 +29,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="objects per frame whose logged futures are kept, for open-loop scoring")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value", help="env-config overrides")
     args = parser.parse_intermixed_args(argv)
-    seeds = {"train": args.train_seeds, "val": args.val_seeds}
+    seeds = {"train": (defaults.seeds_per_scenario("train", args.scenarios) if args.train_seeds is None
+                       else args.train_seeds), "val": args.val_seeds}
     try:
         env = merge(defaults.env, parse_overrides(args.overrides), strict=False)
         for split in ("train", "val") if args.split == "both" else (args.split,):

@@ -6,7 +6,7 @@ import contextlib
 import shutil
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,12 +127,13 @@ def _reconcile(data_dir: Path, manifest: dict) -> list[str]:
     return notes
 
 
-def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], split: str, seeds_per_scenario: int,
-                shard_size: int, expert: str, future_agents: int = FUTURE_AGENTS) -> list[ShardTask]:
+def _plan_tasks(data_dir: Path, manifest: dict, env_configs: dict[str, dict], split: str,
+                seeds_per_scenario: dict[str, int], shard_size: int, expert: str, future_agents: int = FUTURE_AGENTS
+                ) -> list[ShardTask]:
     """Shards for the seeds no complete shard holds, interleaved across scenarios."""
     per_scenario = []
     for scenario, config in env_configs.items():
-        wanted = scenario_seeds(config, split, seeds_per_scenario)
+        wanted = scenario_seeds(config, split, seeds_per_scenario[scenario])
         covered = {s for r in manifest["shards"].values() if (r["split"], r["scenario"]) == (split, scenario)
                    for s in r["seeds"]}
         remaining = [s for s in wanted if s not in covered]
@@ -170,7 +171,7 @@ def collect(
     data_dir: str | Path,
     env_overrides: dict | None = None,
     scenarios: Sequence[str] = SCENARIOS,
-    seeds_per_scenario: int = 4,
+    seeds_per_scenario: int | Mapping[str, int] = 4,
     split: str = "train",
     workers: int = 1,
     shard_size: int = 4,
@@ -187,11 +188,15 @@ def collect(
     """
     start = time.perf_counter()
     data_dir = Path(data_dir)
-    if seeds_per_scenario < 0 or shard_size < 1 or workers < 1 or future_agents < 1:
+    scenarios = list(dict.fromkeys(scenarios))
+    counts = (dict(seeds_per_scenario) if isinstance(seeds_per_scenario, Mapping)
+              else dict.fromkeys(scenarios, seeds_per_scenario))
+    if set(counts) != set(scenarios):
+        raise ConfigError(f"seeds_per_scenario names {sorted(counts)}, the scenarios are {sorted(scenarios)}")
+    if min(counts.values(), default=0) < 0 or shard_size < 1 or workers < 1 or future_agents < 1:
         raise ConfigError(f"need seeds_per_scenario >= 0, shard_size >= 1, workers >= 1 and future_agents >= 1; got "
                           f"{seeds_per_scenario}, {shard_size}, {workers}, {future_agents}")
     env_overrides = dict(env_overrides or {})
-    scenarios = list(dict.fromkeys(scenarios))
     make_policy(expert)  # an unknown expert fails here, before any work
     env_configs = resolve_env_configs(scenarios, env_overrides)
     for config in env_configs.values():
@@ -200,7 +205,8 @@ def collect(
         if abs(1.0 / config["policy_frequency"] - PLAN_DT) > 1e-9:
             raise ConfigError(f"future plans are poses {PLAN_DT} s apart, one per plan step: policy_frequency must "
                               f"be {1 / PLAN_DT:g}, got {config['policy_frequency']}")
-        scenario_seeds(config, split, seeds_per_scenario)  # an unknown split or too many seeds fails here
+    for scenario, config in env_configs.items():
+        scenario_seeds(config, split, counts[scenario])  # an unknown split or too many seeds fails here
 
     with collection_lock(data_dir):
         if (data_dir / MANIFEST).exists():
@@ -223,7 +229,7 @@ def collect(
         for note in notes:
             print(f"[data] {note}", file=sys.stderr)
         write_manifest(data_dir, manifest)
-        tasks = _plan_tasks(data_dir, manifest, env_configs, split, seeds_per_scenario, shard_size, expert,
+        tasks = _plan_tasks(data_dir, manifest, env_configs, split, counts, shard_size, expert,
                             future_agents)
         for task in tasks:
             task.code_hash = current_code
@@ -263,8 +269,9 @@ def collect(
 def collect_from_config(data: DataConfig, progress: bool = True) -> dict[str, CollectionSummary]:
     """Collect the train and val splits as configs/pretrain.yaml's ``data`` section says."""
     out = {}
-    for split, count in (("train", data.train_seeds), ("val", data.val_seeds)):
-        out[split] = collect(data.root, env_overrides=data.env, scenarios=data.scenarios, seeds_per_scenario=count,
+    for split in ("train", "val"):
+        out[split] = collect(data.root, env_overrides=data.env, scenarios=data.scenarios,
+                             seeds_per_scenario=data.seeds_per_scenario(split),
                              split=split, workers=data.workers, shard_size=data.shard_size, expert=data.expert,
                              progress=progress)
     return out
