@@ -8,6 +8,8 @@ data:                         # rl_veteranad/data/: collection into memory-mappe
   expert: pdm-closed          # the demonstrator, a built-in policy
   scenarios: [highway, merge, roundabout, intersection]
   train_seeds: 40             # episodes per scenario, the first seeds of the train split
+  train_seeds_by_scenario: {} # {scenario: episodes} instead of train_seeds for these (README: pretraining recipe)
+  train_plan_noise: 0.0       # [rad] std of a rotation of every executed expert plan in train (DART); 0: none
   val_seeds: 4                # episodes per scenario, the first seeds of the val split
   shard_size: 4               # episodes per shard (one worker task, held in memory: ~135 KB a frame)
   workers: 2                  # collection worker processes; 1 runs in-process
@@ -23,6 +25,8 @@ training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, bat
   batch_size: 16
   lr: 2.0e-3                  # AdamW, cosine-annealed to 0 over the run after the warmup (README: perception)
   warmup_steps: 100           # optimizer steps of linear warmup from 0
+  sampling: shuffle           # shuffle | balanced: each scenario drawn equally often, with replacement
+  imitation_target: driven    # driven: the future the expert drove | planned: its plan (needed with plan noise)
   weight_decay: 1.0e-4
   grad_clip: 1.0              # max gradient norm
   seed: 0                     # model init and the per-epoch shuffles

@@ -17,7 +17,8 @@ env's sub-step callback (``TrajectoryDrivingEnv.add_substep_callback``).
   0.5, 1.0, ..., 4.0 s after the frame (the ego's world poses after plan steps
   t+1 .. t+8), in the frame's ego frame (``envs.frames.world_to_ego``): the
   imitation target;
-- ``expert_plan`` (8, 3) float32: what the expert planned at the frame;
+- ``expert_plan`` (8, 3) float32: what the expert planned at the frame (with ``plan_noise``, what it planned,
+  not the perturbed plan the env executed);
 - ``ego_pose`` (3,) float64: the ego's world pose (x, y, heading, highway-env's
   frame) at the frame; ``scenario`` (index into ``envs.scenarios.SCENARIOS``),
   ``seed``, ``step`` (plan-step index in the episode) int64;
@@ -156,22 +157,36 @@ def route_window(route, route_s: float) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(xy, dtype=np.float64), np.asarray(route.speed_limit_at(s), dtype=np.float64)
 
 
-def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int, future_agents: int = FUTURE_AGENTS
-                       ) -> tuple[dict[str, np.ndarray], dict]:
+def perturbed(plan: np.ndarray, angle: float) -> np.ndarray:
+    """The ego-frame plan (T, 3) rotated by ``angle`` [rad] about the ego: every pose turned as the ego would be
+    by a heading error of ``angle``."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = plan[:, 0], plan[:, 1]
+    return np.stack([c * x - s * y, s * x + c * y, plan[:, 2] + angle], axis=1).astype(plan.dtype)
+
+
+def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int, future_agents: int = FUTURE_AGENTS,
+                       plan_noise: float = 0.0) -> tuple[dict[str, np.ndarray], dict]:
     """Drive ``seed``'s episode with ``policy`` (the expert: any object with ``reset(env)`` and
-    ``act(observation, env)``) and record it; the kept frames (key -> stacked array) and the episode's summary."""
+    ``act(observation, env)``) and record it; the kept frames (key -> stacked array) and the episode's summary.
+
+    ``plan_noise`` [rad] > 0 executes each plan rotated by an angle ~ N(0, plan_noise) drawn from the seed, while
+    ``expert_plan`` records what the expert planned: DART's noise injection (Laskey et al. 2017), so that the
+    demonstrations hold the states just off the expert's path and the expert's way back from them."""
     base = env.unwrapped
     observation, info = env.reset(seed=seed)
     log = TrafficLog(base)
     base.add_substep_callback(log.record)
+    noise = np.random.default_rng(seed) if plan_noise > 0 else None
     try:
-        return _drive(env, base, log, observation, info, policy, scenario, seed, future_agents)
+        return _drive(env, base, log, observation, info, policy, scenario, seed, future_agents,
+                      lambda plan: plan if noise is None else perturbed(plan, noise.normal(0.0, plan_noise)))
     finally:
         base.remove_substep_callback(log.record)
 
 
-def _drive(env, base, log: TrafficLog, observation, info, policy, scenario: str, seed: int, future_agents: int
-           ) -> tuple[dict[str, np.ndarray], dict]:
+def _drive(env, base, log: TrafficLog, observation, info, policy, scenario: str, seed: int, future_agents: int,
+           execute) -> tuple[dict[str, np.ndarray], dict]:
     label_keys = [k for k in base.label_shapes() if k != "expert_plan"]
     policy.reset(base)
     observations, labels, plans = [observation], [{k: info[k] for k in label_keys}], []
@@ -190,7 +205,7 @@ def _drive(env, base, log: TrafficLog, observation, info, policy, scenario: str,
     while not done:
         plan = np.asarray(policy.act(observation, base), dtype=np.float32)
         try:
-            observation, _, terminated, truncated, info = env.step(plan)
+            observation, _, terminated, truncated, info = env.step(execute(plan))
         except InvalidPlanError as error:  # the env was left as it was; the episode ends here
             failure = f"step {len(plans)}: {error}"
             break

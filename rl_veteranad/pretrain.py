@@ -15,7 +15,8 @@ open-loop metrics every epoch (perception also per distance band), ``last.pt`` a
 current batch and exits; ``--resume`` continues the same schedule from there
 (each epoch's shuffle is seeded by the epoch, so a resumed epoch sees the same
 batches).  The imitation target is the future the expert actually drove
-(``future_plan``).
+(``future_plan``), or with ``training.imitation_target: planned`` what it planned (``expert_plan``): the
+target of demonstrations whose executed plans were perturbed (``data.train_plan_noise``).
 """
 
 from __future__ import annotations
@@ -41,16 +42,17 @@ from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan, frame_plans
-from rl_veteranad.run_configs import PretrainConfig
+from rl_veteranad.run_configs import IMITATION_TARGETS, PretrainConfig
 
 def model_inputs(model: VeteranAD, batch) -> dict[str, torch.Tensor]:
     return {k: batch[k] for k in model.observation_shapes}
 
 
-def targets(batch) -> dict[str, torch.Tensor]:
-    # the imitation target is what the expert drove, not what it planned
+def targets(batch, imitation_target: str) -> dict[str, torch.Tensor]:
+    """The loss targets of a batch; the plan is the frame's ``IMITATION_TARGETS[imitation_target]``."""
     return {"bev_semantics": batch["bev_semantics"], "agent_boxes": batch["agent_boxes"],
-            "expert_plan": batch["future_plan"], **({"depth": batch["depth"]} if "depth" in batch.keys() else {})}
+            "expert_plan": batch[IMITATION_TARGETS[imitation_target]],
+            **({"depth": batch["depth"]} if "depth" in batch.keys() else {})}
 
 
 def warmup_cosine(warmup_steps: int, total_steps: int):
@@ -73,7 +75,8 @@ def resolve_device(name: str, parser) -> torch.device:
 
 
 @torch.no_grad()
-def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device) -> dict[str, float]:
+def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device, imitation_target: str = "driven"
+             ) -> dict[str, float]:
     """Val losses, the open-loop metrics, and the open-loop PDMS of the best-scored mode (NAVSIM's way: simulated
     non-reactively against the logged futures, EP normalized by the frame's PDM-Closed plan)."""
     model.eval()
@@ -83,7 +86,7 @@ def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device) -
     for start in range(0, len(dataset), batch_size):
         batch = dataset.get_batch(torch.arange(start, min(start + batch_size, len(dataset)))).to(device)
         output = model(model_inputs(model, batch))
-        for name, value in veteranad_loss(output, targets(batch), model.cfg).items():
+        for name, value in veteranad_loss(output, targets(batch, imitation_target), model.cfg).items():
             loss_sums[name] = loss_sums.get(name, 0.0) + float(value) * len(batch)
         metrics.add(output, batch)
         chosen.append(chosen_plan(output["trajectories"], output["scores"]).cpu())
@@ -176,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                     return 130
                 size = train_cfg.batch_size
                 batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size]).to(device)
-                losses = veteranad_loss(model(model_inputs(model, batch)), targets(batch), model_cfg)
+                losses = veteranad_loss(model(model_inputs(model, batch)), targets(batch, train_cfg.imitation_target),
+                                        model_cfg)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
@@ -188,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
                     run.log({f"train/{k}": v.item() for k, v in losses.items()}
                         | {"train/lr": scheduler.get_last_lr()[0]}, global_step)
             epoch, batch_in_epoch = epoch + 1, 0
-            val = validate(model, val_set, train_cfg.batch_size, device)
+            val = validate(model, val_set, train_cfg.batch_size, device, train_cfg.imitation_target)
             run.log({f"val/{k}": v for k, v in val.items()}, global_step)
             improved = val["l2_avg"] < best
             best = min(best, val["l2_avg"])

@@ -18,6 +18,8 @@ from policies.veteranad_actor import ActorConfig, CriticConfig
 from rl_veteranad.common.config import ConfigError
 
 SAMPLINGS = ("shuffle", "balanced")
+# training.imitation_target -> the frame field the planning losses imitate (envs/recording.py)
+IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
 Scenario = Literal[SCENARIOS]
 
@@ -46,10 +48,12 @@ class DataConfig:
     workers: int                   # collection processes; 1 runs in-process
     env: dict                      # env-config overrides for collection, part of the dataset's identity
     train_seeds_by_scenario: dict = field(default_factory=dict)  # {scenario: episodes} instead of train_seeds
+    train_plan_noise: float = 0.0  # [rad] std of the rotation of each executed expert plan in the train split
 
     def __post_init__(self):
         _some_scenarios("data.scenarios", self.scenarios)
-        _at_least(0, **{"data.train_seeds": self.train_seeds, "data.val_seeds": self.val_seeds})
+        _at_least(0, **{"data.train_seeds": self.train_seeds, "data.val_seeds": self.val_seeds,
+                        "data.train_plan_noise": self.train_plan_noise})
         _at_least(1, **{"data.shard_size": self.shard_size, "data.workers": self.workers})
         for scenario, count in self.train_seeds_by_scenario.items():
             if scenario not in self.scenarios:
@@ -90,6 +94,7 @@ class TrainingConfig:
     log_every: int                 # optimizer steps between training-loss log lines
     warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
     sampling: str = "shuffle"      # shuffle | balanced: every scenario drawn equally often (pretrain.epoch_order)
+    imitation_target: str = "driven"  # driven (future_plan) | planned (expert_plan): IMITATION_TARGETS
 
     def __post_init__(self):
         _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
@@ -99,6 +104,9 @@ class TrainingConfig:
             raise ConfigError(f"training.device must be auto, cpu or cuda[:N], got {self.device!r}")
         if self.sampling not in SAMPLINGS:
             raise ConfigError(f"training.sampling must be one of {', '.join(SAMPLINGS)}, got {self.sampling!r}")
+        if self.imitation_target not in IMITATION_TARGETS:
+            raise ConfigError(f"training.imitation_target must be one of {', '.join(IMITATION_TARGETS)}, got "
+                              f"{self.imitation_target!r}")
 
 
 @dataclass
@@ -108,6 +116,11 @@ class PretrainConfig:
     data: DataConfig
     anchors: AnchorsConfig
     training: TrainingConfig
+
+    def __post_init__(self):
+        if self.data.train_plan_noise > 0 and self.training.imitation_target == "driven":
+            raise ConfigError(f"data.train_plan_noise={self.data.train_plan_noise} perturbs what the expert drives, so "
+                              f"its driven future is not a target: set training.imitation_target=planned")
 
 
 # ------------------------------------------------------------------ configs/ppo.yaml

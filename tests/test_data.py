@@ -491,3 +491,29 @@ def test_more_episodes_of_one_scenario_extend_a_dataset_by_that_scenario_only(cl
     with pytest.raises(ConfigError, match=r"seeds_per_scenario names \['highway'\], the scenarios are "
                                           r"\['highway', 'merge'\]"):
         collect(root, **{**RUN, "seeds_per_scenario": {"highway": 3}})
+
+
+def test_plan_noise_perturbs_what_the_expert_drives_but_not_what_it_planned(clean, tmp_path):
+    noisy_root = tmp_path / "noisy"
+    collect(noisy_root, **{**RUN, "scenarios": ["highway"], "seeds_per_scenario": 1, "plan_noise": 0.05})
+    noisy = all_frames(load_dataset(noisy_root, "train"))
+    plain = all_frames(load_dataset(clean[0], "train", scenarios=["highway"]))
+    plain = plain[plain["seed"] == 0]
+    # the same reset: the first frame and the expert's first plan are the clean episode's
+    assert torch.equal(noisy["images"][0], plain["images"][0])
+    assert torch.allclose(noisy["expert_plan"][0], plain["expert_plan"][0])
+    # the first plan was executed rotated: the driven future leaves the plan, and the later frames differ
+    assert not torch.allclose(noisy["future_plan"][0], plain["future_plan"][0], atol=0.05)
+    assert not torch.equal(noisy["images"][2], plain["images"][2])
+    # what the expert planned from the perturbed states stays a plausible forward plan
+    assert (noisy["expert_plan"][:, -1, 0] > 10.0).all()
+    with pytest.raises(DatasetError, match="collected with plan_noise 0.05, this run asks for 0.0"):
+        collect(noisy_root, **{**RUN, "scenarios": ["highway"], "seeds_per_scenario": 2})
+
+
+def test_a_rotated_plan_turns_every_pose_about_the_ego():
+    plan = np.array([[10.0, 0.0, 0.0], [20.0, 1.0, 0.1]], dtype=np.float32)
+    assert np.array_equal(recording.perturbed(plan, 0.0), plan)
+    turned = recording.perturbed(plan, np.pi / 2)
+    np.testing.assert_allclose(turned, [[0.0, 10.0, np.pi / 2], [-1.0, 20.0, 0.1 + np.pi / 2]], atol=1e-5)
+    assert turned.dtype == np.float32

@@ -196,7 +196,9 @@ def collected_log_probs_match_the_learner(batch, actor) -> bool:
 
 def check_weight_sync(tiny_checkpoint, *backend):
     """Collect, move the learner's weights as an update does, sync, collect again: the second batch must have been
-    sampled with the moved weights (its stored log-probs are the learner's), the first must not match them."""
+    sampled with the moved weights (its stored log-probs are the learner's), the first must not match them.
+    Without the sync call the Ray check fails (measured); the local worker processes pass even without it, since
+    MultiSyncCollector's workers read the learner's parameters from shared memory."""
     cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TINY, "collector.workers=2", *backend])
     _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
     collector = make_collector(cfg, actor)

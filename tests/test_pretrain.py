@@ -147,6 +147,9 @@ def test_unknown_override_is_one_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         pretrain.main([f"run_dir={tmp_path}", "data.train_seeds_by_scenario={roundabot: 5}"])
     assert "data.train_seeds_by_scenario names 'roundabot', which is not in data.scenarios" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        pretrain.main([f"run_dir={tmp_path}", "data.train_plan_noise=0.05"])
+    assert "its driven future is not a target: set training.imitation_target=planned" in capsys.readouterr().err
 
 
 def test_the_learning_rate_warms_up_linearly_then_follows_a_cosine_to_zero():

@@ -43,6 +43,7 @@ class ShardTask:
     env_config_hash: str = ""
     code_hash: str = ""
     future_agents: int = FUTURE_AGENTS
+    plan_noise: float = 0.0
 
 
 def collect_shard(task: ShardTask, scenario_envs: ScenarioEnvs) -> dict:
@@ -52,7 +53,8 @@ def collect_shard(task: ShardTask, scenario_envs: ScenarioEnvs) -> dict:
     parts, episodes = [], []
     for seed in task.seeds:
         try:
-            frames, summary = run_expert_episode(env, policy, task.scenario, seed, task.future_agents)
+            frames, summary = run_expert_episode(env, policy, task.scenario, seed, task.future_agents,
+                                                  task.plan_noise)
         except Exception as error:  # name the episode; the shards already complete stay complete
             raise RuntimeError(f"collecting shard {task.name}: {task.scenario} seed {seed} failed with "
                                f"{type(error).__name__}: {error}") from error
@@ -61,7 +63,7 @@ def collect_shard(task: ShardTask, scenario_envs: ScenarioEnvs) -> dict:
     frames = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in parts[0]}
     marker = {"name": task.name, "split": task.split, "scenario": task.scenario, "seeds": list(task.seeds),
               "expert": task.expert, "env_config_hash": task.env_config_hash, "code_hash": task.code_hash,
-              "future_agents": task.future_agents, "episodes": episodes}
+              "future_agents": task.future_agents, "plan_noise": task.plan_noise, "episodes": episodes}
     return write_shard(task.shard_dir, frames, marker)
 
 
@@ -80,7 +82,8 @@ def _collect_in_worker(task: ShardTask) -> dict:
 def _record(marker: dict) -> dict:
     keys = ("split", "scenario", "seeds", "expert", "frames")
     return {**{k: marker[k] for k in keys}, "env_config_hash": marker.get("env_config_hash"),
-            "code_hash": marker.get("code_hash"), "episodes": len(marker["episodes"]),
+            "code_hash": marker.get("code_hash"), "plan_noise": marker.get("plan_noise", 0.0),
+            "episodes": len(marker["episodes"]),
             "collisions": sum(e["collision"] for e in marker["episodes"]),
             "failures": sum(e["failure"] is not None for e in marker["episodes"])}
 
@@ -179,8 +182,12 @@ def collect(
     progress: bool = True,
     on_shard: Callable[[dict], None] | None = None,
     future_agents: int = FUTURE_AGENTS,
+    plan_noise: float = 0.0,
 ) -> CollectionSummary:
     """Collect (or finish collecting) the expert's demonstrations of ``split`` into ``data_dir``.
+
+    ``plan_noise`` [rad]: the std of the rotation each executed expert plan is perturbed by
+    (``envs.recording.run_expert_episode``); one split holds one noise level.
 
     Resumable: complete shards are skipped, half-written ones redone.  ``on_shard(record)`` is called after
     each shard is recorded in the manifest.  Refuses (DatasetError) a ``data_dir`` collected with another
@@ -193,9 +200,10 @@ def collect(
               else dict.fromkeys(scenarios, seeds_per_scenario))
     if set(counts) != set(scenarios):
         raise ConfigError(f"seeds_per_scenario names {sorted(counts)}, the scenarios are {sorted(scenarios)}")
-    if min(counts.values(), default=0) < 0 or shard_size < 1 or workers < 1 or future_agents < 1:
-        raise ConfigError(f"need seeds_per_scenario >= 0, shard_size >= 1, workers >= 1 and future_agents >= 1; got "
-                          f"{seeds_per_scenario}, {shard_size}, {workers}, {future_agents}")
+    if min(counts.values(), default=0) < 0 or shard_size < 1 or workers < 1 or future_agents < 1 or plan_noise < 0:
+        raise ConfigError(f"need seeds_per_scenario >= 0, shard_size >= 1, workers >= 1, future_agents >= 1 and "
+                          f"plan_noise >= 0; got {seeds_per_scenario}, {shard_size}, {workers}, {future_agents}, "
+                          f"{plan_noise}")
     env_overrides = dict(env_overrides or {})
     make_policy(expert)  # an unknown expert fails here, before any work
     env_configs = resolve_env_configs(scenarios, env_overrides)
@@ -220,6 +228,11 @@ def collect(
             manifest = new_manifest(env_configs, expert, future_agents)
             write_manifest(data_dir, manifest)
         notes = _reconcile(data_dir, manifest)
+        noise_levels = {r["split"]: r.get("plan_noise", 0.0) for r in manifest["shards"].values()}
+        if split in noise_levels and noise_levels[split] != plan_noise:
+            raise DatasetError(f"the {split} split at {data_dir} was collected with plan_noise "
+                               f"{noise_levels[split]}, this run asks for {plan_noise}: use a new data dir, or rerun "
+                               f"with plan_noise {noise_levels[split]}")
         current_code = code_hash()
         older = sorted({r.get("code_hash") for r in manifest["shards"].values()} - {current_code})
         if older:
@@ -232,7 +245,7 @@ def collect(
         tasks = _plan_tasks(data_dir, manifest, env_configs, split, counts, shard_size, expert,
                             future_agents)
         for task in tasks:
-            task.code_hash = current_code
+            task.code_hash, task.plan_noise = current_code, plan_noise
         skipped = sum(1 for r in manifest["shards"].values() if r["split"] == split and r["scenario"] in env_configs)
         collected = episodes = frames = 0
         if tasks:
@@ -273,5 +286,5 @@ def collect_from_config(data: DataConfig, progress: bool = True) -> dict[str, Co
         out[split] = collect(data.root, env_overrides=data.env, scenarios=data.scenarios,
                              seeds_per_scenario=data.seeds_per_scenario(split),
                              split=split, workers=data.workers, shard_size=data.shard_size, expert=data.expert,
-                             progress=progress)
+                             progress=progress, plan_noise=data.train_plan_noise if split == "train" else 0.0)
     return out
