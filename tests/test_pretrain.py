@@ -137,19 +137,18 @@ def test_an_interrupted_write_keeps_the_previous_checkpoint(tmp_path, monkeypatc
     assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]  # no temporary left behind
 
 
-def test_unknown_override_is_one_clear_error(tmp_path, capsys):
+@pytest.mark.parametrize(("override", "message"), [
+    ("training.epoch=3", "unknown config key 'training.epoch'"),
+    ("training.sampling=uniform", "training.sampling must be one of shuffle, balanced, got 'uniform'"),
+    ("data.train_seeds_by_scenario={roundabot: 5}",
+     "data.train_seeds_by_scenario names 'roundabot', which is not in data.scenarios"),
+    ("data.train_plan_noise=0.05", "its driven future is not a target: set training.imitation_target=planned"),
+])
+def test_a_bad_override_is_one_clear_error(override, message, tmp_path, capsys):
     with pytest.raises(SystemExit):
-        pretrain.main([f"run_dir={tmp_path}", "training.epoch=3"])
-    assert "unknown config key 'training.epoch'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        pretrain.main([f"run_dir={tmp_path}", "training.sampling=uniform"])
-    assert "training.sampling must be one of shuffle, balanced, got 'uniform'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        pretrain.main([f"run_dir={tmp_path}", "data.train_seeds_by_scenario={roundabot: 5}"])
-    assert "data.train_seeds_by_scenario names 'roundabot', which is not in data.scenarios" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        pretrain.main([f"run_dir={tmp_path}", "data.train_plan_noise=0.05"])
-    assert "its driven future is not a target: set training.imitation_target=planned" in capsys.readouterr().err
+        pretrain.main([f"run_dir={tmp_path}", override])
+    assert message in capsys.readouterr().err
+    assert not tmp_path.joinpath("config.yaml").exists()  # refused before the run directory is written
 
 
 def test_the_learning_rate_warms_up_linearly_then_follows_a_cosine_to_zero():
