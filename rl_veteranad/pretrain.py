@@ -33,7 +33,7 @@ from tqdm import tqdm
 from envs.open_loop import score_dataset
 from policies import make_policy
 from rl_veteranad.anchors import build_anchors
-from rl_veteranad.common.checkpoint import check_matches, load_checkpoint, save_checkpoint
+from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
 from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
 from rl_veteranad.common.config import as_plain_data
 from rl_veteranad.data.collection import collect_from_config
@@ -41,6 +41,7 @@ from rl_veteranad.data.dataset import DemonstrationDataset, load_dataset
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.config import load_model_config
 from rl_veteranad.model.losses import veteranad_loss
+from rl_veteranad.model.planners import check_planner_matches
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, chosen_plan, frame_plans
 from rl_veteranad.run_configs import IMITATION_TARGETS, PretrainConfig
 
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     epoch, batch_in_epoch, global_step, best = 0, 0, 0, float("inf")
     if args.resume:
         checkpoint = load_checkpoint(run.last, kind="pretrain")
-        check_matches(checkpoint, model.config, anchors, str(run.last))
+        check_planner_matches(checkpoint, model, str(run.last))
         model.load_state_dict(checkpoint["model_state"])
         optimizer.load_state_dict(checkpoint["optimizer_state"])  # onto the parameters' device
         scheduler.load_state_dict(checkpoint["scheduler_state"])

@@ -17,6 +17,7 @@ from torch import nn
 from helpers import RIG, camera_inputs, make_model, plausible_anchors, tiny_config
 
 from envs.sensors import load_rig
+from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import ModelInputError, VeteranAD, load_model_config, veteranad_loss
 from rl_veteranad.model.encoder import ImageToBEV
@@ -26,6 +27,7 @@ from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, dep
                                        expected_depth, focal_loss, match_agents, mode_ade)
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
 from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
+from rl_veteranad.model.planners import check_planner_matches
 
 
 # ------------------------------------------------------------------ helpers
@@ -614,3 +616,14 @@ def test_subcell_bev_logits_give_each_label_cell_its_own_prediction_inside_a_mod
     k, i, j = torch.meshgrid(torch.arange(4), torch.arange(2), torch.arange(2), indexing="ij")
     for x, y in ((0, 0), (21, 16), (63, 31)):
         torch.testing.assert_close(logits[0, :, 2 * x:2 * x + 2, 2 * y:2 * y + 2], (4 * k + 2 * i + j).float())
+
+
+def test_a_checkpoint_from_before_a_model_field_matches_the_run_at_that_fields_default():
+    model = make_model()
+    bev = model.config["bev"]
+    older = {**model.config, "bev": {k: v for k, v in bev.items() if k != "label_upsampling"}}
+    checkpoint = {"kind": "pretrain", "model_config": older, "anchors": model.anchors}
+    check_planner_matches(checkpoint, model, "older.pt")  # it loads with the default, bilinear: the run's
+    other = {**model.config, "bev": {**bev, "label_upsampling": "subcells"}}
+    with pytest.raises(CheckpointError, match="bev.label_upsampling: checkpoint 'subcells', run 'bilinear'"):
+        check_planner_matches({**checkpoint, "model_config": other}, model, "other.pt")

@@ -76,6 +76,11 @@ class AgentsMLP(nn.Module):
     def from_config(cls, model_cfg: str | Path | dict | AgentsMLPConfig, anchors: torch.Tensor) -> AgentsMLP:
         return cls(load_agents_mlp_config(model_cfg), anchors)
 
+    @staticmethod
+    def resolved_config(model_cfg: dict) -> dict:
+        """A checkpoint's plain model config with every field it lacks at its default: the config it loads with."""
+        return asdict(load_agents_mlp_config(model_cfg))
+
     @property
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
         """The observation keys it reads and the shape of one observation of each."""

@@ -53,12 +53,14 @@ def planner_from_checkpoint(checkpoint: dict):
 
 
 def check_planner_matches(checkpoint: dict, model, where: str) -> None:
-    """Refuse a checkpoint of another planner, model config or anchors than the run's ``model``."""
+    """Refuse a checkpoint of another planner, model config or anchors than the run's ``model``; a field the
+    checkpoint's config lacks (it predates the field) counts at its default, as the checkpoint loads."""
     saved = checkpoint_planner(checkpoint)
     if saved != model.planner:
         raise CheckpointError(f"{where} holds a {saved!r} planner, but the run's model config builds "
                               f"{model.planner!r}; pass model=<the model config it was trained with>")
-    check_matches(checkpoint, model.config, model.anchors, where)
+    resolved = planner_class(saved).resolved_config(checkpoint["model_config"])
+    check_matches({**checkpoint, "model_config": resolved}, model.config, model.anchors, where)
 
 
 def model_from_checkpoint(path: str | Path, kind: str | None = "pretrain"):

@@ -56,6 +56,11 @@ class VeteranAD(nn.Module):
         """model_cfg: a name under configs/model ("tiny", "paper"), a YAML path, a plain mapping or a config."""
         return cls(load_model_config(model_cfg), anchors)
 
+    @staticmethod
+    def resolved_config(model_cfg: dict) -> dict:
+        """A checkpoint's plain model config with every field it lacks at its default: the config it loads with."""
+        return load_model_config(model_cfg).to_dict()
+
     @property
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
         """The observation keys it reads and the shape of one observation of each (its camera rig)."""
