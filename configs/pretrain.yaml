@@ -8,7 +8,7 @@ data:                         # rl_veteranad/data/: collection into memory-mappe
   expert: pdm-closed          # the demonstrator, a built-in policy
   scenarios: [highway, merge, roundabout, intersection]
   train_seeds: 40             # episodes per scenario, the first seeds of the train split
-  train_seeds_by_scenario: {} # {scenario: episodes} instead of train_seeds for these (README: pretraining recipe)
+  train_seeds_by_scenario: {} # {scenario: episodes} instead of train_seeds (README: "What the closed loop fails on")
   train_plan_noise: 0.0       # [rad] std of a rotation of every executed expert plan in train (DART); 0: none
   val_seeds: 4                # episodes per scenario, the first seeds of the val split
   shard_size: 4               # episodes per shard (one worker task, held in memory: ~135 KB a frame)
