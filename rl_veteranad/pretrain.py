@@ -76,7 +76,7 @@ def resolve_device(name: str, parser) -> torch.device:
 
 
 @torch.no_grad()
-def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device, imitation_target: str = "driven"
+def validate(model: VeteranAD, dataset, batch_size: int, device: torch.device, imitation_target: str
              ) -> dict[str, float]:
     """Val losses, the open-loop metrics, and the open-loop PDMS of the best-scored mode (NAVSIM's way: simulated
     non-reactively against the logged futures, EP normalized by the frame's PDM-Closed plan)."""

@@ -17,7 +17,6 @@ from envs.scenarios import SCENARIOS
 from policies.veteranad_actor import ActorConfig, CriticConfig
 from rl_veteranad.common.config import ConfigError
 
-SAMPLINGS = ("shuffle", "balanced")
 # training.imitation_target -> the frame field the planning losses imitate (envs/recording.py)
 IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
@@ -93,8 +92,8 @@ class TrainingConfig:
     device: str                    # auto | cpu | cuda[:N]
     log_every: int                 # optimizer steps between training-loss log lines
     warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
-    sampling: str = "shuffle"      # shuffle | balanced: every scenario drawn equally often (pretrain.epoch_order)
-    imitation_target: str = "driven"  # driven (future_plan) | planned (expert_plan): IMITATION_TARGETS
+    sampling: Literal["shuffle", "balanced"] = "shuffle"  # balanced: every scenario equally often (pretrain.epoch_order)
+    imitation_target: Literal["driven", "planned"] = "driven"  # the frame field imitated: IMITATION_TARGETS
 
     def __post_init__(self):
         _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
@@ -102,11 +101,6 @@ class TrainingConfig:
         _at_least(0, **{"training.warmup_steps": self.warmup_steps})
         if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
             raise ConfigError(f"training.device must be auto, cpu or cuda[:N], got {self.device!r}")
-        if self.sampling not in SAMPLINGS:
-            raise ConfigError(f"training.sampling must be one of {', '.join(SAMPLINGS)}, got {self.sampling!r}")
-        if self.imitation_target not in IMITATION_TARGETS:
-            raise ConfigError(f"training.imitation_target must be one of {', '.join(IMITATION_TARGETS)}, got "
-                              f"{self.imitation_target!r}")
 
 
 @dataclass

@@ -139,7 +139,7 @@ def test_an_interrupted_write_keeps_the_previous_checkpoint(tmp_path, monkeypatc
 
 @pytest.mark.parametrize(("override", "message"), [
     ("training.epoch=3", "unknown config key 'training.epoch'"),
-    ("training.sampling=uniform", "training.sampling must be one of shuffle, balanced, got 'uniform'"),
+    ("training.sampling=uniform", "training.sampling must be one of ['shuffle', 'balanced'], got 'uniform'"),
     ("data.train_seeds_by_scenario={roundabot: 5}",
      "data.train_seeds_by_scenario names 'roundabot', which is not in data.scenarios"),
     ("data.train_plan_noise=0.05", "its driven future is not a target: set training.imitation_target=planned"),
