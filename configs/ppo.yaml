@@ -8,8 +8,10 @@ actor:                        # packed action (mode k, refinement delta): plan =
   delta_max: [1.0, 0.5, 0.05] # [m, m, rad] delta = delta_max * tanh(u) on x, y, heading of every waypoint
   refinement_hidden: 64       # refinement head MLP width on Q_traj (0: one linear layer); its output layer starts at 0
 
-critic:                       # ValueOperator: value MLP on the scene_feature the actor computed (no second trunk pass)
+critic:                       # ValueOperator (policies/veteranad_actor.py make_critic)
   hidden: 64                  # value MLP hidden width
+  inputs: privileged          # privileged: the env's true agents, ego status and privileged_state (an asymmetric
+                              # critic; the actor stays camera-only) | scene_feature: the actor's own | both
 
 # ---------------------------------------------------------------- the PPO loop (python -m rl_veteranad.ppo)
 run_dir: runs/ppo             # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, learning curve
@@ -44,13 +46,15 @@ loss:                         # torchrl ClipPPOLoss + GAE (normalize_advantage o
   critic_coef: 0.5
 
 optim:
-  lr: 1.0e-4                  # Adam
+  lr: 1.0e-4                  # Adam, the actor
+  critic_lr: 1.0e-3           # Adam, the critic (its value targets are O(10): at 1e-4 it never caught up)
   lr_schedule: linear         # linear | constant; linear decays to lr * lr_final_fraction over all updates
   lr_final_fraction: 0.0
   epochs: 2                   # passes over each batch (the update costs ~1.3 s per 128 frames and pass)
   minibatch_size: 128
-  max_grad_norm: 0.5
+  max_grad_norm: 0.5          # clips the actor's gradient and, apart, the critic's
   critic_warmup_iterations: 2 # the first N iterations update only the critic (its value head)
+  critic_warmup_epochs: 10    # passes over the batch in those iterations (the value loss alone costs little)
   freeze_encoder: true        # true: no gradients for the image encoder and the lift-splat image-to-BEV
 
 regularization:               # toward the frozen pretrained policy (a frozen copy of the initial actor)

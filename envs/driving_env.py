@@ -26,7 +26,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
 from envs import labels, pdms, rewards
-from envs.frames import ego_to_world
+from envs.frames import ego_to_world, world_to_ego
 from envs.labels import AGENT_FIELDS
 from envs.pdm_closed import PDMClosedPlanner
 from rl_veteranad.common.config import ConfigError, check_choices, load_yaml, merge
@@ -36,6 +36,18 @@ from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
 
 EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
 ROUTE_END_TOLERANCE = 1.0  # [m]
+# the "privileged_state" observation (env config privileged_state: true): what the simulator knows and the cameras
+# do not, for an asymmetric critic (policies.veteranad_actor); name -> its typical magnitude, in its unit
+ROUTE_LOOKAHEAD = (0.0, 10.0, 20.0, 40.0)  # [m] along the route from the ego's route position
+PRIVILEGED_STATE_FIELDS = {
+    "route_progress": 1.0,  # fraction of the route driven
+    "time_left": 10.0,  # [s] to the time limit
+    "speed_limit": 10.0,  # [m/s] at the ego's route position
+    "last_ep": 1.0, "last_ttc": 1.0, "last_comfort": 1.0,  # the previous step's PDM sub-scores (1 after reset)
+    # the route ahead in the ego frame: at 0 m the lateral offset and the heading error, beyond it the curve
+    **{f"route_{axis}_{int(d)}m": scale for d in ROUTE_LOOKAHEAD
+       for axis, scale in (("x", 32.0), ("y", 8.0), ("heading", 1.0))},  # [m], [m], [rad]
+}
 # per-step scores in ``info``: name -> dtype (all scalars)
 STEP_INFO_FIELDS = {
     "pdms": np.float32, "nc": np.float32, "dac": np.float32, "ep": np.float32,
@@ -157,6 +169,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
             "ego_status": gym.spaces.Box(-np.inf, np.inf, (len(EGO_STATUS_FIELDS),), np.float32),
             "agents": gym.spaces.Box(-np.inf, np.inf, (n, len(AGENT_FIELDS)), np.float32),
         }
+        if self.config["privileged_state"]:
+            spaces["privileged_state"] = gym.spaces.Box(-np.inf, np.inf, (len(PRIVILEGED_STATE_FIELDS),), np.float32)
         cameras = self.config["cameras"]
         if not hasattr(self, "rig") or self._rig_config != cameras:  # a rig precomputes its rays: build it once
             self.rig = load_rig(cameras) if cameras else None
@@ -195,6 +209,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self.ego_history = [self.vehicle.state]
         self.last_acceleration = 0.0
         self.last_yaw_rate = 0.0
+        self.last_scores = {"ep": 1.0, "ttc": 1.0, "comfort": 1.0}
         self._object_ids: dict[int, int] = {}  # stable per-episode ids, so each car keeps its colour
         self._plan_reference()
         return self._observe(), self._labels()
@@ -249,6 +264,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self.last_acceleration = (segment[0, -1, 3] - segment[0, -2, 3]) / self.dt
         self.last_yaw_rate = -(segment[0, -1, 2] - segment[0, -2, 2]) / self.dt
         scores = self._score_segment(segment, tracked, np.array(agent_states))
+        self.last_scores = {k: scores[k] for k in self.last_scores}
         self._after_step()
         self._plan_reference()
 
@@ -337,8 +353,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
             "ttc": scores.ttc,
             "comfort": scores.comfort,
             "progress": progress,
-            # a route counts as done within ROUTE_END_TOLERANCE of its end
-            "route_progress": min(self.route_s / (self.route.length - ROUTE_END_TOLERANCE), 1.0),
+            "route_progress": self.route_progress(),
             "route_completed": self.route_s >= self.route.length - ROUTE_END_TOLERANCE,
             "collision": bool(scores.any_collision or self.vehicle.crashed),
             "at_fault_collision": scores.at_fault_collision,
@@ -372,9 +387,26 @@ class TrajectoryDrivingEnv(AbstractEnv):
         status = np.concatenate([[ego.speed, self.last_acceleration, self.last_yaw_rate], command]).astype(np.float32)
         boxes, objects = self.object_boxes(self.config["perception_range"])
         observation = {"ego_status": status, "agents": labels.agent_table(boxes, self.config["agents_max"])}
+        if self.config["privileged_state"]:
+            observation["privileged_state"] = self._privileged_state()
         if self.rig is not None:
             observation.update(self._camera_observation(boxes, objects))
         return observation
+
+    def route_progress(self) -> float:
+        """The fraction of the route driven; a route counts as done within ROUTE_END_TOLERANCE of its end."""
+        return min(self.route_s / (self.route.length - ROUTE_END_TOLERANCE), 1.0)
+
+    def _privileged_state(self) -> np.ndarray:
+        """PRIVILEGED_STATE_FIELDS, in their order."""
+        ego = self.vehicle
+        xy, heading = self.route.pose_at(self.route_s + np.array(ROUTE_LOOKAHEAD))
+        ahead_xy, ahead_heading = world_to_ego(xy, heading, ego.position, ego.heading)
+        ahead = np.concatenate([ahead_xy, ahead_heading[:, None]], axis=1).ravel()
+        state = [self.route_progress(),
+                 self.config["duration"] - self.time, float(self.route.speed_limit_at(self.route_s)),
+                 *self.last_scores.values(), *ahead]
+        return np.asarray(state, dtype=np.float32)
 
     def agent_rows(self, reach: float, region: tuple[float, float, float, float] | None = None) -> np.ndarray:
         """(agents_max, 8) ego-frame boxes of the nearest objects within ``reach`` (and an ego-frame x/y region)."""

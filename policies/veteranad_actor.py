@@ -26,14 +26,20 @@ distribution is built with ``with_plan=True``, so its sample / mode / determinis
 written to ``"sample_log_prob"``.  ClipPPOLoss picks the first sample key, ``packed_action``, as its action key
 (``actor.dist_sample_keys[0]``), so the loss evaluates the stored (mode, delta).
 
-Critic (``make_critic``): a ``ValueOperator`` whose only input is ``scene_feature``, the actor's VeteranAD
-scene feature (Q_traj averaged over the modes), which the actor writes beside its distribution params (detached).
-The critic is a value MLP on it and never runs the trunk: a second VeteranAD forward per value, as a critic with
-its own pass over the trunk needs, tripled the learner's cost (measured: GAE on 256 frames + 256 next frames plus
-the loss's value calls, ~10 s of a ~50 s iteration on two cores), and its gradients would move the planner.  GAE
-needs V of the "next" observations, which the collector never ran the actor on: ``add_next_scene_features``
-copies them from the following frame (next[t] == obs[t+1] within an episode) and runs the trunk only where an
-episode ended or the batch was cut.
+Critic (``make_critic``, ``critic.inputs``): a ``ValueOperator``, one of
+- ``scene_feature``: a value MLP on the actor's VeteranAD scene feature (Q_traj averaged over the modes), which
+  the actor writes beside its distribution params (detached).  It never runs the trunk: a second VeteranAD forward
+  per value, as a critic with its own pass over the trunk needs, tripled the learner's cost (measured: GAE on 256
+  frames + 256 next frames plus the loss's value calls, ~10 s of a ~50 s iteration on two cores), and its gradients
+  would move the planner.  GAE needs V of the "next" observations, which the collector never ran the actor on:
+  ``add_next_scene_features`` copies them from the following frame (next[t] == obs[t+1] within an episode) and
+  runs the trunk only where an episode ended or the batch was cut.
+- ``privileged``: an asymmetric critic (Pinto et al. 2018; CaRL's "value measurements") on what the simulator
+  knows and the cameras do not: the true ``agents`` table, ``ego_status`` and ``privileged_state`` (the route
+  ahead in the ego frame, route progress, time left, the last step's sub-scores; env config
+  ``privileged_state: true``).  The actor stays camera-only; the critic is needed in training only, where the
+  env has the state anyway, and it needs no trunk pass for the "next" values.
+- ``both``: the privileged inputs and the scene feature.
 
 For the PPO loop: VeteranAD's input checks are data-dependent, so torch.vmap cannot run the critic; build the
 advantage with ``GAE(..., value_network=critic, deactivate_vmap=True)`` (ClipPPOLoss's default estimator uses
@@ -47,7 +53,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -56,8 +62,11 @@ from torch import nn
 from torch.distributions import Categorical, Distribution, constraints
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
+from envs.driving_env import PRIVILEGED_STATE_FIELDS
 from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.common.config import ConfigError, from_dict, load_yaml
+from rl_veteranad.model.agents_mlp import AGENT_FEATURES, normalized_ego_status, pool_agents
+from rl_veteranad.model.config import EGO_STATUS_FIELDS
 from rl_veteranad.model.heads import MLP
 
 PACKED_KEY = "packed_action"
@@ -66,6 +75,8 @@ LOG_PROB_KEY = "sample_log_prob"
 VALUE_KEY = "state_value"
 DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
 FEATURE_KEY = "scene_feature"  # written by the actor beside DIST_KEYS, read by the critic
+PRIVILEGED_KEYS = ("agents", "ego_status", "privileged_state")  # the env's true state, for the critic only
+CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS, "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}
 _EDGE = 1e-6  # samples are kept |delta| <= (1 - _EDGE) delta_max so atanh stays finite
 
 
@@ -96,7 +107,8 @@ class ActorConfig:
 
 @dataclass
 class CriticConfig:
-    hidden: int = 64                         # value MLP hidden width on scene_feature
+    hidden: int = 64                         # value MLP hidden width
+    inputs: Literal["scene_feature", "privileged", "both"] = "scene_feature"  # CRITIC_INPUTS
 
     def __post_init__(self):
         if self.hidden <= 0:
@@ -297,6 +309,31 @@ class ValueHead(nn.Module):
         return self.net(scene_feature)
 
 
+class PrivilegedValueHead(nn.Module):
+    """(agents (..., Q, 8), ego_status (..., 6), privileged_state (..., S)[, scene_feature (..., C)]) -> V(s)
+    (..., 1): the agents pooled over their valid rows (as AgentsMLP), the state fields divided by their typical
+    magnitudes (PRIVILEGED_STATE_FIELDS), the scene feature (``scene_channels`` > 0) layer-normed."""
+
+    POSITION_SCALE, SPEED_SCALE = 32.0, 10.0  # [m], [m/s]: as the planners' position_scale and speed_scale
+
+    def __init__(self, config: CriticConfig, scene_channels: int = 0):
+        super().__init__()
+        H = config.hidden
+        self.agent_encoder = MLP(AGENT_FEATURES, H, H, activation=nn.GELU)
+        self.register_buffer("state_scale", torch.tensor(list(PRIVILEGED_STATE_FIELDS.values())), persistent=False)
+        self.scene_norm = nn.LayerNorm(scene_channels) if scene_channels else None
+        width = H + EGO_STATUS_FIELDS + len(PRIVILEGED_STATE_FIELDS) + scene_channels
+        self.net = MLP(width, H, H, 1, activation=nn.GELU)
+
+    def forward(self, agents: torch.Tensor, ego_status: torch.Tensor, privileged_state: torch.Tensor,
+                scene_feature: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [pool_agents(self.agent_encoder, agents.float(), self.POSITION_SCALE, self.SPEED_SCALE),
+                 normalized_ego_status(ego_status.float(), self.SPEED_SCALE), privileged_state.float() / self.state_scale]
+        if self.scene_norm is not None:
+            parts.append(self.scene_norm(scene_feature))
+        return self.net(torch.cat(parts, dim=-1))
+
+
 @torch.no_grad()
 def add_next_scene_features(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 64) -> None:
     """Write ("next", scene_feature) of a collected batch (..., time), so that GAE can value the next states.
@@ -346,9 +383,23 @@ def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_percept
 
 
 def make_critic(model: nn.Module, config: CriticConfig | None = None) -> ValueOperator:
-    """The critic: a ValueOperator on the actor's ``scene_feature`` writing ``state_value`` (…, 1)."""
-    return ValueOperator(ValueHead(model.cfg.channels, config or CriticConfig()), in_keys=[FEATURE_KEY],
-                         out_keys=[VALUE_KEY])
+    """The critic on ``config.inputs`` (CRITIC_INPUTS), writing ``state_value`` (…, 1)."""
+    config = config or CriticConfig()
+    if config.inputs == "scene_feature":
+        head = ValueHead(model.cfg.channels, config)
+    else:
+        head = PrivilegedValueHead(config, model.cfg.channels if config.inputs == "both" else 0)
+    return ValueOperator(head, in_keys=list(CRITIC_INPUTS[config.inputs]), out_keys=[VALUE_KEY])
+
+
+def critic_reads_scene_feature(critic: ValueOperator) -> bool:
+    """Whether GAE needs ("next", scene_feature) from ``add_next_scene_features``."""
+    return FEATURE_KEY in critic.in_keys
+
+
+def critic_reads_privileged_state(critic_config: CriticConfig) -> bool:
+    """Whether the training envs must give the ``privileged_state`` observation (env privileged_state: true)."""
+    return "privileged_state" in CRITIC_INPUTS[critic_config.inputs]
 
 
 def actor_params(actor: ProbabilisticActor) -> ActorParams:

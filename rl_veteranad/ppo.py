@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from policies.veteranad_actor import add_next_scene_features
+from policies.veteranad_actor import add_next_scene_features, critic_reads_scene_feature
 from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
@@ -50,14 +50,15 @@ from rl_veteranad.ppo_utils import (
     freeze_encoder,
     make_collector,
     make_frozen_policy,
+    epochs_at,
     make_optimizer,
     make_policy_for_resume,
     make_policy_from_init,
     make_policy_from_scratch,
     ppo_checkpoint,
     reference_state,
+    parameter_groups,
     restart_episodes,
-    trainable_parameters,
 )
 from rl_veteranad.run_configs import PPOConfig
 
@@ -127,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     frozen = make_frozen_policy(actor, reference)  # the initial policy, which the regularization pulls toward
     if cfg.optim.freeze_encoder:
         freeze_encoder(model)
-    params = trainable_parameters(actor, critic)
-    optimizer, scheduler = make_optimizer(cfg, params)
+    actor_parameters, critic_parameters = parameter_groups(actor, critic)
+    optimizer, scheduler = make_optimizer(cfg, actor_parameters, critic_parameters)
     loss_module, gae = make_loss(cfg, actor, critic)
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer_state"])
@@ -190,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                 # advantages, value targets and the frozen policy's targets, once per batch
                 critic_only = iteration < cfg.optim.critic_warmup_iterations
                 with torch.no_grad():
-                    add_next_scene_features(batch, actor)
+                    if critic_reads_scene_feature(critic):
+                        add_next_scene_features(batch, actor)
                     gae(batch)
                     if not critic_only:
                         add_frozen_targets(cfg.regularization.kind, frozen, batch)
@@ -203,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
                 regularize = cfg.regularization.kind != "none" and cfg.regularization.coef > 0
                 sums: dict[str, float] = {}
                 count = 0
-                for _ in range(cfg.optim.epochs):
+                for _ in range(epochs_at(cfg, iteration)):
                     order = torch.randperm(flat.numel())
                     for start in range(0, flat.numel() - size + 1, size):
                         minibatch = flat[order[start:start + size]].clone()
@@ -219,11 +221,13 @@ def main(argv: list[str] | None = None) -> int:
                                 total = total + cfg.regularization.coef * reg
                         optimizer.zero_grad(set_to_none=True)
                         total.backward()
-                        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
+                        grad_norm = torch.nn.utils.clip_grad_norm_(actor_parameters, cfg.optim.max_grad_norm)
+                        critic_grad_norm = torch.nn.utils.clip_grad_norm_(critic_parameters, cfg.optim.max_grad_norm)
                         optimizer.step()
                         scheduler.step()
                         values = {k: out[k] for k in UPDATE_KEYS if k in out} | {
-                            f"reg_{cfg.regularization.kind}": reg.detach(), "grad_norm": grad_norm}
+                            f"reg_{cfg.regularization.kind}": reg.detach(), "grad_norm": grad_norm,
+                            "critic_grad_norm": critic_grad_norm}
                         for k, v in values.items():
                             sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
                         count += 1

@@ -23,7 +23,13 @@ from envs.rollout import EpisodeRunner, EpisodeTask
 from envs.scenarios import resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
-from policies.veteranad_actor import actor_params, load_policy_state, make_actor_critic, policy_state
+from policies.veteranad_actor import (
+    actor_params,
+    critic_reads_privileged_state,
+    load_policy_state,
+    make_actor_critic,
+    policy_state,
+)
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
@@ -36,14 +42,21 @@ INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route
 
 
 # ------------------------------------------------------------------ envs and collector
+def training_env_overrides(cfg: PPOConfig) -> dict:
+    """The training envs' config: the ``env`` overrides, with the privileged state a privileged critic reads."""
+    return merge(cfg.env, {"privileged_state": True}, strict=False) if critic_reads_privileged_state(cfg.critic) \
+        else cfg.env
+
+
 def eval_env_overrides(cfg: PPOConfig) -> dict:
-    """The val episodes' env config: the training overrides with the evaluation-only ones over them."""
+    """The val episodes' env config: the training overrides with the evaluation-only ones over them (the actor
+    reads no privileged state, so the val envs compute none)."""
     return merge(cfg.env, cfg.eval.env, strict=False)
 
 
 def check_env_overrides(cfg: PPOConfig) -> None:
     """A bad env override fails here, with the scenario named, before any model is built."""
-    resolve_env_configs(cfg.scenarios, cfg.env)
+    resolve_env_configs(cfg.scenarios, training_env_overrides(cfg))
     resolve_env_configs(cfg.scenarios, eval_env_overrides(cfg))
 
 
@@ -80,7 +93,7 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several, or
     torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
     ccfg = cfg.collector
-    fns = [functools.partial(make_worker_env, group, cfg.env, INFO_KEYS)
+    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), INFO_KEYS)
            for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]
     per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
     if ccfg.backend == "ray":
@@ -202,16 +215,33 @@ def trainable_parameters(*modules: nn.Module) -> list[nn.Parameter]:
     return out
 
 
+def parameter_groups(actor, critic) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
+    """The actor's trainable parameters and the critic's own: every critic reads detached or privileged inputs,
+    so its value head shares nothing with the actor, and the two get their own learning rate and gradient clip."""
+    actor_parameters = trainable_parameters(actor)
+    shared = {id(p) for p in actor_parameters}
+    return actor_parameters, [p for p in trainable_parameters(critic) if id(p) not in shared]
+
+
 # ------------------------------------------------------------------ optimizer
-def updates_per_iteration(cfg: PPOConfig) -> int:
-    return cfg.optim.epochs * max(cfg.collector.frames_per_batch // cfg.optim.minibatch_size, 1)
-
-
-def make_optimizer(cfg: PPOConfig, params: list[nn.Parameter]):
-    """Adam and its learning-rate schedule (linear decay to lr * lr_final_fraction over all updates, or constant)."""
+def epochs_at(cfg: PPOConfig, iteration: int) -> int:
+    """Passes over the batch at ``iteration``: the critic warm-up's (value loss alone, cheap) or PPO's."""
     ocfg = cfg.optim
-    optimizer = torch.optim.Adam(params, lr=ocfg.lr, eps=1e-5)
-    total = max(cfg.iterations * updates_per_iteration(cfg), 1)
+    return ocfg.critic_warmup_epochs if iteration < ocfg.critic_warmup_iterations else ocfg.epochs
+
+
+def total_updates(cfg: PPOConfig) -> int:
+    minibatches = max(cfg.collector.frames_per_batch // cfg.optim.minibatch_size, 1)
+    return sum(epochs_at(cfg, i) * minibatches for i in range(cfg.iterations))
+
+
+def make_optimizer(cfg: PPOConfig, actor_parameters: list[nn.Parameter], critic_parameters: list[nn.Parameter]):
+    """Adam with the actor's and the critic's learning rates, and their schedule (linear decay to
+    lr * lr_final_fraction over all updates, or constant)."""
+    ocfg = cfg.optim
+    optimizer = torch.optim.Adam([{"params": actor_parameters, "lr": ocfg.lr},
+                                  {"params": critic_parameters, "lr": ocfg.critic_lr}], eps=1e-5)
+    total = max(total_updates(cfg), 1)
     floor = ocfg.lr_final_fraction
     schedule = (lambda step: max(1.0 - step / total, floor)) if ocfg.lr_schedule == "linear" else (lambda step: 1.0)
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)

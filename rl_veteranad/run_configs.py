@@ -149,17 +149,20 @@ class LossConfig:
 
 @dataclass
 class OptimConfig:
-    lr: float                      # Adam
+    lr: float                      # Adam, the actor
+    critic_lr: float               # Adam, the critic's value head
     lr_schedule: Literal["linear", "constant"]
     lr_final_fraction: float
     epochs: int                    # passes over each batch
     minibatch_size: int
-    max_grad_norm: float
+    max_grad_norm: float           # of the actor's gradient and, apart, of the critic's
     critic_warmup_iterations: int  # the first N iterations update only the critic
+    critic_warmup_epochs: int      # passes over each batch in those iterations
     freeze_encoder: bool           # no gradients for the image encoder and the lift-splat image-to-BEV
 
     def __post_init__(self):
-        _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size})
+        _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
+                        "optim.critic_warmup_epochs": self.critic_warmup_epochs})
         _at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
 
 

@@ -16,7 +16,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
 import envs  # noqa: F401  (registers the scenarios)
-from envs.driving_env import EGO_STATUS_FIELDS, STEP_INFO_FIELDS, InvalidPlanError
+from envs.driving_env import EGO_STATUS_FIELDS, PRIVILEGED_STATE_FIELDS, STEP_INFO_FIELDS, InvalidPlanError
 from envs.labels import AGENT_FIELDS, BEV_CLASSES
 from envs.scenarios import SCENARIOS, env_id, scenario_seeds
 from envs.tracker import PLAN_DT, PLAN_STEPS
@@ -349,6 +349,32 @@ def intersection_with(destination: str):
         if env.unwrapped.route_lanes[-1][1] == destination:
             return env
     raise AssertionError(f"no seed below 50 routes to {destination}")
+
+
+def test_privileged_state_is_the_route_ahead_time_left_and_the_last_scores():
+    env = gym.make(env_id("highway"), config={"privileged_state": True, "cameras": None})
+    u = clear_scene(env)
+    assert "privileged_state" not in gym.make(env_id("highway"), config={"cameras": None}).observation_space.spaces
+    state = dict(zip(PRIVILEGED_STATE_FIELDS, u._observe()["privileged_state"]))
+    # after reset: nothing driven, the whole time left, no infraction yet; the straight route lies ahead along x
+    assert state["route_progress"] == 0.0 and state["time_left"] == u.config["duration"]
+    assert state["speed_limit"] == u.config["speed_limit"]
+    assert state["last_ep"] == state["last_ttc"] == state["last_comfort"] == 1.0
+    for d in (10, 20, 40):
+        assert state[f"route_x_{d}m"] == pytest.approx(d, abs=0.05)
+        assert state[f"route_y_{d}m"] == pytest.approx(0.0, abs=0.05) and state[f"route_heading_{d}m"] == 0.0
+    # one plan one lane to the left: the route (the start lane) is now to the ego's right
+    plan = constant_velocity(u.vehicle.speed)
+    plan[:, 1] = np.minimum(PLAN_TIMES / 2.0, 1.0) * 4.0
+    for _ in range(4):
+        obs, _, _, _, info = env.step(plan)
+    state = dict(zip(PRIVILEGED_STATE_FIELDS, obs["privileged_state"]))
+    assert env.observation_space.contains(obs)
+    assert state["time_left"] == pytest.approx(u.config["duration"] - 4 * PLAN_DT)
+    assert state["route_progress"] == pytest.approx(info["route_progress"])
+    assert (state["last_ep"], state["last_ttc"], state["last_comfort"]) == (info["ep"], info["ttc"], info["comfort"])
+    assert state["route_y_0m"] < -1.0 and state["route_y_40m"] < -1.0
+    env.close()
 
 
 @pytest.mark.parametrize("destination, turn", [("o1", 0), ("o3", 2)])

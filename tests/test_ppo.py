@@ -21,7 +21,7 @@ from rl_veteranad.run_configs import PPOConfig
 
 # 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
 TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
-        "optim.critic_warmup_iterations=1", "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1",
+        "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3", "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1",
         "env={duration: 3}", "threads=1", "regularization.kind=kl", "regularization.coef=0.1"]
 
 
@@ -41,9 +41,13 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     # the PPO iteration moved the actor: the zero-initialized refinement output layer is no longer zero
     assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
     assert last["reference"]["actor_state"]["refinement.out.weight"].abs().sum() == 0  # the frozen policy kept
-    # 1 critic-only iteration then 1 full one, 2 epochs x 2 minibatches each: 8 optimizer steps on the value head
+    # 1 critic-only iteration of 3 epochs, then 1 full one of 2, 2 minibatches each: 10 steps on the value head
     value_head_steps = {int(s["step"]) for s in last["optimizer_state"]["state"].values()}
-    assert max(value_head_steps) == 8 and min(value_head_steps) == 4  # the actor moved only in iteration 2
+    assert max(value_head_steps) == 10 and min(value_head_steps) == 4  # the actor moved only in iteration 2
+    actor_group, critic_group = last["optimizer_state"]["param_groups"]
+    assert (actor_group["initial_lr"], critic_group["initial_lr"]) == (1.0e-4, 1.0e-3)  # configs/ppo.yaml
+    # the critic is configs/ppo.yaml's privileged one: it pooled the true agents table
+    assert any(k.startswith("agent_encoder.") for k in last["critic_state"])
     evals = json.loads((straight / "history.json").read_text())["val"]
     # the initial policy is validated before the first update, then every iteration (eval.every=1)
     assert [(v["iteration"], v["frames"]) for v in evals] == [(0, 0), (1, 16), (2, 32)]

@@ -35,6 +35,7 @@ from policies.veteranad_actor import (
     load_policy_config,
     make_actor,
     make_actor_critic,
+    CriticConfig,
     make_critic,
     run_planner,
 )
@@ -61,7 +62,7 @@ def stored_log_prob(actor, td: TensorDict) -> torch.Tensor:
 def ppo_setup():
     model = make_model()
     actor, critic = make_actor_critic(model, "configs/ppo.yaml")
-    env = make_torchrl_env("merge", {"plan": {"invalid": "clip"}})
+    env = make_torchrl_env("merge", {"plan": {"invalid": "clip"}, "privileged_state": True})  # the critic's inputs
     env.set_seed(0)
     collector = Collector(env, actor, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.RANDOM,
                           auto_register_policy_transforms=False)
@@ -114,7 +115,7 @@ def test_gradients_reach_logits_refinement_log_std_and_critic(ppo_setup):
     model, actor, critic, batch = ppo_setup
     loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01, functional=False)
     params = actor_params(actor)
-    value_head = critic.module.net
+    value_head = critic.module
     for p in list(actor.parameters()) + list(critic.parameters()):
         p.grad = None
     out = loss(batch.clone())
@@ -125,7 +126,7 @@ def test_gradients_reach_logits_refinement_log_std_and_critic(ppo_setup):
     assert params.log_std.grad.abs().sum() > 0
     assert nonzero(value_head)
 
-    # the critic is its value head alone, on the stored scene feature: its loss never moves the planner
+    # the critic is its value head alone, on the env's state: its loss never moves the planner
     assert {id(p) for p in critic.parameters()} == {id(p) for p in value_head.parameters()}
     for p in list(actor.parameters()) + list(critic.parameters()):
         p.grad = None
@@ -212,6 +213,32 @@ def test_bad_packed_actions_are_refused_with_a_clear_error():
             dist.log_prob(wrong)
 
 
+def test_privileged_critic_reads_the_true_state_only_and_ignores_row_order_and_padding(ppo_setup):
+    model, actor, critic, batch = ppo_setup
+    assert critic.in_keys == ["agents", "ego_status", "privileged_state"]  # configs/ppo.yaml: inputs privileged
+    flat = batch.reshape(-1)
+    inputs = flat.select(*critic.in_keys).clone()
+    with torch.no_grad():
+        values = critic(inputs.clone())["state_value"]
+        assert values.shape == (flat.numel(), 1) and torch.isfinite(values).all()
+        torch.testing.assert_close(values, flat["state_value"])  # what GAE wrote
+        # the agents are a set: reordering the rows or writing NaN into a padded one changes nothing
+        shuffled = inputs.clone()
+        agents = shuffled["agents"].flip(-2)
+        agents[..., 0, :] = torch.where(agents[..., 0, -1:] > 0.5, agents[..., 0, :], torch.nan)
+        shuffled["agents"] = agents
+        torch.testing.assert_close(critic(shuffled)["state_value"], values)
+        # the route ahead moves the value
+        moved = inputs.clone()
+        moved["privileged_state"] = moved["privileged_state"] + 5.0
+        assert not torch.allclose(critic(moved)["state_value"], values)
+    # "both" reads the actor's scene feature too; scene_feature alone is the actor-side value head
+    assert make_critic(model, CriticConfig(inputs="both")).in_keys[-1] == "scene_feature"
+    assert make_critic(model, CriticConfig(inputs="scene_feature")).in_keys == ["scene_feature"]
+    with pytest.raises(ValueError, match="critic.inputs.*privileged"):
+        load_policy_config({"critic": {"inputs": "cameras"}})
+
+
 def test_config_file_and_refusals():
     actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
     sections = yaml.safe_load(Path("configs/ppo.yaml").read_text())
@@ -264,8 +291,13 @@ def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup)
                                                          "ego_status")))["scene_feature"]
         # copied from the following frame within an episode, run where an episode ended or the batch ends
         torch.testing.assert_close(nxt["scene_feature"], direct, atol=1e-4, rtol=1e-4)
-        # GAE bootstrapped from the critic's value of exactly those features
-        torch.testing.assert_close(nxt["state_value"], critic.module(direct), atol=1e-4, rtol=1e-4)
+        # a scene-feature critic's GAE bootstraps from its value of exactly those features
+        scene_critic = make_critic(model, CriticConfig(inputs="scene_feature"))
+        valued = batch.clone()
+        GAE(gamma=0.99, lmbda=0.95, value_network=scene_critic, average_gae=False, deactivate_vmap=True)(valued)
+        torch.testing.assert_close(valued["next", "state_value"], scene_critic.module(direct), atol=1e-4, rtol=1e-4)
+        # the privileged critic's from its value of the next true state
+        torch.testing.assert_close(nxt["state_value"], critic.module(*(nxt[k] for k in critic.in_keys)))
     # the frames differ (the check is not comparing a feature with itself)
     assert (nxt["scene_feature"] - batch["scene_feature"]).abs().max() > 1e-3
 

@@ -16,6 +16,7 @@ bev:                          # ego-frame BEV label grid; cell (i, j) centre: x 
   y_max: 32.0                 # [m] left
   resolution: 1.0             # [m]
 cameras: tiny                 # camera rig (configs/env/cameras/<name>.yaml), or null for no images
+privileged_state: false       # observation privileged_state (envs/driving_env.py PRIVILEGED_STATE_FIELDS), for PPO's critic
 compute_labels: true          # bev_semantics / agent_boxes in info (off for pure RL throughput)
 expert_plan_label: false      # info["expert_plan"]: the PDM-Closed plan from the observed state (costs one plan per step)
 plan:

@@ -31,6 +31,25 @@ VALID = BOX_FIELDS - 1  # the last field of an agents row: 1 for a real agent, 0
 AGENT_FEATURES = BOX_FIELDS  # x, y, cos heading, sin heading, length, width, vx, vy (valid is the mask)
 
 
+def pool_agents(encoder: nn.Module, agents: torch.Tensor, position_scale: float, speed_scale: float) -> torch.Tensor:
+    """agents (..., Q, 8) -> max over the valid rows of encoder(normalized row) (..., H), zeros if none."""
+    valid = agents[..., VALID] > 0.5
+    p, s = position_scale, speed_scale
+    heading = agents[..., 2]
+    # sizes are O(1) in metres already; the valid flag is the mask, not an input
+    rows = torch.stack([agents[..., 0] / p, agents[..., 1] / p, heading.cos(), heading.sin(), agents[..., 3],
+                        agents[..., 4], agents[..., 5] / s, agents[..., 6] / s], dim=-1)
+    # torch.where, not a product: a padded row holding NaN must not leak into the output either
+    rows = torch.where(valid[..., None], rows, torch.zeros_like(rows))
+    embedded = encoder(rows).masked_fill(~valid[..., None], float("-inf"))
+    return torch.where(valid.any(-1, keepdim=True), embedded.amax(-2), torch.zeros_like(embedded[..., 0, :]))
+
+
+def normalized_ego_status(ego_status: torch.Tensor, speed_scale: float) -> torch.Tensor:
+    """ego_status (..., 6) at O(1): speed and acceleration in speed_scale units, yaw rate and command as they are."""
+    return torch.cat([ego_status[..., :2] / speed_scale, ego_status[..., 2:]], dim=-1)
+
+
 @dataclass(frozen=True)
 class AgentsMLPConfig:
     planner: Literal["agents_mlp"]  # which planner class the config describes (rl_veteranad/model/planners.py)
@@ -91,19 +110,9 @@ class AgentsMLP(nn.Module):
         (B, 6).  Returns trajectories (B, M, T, 3) = the anchors, scores (B, M) logits, features (B, M, C),
         scene_feature (B, C)."""
         self.check_batch(batch)
-        agents, ego = batch["agents"].float(), batch["ego_status"].float()
-        valid = agents[..., VALID] > 0.5
         p, s = self.cfg.position_scale, self.cfg.speed_scale
-        heading = agents[..., 2]
-        # sizes are O(1) in metres already; the valid flag is the mask, not an input
-        rows = torch.stack([agents[..., 0] / p, agents[..., 1] / p, heading.cos(), heading.sin(), agents[..., 3],
-                            agents[..., 4], agents[..., 5] / s, agents[..., 6] / s], dim=-1)
-        # torch.where, not a product: a padded row holding NaN must not leak into the output either
-        rows = torch.where(valid[..., None], rows, torch.zeros_like(rows))
-        embedded = self.agent_encoder(rows).masked_fill(~valid[..., None], float("-inf"))
-        pooled = torch.where(valid.any(-1, keepdim=True), embedded.amax(-2), torch.zeros_like(embedded[..., 0, :]))
-        status = torch.cat([ego[..., :2] / s, ego[..., 2:]], dim=-1)
-        scene = self.scene_encoder(torch.cat([pooled, status], dim=-1))
+        pooled = pool_agents(self.agent_encoder, batch["agents"].float(), p, s)
+        scene = self.scene_encoder(torch.cat([pooled, normalized_ego_status(batch["ego_status"].float(), s)], dim=-1))
         B, M = scene.shape[0], self.cfg.modes
         # a copy, not a view of the buffer: torchrl's collector writes into the policy's outputs in place
         anchors = self.anchors.expand(B, -1, -1, -1).clone()
