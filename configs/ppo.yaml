@@ -55,7 +55,9 @@ optim:
   max_grad_norm: 0.5          # clips the actor's gradient and, apart, the critic's
   critic_warmup_iterations: 2 # the first N iterations update only the critic (its value head)
   critic_warmup_epochs: 10    # passes over the batch in those iterations (the value loss alone costs little)
-  freeze_encoder: true        # true: no gradients for the image encoder and the lift-splat image-to-BEV
+  frozen: [image_encoder, image_to_bev, agent_decoder, bev_head]  # no gradients (of image_encoder, image_to_bev, bev_head,
+                              # agent_decoder, planning): the RL gradient moves the planning only; the perception
+                              # stays as imitation left it, and an update costs 0.65x (README: the PPO update's cost)
 
 regularization:               # toward the frozen pretrained policy (a frozen copy of the initial actor)
   kind: kl                    # kl: KL(current || frozen) on the batch's packed actions | bc: L1 of deterministic plans | none

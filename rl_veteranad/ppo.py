@@ -47,7 +47,7 @@ from rl_veteranad.ppo_utils import (
     check_env_overrides,
     check_ray_installed,
     evaluate_closed_loop,
-    freeze_encoder,
+    freeze,
     make_collector,
     make_frozen_policy,
     epochs_at,
@@ -126,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     frozen = make_frozen_policy(actor, reference)  # the initial policy, which the regularization pulls toward
-    if cfg.optim.freeze_encoder:
-        freeze_encoder(model)
+    freeze(model, cfg.optim.frozen)
     actor_parameters, critic_parameters = parameter_groups(actor, critic)
     optimizer, scheduler = make_optimizer(cfg, actor_parameters, critic_parameters)
     loss_module, gae = make_loss(cfg, actor, critic)

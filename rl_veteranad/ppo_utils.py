@@ -111,7 +111,9 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     common = {"frames_per_batch": ccfg.frames_per_batch, "total_frames": -1, **per_worker}
     if len(fns) == 1:
         return Collector(fns[0], actor, **common)
-    return MultiSyncCollector(fns, actor, **common)
+    # num_threads: torchrl otherwise sets the learner's own torch threads to (threads - envs), 1 on two cores,
+    # for the whole run; the workers wait while the learner updates, so it may take every thread it was given
+    return MultiSyncCollector(fns, actor, num_threads=cfg.threads, **common)
 
 
 def restart_episodes(collector, seed: int) -> None:
@@ -194,14 +196,14 @@ def make_frozen_policy(actor, reference: dict):
     return frozen.eval()
 
 
-def freeze_encoder(model: nn.Module) -> None:
-    """No gradients for the image encoder and the lift-splat image-to-BEV (VeteranAD's; a planner without images,
-    AgentsMLP, has nothing to freeze and trains whole)."""
-    if not hasattr(model, "image_encoder"):
-        return
-    for module in (model.image_encoder, model.image_to_bev):
-        for p in module.parameters():
-            p.requires_grad_(False)
+def freeze(model: nn.Module, parts: list[str]) -> None:
+    """No gradients for the named parts of VeteranAD (``optim.frozen``); a planner without them (AgentsMLP, which
+    has no image encoder) trains whole."""
+    for name in parts:
+        part = getattr(model, name, None)
+        if isinstance(part, nn.Module):
+            for p in part.parameters():
+                p.requires_grad_(False)
 
 
 def trainable_parameters(*modules: nn.Module) -> list[nn.Parameter]:

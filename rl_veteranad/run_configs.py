@@ -21,6 +21,7 @@ from rl_veteranad.common.config import ConfigError
 IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
 Scenario = Literal[SCENARIOS]
+FrozenPart = Literal["image_encoder", "image_to_bev", "bev_head", "agent_decoder", "planning"]  # VeteranAD's children
 
 
 def _at_least(minimum: float, **values: float) -> None:
@@ -158,7 +159,7 @@ class OptimConfig:
     max_grad_norm: float           # of the actor's gradient and, apart, of the critic's
     critic_warmup_iterations: int  # the first N iterations update only the critic
     critic_warmup_epochs: int      # passes over each batch in those iterations
-    freeze_encoder: bool           # no gradients for the image encoder and the lift-splat image-to-BEV
+    frozen: list[FrozenPart]       # VeteranAD's parts that get no gradient (AgentsMLP has none of them)
 
     def __post_init__(self):
         _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,

@@ -46,7 +46,8 @@ def test_ppo_file_values_and_overrides():
     ("collector.workers=0", "collector.workers must be at least 1, got 0"),
     ("scenarios=[]", "scenarios must be a non-empty list of distinct scenarios"),
     ("anchors=3", "anchors must be a string, got 3"),
-    ("optim.freeze_encoder=1", "optim.freeze_encoder must be true or false, got 1"),
+    ("optim.frozen=[image_encoder,lidar]", "optim.frozen[1] must be one of ['image_encoder', 'image_to_bev', "
+                                           "'bev_head', 'agent_decoder', 'planning'], got 'lidar'"),
 ])
 def test_a_bad_override_is_one_message_naming_the_key(override, message):
     with pytest.raises(ConfigError) as error:

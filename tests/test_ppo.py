@@ -33,7 +33,7 @@ def straight(tiny_checkpoint, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
+def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_checkpoint):
     last, best = load_checkpoint(straight / "last.pt", kind="ppo"), load_checkpoint(straight / "best.pt", kind="ppo")
     assert last["iteration"] == 2 and last["frames"] == 32
     assert {"actor_state", "critic_state", "optimizer_state", "scheduler_state", "reference"} <= set(last)
@@ -48,6 +48,10 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight):
     assert (actor_group["initial_lr"], critic_group["initial_lr"]) == (1.0e-4, 1.0e-3)  # configs/ppo.yaml
     # the critic is configs/ppo.yaml's privileged one: it pooled the true agents table
     assert any(k.startswith("agent_encoder.") for k in last["critic_state"])
+    # configs/ppo.yaml's optim.frozen: the RL gradient moved the planning, none of the perception
+    start = load_checkpoint(tiny_checkpoint)["model_state"]
+    moved = {k.split(".")[0] for k, v in last["model_state"].items() if not torch.equal(v, start[k])}
+    assert moved == {"planning"}
     evals = json.loads((straight / "history.json").read_text())["val"]
     # the initial policy is validated before the first update, then every iteration (eval.every=1)
     assert [(v["iteration"], v["frames"]) for v in evals] == [(0, 0), (1, 16), (2, 32)]
@@ -134,7 +138,8 @@ def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeyp
 
     original = ppo.regularization
     monkeypatch.setattr(ppo, "regularization", regularization)
-    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "regularization.kind=bc", "optim.freeze_encoder=true"]
+    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "regularization.kind=bc",
+             "optim.frozen=[image_encoder,image_to_bev]"]
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra]) == 0
     last, start = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(tiny_checkpoint)
     moved = lambda name: not torch.equal(last["model_state"][name], start["model_state"][name])
@@ -220,6 +225,19 @@ def check_weight_sync(tiny_checkpoint, *backend):
         assert collected_log_probs_match_the_learner(after, actor)
     finally:
         collector.shutdown()
+
+
+def test_the_worker_processes_leave_the_learner_its_threads(tiny_checkpoint):
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TINY, "collector.workers=2", "threads=2"])
+    _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        collector = make_collector(cfg, actor)
+        assert torch.get_num_threads() == 2  # torchrl's own default left the learner 1 thread (2 minus 4 envs)
+        collector.shutdown()
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.slow
