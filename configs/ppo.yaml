@@ -26,6 +26,8 @@ env:                          # env-config overrides (any configs/env/*.yaml key
 iterations: 64                # collect -> GAE -> update cycles
 seed: 0                       # torch seed and env seeds, re-derived every iteration (resume reproduces them)
 threads: 2                    # torch CPU threads of the learner
+device: auto                  # the learner's (GAE, the update): auto (CUDA when visible) | cpu | cuda[:N];
+                              # the collectors and the val episodes run a CPU copy of the actor, synced every update
 
 collector:
   backend: local              # local | ray (torchrl's RayCollector, one remote collector per worker; pip install .[ray])

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
@@ -38,6 +39,16 @@ def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None, cls: t
         return args, load_config(cls, args.config, overrides=args.overrides)
     except ConfigError as error:
         parser.error(str(error))
+
+
+def resolve_device(name: str, key: str, parser: argparse.ArgumentParser) -> torch.device:
+    """The device of the config key ``key`` (auto: CUDA when visible, else CPU); CUDA asked for and not visible is
+    a parser error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"{key}={name} but no CUDA device is visible; use {key}=cpu or auto")
+    return torch.device(name)
 
 
 class RunDirectory:

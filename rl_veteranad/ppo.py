@@ -39,13 +39,14 @@ import torch
 from tqdm import tqdm
 
 from policies.veteranad_actor import add_next_scene_features, critic_reads_scene_feature
-from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
+from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config, resolve_device
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.ppo_objective import add_frozen_targets, batch_statistics, make_loss, regularization
 from rl_veteranad.ppo_utils import (
     check_env_overrides,
     check_ray_installed,
+    collection_actor,
     evaluate_closed_loop,
     freeze,
     make_collector,
@@ -59,6 +60,7 @@ from rl_veteranad.ppo_utils import (
     reference_state,
     parameter_groups,
     restart_episodes,
+    sync_collection_actor,
 )
 from rl_veteranad.run_configs import PPOConfig
 
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as error:
         parser.error(str(error))
     run = RunDirectory(cfg.run_dir, args.resume, parser)
+    device = resolve_device(cfg.device, "device", parser)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
@@ -125,17 +128,20 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    actor, critic = actor.to(device), critic.to(device)
     frozen = make_frozen_policy(actor, reference)  # the initial policy, which the regularization pulls toward
     freeze(model, cfg.optim.frozen)
     actor_parameters, critic_parameters = parameter_groups(actor, critic)
     optimizer, scheduler = make_optimizer(cfg, actor_parameters, critic_parameters)
     loss_module, gae = make_loss(cfg, actor, critic)
+    loss_module, gae = loss_module.to(device), gae.to(device)
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer_state"])
         scheduler.load_state_dict(resumed["scheduler_state"])
         iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val_pdms"]
         print(f"resuming {run.last}: iteration {iteration}, {frames} frames")
-    collector = make_collector(cfg, actor)
+    collecting = collection_actor(actor, device)
+    collector = make_collector(cfg, collecting)
     collector.update_policy_weights_()  # RayCollector sets up its weight sync on the first call
 
     run.start(cfg, "rl_veteranad.ppo", argv, init=reference["init"])
@@ -155,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                 # then every eval.every iterations and the last; best.pt when val PDMS beats every earlier one
                 trained = iteration > start_iteration
                 if iteration == 0 or trained and (iteration % cfg.eval.every == 0 or iteration == cfg.iterations):
-                    val = evaluate_closed_loop(cfg, actor)
+                    val = evaluate_closed_loop(cfg, collecting)
                     overall = val["overall"]
                     run.log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None},
                             frames)
@@ -184,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                 if cfg.collector.reset_every_iteration:
                     restart_episodes(collector, cfg.seed + 1000 * iteration)
                 t0 = time.perf_counter()
-                batch = next(stream)
+                batch = next(stream).to(device)
                 collect_s = time.perf_counter() - t0
 
                 # advantages, value targets and the frozen policy's targets, once per batch
@@ -230,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
                         for k, v in values.items():
                             sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
                         count += 1
-                collector.update_policy_weights_()
+                sync_collection_actor(collecting, actor, collector)
 
                 iteration, frames = iteration + 1, frames + batch.numel()
                 stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0]}

@@ -196,6 +196,20 @@ def make_frozen_policy(actor, reference: dict):
     return frozen.eval()
 
 
+def collection_actor(actor, device: torch.device):
+    """The actor the collectors and the val episodes run, on CPU as their envs: the learner's own when it learns on
+    CPU (the worker processes share its parameters), else a CPU copy that ``sync_collection_actor`` refreshes."""
+    return actor if device.type == "cpu" else copy.deepcopy(actor).cpu()
+
+
+def sync_collection_actor(collection, actor, collector) -> None:
+    """After an update: the learner's weights into the collection actor (when it is a copy), then the collector's
+    own sync to its workers."""
+    if collection is not actor:
+        collection.load_state_dict(actor.state_dict())
+    collector.update_policy_weights_()
+
+
 def freeze(model: nn.Module, parts: list[str]) -> None:
     """No gradients for the named parts of VeteranAD (``optim.frozen``); a planner without them (AgentsMLP, which
     has no image encoder) trains whole."""

@@ -34,7 +34,7 @@ from envs.open_loop import score_dataset
 from policies import make_policy
 from rl_veteranad.anchors import build_anchors
 from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
-from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config
+from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config, resolve_device
 from rl_veteranad.common.config import as_plain_data
 from rl_veteranad.data.collection import collect_from_config
 from rl_veteranad.data.dataset import DemonstrationDataset, load_dataset
@@ -65,14 +65,6 @@ def warmup_cosine(warmup_steps: int, total_steps: int):
         progress = min((step - warmup_steps) / max(total_steps - warmup_steps, 1), 1.0)
         return 0.5 * (1.0 + math.cos(math.pi * progress))
     return factor
-
-
-def resolve_device(name: str, parser) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        parser.error(f"training.device={name} but no CUDA device is visible; use training.device=cpu or auto")
-    return torch.device(name)
 
 
 @torch.no_grad()
@@ -121,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     args, cfg = parse_config(parser, argv, PretrainConfig)
     train_cfg = cfg.training
     run = RunDirectory(cfg.run_dir, args.resume, parser)
-    device = resolve_device(train_cfg.device, parser)
+    device = resolve_device(train_cfg.device, "training.device", parser)
     torch.manual_seed(train_cfg.seed)
     torch.set_num_threads(train_cfg.threads)
 

@@ -30,6 +30,11 @@ def _at_least(minimum: float, **values: float) -> None:
             raise ConfigError(f"{name} must be at least {minimum:g}, got {value}")
 
 
+def _check_device(key: str, device: str) -> None:
+    if device not in ("auto", "cpu") and not device.startswith("cuda"):
+        raise ConfigError(f"{key} must be auto, cpu or cuda[:N], got {device!r}")
+
+
 def _some_scenarios(where: str, scenarios: list[str]) -> None:
     if not scenarios or len(set(scenarios)) != len(scenarios):
         raise ConfigError(f"{where} must be a non-empty list of distinct scenarios from {list(SCENARIOS)}, "
@@ -100,8 +105,7 @@ class TrainingConfig:
         _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
                         "training.threads": self.threads, "training.log_every": self.log_every})
         _at_least(0, **{"training.warmup_steps": self.warmup_steps})
-        if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
-            raise ConfigError(f"training.device must be auto, cpu or cuda[:N], got {self.device!r}")
+        _check_device("training.device", self.device)
 
 
 @dataclass
@@ -195,6 +199,7 @@ class PPOConfig:
     iterations: int
     seed: int
     threads: int                   # torch CPU threads of the learner
+    device: str                    # the learner's: auto | cpu | cuda[:N] (the collectors and val episodes: CPU)
     collector: CollectorConfig
     loss: LossConfig
     optim: OptimConfig
@@ -204,6 +209,7 @@ class PPOConfig:
     def __post_init__(self):
         _some_scenarios("scenarios", self.scenarios)
         _at_least(1, iterations=self.iterations, threads=self.threads)
+        _check_device("device", self.device)
 
 
 # ------------------------------------------------------------------ configs/eval.yaml

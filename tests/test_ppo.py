@@ -16,7 +16,7 @@ from policies.veteranad_actor import actor_params
 from rl_veteranad import ppo
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import load_config
-from rl_veteranad.ppo_utils import make_collector, make_policy_from_init
+from rl_veteranad.ppo_utils import collection_actor, make_collector, make_policy_from_init, sync_collection_actor
 from rl_veteranad.run_configs import PPOConfig
 
 # 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
@@ -225,6 +225,40 @@ def check_weight_sync(tiny_checkpoint, *backend):
         assert collected_log_probs_match_the_learner(after, actor)
     finally:
         collector.shutdown()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal of a CUDA device that is not there")
+def test_device_auto_is_cpu_here_and_cuda_without_one_is_refused(tiny_checkpoint, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, "device=cuda"])
+    assert exit_info.value.code == 2
+    assert "device=cuda but no CUDA device is visible; use device=cpu or auto" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, "device=tpu"])
+    assert "device must be auto, cpu or cuda[:N], got 'tpu'" in capsys.readouterr().err
+    assert not (tmp_path / "last.pt").exists()
+
+
+def test_a_learner_off_the_cpu_collects_with_a_cpu_copy_synced_after_each_update(tiny_checkpoint):
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=TINY)
+    _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
+    assert collection_actor(actor, torch.device("cpu")) is actor  # on CPU the workers share the learner's weights
+    copy = collection_actor(actor, torch.device("cuda"))  # a copy, whatever the learner's device
+    assert copy is not actor and all(p.device.type == "cpu" for p in copy.parameters())
+
+    class Collector:  # what the sync must call after copying
+        synced = 0
+
+        def update_policy_weights_(self):
+            self.synced += 1
+
+    with torch.no_grad():
+        actor_params(actor).log_std.sub_(0.5)
+    assert not torch.equal(actor_params(copy).log_std, actor_params(actor).log_std)
+    collector = Collector()
+    sync_collection_actor(copy, actor, collector)
+    assert collector.synced == 1
+    assert all(torch.equal(a, b) for a, b in zip(copy.state_dict().values(), actor.state_dict().values()))
 
 
 def test_the_worker_processes_leave_the_learner_its_threads(tiny_checkpoint):
