@@ -60,6 +60,8 @@ optim:
   frozen: [image_encoder, image_to_bev, agent_decoder, bev_head]  # no gradients (of image_encoder, image_to_bev, bev_head,
                               # agent_decoder, planning): the RL gradient moves the planning only; the perception
                               # stays as imitation left it, and an update costs 0.65x (README: the PPO update's cost)
+  cache_perception: true      # the frozen perception runs once per frame and batch, not in every pass and for the
+                              # KL targets (needs image_encoder, image_to_bev, agent_decoder frozen)
 
 regularization:               # toward the frozen pretrained policy (a frozen copy of the initial actor)
   kind: kl                    # kl: KL(current || frozen) on the batch's packed actions | bc: L1 of deterministic plans | none

@@ -68,6 +68,7 @@ from rl_veteranad.common.config import ConfigError, from_dict, load_yaml
 from rl_veteranad.model.agents_mlp import AGENT_FEATURES, normalized_ego_status, pool_agents
 from rl_veteranad.model.config import EGO_STATUS_FIELDS
 from rl_veteranad.model.heads import MLP
+from rl_veteranad.model.perception import SCENE_STORED, Scene
 
 PACKED_KEY = "packed_action"
 ACTION_KEY = "action"
@@ -75,6 +76,7 @@ LOG_PROB_KEY = "sample_log_prob"
 VALUE_KEY = "state_value"
 DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
 FEATURE_KEY = "scene_feature"  # written by the actor beside DIST_KEYS, read by the critic
+SCENE_KEY = "scene"  # a batch's stored perception (add_scenes), read by stored_scene_actor
 PRIVILEGED_KEYS = ("agents", "ego_status", "privileged_state")  # the env's true state, for the critic only
 CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS, "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}
 _EDGE = 1e-6  # samples are kept |delta| <= (1 - _EDGE) delta_max so atanh stays finite
@@ -292,10 +294,51 @@ class ActorParams(nn.Module):
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
 
     def forward(self, *observations):
-        out = run_planner(self.model, *observations)
+        return self.distribution_params(run_planner(self.model, *observations))
+
+    def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """The planner's outputs -> DIST_KEYS, the scene feature and the perception_keys outputs."""
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         return (out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale,
                 out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
+
+
+class StoredScenePlanning(nn.Module):
+    """ActorParams on stored scenes (``add_scenes``): VeteranAD's planning alone, with the same parameters; for the
+    learner when the perception is frozen, so that it perceives each frame once per batch, not once per pass."""
+
+    def __init__(self, params: ActorParams):
+        super().__init__()
+        self.params = params
+
+    def forward(self, ego_status: torch.Tensor, *stored: torch.Tensor):
+        model = self.params.model
+        lead = ego_status.shape[:-1]
+        tensors = {name: x.reshape((-1,) + x.shape[len(lead):]) for name, x in zip(SCENE_STORED, stored)}
+        cams = model.cfg.cameras
+        out = model.plan(Scene.from_stored(tensors, (cams.height, cams.width)), ego_status.reshape(-1, ego_status.shape[-1]))
+        return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
+
+
+@torch.no_grad()
+def add_scenes(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 64) -> None:
+    """Write each frame's perceived Scene (``SCENE_KEY``: the tensors of ``Scene.stored``) into a collected batch,
+    for the ``stored_scene_actor``; VeteranAD's perception runs once per frame, ``chunk`` frames at a time."""
+    model = actor_params(actor).model
+    keys = observation_keys(model)
+    flat = batch.reshape(-1)
+    parts = [model.perceive({k: part[k] for k in keys})[0].stored() for part in flat.split(chunk)]
+    for name in SCENE_STORED:
+        values = torch.cat([part[name] for part in parts])
+        batch.set((SCENE_KEY, name), values.reshape(batch.shape + values.shape[1:]))
+
+
+def stored_scene_actor(actor: ProbabilisticActor) -> ProbabilisticActor:
+    """The same VeteranAD policy (the same parameters) reading ``SCENE_KEY`` and ego_status instead of the
+    cameras."""
+    params = actor_params(actor)
+    in_keys = ["ego_status", *((SCENE_KEY, name) for name in SCENE_STORED)]
+    return probabilistic_actor(StoredScenePlanning(params), in_keys, params.perception_keys, actor)
 
 
 class ValueHead(nn.Module):
@@ -368,14 +411,22 @@ def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_percept
     fill every collected frame."""
     config = config or ActorConfig()
     perception_keys = tuple(model.perception_keys) if keep_perception else ()
-    params = TensorDictModule(ActorParams(model, config, perception_keys), in_keys=observation_keys(model),
-                              out_keys=[*DIST_KEYS, FEATURE_KEY, *perception_keys])
+    return probabilistic_actor(ActorParams(model, config, perception_keys), observation_keys(model), perception_keys,
+                               distribution_kwargs={"delta_max": torch.tensor(config.delta_max), "with_plan": True})
+
+
+def probabilistic_actor(params: nn.Module, in_keys: list, perception_keys: tuple[str, ...],
+                        like: ProbabilisticActor | None = None, distribution_kwargs: dict | None = None
+                        ) -> ProbabilisticActor:
+    """The ProbabilisticActor over ``params`` (a module writing DIST_KEYS, the scene feature and perception_keys),
+    with ``like``'s distribution settings, or ``distribution_kwargs``."""
+    module = TensorDictModule(params, in_keys=in_keys, out_keys=[*DIST_KEYS, FEATURE_KEY, *perception_keys])
     return ProbabilisticActor(
-        params,
+        module,
         in_keys=list(DIST_KEYS),
         out_keys=[PACKED_KEY, ACTION_KEY],
         distribution_class=AnchoredModeRefinement,
-        distribution_kwargs={"delta_max": torch.tensor(config.delta_max), "with_plan": True},
+        distribution_kwargs=distribution_kwargs if like is None else like.module[-1].distribution_kwargs,
         return_log_prob=True,
         log_prob_keys=[LOG_PROB_KEY],
         default_interaction_type=InteractionType.DETERMINISTIC,
@@ -403,8 +454,10 @@ def critic_reads_privileged_state(critic_config: CriticConfig) -> bool:
 
 
 def actor_params(actor: ProbabilisticActor) -> ActorParams:
-    """The ActorParams module inside a make_actor actor (refinement head, log_std, the planner)."""
-    return actor.module[0].module
+    """The ActorParams module inside a make_actor or stored_scene_actor actor (refinement head, log_std, the
+    planner)."""
+    module = actor.module[0].module
+    return module.params if isinstance(module, StoredScenePlanning) else module
 
 
 def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None

@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from policies.veteranad_actor import add_next_scene_features, critic_reads_scene_feature
+from policies.veteranad_actor import add_next_scene_features, add_scenes, critic_reads_scene_feature
 from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config, resolve_device
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
@@ -49,6 +49,7 @@ from rl_veteranad.ppo_utils import (
     collection_actor,
     evaluate_closed_loop,
     freeze,
+    learner_actor,
     make_collector,
     make_frozen_policy,
     epochs_at,
@@ -129,11 +130,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     actor, critic = actor.to(device), critic.to(device)
-    frozen = make_frozen_policy(actor, reference)  # the initial policy, which the regularization pulls toward
+    # the initial policy, which the regularization pulls toward; both run on stored scenes with cache_perception
+    frozen = learner_actor(cfg, make_frozen_policy(actor, reference))
     freeze(model, cfg.optim.frozen)
-    actor_parameters, critic_parameters = parameter_groups(actor, critic)
+    learner = learner_actor(cfg, actor)
+    actor_parameters, critic_parameters = parameter_groups(learner, critic)
     optimizer, scheduler = make_optimizer(cfg, actor_parameters, critic_parameters)
-    loss_module, gae = make_loss(cfg, actor, critic)
+    loss_module, gae = make_loss(cfg, learner, critic)
     loss_module, gae = loss_module.to(device), gae.to(device)
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer_state"])
@@ -196,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
                 # advantages, value targets and the frozen policy's targets, once per batch
                 critic_only = iteration < cfg.optim.critic_warmup_iterations
                 with torch.no_grad():
+                    if learner is not actor:
+                        add_scenes(batch, actor)
                     if critic_reads_scene_feature(critic):
                         add_next_scene_features(batch, actor)
                     gae(batch)

@@ -9,7 +9,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from envs.metrics import STEP_SCORES
-from policies.veteranad_actor import PACKED_KEY, actor_params, observation_keys
+from policies.veteranad_actor import PACKED_KEY
 from rl_veteranad.run_configs import PPOConfig
 
 
@@ -41,7 +41,7 @@ def add_frozen_targets(kind: str, frozen, batch: TensorDictBase, chunk: int = 64
     if kind == "none":
         return
     flat = batch.reshape(-1)
-    keys = observation_keys(actor_params(frozen).model)
+    keys = frozen.in_keys
     out = []
     for start in range(0, flat.numel(), chunk):
         part = flat[start:start + chunk]

@@ -29,6 +29,7 @@ from policies.veteranad_actor import (
     load_policy_state,
     make_actor_critic,
     policy_state,
+    stored_scene_actor,
 )
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
@@ -208,6 +209,15 @@ def sync_collection_actor(collection, actor, collector) -> None:
     if collection is not actor:
         collection.load_state_dict(actor.state_dict())
     collector.update_policy_weights_()
+
+
+def learner_actor(cfg: PPOConfig, actor):
+    """The actor the loss and the frozen policy's targets run: with ``optim.cache_perception``, and a planner that
+    perceives (VeteranAD), the same policy on the scenes ``add_scenes`` stored in the batch, so that its frozen
+    perception runs once per frame and batch instead of once per pass; else the actor itself."""
+    if cfg.optim.cache_perception and hasattr(actor_params(actor).model, "perceive"):
+        return stored_scene_actor(actor)
+    return actor
 
 
 def freeze(model: nn.Module, parts: list[str]) -> None:

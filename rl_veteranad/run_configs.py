@@ -21,6 +21,7 @@ from rl_veteranad.common.config import ConfigError
 IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
 Scenario = Literal[SCENARIOS]
+PERCEPTION_PARTS = ("image_encoder", "image_to_bev", "agent_decoder")  # what VeteranAD's planning reads
 FrozenPart = Literal["image_encoder", "image_to_bev", "bev_head", "agent_decoder", "planning"]  # VeteranAD's children
 
 
@@ -164,11 +165,16 @@ class OptimConfig:
     critic_warmup_iterations: int  # the first N iterations update only the critic
     critic_warmup_epochs: int      # passes over each batch in those iterations
     frozen: list[FrozenPart]       # VeteranAD's parts that get no gradient (AgentsMLP has none of them)
+    cache_perception: bool         # perceive each frame once per batch (needs PERCEPTION_PARTS frozen)
 
     def __post_init__(self):
         _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
                         "optim.critic_warmup_epochs": self.critic_warmup_epochs})
         _at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
+        missing = [part for part in PERCEPTION_PARTS if part not in self.frozen]
+        if self.cache_perception and missing:
+            raise ConfigError(f"optim.cache_perception reuses each frame's perception over the update, so it must "
+                              f"not learn: add {missing} to optim.frozen, or set optim.cache_perception=false")
 
 
 @dataclass

@@ -46,6 +46,8 @@ def test_ppo_file_values_and_overrides():
     ("collector.workers=0", "collector.workers must be at least 1, got 0"),
     ("scenarios=[]", "scenarios must be a non-empty list of distinct scenarios"),
     ("anchors=3", "anchors must be a string, got 3"),
+    ("optim.frozen=[image_encoder,image_to_bev]", "optim.cache_perception reuses each frame's perception over the "
+                                                  "update, so it must not learn: add ['agent_decoder'] to optim.frozen"),
     ("optim.frozen=[image_encoder,lidar]", "optim.frozen[1] must be one of ['image_encoder', 'image_to_bev', "
                                            "'bev_head', 'agent_decoder', 'planning'], got 'lidar'"),
 ])

@@ -139,7 +139,7 @@ def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeyp
     original = ppo.regularization
     monkeypatch.setattr(ppo, "regularization", regularization)
     extra = ["iterations=1", "optim.critic_warmup_iterations=0", "regularization.kind=bc",
-             "optim.frozen=[image_encoder,image_to_bev]"]
+             "optim.frozen=[image_encoder,image_to_bev]", "optim.cache_perception=false"]
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra]) == 0
     last, start = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(tiny_checkpoint)
     moved = lambda name: not torch.equal(last["model_state"][name], start["model_state"][name])

@@ -35,9 +35,12 @@ from policies.veteranad_actor import (
     load_policy_config,
     make_actor,
     make_actor_critic,
+    SCENE_KEY,
     CriticConfig,
+    add_scenes,
     make_critic,
     run_planner,
+    stored_scene_actor,
 )
 
 
@@ -237,6 +240,28 @@ def test_privileged_critic_reads_the_true_state_only_and_ignores_row_order_and_p
     assert make_critic(model, CriticConfig(inputs="scene_feature")).in_keys == ["scene_feature"]
     with pytest.raises(ValueError, match="critic.inputs.*privileged"):
         load_policy_config({"critic": {"inputs": "cameras"}})
+
+
+def test_the_policy_on_stored_scenes_is_the_policy_on_the_cameras(ppo_setup):
+    model, actor, critic, batch = ppo_setup
+    stored = batch.clone()
+    add_scenes(stored, actor, chunk=3)  # chunks of 3 over the 8 frames: the last one is short
+    assert stored[SCENE_KEY, "F_BEV"].shape[:1] == batch.shape
+    learner = stored_scene_actor(actor)
+    assert actor_params(learner) is actor_params(actor)  # the same parameters
+    assert "images" not in learner.in_keys and ("scene", "F_BEV") in learner.in_keys
+    without_cameras = stored.exclude("images", "camera_intrinsics", "camera_to_ego")
+    with torch.no_grad():
+        on_cameras = actor.get_dist(batch.clone()).log_prob(batch[PACKED_KEY])
+        on_scenes = learner.get_dist(without_cameras.clone()).log_prob(batch[PACKED_KEY])
+    torch.testing.assert_close(on_scenes, on_cameras, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(on_scenes, batch[LOG_PROB_KEY], atol=1e-4, rtol=1e-4)  # what the collector stored
+    # the gradient reaches the planning through the stored scene, and nothing before it
+    for p in model.parameters():
+        p.grad = None
+    learner.get_dist(without_cameras.clone()).log_prob(batch[PACKED_KEY]).sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.planning.parameters())
+    assert all(p.grad is None for p in model.image_encoder.parameters())
 
 
 def test_config_file_and_refusals():

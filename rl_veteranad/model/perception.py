@@ -28,6 +28,9 @@ from rl_veteranad.model.config import BEVConfig, VeteranADConfig
 from rl_veteranad.model.geometry import pixel_rays, project_to_cameras
 from rl_veteranad.model.heads import MLP
 
+SCENE_STORED = ("F_img", "F_BEV", "F_agent", "agent_xy", "intrinsics", "camera_to_ego", "ego_to_pixel")
+
+
 class Scene(NamedTuple):
     """What the encoder saw, read by the perception at every planning step."""
 
@@ -40,6 +43,20 @@ class Scene(NamedTuple):
     camera_to_ego: torch.Tensor  # (B, N, 4, 4)
     ego_to_pixel: torch.Tensor  # (B, N, 3, 4) projection matrices, see camera_projection
     image_hw: tuple[int, int]
+
+    def stored(self) -> dict[str, torch.Tensor]:
+        """The tensors a stored scene keeps (SCENE_STORED: bev_tokens is F_BEV as a set, image_hw the rig's)."""
+        return {name: getattr(self, name) for name in SCENE_STORED}
+
+    @classmethod
+    def from_stored(cls, tensors: dict[str, torch.Tensor], image_hw: tuple[int, int]) -> Scene:
+        F_BEV = tensors["F_BEV"]
+        return cls(bev_tokens=bev_tokens(F_BEV), image_hw=image_hw, **tensors)
+
+
+def bev_tokens(F_BEV: torch.Tensor) -> torch.Tensor:
+    """F_BEV (B, C, X, Y) -> its cells as a set of tokens (B, X Y, C), positions included."""
+    return F_BEV.flatten(2).transpose(1, 2)
 
 
 def pose_features(P: torch.Tensor, position_scale: float) -> torch.Tensor:

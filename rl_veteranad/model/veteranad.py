@@ -24,7 +24,7 @@ from rl_veteranad.model.config import EGO_STATUS_FIELDS, PLAN_FIELDS, VeteranADC
 from rl_veteranad.model.encoder import AgentDecoder, ImageEncoder, ImageToBEV
 from rl_veteranad.model.heads import BEVSegmentationHead
 from rl_veteranad.model.geometry import camera_projection
-from rl_veteranad.model.perception import Scene
+from rl_veteranad.model.perception import Scene, bev_tokens
 from rl_veteranad.model.planning import TrajectoryPlanner
 
 
@@ -83,9 +83,13 @@ class VeteranAD(nn.Module):
             scene_feature  (B, C)     Q_traj averaged over the modes: the whole scene, ego status included
         """
         scene, perception = self.perceive(batch)
-        P_f, S_f, Q_traj = self.planning(self.anchors, batch["ego_status"].float(), scene)
-        return {**perception, "trajectories": P_f, "scores": S_f, "features": Q_traj,
-                "scene_feature": Q_traj.mean(dim=1)}
+        return {**perception, **self.plan(scene, batch["ego_status"])}
+
+    def plan(self, scene: Scene, ego_status: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The planning alone (forward's second half) on a perceived Scene: trajectories, scores, features,
+        scene_feature as forward returns them."""
+        P_f, S_f, Q_traj = self.planning(self.anchors, ego_status.float(), scene)
+        return {"trajectories": P_f, "scores": S_f, "features": Q_traj, "scene_feature": Q_traj.mean(dim=1)}
 
     def perceive(self, batch: dict[str, torch.Tensor]) -> tuple[Scene, dict[str, torch.Tensor]]:
         """The image encoding alone (forward's first half): the Scene the planner reads, and forward's perception
@@ -96,10 +100,10 @@ class VeteranAD(nn.Module):
         image_hw = tuple(images.shape[-2:])
         F_img = self.image_encoder(images)
         F_BEV, depth_logits = self.image_to_bev(F_img, intrinsics, camera_to_ego, image_hw)
-        bev_tokens = F_BEV.flatten(2).transpose(1, 2)  # (B, X Y, C), positions included
-        F_agent, agent_boxes, agent_logits, agent_heatmap = self.agent_decoder(bev_tokens)
+        tokens = bev_tokens(F_BEV)
+        F_agent, agent_boxes, agent_logits, agent_heatmap = self.agent_decoder(tokens)
         # the planner reads where the agents are; it must not move the boxes to suit its plan
-        scene = Scene(F_img, F_BEV, bev_tokens, F_agent, agent_boxes[..., :2].detach(), intrinsics, camera_to_ego,
+        scene = Scene(F_img, F_BEV, tokens, F_agent, agent_boxes[..., :2].detach(), intrinsics, camera_to_ego,
                       camera_projection(intrinsics, camera_to_ego), image_hw)
         perception = {"bev_logits": self.bev_head(F_BEV), "depth_logits": depth_logits, "agent_boxes": agent_boxes,
                       "agent_logits": agent_logits}
