@@ -40,14 +40,15 @@ def main() -> None:
             sys.exit(f"the PPO run failed (exit {code})")
         history = json.loads((Path(run_dir) / "history.json").read_text())["train"]
     print(f"\nPPO throughput, {' '.join(args.overrides) or 'configs/ppo.yaml'}; env steps per second:")
-    print("| iteration | actor updated | frames | collection | update | iteration | update s |")
-    print("|---:|---|---:|---:|---:|---:|---:|")
+    print("| iteration | actor updated | frames | collection | update | iteration | GAE + targets s | update s |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|")
     frames_before = 0
     for row in history:
         frames = row["frames"] - frames_before
         frames_before = row["frames"]
         print(f"| {row['iteration']} | {'no' if row['critic_only'] else 'yes'} | {frames} | "
-              f"{row['collect_fps']:.1f} | {frames / row['update_s']:.1f} | {row['fps']:.1f} | {row['update_s']:.1f} |")
+              f"{row['collect_fps']:.1f} | {frames / row['update_s']:.1f} | {row['fps']:.1f} | {row['prepare_s']:.1f} | "
+              f"{row['update_s']:.1f} |")
     full = [row for row in history if not row["critic_only"]]
     if full:
         mean = {key: sum(row[key] for row in full) / len(full) for key in ("collect_fps", "fps")}

@@ -199,12 +199,12 @@ def main(argv: list[str] | None = None) -> int:
                 # advantages, value targets and the frozen policy's targets, once per batch
                 critic_only = iteration < cfg.optim.critic_warmup_iterations
                 with torch.no_grad():
-                    if learner is not actor:
-                        add_scenes(batch, actor)
                     if critic_reads_scene_feature(critic):
                         add_next_scene_features(batch, actor)
                     gae(batch)
                     if not critic_only:
+                        if learner is not actor:
+                            add_scenes(batch, actor)  # the frozen perception, once per frame
                         add_frozen_targets(cfg.regularization.kind, frozen, batch)
                 stats = batch_statistics(batch)
 
@@ -247,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
                 stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0]}
                 stats |= {"frames": frames, "critic_only": float(critic_only),
                           "collect_fps": batch.numel() / collect_s,
-                          "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1}
+                          "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1,
+                          "prepare_s": t1 - t0 - collect_s}
                 run.log({f"train/{k}": v for k, v in stats.items()}, frames)
                 history["train"].append({"iteration": iteration, **stats})
                 bar.update()
