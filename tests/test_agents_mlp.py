@@ -107,18 +107,18 @@ TINY = ["--init", "scratch", "model=agents_mlp", "regularization.kind=none", "it
 def mlp_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("mlp")
     torch.save({"anchors": plausible_anchors()}, root / "anchors.pt")
-    seen = []
-    original = ppo.add_next_scene_features
+    seen = []  # the keys of every collected batch
+    original = ppo.batch_statistics
 
-    def spy(batch, actor):
+    def spy(batch):
         seen.append(set(batch.keys()))
-        return original(batch, actor)
+        return original(batch)
 
-    ppo.add_next_scene_features = spy
+    ppo.batch_statistics = spy
     try:
         assert ppo.main([*TINY, f"anchors={root / 'anchors.pt'}", f"run_dir={root / 'run'}"]) == 0
     finally:
-        ppo.add_next_scene_features = original
+        ppo.batch_statistics = original
     return root, seen
 
 
