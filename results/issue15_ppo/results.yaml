@@ -17,3 +17,6 @@ tables:
       - name: imitation + PPO, terminal penalty 10, lr 3e-4
         closed: [results/issue15_ppo/test50, results/issue15_ppo/penalty10_lr3e-4/last.pt]
         ppo: results/issue15_ppo/penalty10_lr3e-4/last.pt
+      - name: imitation + PPO, terminal penalty 0, training seed 1 (last.pt; its val never beat the initial policy)
+        closed: [results/issue15_ppo/test50_seed1, results/issue15_ppo/penalty0_seed1/last.pt]
+        ppo: results/issue15_ppo/penalty0_seed1/last.pt
