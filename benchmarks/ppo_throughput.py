@@ -47,8 +47,8 @@ def main() -> None:
         frames = row["frames"] - frames_before
         frames_before = row["frames"]
         print(f"| {row['iteration']} | {'no' if row['critic_only'] else 'yes'} | {frames} | "
-              f"{row['collect_fps']:.1f} | {frames / row['update_s']:.1f} | {row['fps']:.1f} | {row['prepare_s']:.1f} | "
-              f"{row['update_s']:.1f} |")
+              f"{row['collect_fps']:.1f} | {frames / row['update_s']:.1f} | {row['fps']:.1f} | "
+              f"{row['prepare_s']:.1f} | {row['update_s']:.1f} |")
     full = [row for row in history if not row["critic_only"]]
     if full:
         mean = {key: sum(row[key] for row in full) / len(full) for key in ("collect_fps", "fps")}

@@ -170,7 +170,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
             "agents": gym.spaces.Box(-np.inf, np.inf, (n, len(AGENT_FIELDS)), np.float32),
         }
         if self.config["privileged_state"]:
-            spaces["privileged_state"] = gym.spaces.Box(-np.inf, np.inf, (len(PRIVILEGED_STATE_FIELDS),), np.float32)
+            size = (len(PRIVILEGED_STATE_FIELDS),)
+            spaces["privileged_state"] = gym.spaces.Box(-np.inf, np.inf, size, np.float32)
         cameras = self.config["cameras"]
         if not hasattr(self, "rig") or self._rig_config != cameras:  # a rig precomputes its rays: build it once
             self.rig = load_rig(cameras) if cameras else None

@@ -78,7 +78,8 @@ DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
 FEATURE_KEY = "scene_feature"  # written by the actor beside DIST_KEYS, read by the critic
 SCENE_KEY = "scene"  # a batch's stored perception (add_scenes), read by stored_scene_actor
 PRIVILEGED_KEYS = ("agents", "ego_status", "privileged_state")  # the env's true state, for the critic only
-CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS, "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}
+CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS,
+                 "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}
 _EDGE = 1e-6  # samples are kept |delta| <= (1 - _EDGE) delta_max so atanh stays finite
 
 
@@ -316,7 +317,8 @@ class StoredScenePlanning(nn.Module):
         lead = ego_status.shape[:-1]
         tensors = {name: x.reshape((-1,) + x.shape[len(lead):]) for name, x in zip(SCENE_STORED, stored)}
         cams = model.cfg.cameras
-        out = model.plan(Scene.from_stored(tensors, (cams.height, cams.width)), ego_status.reshape(-1, ego_status.shape[-1]))
+        scene = Scene.from_stored(tensors, (cams.height, cams.width))
+        out = model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1]))
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
 
 
@@ -338,7 +340,8 @@ def stored_scene_actor(actor: ProbabilisticActor) -> ProbabilisticActor:
     cameras."""
     params = actor_params(actor)
     in_keys = ["ego_status", *((SCENE_KEY, name) for name in SCENE_STORED)]
-    return probabilistic_actor(StoredScenePlanning(params), in_keys, params.perception_keys, actor)
+    return probabilistic_actor(StoredScenePlanning(params), in_keys, params.perception_keys,
+                               actor.module[-1].distribution_kwargs)
 
 
 class ValueHead(nn.Module):
@@ -371,7 +374,8 @@ class PrivilegedValueHead(nn.Module):
     def forward(self, agents: torch.Tensor, ego_status: torch.Tensor, privileged_state: torch.Tensor,
                 scene_feature: torch.Tensor | None = None) -> torch.Tensor:
         parts = [pool_agents(self.agent_encoder, agents.float(), self.POSITION_SCALE, self.SPEED_SCALE),
-                 normalized_ego_status(ego_status.float(), self.SPEED_SCALE), privileged_state.float() / self.state_scale]
+                 normalized_ego_status(ego_status.float(), self.SPEED_SCALE),
+                 privileged_state.float() / self.state_scale]
         if self.scene_norm is not None:
             parts.append(self.scene_norm(scene_feature))
         return self.net(torch.cat(parts, dim=-1))
@@ -412,21 +416,20 @@ def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_percept
     config = config or ActorConfig()
     perception_keys = tuple(model.perception_keys) if keep_perception else ()
     return probabilistic_actor(ActorParams(model, config, perception_keys), observation_keys(model), perception_keys,
-                               distribution_kwargs={"delta_max": torch.tensor(config.delta_max), "with_plan": True})
+                               {"delta_max": torch.tensor(config.delta_max), "with_plan": True})
 
 
 def probabilistic_actor(params: nn.Module, in_keys: list, perception_keys: tuple[str, ...],
-                        like: ProbabilisticActor | None = None, distribution_kwargs: dict | None = None
-                        ) -> ProbabilisticActor:
-    """The ProbabilisticActor over ``params`` (a module writing DIST_KEYS, the scene feature and perception_keys),
-    with ``like``'s distribution settings, or ``distribution_kwargs``."""
+                        distribution_kwargs: dict) -> ProbabilisticActor:
+    """The ProbabilisticActor over ``params`` (a module writing DIST_KEYS, the scene feature and perception_keys)
+    and the AnchoredModeRefinement of ``distribution_kwargs`` (delta_max, with_plan)."""
     module = TensorDictModule(params, in_keys=in_keys, out_keys=[*DIST_KEYS, FEATURE_KEY, *perception_keys])
     return ProbabilisticActor(
         module,
         in_keys=list(DIST_KEYS),
         out_keys=[PACKED_KEY, ACTION_KEY],
         distribution_class=AnchoredModeRefinement,
-        distribution_kwargs=distribution_kwargs if like is None else like.module[-1].distribution_kwargs,
+        distribution_kwargs=distribution_kwargs,
         return_log_prob=True,
         log_prob_keys=[LOG_PROB_KEY],
         default_interaction_type=InteractionType.DETERMINISTIC,

@@ -99,7 +99,7 @@ class TrainingConfig:
     device: str                    # auto | cpu | cuda[:N]
     log_every: int                 # optimizer steps between training-loss log lines
     warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
-    sampling: Literal["shuffle", "balanced"] = "shuffle"  # balanced: every scenario equally often (pretrain.epoch_order)
+    sampling: Literal["shuffle", "balanced"] = "shuffle"  # balanced: each scenario equally often (pretrain.epoch_order)
     imitation_target: Literal["driven", "planned"] = "driven"  # the frame field imitated: IMITATION_TARGETS
 
     def __post_init__(self):

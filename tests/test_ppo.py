@@ -21,8 +21,9 @@ from rl_veteranad.run_configs import PPOConfig
 
 # 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
 TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
-        "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3", "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1",
-        "env={duration: 3}", "threads=1", "regularization.kind=kl", "regularization.coef=0.1"]
+        "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3", "scenarios=[merge,highway]",
+        "eval.every=1", "eval.episodes=1", "env={duration: 3}", "threads=1", "regularization.kind=kl",
+        "regularization.coef=0.1"]
 
 
 @pytest.fixture(scope="module")
