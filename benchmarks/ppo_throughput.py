@@ -5,8 +5,8 @@ a short ``python -m rl_veteranad.ppo`` run (its own per-iteration timings; print
         [--iterations 3] [key=value ...]
 
 The run uses configs/ppo.yaml with the overrides given (e.g. ``optim.minibatch_size=256 collector.workers=2``)
-in a temporary run directory; its validation episodes are cut to one 2 s episode per scenario, since they are
-not part of an iteration's time.  Iteration 1 is the critic warm-up (no actor update) when
+in a temporary run directory; its validation episodes are cut to one 2 s episode per scenario and its val perception set
+is off, since they are not part of an iteration's time.  Iteration 1 is the critic warm-up (no actor update) when
 ``optim.critic_warmup_iterations`` > 0, so the table shows every iteration and the mean of the full ones.
 An env step is one 0.5 s plan step of one env.
 """
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rl_veteranad import ppo  # noqa: E402
 
-FAST_VALIDATION = ["eval.episodes=1", "eval.env={duration: 2}"]
+FAST_VALIDATION = ["eval.episodes=1", "eval.env={duration: 2}", "eval.perception_episodes=0"]
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ env:                          # env-config overrides (any configs/env/*.yaml key
                               # and evaluation; checked against the env's own config at start-up
   reward: {form: pdms}        # the step reward: pdms (weighted PDMS sub-scores) | progress (CaRL-style)
   plan: {invalid: clip}       # clip absurd exploratory plans instead of raising (raise | clip)
-  compute_labels: false       # BEV / box labels: no auxiliary loss reads them during PPO yet
+  compute_labels: false       # BEV / box / depth labels: the training envs compute them when aux.coef > 0
 iterations: 64                # collect -> GAE -> update cycles
 seed: 0                       # torch seed and env seeds, re-derived every iteration (resume reproduces them)
 threads: 2                    # torch CPU threads of the learner
@@ -49,25 +49,34 @@ loss:                         # torchrl ClipPPOLoss + GAE (normalize_advantage o
 
 optim:
   lr: 1.0e-4                  # Adam, the actor
+  perception_lr: 1.0e-4       # Adam, the perception parts not in optim.frozen (the aux losses train them)
   critic_lr: 1.0e-3           # Adam, the critic (its value targets are O(10): at 1e-4 it never caught up)
   lr_schedule: linear         # linear | constant; linear decays to lr * lr_final_fraction over all updates
   lr_final_fraction: 0.0
   epochs: 2                   # passes over each batch (the update costs ~1.3 s per 128 frames and pass)
   minibatch_size: 128
-  max_grad_norm: 0.5          # clips the actor's gradient and, apart, the critic's
+  max_grad_norm: 0.5          # clips the gradient of each group apart: the actor, the perception, the critic
   critic_warmup_iterations: 2 # the first N iterations update only the critic (its value head)
   critic_warmup_epochs: 10    # passes over the batch in those iterations (the value loss alone costs little)
   frozen: [image_encoder, image_to_bev, agent_decoder, bev_head]  # no gradients (of image_encoder, image_to_bev, bev_head,
                               # agent_decoder, planning): the RL gradient moves the planning only; the perception
                               # stays as imitation left it, and an update costs 0.65x (README: the PPO update's cost)
-  cache_perception: true      # the frozen perception runs once per frame and batch, not in every pass and for the
-                              # KL targets (needs image_encoder, image_to_bev, agent_decoder frozen)
+  cache_perception: true      # the perception runs once per frame and batch, not in every pass and for the KL
+                              # targets: the RL gradient stops at the scene it perceived, so what of image_encoder,
+                              # image_to_bev, agent_decoder is not frozen learns from the aux losses alone
 
 regularization:               # toward the frozen pretrained policy (a frozen copy of the initial actor)
   kind: kl                    # kl: KL(current || frozen) on the batch's packed actions | bc: L1 of deterministic plans | none
   coef: 0.1
 
+aux:                          # the imitation's perception losses (rl_veteranad/model/losses.py) during PPO
+  coef: 0.0                   # times the model config's weighted L_BEV + L_agent [+ L_heatmap + L_depth] on the
+                              # labels the training envs give with each frame; they train the perception parts not
+                              # in optim.frozen.  0: off (the labels are not computed)
+
 eval:
   every: 8                    # iterations between closed-loop evaluations (and at the last iteration)
   episodes: 3                 # val-seed episodes per scenario, deterministic actor
+  perception_episodes: 1      # VeteranAD's perception measured on the stored expert drives of this many val seeds
+                              # per scenario (<run_dir>/val_frames, made once): val/perception/* (0: off)
   env: {}                     # extra env overrides for evaluation only

@@ -19,9 +19,11 @@ from the typed config (rl_veteranad/run_configs.py, checked whole before any wor
 scenario mix samples the packed-action actor; GAE (bootstrapping through ("next", "terminated") only, so a
 truncated episode keeps its V(next)) gives advantages and value targets; ClipPPOLoss with normalized advantages
 runs minibatch epochs with gradient clipping and a linearly decaying learning rate, plus a KL (or BC) term
-toward a frozen copy of the initial actor; the first iterations update only the critic.  Every ``eval.every``
+toward a frozen copy of the initial actor, plus (``aux.coef`` > 0) the imitation's perception losses on the
+labels the training envs gave with each frame; the first iterations update only the critic.  Every ``eval.every``
 iterations the deterministic actor drives the val seeds of each scenario (envs.metrics: PDMS, at-fault rate,
-DS), and once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
+DS), and VeteranAD's perception is measured on stored expert drives of val seeds (BEV IoU, detection, depth),
+also once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
 is the first candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C finishes the
 current iteration's update, saves ``last.pt`` and exits with 130; ``--resume`` continues from it with the
 same optimizer state, schedule and iteration.  Every iteration re-seeds torch and the envs from
@@ -38,17 +40,25 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from policies.veteranad_actor import add_next_scene_features, add_scenes, critic_reads_scene_feature
+from policies.veteranad_actor import actor_params, add_next_scene_features, add_scenes, critic_reads_scene_feature
 from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config, resolve_device
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
-from rl_veteranad.ppo_objective import add_frozen_targets, batch_statistics, make_loss, regularization
+from rl_veteranad.ppo_objective import (
+    add_frozen_targets,
+    batch_statistics,
+    make_loss,
+    perception_aux_losses,
+    regularization,
+)
 from rl_veteranad.ppo_utils import (
+    check_aux,
     check_env_overrides,
     check_ray_installed,
     collection_actor,
     epochs_at,
     evaluate_closed_loop,
+    evaluate_perception,
     freeze,
     learner_actor,
     make_collector,
@@ -62,6 +72,7 @@ from rl_veteranad.ppo_utils import (
     reference_state,
     restart_episodes,
     sync_collection_actor,
+    val_perception_frames,
 )
 from rl_veteranad.run_configs import PPOConfig
 
@@ -126,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 model, actor, critic = make_policy_from_init(cfg, args.init)
             reference = reference_state(args.init, model, actor, critic)
+        check_aux(cfg, model)
     except (CheckpointError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -134,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     frozen = learner_actor(cfg, make_frozen_policy(actor, reference))
     freeze(model, cfg.optim.frozen)
     learner = learner_actor(cfg, actor)
-    actor_parameters, critic_parameters = parameter_groups(learner, critic)
-    optimizer, scheduler = make_optimizer(cfg, actor_parameters, critic_parameters)
+    groups = parameter_groups(learner, critic)
+    optimizer, scheduler = make_optimizer(cfg, groups)
     loss_module, gae = make_loss(cfg, learner, critic)
     loss_module, gae = loss_module.to(device), gae.to(device)
     if resumed is not None:
@@ -151,6 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     history_path = run.path / "history.json"
     history = json.loads(history_path.read_text()) if resumed is not None and history_path.exists() else {
         "train": [], "val": []}
+    try:
+        perception_frames = val_perception_frames(cfg, run.path, model)
+    except ConfigError as error:
+        collector.shutdown()
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
     # ---------------------------------------------------------------- the loop
     val: dict = {}
@@ -166,17 +184,22 @@ def main(argv: list[str] | None = None) -> int:
                 if iteration == 0 or trained and (iteration % cfg.eval.every == 0 or iteration == cfg.iterations):
                     val = evaluate_closed_loop(cfg, collecting)
                     overall = val["overall"]
-                    run.log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None},
-                            frames)
+                    perception = {} if perception_frames is None else evaluate_perception(
+                        actor_params(collecting).model, perception_frames)
+                    run.log({f"val/{s}/{k}": m[k] for s, m in val.items() for k in EVAL_KEYS if m[k] is not None}
+                            | {f"val/perception/{k}": v for k, v in perception.items()}, frames)
                     history["val"].append({"iteration": iteration, "frames": frames,
-                                           **{k: overall[k] for k in EVAL_KEYS}})
+                                           **{k: overall[k] for k in EVAL_KEYS},
+                                           **({"perception": perception} if perception else {})})
                     improved = overall["pdms"] is not None and overall["pdms"] > best
                     if improved:
                         best = overall["pdms"]
                         save_checkpoint(run.best, ppo_checkpoint(cfg, model, actor, critic, optimizer, scheduler,
                                                                  reference, iteration, frames, best, val))
+                    seen = "" if not perception else (f", vehicle IoU {perception['iou_vehicle']:.2f}, detection "
+                                                      f"recall {perception['detection_recall']:.2f} (0-40 m)")
                     tqdm.write(f"iteration {iteration}: val closed-loop PDMS {overall['pdms']:.3f}, DS "
-                               f"{overall['ds']:.3f}, at-fault {overall['at_fault_collision_rate']:.0%}"
+                               f"{overall['ds']:.3f}, at-fault {overall['at_fault_collision_rate']:.0%}{seen}"
                                f"{' (best)' if improved else ''}")
                 if trained:
                     save_checkpoint(run.last, ppo_checkpoint(cfg, model, actor, critic, optimizer, scheduler,
@@ -219,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                     order = torch.randperm(flat.numel())
                     for start in range(0, flat.numel() - size + 1, size):
                         minibatch = flat[order[start:start + size]].clone()
-                        reg = torch.zeros(())
+                        reg, aux_values = torch.zeros(()), {}
                         if critic_only:  # critic warm-up: the value loss alone, without running the actor
                             total = loss_module.loss_critic(minibatch)[0].mean()
                             out = {"loss_critic": total.detach(), "kl_approx": 0.0, "clip_fraction": 0.0}
@@ -229,15 +252,18 @@ def main(argv: list[str] | None = None) -> int:
                             if regularize:
                                 reg = regularization(cfg.regularization.kind, loss_module, minibatch)
                                 total = total + cfg.regularization.coef * reg
+                            if cfg.aux.coef > 0:  # the perception learns from the labels of the same frames
+                                aux = perception_aux_losses(model, minibatch)
+                                total = total + cfg.aux.coef * aux["total"]
+                                aux_values = {f"aux_{k}": v.detach() for k, v in aux.items()}
                         optimizer.zero_grad(set_to_none=True)
                         total.backward()
-                        grad_norm = torch.nn.utils.clip_grad_norm_(actor_parameters, cfg.optim.max_grad_norm)
-                        critic_grad_norm = torch.nn.utils.clip_grad_norm_(critic_parameters, cfg.optim.max_grad_norm)
+                        norms = {f"{name}_grad_norm": torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
+                                 for name, params in groups.items()}
                         optimizer.step()
                         scheduler.step()
-                        values = {k: out[k] for k in UPDATE_KEYS if k in out} | {
-                            f"reg_{cfg.regularization.kind}": reg.detach(), "grad_norm": grad_norm,
-                            "critic_grad_norm": critic_grad_norm}
+                        values = {k: out[k] for k in UPDATE_KEYS if k in out} | aux_values | {
+                            f"reg_{cfg.regularization.kind}": reg.detach(), **norms}
                         for k, v in values.items():
                             sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
                         count += 1

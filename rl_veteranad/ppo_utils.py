@@ -34,9 +34,12 @@ from policies.veteranad_actor import (
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
+from rl_veteranad.data import DatasetError
 from rl_veteranad.common.pools import single_threaded
 from rl_veteranad.model.planners import build_planner, check_planner_matches, planner_from_checkpoint
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.open_loop_metrics import open_loop_test_set, perception_metrics
+from rl_veteranad.ppo_objective import aux_label_keys
+from rl_veteranad.run_configs import PERCEPTION_PARTS, PPOConfig
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
@@ -44,9 +47,23 @@ INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route
 
 # ------------------------------------------------------------------ envs and collector
 def training_env_overrides(cfg: PPOConfig) -> dict:
-    """The training envs' config: the ``env`` overrides, with the privileged state a privileged critic reads."""
-    return merge(cfg.env, {"privileged_state": True}, strict=False) if critic_reads_privileged_state(cfg.critic) \
-        else cfg.env
+    """The training envs' config: the ``env`` overrides, with the privileged state a privileged critic reads and
+    the labels the auxiliary perception losses read."""
+    needed = {**({"privileged_state": True} if critic_reads_privileged_state(cfg.critic) else {}),
+              **({"compute_labels": True} if cfg.aux.coef > 0 else {})}
+    return merge(cfg.env, needed, strict=False)
+
+
+def training_info_keys(cfg: PPOConfig, model: nn.Module) -> list[str]:
+    """What the training envs report beside the observation: INFO_KEYS, and with aux.coef > 0 the labels of each
+    frame the auxiliary losses read (``aux_label_keys``)."""
+    return [*INFO_KEYS, *(aux_label_keys(model.cfg) if cfg.aux.coef > 0 else ())]
+
+
+def check_aux(cfg: PPOConfig, model: nn.Module) -> None:
+    if cfg.aux.coef > 0 and not hasattr(model, "perceive"):
+        raise ConfigError(f"aux.coef={cfg.aux.coef} trains a perception on the rollouts' labels, but the "
+                          f"{model.planner} planner perceives nothing: set aux.coef=0")
 
 
 def eval_env_overrides(cfg: PPOConfig) -> dict:
@@ -94,7 +111,8 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several, or
     torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
     ccfg = cfg.collector
-    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), INFO_KEYS)
+    info_keys = training_info_keys(cfg, actor_params(actor).model)
+    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys)
            for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]
     per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
     if ccfg.backend == "ray":
@@ -241,12 +259,19 @@ def trainable_parameters(*modules: nn.Module) -> list[nn.Parameter]:
     return out
 
 
-def parameter_groups(actor, critic) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
-    """The actor's trainable parameters and the critic's own: every critic reads detached or privileged inputs,
-    so its value head shares nothing with the actor, and the two get their own learning rate and gradient clip."""
-    actor_parameters = trainable_parameters(actor)
-    shared = {id(p) for p in actor_parameters}
-    return actor_parameters, [p for p in trainable_parameters(critic) if id(p) not in shared]
+def parameter_groups(actor, critic) -> dict[str, list[nn.Parameter]]:
+    """The trainable parameters by optimizer group, each with its own learning rate and gradient clip: ``actor``
+    (the planning, the refinement head, log_std), ``perception`` (VeteranAD's perception parts not frozen; left
+    out when there are none) and ``critic`` (its own: every critic reads detached or privileged inputs, so its
+    value head shares nothing with the actor)."""
+    model = actor_params(actor).model
+    perception = trainable_parameters(*(getattr(model, part) for part in (*PERCEPTION_PARTS, "bev_head")
+                                        if isinstance(getattr(model, part, None), nn.Module)))
+    taken = {id(p) for p in perception}
+    groups = {"actor": [p for p in trainable_parameters(actor) if id(p) not in taken], "perception": perception}
+    taken |= {id(p) for p in groups["actor"]}
+    groups["critic"] = [p for p in trainable_parameters(critic) if id(p) not in taken]
+    return {name: group for name, group in groups.items() if group or name != "perception"}
 
 
 # ------------------------------------------------------------------ optimizer
@@ -261,12 +286,13 @@ def total_updates(cfg: PPOConfig) -> int:
     return sum(epochs_at(cfg, i) * minibatches for i in range(cfg.iterations))
 
 
-def make_optimizer(cfg: PPOConfig, actor_parameters: list[nn.Parameter], critic_parameters: list[nn.Parameter]):
-    """Adam with the actor's and the critic's learning rates, and their schedule (linear decay to
-    lr * lr_final_fraction over all updates, or constant)."""
+def make_optimizer(cfg: PPOConfig, groups: dict[str, list[nn.Parameter]]):
+    """Adam over the ``parameter_groups`` with their learning rates (optim.lr, optim.perception_lr,
+    optim.critic_lr), and their schedule (linear decay to lr * lr_final_fraction over all updates, or constant)."""
     ocfg = cfg.optim
-    optimizer = torch.optim.Adam([{"params": actor_parameters, "lr": ocfg.lr},
-                                  {"params": critic_parameters, "lr": ocfg.critic_lr}], eps=1e-5)
+    rates = {"actor": ocfg.lr, "perception": ocfg.perception_lr, "critic": ocfg.critic_lr}
+    optimizer = torch.optim.Adam([{"params": params, "lr": rates[name]} for name, params in groups.items()],
+                                 eps=1e-5)
     total = max(total_updates(cfg), 1)
     floor = ocfg.lr_final_fraction
     schedule = (lambda step: max(1.0 - step / total, floor)) if ocfg.lr_schedule == "linear" else (lambda step: 1.0)
@@ -285,7 +311,33 @@ def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, r
             "config": as_plain_data(cfg), **({"val_metrics": val} if val is not None else {})}
 
 
-# ------------------------------------------------------------------ closed-loop evaluation
+# ------------------------------------------------------------------ evaluation
+def val_perception_frames(cfg: PPOConfig, run_path: Path, model: nn.Module):
+    """The stored expert drives of the first ``eval.perception_episodes`` val seeds per scenario, with their
+    labels, made once into ``<run_path>/val_frames``; None when off or for a planner that perceives nothing."""
+    if cfg.eval.perception_episodes == 0 or not hasattr(model, "perceive"):
+        return None
+    try:
+        frames, _, _ = open_loop_test_set(run_path / "val_frames", eval_env_overrides(cfg), cfg.scenarios,
+                                          cfg.eval.perception_episodes, split="val")
+    except DatasetError as error:  # e.g. episodes too short to hold a frame with its logged 4 s future
+        raise ConfigError(f"the val frames the perception is measured on: {error}; lengthen the episodes "
+                          f"(eval.env.duration) or set eval.perception_episodes=0") from error
+    return frames
+
+
+VAL_PERCEPTION_BAND = "0-40m"  # the README's perception figures
+VAL_PERCEPTION_KEYS = ("iou_vehicle", "iou_drivable", "iou_lane_marking", "detection_precision",
+                       "detection_recall", "box_position_error", "depth_abs_rel")
+
+
+def evaluate_perception(model: nn.Module, frames) -> dict[str, float]:
+    """VeteranAD's perception metrics (rl_veteranad.open_loop_metrics) on the val frames, within 40 m of the ego
+    and where a camera sees."""
+    band = perception_metrics(model, frames)[VAL_PERCEPTION_BAND]
+    return {k: band[k] for k in VAL_PERCEPTION_KEYS if k in band}
+
+
 def evaluate_closed_loop(cfg: PPOConfig, actor) -> dict:
     """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds."""
     overrides = eval_env_overrides(cfg)

@@ -156,25 +156,26 @@ class LossConfig:
 @dataclass
 class OptimConfig:
     lr: float                      # Adam, the actor
+    perception_lr: float           # Adam, VeteranAD's perception parts not frozen
     critic_lr: float               # Adam, the critic's value head
     lr_schedule: Literal["linear", "constant"]
     lr_final_fraction: float
     epochs: int                    # passes over each batch
     minibatch_size: int
-    max_grad_norm: float           # of the actor's gradient and, apart, of the critic's
+    max_grad_norm: float           # of each optimizer group's gradient apart (actor, perception, critic)
     critic_warmup_iterations: int  # the first N iterations update only the critic
     critic_warmup_epochs: int      # passes over each batch in those iterations
     frozen: list[FrozenPart]       # VeteranAD's parts that get no gradient (AgentsMLP has none of them)
-    cache_perception: bool         # perceive each frame once per batch (needs PERCEPTION_PARTS frozen)
+    cache_perception: bool         # perceive each frame once per batch: the RL gradient stops at the scene
 
     def __post_init__(self):
         _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
                         "optim.critic_warmup_epochs": self.critic_warmup_epochs})
         _at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
-        missing = [part for part in PERCEPTION_PARTS if part not in self.frozen]
-        if self.cache_perception and missing:
-            raise ConfigError(f"optim.cache_perception reuses each frame's perception over the update, so it must "
-                              f"not learn: add {missing} to optim.frozen, or set optim.cache_perception=false")
+
+    def learning_perception(self) -> list[str]:
+        """The parts of VeteranAD's perception (its planning reads them, or the BEV head) that are not frozen."""
+        return [part for part in (*PERCEPTION_PARTS, "bev_head") if part not in self.frozen]
 
 
 @dataclass
@@ -184,13 +185,23 @@ class RegularizationConfig:
 
 
 @dataclass
+class AuxConfig:
+    coef: float                    # weight of the imitation's perception losses on the rollouts' labels (0: off)
+
+    def __post_init__(self):
+        _at_least(0, **{"aux.coef": self.coef})
+
+
+@dataclass
 class PPOEvalConfig:
     every: int                     # iterations between val evaluations (and at the last)
     episodes: int                  # val episodes per scenario
+    perception_episodes: int       # stored expert drives per scenario (val seeds) the perception is measured on
     env: dict                      # env overrides for evaluation only
 
     def __post_init__(self):
         _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes})
+        _at_least(0, **{"eval.perception_episodes": self.perception_episodes})
 
 
 @dataclass
@@ -210,12 +221,24 @@ class PPOConfig:
     loss: LossConfig
     optim: OptimConfig
     regularization: RegularizationConfig
+    aux: AuxConfig
     eval: PPOEvalConfig
 
     def __post_init__(self):
         _some_scenarios("scenarios", self.scenarios)
         _at_least(1, iterations=self.iterations, threads=self.threads)
         _check_device("device", self.device)
+        learning = self.optim.learning_perception()
+        if self.aux.coef > 0 and not learning:
+            raise ConfigError("aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes "
+                              "all of it: take parts out of optim.frozen (e.g. optim.frozen=[image_encoder]), or "
+                              "set aux.coef=0")
+        untrained = [part for part in learning if part in PERCEPTION_PARTS]
+        if self.optim.cache_perception and untrained and self.aux.coef == 0:
+            raise ConfigError(f"optim.cache_perception reuses each frame's perception over the update, so the RL "
+                              f"gradient does not reach it and nothing would train {untrained}: add them to "
+                              f"optim.frozen, set aux.coef > 0 (the perception then learns from the auxiliary "
+                              f"losses alone), or set optim.cache_perception=false")
 
 
 # ------------------------------------------------------------------ configs/eval.yaml

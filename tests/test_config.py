@@ -47,7 +47,11 @@ def test_ppo_file_values_and_overrides():
     ("scenarios=[]", "scenarios must be a non-empty list of distinct scenarios"),
     ("anchors=3", "anchors must be a string, got 3"),
     ("optim.frozen=[image_encoder,image_to_bev]", "optim.cache_perception reuses each frame's perception over the "
-                                                  "update, so it must not learn: add ['agent_decoder'] to optim.frozen"),
+                                                  "update, so the RL gradient does not reach it and nothing would "
+                                                  "train ['agent_decoder']: add them to optim.frozen, set aux.coef > 0"),
+    ("aux.coef=1.0", "aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes all of it"),
+    ("aux.coef=-1", "aux.coef must be at least 0, got -1"),
+    ("eval.perception_episodes=-1", "eval.perception_episodes must be at least 0, got -1"),
     ("optim.frozen=[image_encoder,lidar]", "optim.frozen[1] must be one of ['image_encoder', 'image_to_bev', "
                                            "'bev_head', 'agent_decoder', 'planning'], got 'lidar'"),
 ])

@@ -16,13 +16,21 @@ from policies.veteranad_actor import actor_params
 from rl_veteranad import ppo
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import load_config
-from rl_veteranad.ppo_utils import collection_actor, make_collector, make_policy_from_init, sync_collection_actor
+from rl_veteranad.ppo_utils import (
+    VAL_PERCEPTION_KEYS,
+    collection_actor,
+    make_collector,
+    make_policy_from_init,
+    sync_collection_actor,
+)
 from rl_veteranad.run_configs import PPOConfig
 
-# 2 scenarios side by side, 8 steps each per iteration; 3 s episodes (6 plans) for the val episodes
+# 2 scenarios side by side, 8 steps each per iteration, 3 s episodes (6 plans); 5 s val episodes (the val frames
+# the perception is measured on need a logged 4 s future)
 TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
         "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3", "scenarios=[merge,highway]",
-        "eval.every=1", "eval.episodes=1", "env={duration: 3}", "threads=1", "regularization.kind=kl",
+        "eval.every=1", "eval.episodes=1", "env={duration: 3}", "eval.env={duration: 5}", "threads=1",
+        "regularization.kind=kl",
         "regularization.coef=0.1"]
 
 
@@ -57,6 +65,10 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
     # the initial policy is validated before the first update, then every iteration (eval.every=1)
     assert [(v["iteration"], v["frames"]) for v in evals] == [(0, 0), (1, 16), (2, 32)]
     assert evals[1]["pdms"] == evals[0]["pdms"]  # iteration 1 updates the critic only: the same deterministic driving
+    # the perception on stored expert drives of val seeds: frozen (configs/ppo.yaml), so the same at every evaluation
+    assert set(evals[0]["perception"]) == set(VAL_PERCEPTION_KEYS)
+    assert 0.0 <= evals[0]["perception"]["iou_drivable"] <= 1.0 and evals[0]["perception"]["depth_abs_rel"] > 0
+    assert evals[0]["perception"] == evals[1]["perception"] == evals[2]["perception"]
     assert best["best_val_pdms"] == pytest.approx(max(v["pdms"] for v in evals))
     assert best["frames"] == next(v["frames"] for v in evals if v["pdms"] == max(e["pdms"] for e in evals))
     val = best["val_metrics"]
@@ -68,7 +80,8 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
     assert (straight / "learning_curve.png").stat().st_size > 1000
     scalars = straight / "logs" / "scalars"
     for name in ("train/pdms", "train/nc", "train/kl_approx", "train/clip_fraction", "train/explained_variance",
-                 "train/fps", "train/reg_kl", "val/overall/pdms", "val/merge/at_fault_collision_rate"):
+                 "train/fps", "train/reg_kl", "train/actor_grad_norm", "val/overall/pdms",
+                 "val/merge/at_fault_collision_rate", "val/perception/iou_vehicle"):
         rows = (scalars / f"{name}.csv").read_text().strip().splitlines()
         assert len(rows) == (3 if name.startswith("val/") else 2), name  # one per iteration, val also at 0
     assert list((straight / "tensorboard").rglob("events*"))
@@ -79,6 +92,63 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
     assert history[0]["clip_fraction"] == history[0]["kl_approx"] == history[0]["reg_kl"] == 0.0
     run_info = json.loads((straight / "run.json").read_text())
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
+
+
+@pytest.mark.slow
+def test_aux_losses_train_the_perception_on_the_labels_the_rollouts_carry(tiny_checkpoint, tmp_path, monkeypatch):
+    batches, aux_calls = [], []
+    statistics, aux_losses = ppo.batch_statistics, ppo.perception_aux_losses
+
+    def keep_batch(batch):
+        batches.append(batch.clone())
+        return statistics(batch)
+
+    def counted_aux_losses(model, minibatch):
+        aux_calls.append(minibatch.numel())
+        return aux_losses(model, minibatch)
+
+    monkeypatch.setattr(ppo, "batch_statistics", keep_batch)
+    monkeypatch.setattr(ppo, "perception_aux_losses", counted_aux_losses)
+    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "aux.coef=1.0", "optim.frozen=[image_encoder]",
+             "optim.perception_lr=1.0e-2"]
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'aux'}", *TINY, *extra]) == 0
+    # the labels travel with each frame: at the root for the frame observed, under "next" for the one after
+    batch = batches[0]
+    assert batch["bev_semantics"].shape == (2, 8, 128, 64) and batch["agent_boxes"].shape == (2, 8, 16, 8)
+    assert batch["depth"].shape == (2, 8, 3, 72, 128)  # the tiny model weighs depth (loss.lambda_depth 1)
+    assert set(batch["bev_semantics"].unique().tolist()) >= {0, 1}  # off-road and road cells, not blank labels
+    going_on = ~batch["next", "done"][:, :-1].squeeze(-1)
+    for key in ("bev_semantics", "agent_boxes", "depth"):
+        assert torch.equal(batch[key][:, 1:][going_on], batch["next", key][:, :-1][going_on]), key
+    assert aux_calls == [8, 8, 8, 8]  # every minibatch of the 2 epochs
+    last, start = load_checkpoint(tmp_path / "aux" / "last.pt"), load_checkpoint(tiny_checkpoint)
+    moved = {k.split(".")[0] for k, v in last["model_state"].items() if not torch.equal(v, start["model_state"][k])}
+    assert moved == {"image_to_bev", "agent_decoder", "bev_head", "planning"}  # image_encoder stayed frozen
+    groups = last["optimizer_state"]["param_groups"]
+    assert [g["initial_lr"] for g in groups] == [1.0e-4, 1.0e-2, 1.0e-3]  # actor, perception, critic
+    history = json.loads((tmp_path / "aux" / "history.json").read_text())
+    for key in ("aux_bev", "aux_agent", "aux_heatmap", "aux_depth", "aux_total", "perception_grad_norm"):
+        assert history["train"][0][key] > 0, key
+    assert [sorted(v["perception"]) == sorted(VAL_PERCEPTION_KEYS) for v in history["val"]] == [True, True]
+
+    # with cache_perception the RL gradient stops at the stored scenes: without the aux losses nothing moves them
+    monkeypatch.setattr(ppo, "perception_aux_losses",
+                        lambda model, minibatch: {"total": 0.0 * aux_losses(model, minibatch)["total"]})
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'zero'}", *TINY, *extra]) == 0
+    last = load_checkpoint(tmp_path / "zero" / "last.pt")
+    moved = {k.split(".")[0] for k, v in last["model_state"].items() if not torch.equal(v, start["model_state"][k])}
+    assert moved == {"planning"}
+
+
+def test_aux_losses_need_a_planner_that_perceives(tmp_path, capsys):
+    anchors = tmp_path / "anchors.pt"
+    torch.save({"anchors": plausible_anchors()}, anchors)
+    assert ppo.main(["--init", "scratch", "model=agents_mlp", f"anchors={anchors}", "regularization.kind=none",
+                     "aux.coef=1.0", "optim.frozen=[]", f"run_dir={tmp_path / 'run'}", *TINY[:-2],
+                     "env.cameras=null"]) == 2
+    assert "aux.coef=1.0 trains a perception on the rollouts' labels, but the agents_mlp planner perceives nothing" \
+        in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.slow
