@@ -73,6 +73,8 @@ aux:                          # the imitation's perception losses (rl_veteranad/
   coef: 0.0                   # times the model config's weighted L_BEV + L_agent [+ L_heatmap + L_depth] on the
                               # labels the training envs give with each frame; they train the perception parts not
                               # in optim.frozen.  0: off (the labels are not computed)
+  frames: 32                  # of each (shuffled) minibatch, the first this many frames: the aux forward and
+                              # backward through the perception costs ~4x the PPO loss's per frame
 
 eval:
   every: 8                    # iterations between closed-loop evaluations (and at the last iteration)

@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
                                 reg = regularization(cfg.regularization.kind, loss_module, minibatch)
                                 total = total + cfg.regularization.coef * reg
                             if cfg.aux.coef > 0:  # the perception learns from the labels of the same frames
-                                aux = perception_aux_losses(model, minibatch)
+                                aux = perception_aux_losses(model, minibatch[:cfg.aux.frames])
                                 total = total + cfg.aux.coef * aux["total"]
                                 aux_values = {f"aux_{k}": v.detach() for k, v in aux.items()}
                         optimizer.zero_grad(set_to_none=True)

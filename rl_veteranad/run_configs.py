@@ -187,9 +187,11 @@ class RegularizationConfig:
 @dataclass
 class AuxConfig:
     coef: float                    # weight of the imitation's perception losses on the rollouts' labels (0: off)
+    frames: int                    # of each minibatch, the frames the aux losses read
 
     def __post_init__(self):
         _at_least(0, **{"aux.coef": self.coef})
+        _at_least(1, **{"aux.frames": self.frames})
 
 
 @dataclass

@@ -51,6 +51,7 @@ def test_ppo_file_values_and_overrides():
                                                   "train ['agent_decoder']: add them to optim.frozen, set aux.coef > 0"),
     ("aux.coef=1.0", "aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes all of it"),
     ("aux.coef=-1", "aux.coef must be at least 0, got -1"),
+    ("aux.frames=0", "aux.frames must be at least 1, got 0"),
     ("eval.perception_episodes=-1", "eval.perception_episodes must be at least 0, got -1"),
     ("optim.frozen=[image_encoder,lidar]", "optim.frozen[1] must be one of ['image_encoder', 'image_to_bev', "
                                            "'bev_head', 'agent_decoder', 'planning'], got 'lidar'"),

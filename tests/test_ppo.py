@@ -109,8 +109,8 @@ def test_aux_losses_train_the_perception_on_the_labels_the_rollouts_carry(tiny_c
 
     monkeypatch.setattr(ppo, "batch_statistics", keep_batch)
     monkeypatch.setattr(ppo, "perception_aux_losses", counted_aux_losses)
-    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "aux.coef=1.0", "optim.frozen=[image_encoder]",
-             "optim.perception_lr=1.0e-2"]
+    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "aux.coef=1.0", "aux.frames=6",
+             "optim.frozen=[image_encoder]", "optim.perception_lr=1.0e-2"]
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'aux'}", *TINY, *extra]) == 0
     # the labels travel with each frame: at the root for the frame observed, under "next" for the one after
     batch = batches[0]
@@ -120,7 +120,7 @@ def test_aux_losses_train_the_perception_on_the_labels_the_rollouts_carry(tiny_c
     going_on = ~batch["next", "done"][:, :-1].squeeze(-1)
     for key in ("bev_semantics", "agent_boxes", "depth"):
         assert torch.equal(batch[key][:, 1:][going_on], batch["next", key][:, :-1][going_on]), key
-    assert aux_calls == [8, 8, 8, 8]  # every minibatch of the 2 epochs
+    assert aux_calls == [6, 6, 6, 6]  # aux.frames of every minibatch of the 2 epochs
     last, start = load_checkpoint(tmp_path / "aux" / "last.pt"), load_checkpoint(tiny_checkpoint)
     moved = {k.split(".")[0] for k, v in last["model_state"].items() if not torch.equal(v, start["model_state"][k])}
     assert moved == {"image_to_bev", "agent_decoder", "bev_head", "planning"}  # image_encoder stayed frozen
