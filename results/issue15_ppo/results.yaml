@@ -20,3 +20,6 @@ tables:
       - name: imitation + PPO, terminal penalty 0, training seed 1 (last.pt; its val never beat the initial policy)
         closed: [results/issue15_ppo/test50_seed1, results/issue15_ppo/penalty0_seed1/last.pt]
         ppo: results/issue15_ppo/penalty0_seed1/last.pt
+      - name: imitation + PPO + aux perception losses, encoder frozen (last.pt; its val never beat the initial policy)
+        closed: [results/issue15_ppo/test50_aux, results/issue15_ppo/aux1/last.pt]
+        ppo: results/issue15_ppo/aux1/last.pt
