@@ -2,10 +2,16 @@
 beside what each planner cost to train (env steps and wall time of rl_veteranad.pretrain / rl_veteranad.ppo).
 
     .venv/bin/python benchmarks/results_table.py [benchmarks/results.yaml] [--out runs/results.md]
+    .venv/bin/python benchmarks/results_table.py --check README.md    # exit 1 if a README table differs
+    .venv/bin/python benchmarks/results_table.py --write README.md    # rebuild the README's tables in place
 
-benchmarks/results.yaml lists the tables and their rows; each row names an evaluated policy by the eval run
-directory and the policy's key in it (``--policy`` name or ``--checkpoint`` path), and the training run
-directories behind it.  A row whose runs are missing is printed as missing (with the path), not skipped.
+A spec (benchmarks/results.yaml, results/*/results.yaml) lists the tables and their rows; each row names an
+evaluated policy by the eval run directory and the policy's key in it (``--policy`` name or ``--checkpoint``
+path), and the training run directories behind it.  A row whose runs are missing is printed as missing (with the
+path), not skipped.  The open-loop columns appear when a row of the table has open-loop scores.  In the README,
+a table built from a spec sits between ``<!-- results_table SPEC -->`` and ``<!-- /results_table -->``;
+``--check`` rebuilds every such block from the files and names each that differs (tests/test_results_table.py
+runs it on the README).
 Training cost:
   - imitation: the expert's env steps in the demonstrations (train frames, 0.5 s plans) and the wall time of
     collecting them plus training (the pretrain run's metrics.json timings);
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -102,14 +109,12 @@ def fmt(value, key: str) -> str:
         else f"{value:.2f}"
 
 
-def overall_cells(row: dict) -> list[str]:
+def overall_cells(row: dict, open_loop: bool) -> list[str]:
     closed = aggregates(*row["closed"])["overall"]
     cells = [str(closed["episodes"] // len(SCENARIOS)), *(fmt(closed[k], k) for k, _ in CLOSED)]
-    if "open" in row:
-        opened = aggregates(*row["open"])["overall"]
-        cells += [fmt(opened[k], k) for k, _ in OPEN]
-    else:
-        cells += ["-"] * len(OPEN)
+    if open_loop:
+        opened = aggregates(*row["open"])["overall"] if "open" in row else {}
+        cells += [fmt(opened.get(k), k) for k, _ in OPEN]
     return cells + list(training_cost(row))
 
 
@@ -131,28 +136,71 @@ def table(head: list[str], rows: list[dict], cells: Callable[[dict], list[str]])
 
 
 def overall_table(rows: list[dict]) -> list[str]:
-    head = ["policy", "seeds / scenario", *(label for _, label in CLOSED), *(label for _, label in OPEN),
-            "env steps trained", "train wall [min]"]
-    return table(head, rows, overall_cells)
+    open_loop = any("open" in row for row in rows)
+    head = ["policy", "seeds / scenario", *(label for _, label in CLOSED),
+            *(label for _, label in OPEN if open_loop), "env steps trained", "train wall [min]"]
+    return table(head, rows, lambda row: overall_cells(row, open_loop))
 
 
 def scenario_table(rows: list[dict]) -> list[str]:
     return table(["policy", *(f"{s} PDMS / at-fault" for s in SCENARIOS)], rows, scenario_cells)
 
 
+def render(spec_path: str | Path) -> str:
+    """The markdown of a spec's tables: each one's title, its overall table and, with ``per_scenario``, the
+    per-scenario one."""
+    spec = yaml.safe_load(Path(spec_path).read_text())
+    lines: list[str] = []
+    for table in spec["tables"]:
+        lines += [f"**{table['title']}**", "", *overall_table(table["rows"]), ""]
+        if table.get("per_scenario"):
+            lines += ["Closed-loop PDMS / at-fault collision rate per scenario:", "",
+                      *scenario_table(table["rows"]), ""]
+    return "\n".join(lines).rstrip("\n")
+
+
+BLOCK = re.compile(r"(<!-- results_table (\S+) -->\n)(.*?)(<!-- /results_table -->)", re.S)
+
+
+def rebuild_readme(text: str) -> tuple[str, list[str]]:
+    """``text`` with every results_table block rebuilt from its spec, and one line per block that differed: the
+    spec, and the block's first differing line as the README has it and as the rebuild has it."""
+    differences = []
+
+    def rebuild(match: re.Match) -> str:
+        built = render(match[2])
+        ours, theirs = match[3].strip().splitlines(), built.splitlines()
+        if ours != theirs:
+            i = next((i for i, (a, b) in enumerate(zip(ours, theirs)) if a != b), min(len(ours), len(theirs)))
+            line = lambda lines: repr(lines[i]) if i < len(lines) else "(nothing)"  # noqa: E731
+            differences.append(f"{match[2]}, line {i + 1}: the README has {line(ours)}, the rebuild {line(theirs)}")
+        return f"{match[1]}{built}\n{match[4]}"
+
+    return BLOCK.sub(rebuild, text), differences
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("spec", nargs="?", default=str(Path(__file__).with_name("results.yaml")))
     parser.add_argument("--out", help="also write the tables to this markdown file")
+    parser.add_argument("--check", metavar="README", help="rebuild the README's results_table blocks; exit 1 if "
+                        "any differs from the README")
+    parser.add_argument("--write", metavar="README", help="rebuild the README's results_table blocks in place")
     args = parser.parse_args(argv)
-    spec = yaml.safe_load(Path(args.spec).read_text())
-    lines: list[str] = []
-    for table in spec["tables"]:
-        lines += [f"### {table['title']}", "", *overall_table(table["rows"]), ""]
-        if table.get("per_scenario"):
-            lines += ["Closed-loop PDMS / at-fault collision rate per scenario:", "",
-                      *scenario_table(table["rows"]), ""]
-    text = "\n".join(lines)
+    readme = args.check or args.write
+    if readme:
+        text = Path(readme).read_text()
+        rebuilt, differences = rebuild_readme(text)
+        if not BLOCK.search(text):
+            print(f"{readme} holds no <!-- results_table SPEC --> block", file=sys.stderr)
+            return 1
+        for difference in differences:
+            print(f"{readme}: table of {difference}", file=sys.stderr)
+        if args.write:
+            Path(readme).write_text(rebuilt)
+            return 0
+        return 1 if differences else 0
+    text = render(args.spec)
     print(text)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

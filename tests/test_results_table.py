@@ -58,6 +58,37 @@ def test_rows_carry_scores_and_training_cost_up_to_the_checkpoint(tmp_path, caps
     assert f"| absent | missing: {tmp_path / 'nowhere' / 'metrics.json'} |" in text
 
 
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_readme_tables_equal_their_rebuild_from_the_shipped_results(monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)  # the specs and the files they name are relative to the repository
+    assert len(results_table.BLOCK.findall((ROOT / "README.md").read_text())) >= 1
+    assert results_table.main(["--check", "README.md"]) == 0, capsys.readouterr().err
+
+
+def test_a_readme_table_that_differs_is_named_and_write_rebuilds_it(tmp_path, capsys):
+    write_runs(tmp_path)
+    spec = tmp_path / "results.yaml"
+    spec.write_text(yaml.safe_dump({"tables": [{"title": "T", "rows": [
+        {"name": "fine-tuned", "closed": [str(tmp_path / "eval"), "ckpt"]}]}]}))
+    built = results_table.render(spec)
+    assert "OL PDMS" not in built  # no row of the table has open-loop scores: no open-loop columns
+    stale = built.replace("| 0.750 |", "| 0.751 |", 1)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n<!-- results_table {spec} -->\n{stale}\n<!-- /results_table -->\noutro\n")
+    assert results_table.main(["--check", str(readme)]) == 1
+    err = capsys.readouterr().err
+    assert f"table of {spec}, line 5: the README has '| fine-tuned | 10 | 0.751 |" in err
+    assert "the rebuild '| fine-tuned | 10 | 0.750 |" in err
+    assert results_table.main(["--write", str(readme)]) == 0
+    assert readme.read_text() == f"intro\n<!-- results_table {spec} -->\n{built}\n<!-- /results_table -->\noutro\n"
+    assert results_table.main(["--check", str(readme)]) == 0
+    (tmp_path / "eval" / "metrics.json").unlink()  # a table whose files are gone no longer matches
+    assert results_table.main(["--check", str(readme)]) == 1
+    assert "missing: " in capsys.readouterr().err
+
+
 def test_a_policy_the_eval_run_lacks_is_named_as_missing(tmp_path):
     write_runs(tmp_path)
     lines = results_table.overall_table([{"name": "other", "closed": [str(tmp_path / "eval"), "nope"]}])

@@ -1,7 +1,7 @@
 # The issue-15 comparison (results/issue15_ppo/README.md), rebuilt from the files here by
 #   .venv/bin/python benchmarks/results_table.py results/issue15_ppo/results.yaml
 tables:
-  - title: "PPO from the issue-14 imitation checkpoint: the reward signal (test seeds 2000000-2000049, 50 per scenario)"
+  - title: "PPO from the issue-14 imitation checkpoint: the reward signal, a second seed, the aux perception losses (test seeds 2000000-2000049, 50 per scenario)"
     per_scenario: true
     rows:
       - name: PDM-Closed-style expert (privileged)
