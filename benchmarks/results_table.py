@@ -59,18 +59,21 @@ def aggregates(run: str, policy: str) -> dict:
     return metrics[policy]
 
 
-def imitation_cost(run_dir: Path) -> tuple[int, float]:
-    metrics = read_json(run_dir / "metrics.json")
+def imitation_cost(metrics_path: Path) -> tuple[int, float]:
+    """The expert's env steps in a pretrain run's demonstrations and its collection + training seconds, from the
+    run's metrics.json."""
+    metrics = read_json(metrics_path)
     timings = metrics["timings"]
     return metrics["train_frames"], timings["collection_s"] + timings["training_s"]
 
 
-def ppo_cost(checkpoint: Path) -> tuple[int, float, int, float]:
-    """Env steps of the checkpoint and the run's collect + update seconds up to it; the same for the whole run."""
+def ppo_cost(checkpoint: Path, history_path: Path | None = None) -> tuple[int, float, int, float]:
+    """Env steps of the checkpoint and the run's collect + update seconds up to it; the same for the whole run
+    (from the run's history.json, by default beside the checkpoint)."""
     if not checkpoint.is_file():
         raise MissingRun(str(checkpoint))
     frames = torch.load(checkpoint, map_location="cpu", weights_only=True)["frames"]
-    history = read_json(checkpoint.parent / "history.json")["train"]
+    history = read_json(history_path or checkpoint.parent / "history.json")["train"]
     seconds = run_seconds = 0.0
     previous = 0
     for entry in history:
@@ -87,7 +90,7 @@ def training_cost(row: dict) -> tuple[str, str]:
     steps, minutes = [], []
     imitation_s = 0.0
     if "pretrain" in row:
-        frames, imitation_s = imitation_cost(Path(row["pretrain"]))
+        frames, imitation_s = imitation_cost(Path(row["pretrain"]) / "metrics.json")
         steps.append(f"{frames:,} expert")
     if "ppo" in row:
         frames, seconds, run_frames, run_seconds = ppo_cost(Path(row["ppo"]))

@@ -17,7 +17,7 @@ from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
 from rl_veteranad.common.config import ConfigError, as_plain_data, load_config
-from rl_veteranad.common.files import git_revision
+from rl_veteranad.common.files import git_revision, machine_description
 
 
 def config_parser(prog: str, description: str, default_config: str, examples: str) -> argparse.ArgumentParser:
@@ -70,7 +70,8 @@ class RunDirectory:
             yaml.safe_dump(as_plain_data(config), f, sort_keys=False)
         with open(self.path / "run.json", "w") as f:
             json.dump({"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
-                       "git_revision": git_revision(), **provenance}, f, indent=2, default=str)
+                       "git_revision": git_revision(), "machine": machine_description(), **provenance}, f,
+                      indent=2, default=str)
         self.loggers = [CSVLogger("logs", log_dir=str(self.path)), TensorboardLogger("tensorboard",
                                                                                       log_dir=str(self.path))]
 

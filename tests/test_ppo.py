@@ -92,6 +92,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
     assert history[0]["clip_fraction"] == history[0]["kl_approx"] == history[0]["reg_kl"] == 0.0
     run_info = json.loads((straight / "run.json").read_text())
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
+    assert run_info["machine"]["cpus"] >= 1 and run_info["machine"]["torch"] == torch.__version__
 
 
 @pytest.mark.slow

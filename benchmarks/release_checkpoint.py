@@ -1,0 +1,105 @@
+"""Ship a checkpoint in the repository: without its training state, with a manifest of where it came from.
+
+    .venv/bin/python benchmarks/release_checkpoint.py runs/ppo/best.pt --out results/NAME/best.pt
+    .venv/bin/python benchmarks/release_checkpoint.py results/issue15_ppo/penalty0/best.pt    # in place
+
+The released checkpoint is what ``envs.evaluate --checkpoint`` reads: a ppo one loses its optimizer and
+scheduler state and the frozen reference policy (``--resume`` needs them, evaluation does not), a pretrain one
+is kept whole.  Beside it, ``<name>.manifest.json``: the command that trained it and its git revision (the run's
+run.json), its env steps and wall time (a ppo checkpoint's ``frames`` and the run's collect + update seconds up
+to it from history.json; a pretrain run's expert env steps and collection + training seconds from its
+metrics.json), the machine the run recorded (or ``--machine``), and the file's size and SHA-256
+(tests/test_release_checkpoint.py checks every shipped checkpoint against its manifest).  ``--run-json`` /
+``--metrics`` / ``--history`` name the run's files where they do not sit beside the checkpoint under their usual
+names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from results_table import MissingRun, imitation_cost, ppo_cost  # noqa: E402
+
+from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+
+TRAINING_STATE = ("optimizer_state", "scheduler_state", "reference")  # what only --resume reads
+
+
+def manifest_path(checkpoint: Path) -> Path:
+    return checkpoint.with_name(f"{checkpoint.stem}.manifest.json")
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def training_record(kind: str, source: Path, metrics: Path, history: Path) -> dict:
+    """Env steps and wall seconds of the training behind the checkpoint (rl_veteranad.pretrain or .ppo)."""
+    if kind == "ppo":
+        frames, seconds, run_frames, run_seconds = ppo_cost(source, history)
+        return {"env_steps": frames, "wall_s": round(seconds, 1), "run_env_steps": run_frames,
+                "run_wall_s": round(run_seconds, 1), "wall_counts": "collect + update of the iterations up to it"}
+    frames, seconds = imitation_cost(metrics)
+    return {"env_steps": frames, "wall_s": round(seconds, 1), "env_steps_are": "the expert's, in the train split",
+            "wall_counts": "demonstration collection + training"}
+
+
+def release(source: Path, out: Path, run_json: Path, metrics: Path, history: Path, machine: str | None = None
+            ) -> dict:
+    """Write the released checkpoint to ``out`` and its manifest beside it; returns the manifest.  ``machine``:
+    where the run trained, for a run.json that does not record it."""
+    checkpoint = load_checkpoint(source)
+    if checkpoint["kind"] not in ("pretrain", "ppo"):
+        raise CheckpointError(f"{source} is a '{checkpoint['kind']}' checkpoint; release pretrain or ppo ones")
+    if not run_json.is_file():
+        raise MissingRun(str(run_json))
+    run = json.loads(run_json.read_text())
+    record = training_record(checkpoint["kind"], source, metrics, history)
+    for key in (*TRAINING_STATE, "format_version"):
+        checkpoint.pop(key, None)
+    save_checkpoint(out, checkpoint)
+    manifest = {"checkpoint": out.name, "kind": checkpoint["kind"], "planner": checkpoint.get("planner", "veteranad"),
+                "command": run["command"], "git_revision": run["git_revision"],
+                **({"init": run["init"]} if "init" in run else {}), **record,
+                "machine": run.get("machine") or machine or "not recorded by the run (pass --machine)",
+                "bytes": out.stat().st_size, "sha256": file_digest(out)}
+    manifest_path(out).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint", type=Path, help="a pretrain or ppo checkpoint (its run's files beside it)")
+    parser.add_argument("--out", type=Path, help="where to write the released checkpoint (default: in place)")
+    parser.add_argument("--run-json", type=Path, help="the run's run.json (default: beside the checkpoint)")
+    parser.add_argument("--metrics", type=Path, help="a pretrain run's metrics.json (default: beside it)")
+    parser.add_argument("--history", type=Path, help="a ppo run's history.json (default: beside it)")
+    parser.add_argument("--machine", help="where the run trained, when its run.json does not say (runs before "
+                        "issue 16 did not record it)")
+    args = parser.parse_args(argv)
+    run_dir = args.checkpoint.parent
+    try:
+        manifest = release(args.checkpoint, args.out or args.checkpoint, args.run_json or run_dir / "run.json",
+                           args.metrics or run_dir / "metrics.json", args.history or run_dir / "history.json",
+                           args.machine)
+    except CheckpointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except MissingRun as missing:
+        print(f"error: {missing} does not exist: the release reads the run's run.json, and its history.json (ppo) or "
+              f"metrics.json (pretrain); pass --run-json / --history / --metrics where they lie elsewhere",
+              file=sys.stderr)
+        return 2
+    print(json.dumps(manifest, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
