@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 TORCH_PIN := $(shell grep -o '"torch==[^"]*"' pyproject.toml | tr -d '"')
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test bench demo clean-venv
+.PHONY: venv test bench demo reproduce clean-venv
 
 venv: $(STAMP)
 
@@ -21,9 +21,14 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q
 
-# pretrain -> PPO -> evaluate under runs/demo (about 20 min); QUICK=1: a few-minute version under runs/demo_quick
+# the shipped checkpoints beside the expert, then a short fine-tuning of its own: runs/demo/report.md (about 20 min);
+# QUICK=1: pretrain -> PPO -> evaluate from nothing at a toy budget under runs/demo_quick (a few minutes)
 demo: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m rl_veteranad.demo $(if $(QUICK),--quick)
+
+# pretrain -> PPO -> evaluate from nothing at the default budgets under runs/reproduce (about 1.5 h)
+reproduce: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m rl_veteranad.demo --reproduce
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) benchmarks/env_throughput.py

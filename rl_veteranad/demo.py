@@ -1,103 +1,229 @@
-"""python -m rl_veteranad.demo (``make demo``, ``make demo QUICK=1``): pretrain -> PPO -> evaluate, end to end.
+"""python -m rl_veteranad.demo (``make demo``, ``make reproduce``, ``make demo QUICK=1``): what RL fine-tuning does.
 
-    python -m rl_veteranad.demo            # the tiny recipe at a small budget: ~20 min on two CPU cores
-    python -m rl_veteranad.demo --quick    # a few-minute first look (tiny data, 1 epoch, 2 PPO iterations)
+    python -m rl_veteranad.demo               # ~20 min: the shipped checkpoints, then a short fine-tuning of its own
+    python -m rl_veteranad.demo --reproduce   # the full chain from nothing at the default budgets (~1.5 h)
+    python -m rl_veteranad.demo --quick       # the chain from nothing at a toy budget (~6 min)
 
-The three mission commands in turn, each a subprocess with its own progress bar, all under ``runs/demo``
-(``runs/demo_quick`` with --quick):
+The demo (runs/demo/report.md) starts from what the repository ships (README "Shipped checkpoints"):
 
-1. ``python -m rl_veteranad.pretrain run_dir=<root>/pretrain ...``   demonstrations, anchors, imitation
-2. ``python -m rl_veteranad.ppo --init <root>/pretrain/best.pt run_dir=<root>/ppo ...``   closed-loop PPO
-3. ``python -m envs.evaluate --policy pdm-closed --policy idm --policy constant-velocity
-   --checkpoint <root>/pretrain/best.pt --checkpoint <root>/ppo/best.pt --plots ...``   -> <root>/report.md
+1. ``python -m envs.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <imitation + PPO>
+   --episodes 5 --video 1 --plots``: the expert, the imitation model and its PPO fine-tuning on the same test
+   seeds, each first seed filmed;
+2. ``python -m rl_veteranad.ppo --init <imitation> iterations=12``: a fine-tuning run of its own from the
+   shipped imitation model, validated on val seeds before its first update and every 4 iterations;
+3. ``python -m envs.evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
 
+The report's first line says whether the demo's own PPO beat the imitation model on val; then the test table,
+the same seed driven by imitation and by imitation + PPO side by side (GIFs), the plots and each stage's wall time.
+--reproduce and --quick chain ``rl_veteranad.pretrain`` -> ``rl_veteranad.ppo`` -> ``envs.evaluate`` from nothing.
 A stage whose outputs exist is reused: a finished run (its ``metrics.json``) is skipped, an interrupted one
-(``last.pt`` only) is resumed with ``--resume``, and the report is rebuilt only when a checkpoint is newer.
+(``last.pt`` only) is resumed with ``--resume``, an evaluation whose ``metrics.json`` exists is kept.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rl_veteranad.common.files import run_name
+from rl_veteranad.common.tables import pipe_table
+
+IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
+FINE_TUNED = Path("results/issue15_ppo/penalty0/best.pt")
+EXPERT = "pdm-closed"
+
+
+@dataclass
+class Demo:
+    """The shipped-checkpoint demo; the minutes are the measured wall times on this two-core machine."""
+
+    root: str = "runs/demo"
+    evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
+    ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4"])
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 5, "ppo": 12, "fine-tuned": 1})
+
 
 @dataclass
 class Recipe:
-    """What each stage is told; the estimate is the measured wall time on this two-core machine."""
+    """A chain from nothing: what each stage is told and its measured wall time on this two-core machine."""
 
     root: str
     pretrain: list[str]
     ppo: list[str]
     evaluate: list[str]
-    minutes: int
+    minutes: dict[str, int]
     builtin_policies: list[str] = field(default_factory=lambda: ["pdm-closed", "idm", "constant-velocity"])
 
 
+DEMO = Demo()
 RECIPES = {
-    "full": Recipe(
-        root="runs/demo",
-        pretrain=["data.train_seeds=24", "training.epochs=4"],  # 24 + 4 expert episodes per scenario
-        ppo=["iterations=8", "eval.every=4"],  # 8 x 1024 env steps
-        evaluate=["--episodes", "5"],
-        minutes=20,
-    ),
+    "reproduce": Recipe(root="runs/reproduce", pretrain=[], ppo=[], evaluate=["--episodes", "20", "--workers", "2"],
+                        minutes={"pretrain": 22, "ppo": 55, "evaluate": 8}),
     "quick": Recipe(
         root="runs/demo_quick",
         pretrain=["data.root=data/demos_quick", "data.train_seeds=2", "data.val_seeds=1", "training.epochs=1"],
         ppo=["iterations=2", "collector.frames_per_batch=256", "optim.critic_warmup_iterations=1",
              "eval.every=2", "eval.episodes=1"],
         evaluate=["--episodes", "2"],
-        minutes=6,
+        minutes={"pretrain": 3, "ppo": 2, "evaluate": 1},
     ),
 }
 
 
-def run(stage: str, command: list[str]) -> None:
+def run(stage: str, command: list[str]) -> float:
+    """One stage as a subprocess of this interpreter; its wall minutes.  A failure ends the demo with the way on."""
     print(f"\n=== {stage}: {' '.join(command)}", flush=True)
     start = time.perf_counter()
     done = subprocess.run([sys.executable, *command])
     if done.returncode != 0:
         sys.exit(f"demo: the {stage} stage failed (exit {done.returncode}); fix the error above and run the demo "
                  "again: finished stages are reused, an interrupted one is resumed")
-    print(f"=== {stage} took {(time.perf_counter() - start) / 60:.1f} min", flush=True)
+    minutes = (time.perf_counter() - start) / 60
+    print(f"=== {stage} took {minutes:.1f} min", flush=True)
+    return minutes
 
 
-def training_stage(stage: str, module: str, run_dir: Path, arguments: list[str]) -> None:
-    """A training command, skipped when its run finished, resumed when it was interrupted."""
+def training_stage(stage: str, module: str, run_dir: Path, arguments: list[str]) -> float | None:
+    """A training command, skipped when its run finished, resumed when it was interrupted; its wall minutes."""
     if (run_dir / "metrics.json").exists():
         print(f"\n=== {stage}: reusing {run_dir} (finished; delete it to redo)")
-        return
+        return None
     resume = ["--resume"] if (run_dir / "last.pt").exists() else []
-    run(stage, ["-m", module, *resume, *arguments, f"run_dir={run_dir}"])
+    return run(stage, ["-m", module, *resume, *arguments, f"run_dir={run_dir}"])
+
+
+def evaluation_stage(stage: str, out: Path, arguments: list[str]) -> float | None:
+    """An envs.evaluate run into ``out`` (kept when its metrics.json exists); its wall minutes."""
+    if (out / "metrics.json").exists():
+        print(f"\n=== {stage}: reusing {out} (delete it to redo)")
+        return None
+    return run(stage, ["-m", "envs.evaluate", *arguments, "--out", str(out.parent), "--name", out.name])
+
+
+def announce(title: str, minutes: dict[str, int]) -> None:
+    plan = ", ".join(f"{stage} ~{m} min" for stage, m in minutes.items())
+    print(f"{title}: about {sum(minutes.values())} min on two CPU cores ({plan}); finished stages are reused",
+          flush=True)
+
+
+# ------------------------------------------------------------------ the report
+def overall(metrics_dir: Path) -> dict[str, dict]:
+    return json.loads((metrics_dir / "metrics.json").read_text())["aggregates"]
+
+
+def val_verdict(history: dict, steps: int) -> str:
+    """The report's first line: did the run's PPO beat its initial (imitation) policy on val closed-loop PDMS
+    and at-fault collisions?"""
+    initial, *later = history["val"]
+    if not later:
+        return "The demo's PPO run has no validation after its first update; nothing to compare."
+    best = max(later, key=lambda v: v["pdms"])
+    pdms_better = best["pdms"] > initial["pdms"]
+    fault_better = best["at_fault_collision_rate"] <= initial["at_fault_collision_rate"]
+    figures = (f"val closed-loop PDMS {initial['pdms']:.3f} -> {best['pdms']:.3f} (iteration {best['iteration']}), "
+               f"at-fault {initial['at_fault_collision_rate']:.0%} -> {best['at_fault_collision_rate']:.0%}")
+    if pdms_better and fault_better:
+        return f"PPO at the demo's budget ({steps:,} env steps) beat the imitation model on val: {figures}."
+    return (f"PPO at the demo's budget ({steps:,} env steps) did NOT beat the imitation model on val "
+            f"({figures}), so its best.pt is {'a fine-tuned' if pdms_better else 'the imitation'} policy.")
+
+
+ROWS = (("PDMS", "pdms", "{:.3f}"), ("DS", "ds", "{:.3f}"), ("SR", "sr", "{:.2f}"),
+        ("at-fault", "at_fault_collision_rate", "{:.1%}"), ("off-road", "off_road_rate", "{:.1%}"))
+SCENARIOS = ("highway", "merge", "roundabout", "intersection")
+
+
+def score_table(rows: dict[str, dict]) -> list[str]:
+    """Policy rows (name -> aggregates): overall scores, then PDMS / at-fault per scenario."""
+    lines = [[name, *(fmt.format(a["overall"][key]) for _, key, fmt in ROWS),
+              *(f"{a[s]['pdms']:.3f} / {a[s]['at_fault_collision_rate']:.0%}" for s in SCENARIOS if s in a)]
+             for name, a in rows.items()]
+    return pipe_table(["policy", *(title for title, _, _ in ROWS), *(f"{s} PDMS / at-fault" for s in SCENARIOS)],
+                      lines)
+
+
+def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
+    shipped, own = overall(root / "shipped"), overall(root / "fine_tuned")
+    history = json.loads((root / "ppo" / "history.json").read_text())
+    steps = history["train"][-1]["frames"] if history["train"] else 0
+    rows = {"PDM-Closed-style expert (privileged)": shipped[EXPERT], f"imitation (`{IMITATION}`)":
+            shipped[str(IMITATION)], f"imitation + PPO, shipped (`{FINE_TUNED}`)": shipped[str(FINE_TUNED)],
+            f"imitation + PPO, this demo ({steps:,} steps, `{root / 'ppo' / 'best.pt'}`)":
+            next(iter(own.values()))}
+    episodes = shipped[EXPERT]["overall"]["episodes"]
+    videos = root / "shipped" / "videos"
+    gif_rows = []
+    for scenario in SCENARIOS:
+        # envs.video names a film <policy label>_<scenario>_<seed>.gif, the label made safe as a file name
+        imitation = sorted(videos.glob(f"{run_name([str(IMITATION)])}_{scenario}_*.gif"))
+        fine_tuned = sorted(videos.glob(f"{run_name([str(FINE_TUNED)])}_{scenario}_*.gif"))
+        if imitation and fine_tuned:
+            gif_rows.append([scenario, f"![]({imitation[0].relative_to(root)})",
+                             f"![]({fine_tuned[0].relative_to(root)})"])
+    lines = [val_verdict(history, steps), "", "# rl-veteranad demo", "",
+             f"## Test seeds ({episodes // len(SCENARIOS)} per scenario, the same for every policy)", "",
+             *score_table(rows), "",
+             "## The same seed, imitation (left) and imitation + PPO (right)", "",
+             *(pipe_table(["scenario", "imitation", "imitation + PPO"], gif_rows) if gif_rows else ["(no videos)"]),
+             "", "## Plots", "", "![closed-loop comparison](shipped/plots/comparison.png)", "",
+             "![the demo's PPO run](ppo/learning_curve.png)", "",
+             "## Wall time per stage", "",
+             *pipe_table(["stage", "minutes"], [[stage, "reused" if m is None else f"{m:.1f}"]
+                                                for stage, m in minutes.items()]), ""]
+    report = root / "report.md"
+    report.write_text("\n".join(lines))
+    return report
+
+
+def shipped_demo(demo: Demo) -> Path:
+    root = Path(demo.root)
+    announce(f"rl-veteranad demo under {root}", demo.minutes)
+    for checkpoint in (IMITATION, FINE_TUNED):
+        if not checkpoint.is_file():
+            sys.exit(f"demo: the shipped checkpoint {checkpoint} is missing; run the demo from the repository root "
+                     "of a full checkout (or make reproduce, which trains its own)")
+    minutes = {
+        "evaluate the shipped checkpoints": evaluation_stage(
+            "evaluate the shipped checkpoints", root / "shipped",
+            ["--policy", EXPERT, "--checkpoint", str(IMITATION), "--checkpoint", str(FINE_TUNED), *demo.evaluate,
+             "--video", "1", "--plots"]),
+        "fine-tune the imitation model": training_stage("fine-tune the imitation model", "rl_veteranad.ppo",
+                                                        root / "ppo", ["--init", str(IMITATION), *demo.ppo]),
+        "evaluate the demo's PPO": evaluation_stage("evaluate the demo's PPO", root / "fine_tuned",
+                                                    ["--checkpoint", str(root / "ppo" / "best.pt"), *demo.evaluate]),
+    }
+    return write_report(root, minutes)
+
+
+def chain_from_nothing(recipe: Recipe) -> Path:
+    root = Path(recipe.root)
+    announce(f"rl-veteranad pretrain -> PPO -> evaluate under {root}", recipe.minutes)
+    pretrained, fine_tuned = root / "pretrain" / "best.pt", root / "ppo" / "best.pt"
+    training_stage("pretrain", "rl_veteranad.pretrain", root / "pretrain", recipe.pretrain)
+    training_stage("ppo", "rl_veteranad.ppo", root / "ppo", ["--init", str(pretrained), *recipe.ppo])
+    policies = [arg for name in recipe.builtin_policies for arg in ("--policy", name)]
+    evaluation_stage("evaluate", root / "evaluate", [*policies, "--checkpoint", str(pretrained), "--checkpoint",
+                                                     str(fine_tuned), *recipe.evaluate, "--plots"])
+    return root / "evaluate" / "report.md"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m rl_veteranad.demo", description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="the few-minute version")
+    chain = parser.add_mutually_exclusive_group()
+    chain.add_argument("--reproduce", action="store_true", help="the full chain from nothing (default budgets)")
+    chain.add_argument("--quick", action="store_true", help="the chain from nothing at a toy budget")
     args = parser.parse_args(argv)
-    recipe = RECIPES["quick" if args.quick else "full"]
-    root = Path(recipe.root)
-    print(f"rl-veteranad demo{' (quick)' if args.quick else ''}: pretrain -> PPO -> evaluate under {root}; "
-          f"about {recipe.minutes} min on two CPU cores (finished stages are reused)", flush=True)
     start = time.perf_counter()
-    pretrained, fine_tuned = root / "pretrain" / "best.pt", root / "ppo" / "best.pt"
-    training_stage("pretrain", "rl_veteranad.pretrain", root / "pretrain", recipe.pretrain)
-    training_stage("ppo", "rl_veteranad.ppo", root / "ppo", ["--init", str(pretrained), *recipe.ppo])
-    report = root / "report.md"
-    newest = max(pretrained.stat().st_mtime, fine_tuned.stat().st_mtime)
-    if report.exists() and report.stat().st_mtime > newest:
-        print(f"\n=== evaluate: reusing {report} (newer than both checkpoints)")
+    if args.reproduce or args.quick:
+        report = chain_from_nothing(RECIPES["reproduce" if args.reproduce else "quick"])
     else:
-        policies = [arg for name in recipe.builtin_policies for arg in ("--policy", name)]
-        run("evaluate", ["-m", "envs.evaluate", *policies, "--checkpoint", str(pretrained), "--checkpoint",
-                         str(fine_tuned), *recipe.evaluate, "--plots", "--out", str(root.parent), "--name",
-                         root.name])
-    print(f"\n{report.read_text()}\nreport: {report} (plots beside it); demo wall time "
-          f"{(time.perf_counter() - start) / 60:.1f} min")
+        report = shipped_demo(DEMO)
+    print(f"\n{report.read_text()}\nreport: {report}; wall time {(time.perf_counter() - start) / 60:.1f} min")
     return 0
 
 

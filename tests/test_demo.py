@@ -1,65 +1,126 @@
-"""python -m rl_veteranad.demo: which stage commands run, which are reused, which resume (subprocesses replaced
-by a recorder that writes what each stage would)."""
+"""python -m rl_veteranad.demo: which stage commands run, which are reused, which resume, and the report it writes
+(subprocesses replaced by a recorder that writes what each stage would)."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 
 import pytest
 
 from rl_veteranad import demo
+from rl_veteranad.common.files import REPO_ROOT
+
+SCENES = ("highway", "merge", "roundabout", "intersection")
+
+
+def aggregates(pdms: float, at_fault: float) -> dict:
+    scores = {"pdms": pdms, "ds": 0.5, "sr": 0.25, "at_fault_collision_rate": at_fault, "off_road_rate": 0.1,
+              "episodes": 20}
+    return {"overall": scores, **{s: {**scores, "episodes": 5} for s in SCENES}}
+
+
+def val_entry(iteration: int, pdms: float, at_fault: float) -> dict:
+    return {"iteration": iteration, "frames": 1024 * iteration, "pdms": pdms, "at_fault_collision_rate": at_fault}
 
 
 @pytest.fixture
 def recorded(tmp_path, monkeypatch):
     root = tmp_path / "runs" / "demo"
-    monkeypatch.setitem(demo.RECIPES, "full", dataclasses.replace(demo.RECIPES["full"], root=str(root)))
+    monkeypatch.setattr(demo, "DEMO", dataclasses.replace(demo.DEMO, root=str(root)))
+    calls = []
+    val = [val_entry(0, 0.70, 0.05), val_entry(4, 0.72, 0.05), val_entry(8, 0.71, 0.0)]
+
+    def fake_run(stage, command):
+        calls.append((stage, command))
+        if command[1] == "envs.evaluate":
+            out = root / command[command.index("--name") + 1]
+            (out / "videos").mkdir(parents=True)
+            policies = {"pdm-closed": aggregates(0.82, 0.0)} if "--policy" in command else {}
+            for i, arg in enumerate(command):
+                if arg == "--checkpoint":
+                    policies[command[i + 1]] = aggregates(0.69 + 0.01 * len(policies), 0.05)
+                    for scene in SCENES:  # envs.video's names: the policy label, the scenario, the seed
+                        label = command[i + 1].replace("/", "_")
+                        (out / "videos" / f"{label}_{scene}_2000000.gif").write_bytes(b"GIF89a")
+            (out / "metrics.json").write_text(json.dumps({"aggregates": policies}))
+        else:
+            run_dir = root / "ppo"
+            run_dir.mkdir(parents=True, exist_ok=True)
+            for name in ("last.pt", "best.pt", "metrics.json"):
+                (run_dir / name).write_text("x")
+            (run_dir / "history.json").write_text(json.dumps({"train": [{"frames": 12288}], "val": val}))
+        return 1.0
+
+    monkeypatch.setattr(demo, "run", fake_run)
+    return root, calls, val
+
+
+def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recorded, capsys):
+    root, calls, _ = recorded
+    assert demo.main([]) == 0
+    assert [stage for stage, _ in calls] == ["evaluate the shipped checkpoints", "fine-tune the imitation model",
+                                             "evaluate the demo's PPO"]
+    shipped, ppo, own = (command for _, command in calls)
+    checkpoints = [shipped[i + 1] for i, arg in enumerate(shipped) if arg == "--checkpoint"]
+    assert checkpoints == [str(demo.IMITATION), str(demo.FINE_TUNED)] and "--video" in shipped
+    assert ppo[:4] == ["-m", "rl_veteranad.ppo", "--init", str(demo.IMITATION)] and "iterations=12" in ppo
+    assert ppo[-1] == f"run_dir={root / 'ppo'}"
+    assert own[own.index("--checkpoint") + 1] == str(root / "ppo" / "best.pt")
+    report = (root / "report.md").read_text().splitlines()
+    # best val PDMS 0.72 at iteration 4 with the same at-fault rate: a win, said first
+    assert report[0] == ("PPO at the demo's budget (12,288 env steps) beat the imitation model on val: val "
+                         "closed-loop PDMS 0.700 -> 0.720 (iteration 4), at-fault 5% -> 5%.")
+    assert any(line.startswith("| PDM-Closed-style expert (privileged) | 0.820 |") for line in report)
+    assert any(line.startswith("| imitation + PPO, this demo (12,288 steps") for line in report)
+    gif_row = next(line for line in report if line.startswith("| roundabout | ![]("))
+    assert "imitation.pt_roundabout_2000000.gif" in gif_row and "best.pt_roundabout_2000000.gif" in gif_row
+    out = capsys.readouterr().out
+    assert "about 18 min" in out.splitlines()[0]
+
+
+def test_a_demo_whose_ppo_did_not_beat_imitation_says_so_first(recorded):
+    root, calls, val = recorded
+    val[1:] = [val_entry(4, 0.69, 0.0), val_entry(8, 0.72, 0.10)]  # the best PDMS came with more collisions
+    demo.main([])
+    first = (root / "report.md").read_text().splitlines()[0]
+    assert first.startswith("PPO at the demo's budget (12,288 env steps) did NOT beat the imitation model on val")
+    assert "at-fault 5% -> 10%" in first
+
+
+def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):
+    root, calls, _ = recorded
+    demo.main([])
+    calls.clear()
+    demo.main([])  # everything exists
+    assert calls == []
+    (root / "ppo" / "metrics.json").unlink()  # PPO interrupted: last.pt without metrics.json
+    demo.main([])
+    assert [stage for stage, _ in calls] == ["fine-tune the imitation model"]
+    assert calls[0][1][:3] == ["-m", "rl_veteranad.ppo", "--resume"]
+    assert "reused" in (root / "report.md").read_text()
+
+
+def test_reproduce_chains_the_three_commands_from_nothing(tmp_path, monkeypatch):
+    root = tmp_path / "runs" / "reproduce"
+    monkeypatch.setitem(demo.RECIPES, "reproduce", dataclasses.replace(demo.RECIPES["reproduce"], root=str(root)))
     calls = []
 
     def fake_run(stage, command):
         calls.append((stage, command))
         if stage == "evaluate":
-            (root / "report.md").write_text("| policy | PDMS |\n")
-        else:
-            run_dir = root / stage
-            run_dir.mkdir(parents=True, exist_ok=True)
-            for name in ("last.pt", "best.pt", "metrics.json"):
-                (run_dir / name).write_text("x")
+            (root / "evaluate").mkdir(parents=True)
+            (root / "evaluate" / "report.md").write_text("| policy | PDMS |\n")
+        return 1.0
 
     monkeypatch.setattr(demo, "run", fake_run)
-    return root, calls
-
-
-def test_fresh_demo_runs_the_three_stages_in_order_with_their_arguments(recorded, capsys):
-    root, calls = recorded
-    assert demo.main([]) == 0
-    assert [stage for stage, _ in calls] == ["pretrain", "ppo", "evaluate"]
+    assert demo.main(["--reproduce"]) == 0
     pretrain, ppo, evaluate = (command for _, command in calls)
-    assert pretrain[:2] == ["-m", "rl_veteranad.pretrain"] and pretrain[-1] == f"run_dir={root / 'pretrain'}"
-    assert "--resume" not in pretrain
-    assert ppo[:4] == ["-m", "rl_veteranad.ppo", "--init", str(root / "pretrain" / "best.pt")]
-    assert "iterations=8" in ppo and ppo[-1] == f"run_dir={root / 'ppo'}"
-    assert evaluate[:2] == ["-m", "envs.evaluate"] and "--plots" in evaluate
+    assert pretrain == ["-m", "rl_veteranad.pretrain", f"run_dir={root / 'pretrain'}"]
+    assert ppo == ["-m", "rl_veteranad.ppo", "--init", str(root / "pretrain" / "best.pt"), f"run_dir={root / 'ppo'}"]
     checkpoints = [evaluate[i + 1] for i, arg in enumerate(evaluate) if arg == "--checkpoint"]
     assert checkpoints == [str(root / "pretrain" / "best.pt"), str(root / "ppo" / "best.pt")]
-    assert evaluate[evaluate.index("--out") + 1] == str(root.parent)
-    assert evaluate[evaluate.index("--name") + 1] == "demo"
-    out = capsys.readouterr().out
-    assert "about 20 min" in out.splitlines()[0] and "| policy | PDMS |" in out
-
-
-def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):
-    root, calls = recorded
-    demo.main([])
-    calls.clear()
-    demo.main([])  # everything exists and the report is newer than both checkpoints
-    assert calls == []
-    (root / "ppo" / "metrics.json").unlink()  # PPO interrupted: last.pt without metrics.json
-    (root / "report.md").unlink()
-    demo.main([])
-    assert [stage for stage, _ in calls] == ["ppo", "evaluate"]
-    assert calls[0][1][:3] == ["-m", "rl_veteranad.ppo", "--resume"]
 
 
 def test_a_failing_stage_stops_the_demo_with_the_way_on(monkeypatch):
@@ -69,3 +130,7 @@ def test_a_failing_stage_stops_the_demo_with_the_way_on(monkeypatch):
     with pytest.raises(SystemExit, match="pretrain stage failed \\(exit 3\\).*finished stages are reused"):
         demo.run("pretrain", ["-m", "rl_veteranad.pretrain"])
     assert started == [[sys.executable, "-m", "rl_veteranad.pretrain"]]  # this interpreter: the venv's
+
+
+def test_the_shipped_checkpoints_the_demo_starts_from_exist():
+    assert (REPO_ROOT / demo.IMITATION).is_file() and (REPO_ROOT / demo.FINE_TUNED).is_file()
