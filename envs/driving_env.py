@@ -123,7 +123,8 @@ class TrajectoryDrivingEnv(AbstractEnv):
     registered across resets until ``remove_substep_callback``.
     """
 
-    SCENARIO = ""  # configs/env/<SCENARIO>.yaml
+    SCENARIO = ""  # its name (envs.scenarios.register_scenario)
+    CONFIG_FILE: str | None = None  # its config over configs/env/common.yaml; None: configs/env/<SCENARIO>.yaml
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
         self._substep_callbacks: list[Callable[[], None]] = []
@@ -143,7 +144,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
     def default_config(cls) -> dict:
         config = super().default_config()
         config.update(load_yaml("env/common.yaml"))
-        return merge(config, load_yaml(f"env/{cls.SCENARIO}.yaml"), strict=False)
+        return merge(config, load_yaml(cls.CONFIG_FILE or f"env/{cls.SCENARIO}.yaml"), strict=False)
 
     def configure(self, config: dict | None) -> None:
         """Merge ``config`` over the scenario's defaults, strictly (unknown keys and values of another kind are

@@ -1,12 +1,21 @@
-"""The four veteranad/* scenarios: highway-env's roads and traffic, our episode logic.
+"""The veteranad/* scenarios: highway-env's roads and traffic, our episode logic.
 
-Each scenario is a small class (as in highway-env): ``SCENARIO`` names its
-config file ``configs/env/<SCENARIO>.yaml``, ``_make_road`` reuses highway-env's
-road network, and ``_make_vehicles`` places traffic and the ego and returns the
-route (lanes, length).  Everything else is ``TrajectoryDrivingEnv``.
+Each scenario is a small class (as in highway-env): ``SCENARIO`` names it and
+its config file ``configs/env/<SCENARIO>.yaml`` (or ``CONFIG_FILE``), ``_make_road``
+builds or reuses highway-env's road network, and ``_make_vehicles`` places traffic
+and the ego and returns the route (lanes, length).  Everything else is
+``TrajectoryDrivingEnv``.  ``register_scenario`` makes a class a scenario every
+command takes by name (``scenarios=[...]``, ``--scenarios``): the four built-in
+ones here, and a user's own from the modules named in the environment variable
+``VETERANAD_SCENARIOS`` (comma-separated), which this module imports last, so that
+every process (spawned workers too) registers the same scenarios in the same order.
 """
 
 from __future__ import annotations
+
+import importlib
+import os
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -21,13 +30,35 @@ from highway_env.vehicle.behavior import IDMVehicle
 from envs.driving_env import TrajectoryDrivingEnv
 from rl_veteranad.common.config import ConfigError
 
-SCENARIOS = ("highway", "merge", "roundabout", "intersection")
+# the registered scenarios, in registration order (a stored frame records its scenario as an index here)
+SCENARIOS: list[str] = []
+SCENARIO_MODULES = "VETERANAD_SCENARIOS"  # the environment variable naming the modules of a user's scenarios
 
 
 def env_id(scenario: str) -> str:
     if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario '{scenario}'; choose one of {SCENARIOS}")
+        raise ValueError(f"unknown scenario '{scenario}'; choose one of {SCENARIOS} (a scenario of your own: "
+                         f"register_scenario in a module named in {SCENARIO_MODULES})")
     return f"veteranad/{scenario}-v0"
+
+
+def register_scenario(cls: type[TrajectoryDrivingEnv]) -> type[TrajectoryDrivingEnv]:
+    """Register ``cls`` (a TrajectoryDrivingEnv with its ``SCENARIO`` name) as the env veteranad/<name>-v0;
+    returns it, so it serves as a class decorator.  Registering the same class again (a module imported twice)
+    is a no-op; another class under a taken name is refused."""
+    name = cls.SCENARIO
+    if not isinstance(name, str) or not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+        raise ValueError(f"{cls.__name__}.SCENARIO must be a lower-case name (letters, digits, _), got {name!r}")
+    if not issubclass(cls, TrajectoryDrivingEnv):
+        raise ValueError(f"{cls.__name__} must subclass envs.driving_env.TrajectoryDrivingEnv (and a highway-env "
+                         "env for its road), as the built-in scenarios do")
+    if name in SCENARIOS:
+        if gym.registry[env_id(name)].entry_point is not cls:
+            raise ValueError(f"scenario '{name}' is already registered by another class; choose another SCENARIO")
+        return cls
+    gym.register(id=f"veteranad/{name}-v0", entry_point=cls, max_episode_steps=None, disable_env_checker=True)
+    SCENARIOS.append(name)
+    return cls
 
 
 def scenario_seeds(config: dict, split: str, count: int) -> list[int]:
@@ -54,6 +85,7 @@ def _clear_of(road: Road, position: np.ndarray, gap: float) -> bool:
     return all(np.linalg.norm(v.position - position) >= gap for v in road.vehicles)
 
 
+@register_scenario
 class HighwayScenario(TrajectoryDrivingEnv, HighwayEnv):
     """Dense multi-lane highway; the route runs straight ahead for ``route_length``."""
 
@@ -83,6 +115,7 @@ class HighwayScenario(TrajectoryDrivingEnv, HighwayEnv):
         return [ego.lane_index], self.config["route_length"]
 
 
+@register_scenario
 class MergeScenario(TrajectoryDrivingEnv, MergeEnv):
     """Two-lane highway with an on-ramp; the ego drives to the end of the road."""
 
@@ -113,6 +146,7 @@ class MergeScenario(TrajectoryDrivingEnv, MergeEnv):
         return self._route_to(ego.lane_index, "d"), self.config["route_length"]
 
 
+@register_scenario
 class RoundaboutScenario(TrajectoryDrivingEnv, RoundaboutEnv):
     """Two-lane roundabout; the ego enters from the south and leaves by the exit of its seed."""
 
@@ -150,6 +184,7 @@ class IntersectionIDMVehicle(TrafficVehicle):
     """highway-env's intersection overrides IDM constants on the class it is given; give it its own."""
 
 
+@register_scenario
 class IntersectionScenario(TrajectoryDrivingEnv, IntersectionEnv):
     """Unsignalized four-way crossing; the ego comes from the south and turns or crosses."""
 
@@ -191,12 +226,6 @@ class IntersectionScenario(TrajectoryDrivingEnv, IntersectionEnv):
         self._others_check_collisions()
 
 
-for _scenario, _cls in zip(SCENARIOS, (HighwayScenario, MergeScenario, RoundaboutScenario, IntersectionScenario)):
-    if env_id(_scenario) not in gym.registry:
-        gym.register(id=env_id(_scenario), entry_point=f"{__name__}:{_cls.__name__}",
-                     max_episode_steps=None, disable_env_checker=True)
-
-
 def resolve_env_configs(scenarios: list[str], env_overrides: dict,
                         observation_spaces: dict | None = None) -> dict[str, dict]:
     """Each scenario's full env config with the overrides; a bad override fails here, before any episode runs.
@@ -217,3 +246,16 @@ def resolve_env_configs(scenarios: list[str], env_overrides: dict,
             observation_spaces[scenario] = env.observation_space
         env.close()
     return configs
+
+
+def import_scenario_modules() -> None:
+    """Import the modules ``VETERANAD_SCENARIOS`` names, which register their scenarios."""
+    for module in filter(None, (m.strip() for m in os.environ.get(SCENARIO_MODULES, "").split(","))):
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ImportError(f"{SCENARIO_MODULES} names the module '{module}', which cannot be imported "
+                              f"({error}); put it on the Python path (PYTHONPATH) or fix the name") from error
+
+
+import_scenario_modules()

@@ -1,5 +1,5 @@
 """What the training command lines share: the typed config with its overrides, the run directory (checkpoints,
-config, provenance, logs), and Ctrl-C handling."""
+config, provenance, logs), and Ctrl-C / SIGTERM handling."""
 
 from __future__ import annotations
 
@@ -84,18 +84,27 @@ class RunDirectory:
 
 
 class StopRequest:
-    """While active, SIGINT sets a flag; the loop saves at its next safe point and exits."""
+    """While active, SIGINT (Ctrl-C) and SIGTERM (what Slurm, Kubernetes and ``ray job stop`` send first) set a
+    flag; the loop saves at its next safe point and exits with ``exit_code``, 128 + the signal (130, 143), as a
+    process killed by it would.  A second signal gives up on saving."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __enter__(self):
-        self.requested = False
-        self._previous = signal.signal(signal.SIGINT, self._handle)
+        self.requested, self.signum = False, None
+        self._previous = {signum: signal.signal(signum, self._handle) for signum in self.SIGNALS}
         return self
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._previous)
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or signal.SIGINT)
 
     def _handle(self, signum, frame):
-        if self.requested:  # a second Ctrl-C: give up on saving
+        if self.requested:
             raise KeyboardInterrupt
-        self.requested = True
-        tqdm.write("interrupt: saving last.pt at the next safe point (Ctrl-C again to abort)")
+        self.requested, self.signum = True, signum
+        tqdm.write(f"{signal.Signals(signum).name}: saving last.pt at the next safe point (a second one aborts)")

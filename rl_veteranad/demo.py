@@ -1,6 +1,6 @@
 """python -m rl_veteranad.demo (``make demo``, ``make reproduce``, ``make demo QUICK=1``): what RL fine-tuning does.
 
-    python -m rl_veteranad.demo               # ~20 min: the shipped checkpoints, then a short fine-tuning of its own
+    python -m rl_veteranad.demo               # ~15 min: the shipped checkpoints, then a short fine-tuning of its own
     python -m rl_veteranad.demo --reproduce   # the full chain from nothing at the default budgets (~1.5 h)
     python -m rl_veteranad.demo --quick       # the chain from nothing at a toy budget (~6 min)
 
@@ -45,7 +45,7 @@ class Demo:
     root: str = "runs/demo"
     evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
     ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4"])
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 5, "ppo": 12, "fine-tuned": 1})
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 12, "fine-tuned": 1})
 
 
 @dataclass
@@ -169,7 +169,7 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
              f"## Test seeds ({episodes // len(SCENARIOS)} per scenario, the same for every policy)", "",
              *score_table(rows), "",
              "## The same seed, imitation (left) and imitation + PPO (right)", "",
-             *(pipe_table(["scenario", "imitation", "imitation + PPO"], gif_rows) if gif_rows else ["(no videos)"]),
+             *(pipe_table(["scenario", "imitation", "imitation + PPO"], gif_rows, left=3) if gif_rows else ["(no videos)"]),
              "", "## Plots", "", "![closed-loop comparison](shipped/plots/comparison.png)", "",
              "![the demo's PPO run](ppo/learning_curve.png)", "",
              "## Wall time per stage", "",

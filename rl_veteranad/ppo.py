@@ -24,9 +24,11 @@ labels the training envs gave with each frame; the first iterations update only 
 iterations the deterministic actor drives the val seeds of each scenario (envs.metrics: PDMS, at-fault rate,
 DS), and VeteranAD's perception is measured on stored expert drives of val seeds (BEV IoU, detection, depth),
 also once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
-is the first candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C finishes the
-current iteration's update, saves ``last.pt`` and exits with 130; ``--resume`` continues from it with the
-same optimizer state, schedule and iteration.  Every iteration re-seeds torch and the envs from
+is the first candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C (or
+SIGTERM) finishes the current iteration's update, saves ``last.pt`` and exits with 130 (143); a collector worker
+that dies ends the run at the next collection with one message naming it, ``last.pt`` holding the last finished
+iteration (exit 75).  ``--resume`` continues from ``last.pt`` with the same optimizer state, schedule and
+iteration.  Every iteration re-seeds torch and the envs from
 ``seed + iteration``, so a resumed run repeats an uninterrupted one.
 """
 
@@ -56,6 +58,7 @@ from rl_veteranad.ppo_utils import (
     check_env_overrides,
     check_ray_installed,
     collection_actor,
+    dead_workers,
     epochs_at,
     evaluate_closed_loop,
     evaluate_perception,
@@ -76,6 +79,7 @@ from rl_veteranad.ppo_utils import (
 )
 from rl_veteranad.run_configs import PPOConfig
 
+WORKER_LOST = 75  # EX_TEMPFAIL: a collector worker died; last.pt holds the last finished iteration, --resume on
 EVAL_KEYS = ("pdms", "at_fault_collision_rate", "ds", "rc", "nc", "dac", "ep", "ttc", "comfort")
 UPDATE_KEYS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
 
@@ -207,16 +211,30 @@ def main(argv: list[str] | None = None) -> int:
                     history_path.write_text(json.dumps(history, indent=1))
                     if stop.requested and iteration < cfg.iterations:
                         print(f"saved {run.last} at iteration {iteration}; continue with --resume")
-                        return 130
+                        return stop.exit_code
                 if iteration == cfg.iterations:
                     break
 
                 # collection, every iteration re-seeded from seed + iteration (a resumed run repeats)
                 torch.manual_seed(cfg.seed + iteration)
-                if cfg.collector.reset_every_iteration:
-                    restart_episodes(collector, cfg.seed + 1000 * iteration)
                 t0 = time.perf_counter()
-                batch = next(stream).to(device)
+                lost = dead_workers(collector)  # one that died since the last batch, e.g. during the update
+                if not lost:
+                    try:
+                        if cfg.collector.reset_every_iteration:
+                            restart_episodes(collector, cfg.seed + 1000 * iteration)
+                        batch = next(stream).to(device)
+                    except RuntimeError as error:  # torchrl's faulty-process check, which names the worker
+                        if "process failed" not in str(error):
+                            raise
+                        lost = [str(error).split(". ")[0]]
+                if lost:
+                    saved = (f"{run.last} holds iteration {iteration}; continue with: python -m rl_veteranad.ppo "
+                             f"--resume {' '.join(args.overrides)}".rstrip() if run.last.exists()
+                             else "no iteration had finished, so nothing was saved: start the run again")
+                    print(f"error: the collector lost {', '.join(lost)} in iteration {iteration + 1}; {saved}",
+                          file=sys.stderr)
+                    return WORKER_LOST
                 collect_s = time.perf_counter() - t0
 
                 # advantages, value targets and the frozen policy's targets, once per batch

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import signal
 from pathlib import Path
 
 import torch
@@ -17,6 +18,7 @@ from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import RewardSum, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
 from envs.rollout import EpisodeRunner, EpisodeTask
@@ -131,8 +133,29 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     if len(fns) == 1:
         return Collector(fns[0], actor, **common)
     # num_threads: torchrl otherwise sets the learner's own torch threads to (threads - envs), 1 on two cores,
-    # for the whole run; the workers wait while the learner updates, so it may take every thread it was given
-    return MultiSyncCollector(fns, actor, num_threads=cfg.threads, **common)
+    # for the whole run; the workers wait while the learner updates, so it may take every thread it was given.
+    # sync=False: torchrl 0.14.1's default scheme waits for every worker's acknowledgement of new weights with no
+    # timeout and no liveness check, so one dead worker hung the run forever (issue 17; the workers' parameters
+    # are the shared buffer the learner writes, so they sample with the new weights without it), and the next
+    # collection's faulty-process check then names the dead worker
+    return MultiSyncCollector(fns, actor, num_threads=cfg.threads,
+                              weight_sync_schemes={"policy": SharedMemWeightSyncScheme(sync=False)}, **common)
+
+
+def dead_workers(collector) -> list[str]:
+    """The collector's worker processes that ended, each as "worker i (pid p) ended by SIGKILL" or "... exited
+    with code c"; empty for a collector without worker processes, when all live, or once torchrl has closed them
+    (its faulty-process check does, after it raised)."""
+    out = []
+    for i, process in enumerate(getattr(collector, "procs", None) or []):
+        try:
+            code = process.exitcode
+        except ValueError:  # "process object is closed"
+            continue
+        if code is not None:
+            how = f"ended by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
+            out.append(f"worker {i} (pid {process.pid}) {how}")
+    return out
 
 
 def restart_episodes(collector, seed: int) -> None:

@@ -11,8 +11,8 @@ learning" (BEV cross-entropy, class-weighted, agent L1 + BCE with Hungarian
 matching, planning L1 on the closest mode, the mode classification) plus LSS's
 depth against the rendered depth and the agent-centre heatmap's focal loss, a linear warmup then a cosine learning-rate schedule, validation with the
 open-loop metrics every epoch (perception also per distance band), ``last.pt`` and ``best.pt``
-(lowest val average L2) written atomically.  Ctrl-C saves ``last.pt`` at the
-current batch and exits; ``--resume`` continues the same schedule from there
+(lowest val average L2) written atomically.  Ctrl-C (or SIGTERM) saves ``last.pt`` at
+the current batch and exits with 130 (143); ``--resume`` continues the same schedule from there
 (each epoch's shuffle is seeded by the epoch, so a resumed epoch sees the same
 batches).  The imitation target is the future the expert actually drove
 (``future_plan``), or with ``training.imitation_target: planned`` what it planned (``expert_plan``): the
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                 if stop.requested:
                     save_checkpoint(run.last, checkpoint_now())
                     print(f"saved {run.last} at epoch {epoch}, batch {batch_in_epoch}; continue with --resume")
-                    return 130
+                    return stop.exit_code
                 size = train_cfg.batch_size
                 batch = train_set.get_batch(order[batch_in_epoch * size:(batch_in_epoch + 1) * size]).to(device)
                 losses = veteranad_loss(model(model_inputs(model, batch)), targets(batch, train_cfg.imitation_target),

@@ -13,14 +13,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from envs.scenarios import SCENARIOS
+from envs.scenarios import SCENARIO_MODULES, SCENARIOS
 from policies.veteranad_actor import ActorConfig, CriticConfig
-from rl_veteranad.common.config import ConfigError
+from rl_veteranad.common.config import ConfigError, nearest
 
 # training.imitation_target -> the frame field the planning losses imitate (envs/recording.py)
 IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
-Scenario = Literal[SCENARIOS]
+Scenario = str  # a registered scenario (envs.scenarios.SCENARIOS: the built-in ones and a user's), checked below
 PERCEPTION_PARTS = ("image_encoder", "image_to_bev", "agent_decoder")  # what VeteranAD's planning reads
 FrozenPart = Literal["image_encoder", "image_to_bev", "bev_head", "agent_decoder", "planning"]  # VeteranAD's children
 
@@ -37,6 +37,11 @@ def _check_device(key: str, device: str) -> None:
 
 
 def _some_scenarios(where: str, scenarios: list[str]) -> None:
+    for i, scenario in enumerate(scenarios):
+        if scenario not in SCENARIOS:
+            raise ConfigError(f"{where}[{i}] must be one of {SCENARIOS}, got '{scenario}'{nearest(scenario, SCENARIOS)}"
+                              f" (a scenario of your own: envs.scenarios.register_scenario in a module named in "
+                              f"{SCENARIO_MODULES})")
     if not scenarios or len(set(scenarios)) != len(scenarios):
         raise ConfigError(f"{where} must be a non-empty list of distinct scenarios from {list(SCENARIOS)}, "
                           f"got {scenarios}")
@@ -260,3 +265,6 @@ class EvalConfig:
     env: dict
     mode: Literal["closed-loop", "open-loop"]
     open_loop: OpenLoopSetConfig
+
+    def __post_init__(self):
+        _some_scenarios("scenarios", self.scenarios)

@@ -41,8 +41,9 @@ def test_ppo_file_values_and_overrides():
                                 "(did you mean 'kl'?)"),
     ("optim.lr_schedul=linear", "unknown config key 'optim.lr_schedul' (did you mean 'lr_schedule'?)"),
     ("iteration=3", "unknown config key 'iteration' (did you mean 'iterations'?)"),
-    ("scenarios=[highway,merg]", "scenarios[1] must be one of ['highway', 'merge', 'roundabout', 'intersection'], "
-                                 "got 'merg' (did you mean 'merge'?)"),
+    # (tests/test_custom_scenario.py registers one more scenario, listed after these four)
+    ("scenarios=[highway,merg]", "scenarios[1] must be one of ['highway', 'merge', 'roundabout', 'intersection'"),
+    ("scenarios=[highway,merg]", "got 'merg' (did you mean 'merge'?)"),
     ("collector.workers=0", "collector.workers must be at least 1, got 0"),
     ("scenarios=[]", "scenarios must be a non-empty list of distinct scenarios"),
     ("anchors=3", "anchors must be a string, got 3"),
@@ -108,3 +109,4 @@ def test_env_choices_are_checked_when_the_env_is_made():
     with pytest.raises(ConfigError, match=r"plan.invalid must be one of \['raise', 'clip'\], got 'clipp'"):
         gym.make(env_id("merge"), config={"plan": {"invalid": "clipp"}})
     check_choices({"a": {"b": "x"}}, {"a.b": ("x", "y")})  # a valid choice passes
+

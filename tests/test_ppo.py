@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import multiprocessing
+import os
+import re
 import signal
 import sys
 
@@ -158,11 +161,11 @@ def test_interrupt_then_resume_matches_an_uninterrupted_run(tiny_checkpoint, str
     handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
 
     def interrupting_statistics(*args, **kwargs):
-        signal.raise_signal(signal.SIGINT)  # Ctrl-C during the first iteration, just before its update
+        signal.raise_signal(signal.SIGTERM)  # a scheduler's stop during the first iteration, before its update
         return statistics(*args, **kwargs)
 
     monkeypatch.setattr(ppo, "batch_statistics", interrupting_statistics)
-    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == 130
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == 143  # 128 + SIGTERM
     cut = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (cut["iteration"], cut["frames"]) == (1, 16)
     monkeypatch.setattr(ppo, "batch_statistics", statistics)
@@ -174,6 +177,35 @@ def test_interrupt_then_resume_matches_an_uninterrupted_run(tiny_checkpoint, str
     steps = lambda c: [int(s["step"]) for s in c["optimizer_state"]["state"].values()]
     assert steps(resumed) == steps(reference)
     assert resumed["scheduler_state"]["last_epoch"] == reference["scheduler_state"]["last_epoch"]
+    for key in ("model_state", "actor_state", "critic_state"):
+        for name, value in reference[key].items():
+            torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
+
+
+@pytest.mark.slow
+def test_a_killed_collector_worker_ends_the_run_naming_it_and_resume_finishes_it(tiny_checkpoint, straight, tmp_path,
+                                                                                  monkeypatch, capsys):
+    statistics = ppo.batch_statistics
+    killed = []
+
+    def killing_statistics(*args, **kwargs):
+        if not killed:  # kill -9 of one collector worker, between its first and second batch
+            victim = multiprocessing.active_children()[0]
+            os.kill(victim.pid, signal.SIGKILL)
+            victim.join(10)
+            killed.append(victim.pid)
+        return statistics(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "batch_statistics", killing_statistics)
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == ppo.WORKER_LOST
+    err = capsys.readouterr().err
+    assert re.search(rf"error: the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2; "
+                     rf"{tmp_path / 'last.pt'} holds iteration 1; continue with: python -m rl_veteranad.ppo --resume",
+                     err), err
+    monkeypatch.setattr(ppo, "batch_statistics", statistics)
+    assert ppo.main(["--resume", f"run_dir={tmp_path}", *TINY]) == 0
+    resumed, reference = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt")
+    assert (resumed["iteration"], resumed["frames"]) == (2, 32)  # nothing lost beyond the iteration it was in
     for key in ("model_state", "actor_state", "critic_state"):
         for name, value in reference[key].items():
             torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
