@@ -18,7 +18,7 @@ from tqdm import tqdm
 from envs.driving_env import InvalidPlanError
 from envs.metrics import EpisodeRecord, episode_record
 from envs.scenarios import env_id, scenario_seeds
-from rl_veteranad.common.pools import spawn_pool
+from rl_veteranad.common.pools import map_in_workers
 
 
 class PolicyError(Exception):
@@ -131,5 +131,5 @@ def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Ca
     if workers == 1:
         return list(tqdm(map(EpisodeRunner(env_overrides, build_policy).run, tasks), total=len(tasks),
                          desc="episodes", unit="episode"))
-    with spawn_pool(min(workers, len(tasks)), _start_worker, (env_overrides, build_policy)) as pool:
-        return list(tqdm(pool.imap(_run_in_worker, tasks), total=len(tasks), desc="episodes", unit="episode"))
+    records = map_in_workers(_run_in_worker, tasks, workers, _start_worker, (env_overrides, build_policy))
+    return list(tqdm(records, total=len(tasks), desc="episodes", unit="episode"))

@@ -6,6 +6,8 @@ Everything here is test-only: random weights, hand-made anchors and records, nev
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -126,3 +128,39 @@ class NanPlan:
 
     def act(self, observation, env):
         return np.full((8, 3), np.nan, dtype=np.float32)
+
+
+# ------------------------------------------------------------------ fault injection in spawned workers
+KILL_MARK = "VETERANAD_TEST_KILL_MARK"  # a file path: the first worker to reach the fault creates it and dies
+
+
+def square_or_die(i: int) -> int:
+    """A pool task: i * i, but the worker running task 3 kills itself (SIGKILL) the first time, or every time
+    when the mark's path ends in "always"."""
+    mark = Path(os.environ[KILL_MARK])
+    if i == 3 and (mark.name.endswith("always") or not mark.exists()):
+        mark.write_text("died")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return i * i
+
+
+class DiesOnce:
+    """Constant velocity, whose worker process kills itself (SIGKILL) at its first plan the first time."""
+
+    def __init__(self):
+        self.policy = make_policy("constant-velocity")
+
+    def reset(self, env) -> None:
+        self.policy.reset(env)
+
+    def act(self, observation, env):
+        mark = Path(os.environ[KILL_MARK])
+        if not mark.exists():
+            mark.write_text("died")
+            os.kill(os.getpid(), signal.SIGKILL)
+        return self.policy.act(observation, env)
+
+
+def build_dies_once(spec: str):
+    """build_policy for envs.rollout.run_episodes: every policy is DiesOnce."""
+    return DiesOnce()

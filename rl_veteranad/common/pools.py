@@ -2,6 +2,12 @@
 
 Forking a process that holds torch / OpenMP threads can deadlock the children, and threads beyond one per worker
 fight over the cores (measured: a 2-thread job beside another on two cores ran 5-10x slower).
+
+The pool is ``concurrent.futures.ProcessPoolExecutor``, not ``multiprocessing.Pool``: a Pool whose worker is
+killed replaces the worker and loses its task, so ``imap`` waits for it forever (issue 17: an evaluation hung
+with nothing said); the executor notices the dead process and fails the pending tasks at once
+(``BrokenProcessPool``).  ``map_in_workers`` then reruns the unfinished tasks in a fresh pool, which gives the
+same results since every task is seeded, and says so.
 """
 
 from __future__ import annotations
@@ -9,9 +15,20 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
-from collections.abc import Callable, Iterator
+import signal
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 
 import torch
+from tqdm import tqdm
+
+RESTARTS = 2  # fresh pools after a worker died, per map_in_workers call
+
+
+class WorkerLost(RuntimeError):
+    """A worker process died (killed, out of memory, a crash in native code) more often than the restarts allow."""
 
 
 def single_threaded() -> None:
@@ -26,20 +43,81 @@ def _start_worker(initializer: Callable | None, initargs: tuple) -> None:
         initializer(*initargs)
 
 
+def _processes(pool: ProcessPoolExecutor) -> dict:
+    """The pool's worker processes by pid (the executor keeps them in ``_processes``, which it empties once a
+    worker died, and has no public accessor)."""
+    return dict(getattr(pool, "_processes", None) or {})
+
+
+def _exits(processes: dict) -> list[str]:
+    """How worker processes ended, e.g. "pid 123 ended by SIGKILL"; the live ones and clean exits are left out."""
+    out = []
+    for pid, process in processes.items():
+        process.join(5)  # reaped: a broken pool ends every worker, and the exit code is set once one is joined
+        code = process.exitcode
+        if code is not None and code != 0:
+            out.append(f"pid {pid} ended by {signal.Signals(-code).name}" if code < 0
+                       else f"pid {pid} exited with code {code}")
+    return out
+
+
 @contextlib.contextmanager
 def spawn_pool(workers: int, initializer: Callable | None = None, initargs: tuple = ()
-               ) -> Iterator[multiprocessing.pool.Pool]:
+               ) -> Iterator[ProcessPoolExecutor]:
     """A pool of ``workers`` spawned single-threaded processes, each running ``initializer(*initargs)`` first;
-    terminated on leaving the block, on any exception (Ctrl-C included)."""
+    its processes are ended on leaving the block, on any exception (Ctrl-C included)."""
     previous = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the spawned workers from their start
     try:
-        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_start_worker,
-                                                         initargs=(initializer, initargs))
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_start_worker, initargs=(initializer, initargs))
     finally:
         if previous is None:
             os.environ.pop("OMP_NUM_THREADS")
         else:
             os.environ["OMP_NUM_THREADS"] = previous
-    with pool:
+    try:
         yield pool
+    finally:
+        processes = _processes(pool).values()
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+            process.join(10)
+
+
+def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Callable | None = None,
+                   initargs: tuple = (), ordered: bool = True, restarts: int = RESTARTS) -> Iterator:
+    """``fn(task)`` of every task in ``workers`` spawned processes: the results in task order (``ordered``) or as
+    they finish.  When a worker dies, the tasks not finished run again in a fresh pool (said on stderr), at most
+    ``restarts`` times; after that, WorkerLost names how the workers ended."""
+    pending = dict(enumerate(tasks))
+    ready: dict[int, object] = {}
+    next_out = 0
+    for attempt in range(restarts + 1):
+        with spawn_pool(min(workers, len(pending)) or 1, initializer, initargs) as pool:
+            futures: dict[Future, int] = {pool.submit(fn, task): i for i, task in pending.items()}
+            processes = _processes(pool)  # the executor starts them on demand and forgets them once broken
+            try:
+                while futures:
+                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                    processes |= _processes(pool)
+                    for future in done:
+                        i = futures.pop(future)
+                        ready[i] = future.result()  # BrokenProcessPool when a worker died
+                        del pending[i]
+                    if ordered:
+                        while next_out in ready:
+                            yield ready.pop(next_out)
+                            next_out += 1
+                    else:
+                        yield from (ready.pop(i) for i in list(ready))
+                return
+            except BrokenProcessPool:
+                exits = ", ".join(_exits(processes)) or "how, the pool does not say"
+        if attempt == restarts:
+            raise WorkerLost(f"a worker process died {restarts + 1} times ({exits}); {len(pending)} tasks did not "
+                             f"finish. Out of memory? Run with fewer workers, or look for a crash in the tasks")
+        tqdm.write(f"a worker process died ({exits}); running the {len(pending)} unfinished tasks again in a "
+                   f"fresh pool (restart {attempt + 1} of {restarts})", file=sys.stderr)

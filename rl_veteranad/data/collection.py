@@ -20,7 +20,7 @@ from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds
 from envs.tracker import PLAN_DT
 from policies import make_policy
 from rl_veteranad.common.config import ConfigError
-from rl_veteranad.common.pools import spawn_pool
+from rl_veteranad.common.pools import map_in_workers
 from rl_veteranad.data.identity import check_env_configs, code_hash
 from rl_veteranad.data.layout import FORMAT_VERSION, MANIFEST, SHARDS, TMP_SUFFIX, DatasetError, shard_name
 from rl_veteranad.data.manifest import collection_lock, new_manifest, read_manifest, write_manifest
@@ -259,8 +259,8 @@ def collect(
                     stack.callback(scenario_envs.close)
                     markers = (collect_shard(task, scenario_envs) for task in tasks)
                 else:
-                    pool = stack.enter_context(spawn_pool(min(workers, len(tasks)), _start_worker, (env_overrides,)))
-                    markers = pool.imap_unordered(_collect_in_worker, tasks)
+                    markers = map_in_workers(_collect_in_worker, tasks, workers, _start_worker, (env_overrides,),
+                                             ordered=False)
                 for marker in markers:
                     record = _record(marker)
                     verify_shard(data_dir / SHARDS / marker["name"], record)
