@@ -61,6 +61,8 @@ optim:
   frozen: [image_encoder, image_to_bev, agent_decoder, bev_head]  # no gradients (of image_encoder, image_to_bev, bev_head,
                               # agent_decoder, planning): the RL gradient moves the planning only; the perception
                               # stays as imitation left it, and an update costs 0.65x (README: the PPO update's cost)
+  max_non_finite_steps: 3     # a step with a NaN / inf loss or gradient is skipped (train/skipped_steps); this
+                              # many in a row stop the run, last.pt keeping the last finished iteration
   cache_perception: true      # the perception runs once per frame and batch, not in every pass and for the KL
                               # targets: the RL gradient stops at the scene it perceived, so what of image_encoder,
                               # image_to_bev, agent_decoder is not frozen learns from the aux losses alone

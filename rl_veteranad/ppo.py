@@ -43,7 +43,7 @@ import torch
 from tqdm import tqdm
 
 from policies.veteranad_actor import actor_params, add_next_scene_features, add_scenes, critic_reads_scene_feature
-from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config, resolve_device
+from rl_veteranad.cli import NonFiniteSteps, RunDirectory, StopRequest, config_parser, parse_config, resolve_device
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.ppo_objective import (
@@ -80,6 +80,7 @@ from rl_veteranad.ppo_utils import (
 from rl_veteranad.run_configs import PPOConfig
 
 WORKER_LOST = 75  # EX_TEMPFAIL: a collector worker died; last.pt holds the last finished iteration, --resume on
+NON_FINITE = 65  # EX_DATAERR: optim.max_non_finite_steps steps in a row had a NaN / inf loss or gradient
 EVAL_KEYS = ("pdms", "at_fault_collision_rate", "ds", "rc", "nc", "dac", "ep", "ttc", "comfort")
 UPDATE_KEYS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
 
@@ -175,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     # ---------------------------------------------------------------- the loop
+    non_finite = NonFiniteSteps(cfg.optim.max_non_finite_steps)
     val: dict = {}
     start_iteration = iteration
     bar = tqdm(total=cfg.iterations, initial=iteration, desc="ppo", unit="it")
@@ -256,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                 regularize = cfg.regularization.kind != "none" and cfg.regularization.coef > 0
                 sums: dict[str, float] = {}
                 count = 0
+                non_finite.skipped = 0
                 for _ in range(epochs_at(cfg, iteration)):
                     order = torch.randperm(flat.numel())
                     for start in range(0, flat.numel() - size + 1, size):
@@ -278,17 +281,28 @@ def main(argv: list[str] | None = None) -> int:
                         total.backward()
                         norms = {f"{name}_grad_norm": torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
                                  for name, params in groups.items()}
-                        optimizer.step()
-                        scheduler.step()
                         values = {k: out[k] for k in UPDATE_KEYS if k in out} | aux_values | {
                             f"reg_{cfg.regularization.kind}": reg.detach(), **norms}
+                        bad = non_finite.check(values)
+                        if bad:  # the step would write NaN / inf into the weights: skip it, the schedule goes on
+                            optimizer.zero_grad(set_to_none=True)
+                            scheduler.step()
+                            if non_finite.exhausted:
+                                print(f"error: {non_finite.in_row} optimizer steps in a row had non-finite "
+                                      f"{', '.join(bad)} (iteration {iteration + 1}); the run stops, {run.last} "
+                                      f"keeps the last good state (iteration {iteration})", file=sys.stderr)
+                                return NON_FINITE
+                            continue
+                        optimizer.step()
+                        scheduler.step()
                         for k, v in values.items():
                             sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
                         count += 1
                 sync_collection_actor(collecting, actor, collector)
 
                 iteration, frames = iteration + 1, frames + batch.numel()
-                stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0]}
+                stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0],
+                                                                               "skipped_steps": non_finite.skipped}
                 stats |= {"frames": frames, "critic_only": float(critic_only),
                           "collect_fps": batch.numel() / collect_s,
                           "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1,

@@ -172,10 +172,13 @@ class OptimConfig:
     critic_warmup_epochs: int      # passes over each batch in those iterations
     frozen: list[FrozenPart]       # VeteranAD's parts that get no gradient (AgentsMLP has none of them)
     cache_perception: bool         # perceive each frame once per batch: the RL gradient stops at the scene
+    max_non_finite_steps: int      # optimizer steps in a row with a NaN / inf loss or gradient (each skipped) that
+                                   # stop the run
 
     def __post_init__(self):
         _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
-                        "optim.critic_warmup_epochs": self.critic_warmup_epochs})
+                        "optim.critic_warmup_epochs": self.critic_warmup_epochs,
+                        "optim.max_non_finite_steps": self.max_non_finite_steps})
         _at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
 
     def learning_perception(self) -> list[str]:

@@ -211,6 +211,30 @@ def test_a_killed_collector_worker_ends_the_run_naming_it_and_resume_finishes_it
             torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
 
 
+@pytest.mark.slow
+def test_a_non_finite_loss_skips_its_step_and_too_many_in_a_row_stop_the_run(tiny_checkpoint, tmp_path, monkeypatch,
+                                                                              capsys):
+    original, calls = ppo.regularization, []
+
+    def nan_once(kind, loss, minibatch):  # the regularization of the first full update's first minibatch is NaN
+        calls.append(1)
+        reg = original(kind, loss, minibatch)
+        return reg * float("nan") if len(calls) == 1 else reg
+
+    monkeypatch.setattr(ppo, "regularization", nan_once)
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'once'}", *TINY]) == 0
+    history = json.loads((tmp_path / "once" / "history.json").read_text())["train"]
+    assert [h["skipped_steps"] for h in history] == [0, 1]
+    weights = load_checkpoint(tmp_path / "once" / "last.pt")["model_state"].values()
+    assert all(torch.isfinite(w).all() for w in weights if w.is_floating_point())  # the NaN step never landed
+
+    monkeypatch.setattr(ppo, "regularization", lambda *args: original(*args) * float("nan"))  # every step
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'always'}", *TINY]) == ppo.NON_FINITE
+    assert (f"error: 3 optimizer steps in a row had non-finite reg_kl, actor_grad_norm (iteration 2); the run "
+            f"stops, {tmp_path / 'always' / 'last.pt'} keeps the last good state (iteration 1)") in capsys.readouterr().err
+    assert load_checkpoint(tmp_path / "always" / "last.pt")["iteration"] == 1
+
+
 def test_mismatched_or_missing_init_is_refused_naming_the_difference(tiny_checkpoint, tmp_path, capsys):
     other_model = save_tiny_checkpoint(tmp_path / "other_model.pt", encoder={"base_channels": 8})
     assert ppo.main(["--init", str(other_model), f"run_dir={tmp_path / 'a'}", *TINY]) == 2
