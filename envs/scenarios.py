@@ -33,12 +33,12 @@ from rl_veteranad.common.config import ConfigError
 # the registered scenarios, in registration order (a stored frame records its scenario as an index here)
 SCENARIOS: list[str] = []
 SCENARIO_MODULES = "VETERANAD_SCENARIOS"  # the environment variable naming the modules of a user's scenarios
+OWN_SCENARIO = f"a scenario of your own: envs.scenarios.register_scenario in a module named in {SCENARIO_MODULES}"
 
 
 def env_id(scenario: str) -> str:
     if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario '{scenario}'; choose one of {SCENARIOS} (a scenario of your own: "
-                         f"register_scenario in a module named in {SCENARIO_MODULES})")
+        raise ValueError(f"unknown scenario '{scenario}'; choose one of {SCENARIOS} ({OWN_SCENARIO})")
     return f"veteranad/{scenario}-v0"
 
 
@@ -56,8 +56,8 @@ def register_scenario(cls: type[TrajectoryDrivingEnv]) -> type[TrajectoryDriving
         if gym.registry[env_id(name)].entry_point is not cls:
             raise ValueError(f"scenario '{name}' is already registered by another class; choose another SCENARIO")
         return cls
-    gym.register(id=f"veteranad/{name}-v0", entry_point=cls, max_episode_steps=None, disable_env_checker=True)
     SCENARIOS.append(name)
+    gym.register(id=env_id(name), entry_point=cls, max_episode_steps=None, disable_env_checker=True)
     return cls
 
 

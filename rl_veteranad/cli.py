@@ -112,15 +112,14 @@ class StopRequest:
 
 class NonFiniteSteps:
     """Optimizer steps whose loss or gradient norm was NaN or infinite: ``check`` names the bad values of a step
-    (the caller skips it), ``skipped`` counts them, and ``limit`` of them in a row make ``exhausted`` true."""
+    (the caller skips it), and ``limit`` of them in a row make ``exhausted`` true."""
 
     def __init__(self, limit: int):
-        self.limit, self.in_row, self.skipped = limit, 0, 0
+        self.limit, self.in_row = limit, 0
 
     def check(self, values: dict[str, Any]) -> list[str]:
         bad = [name for name, value in values.items() if not torch.isfinite(torch.as_tensor(value)).all()]
         self.in_row = self.in_row + 1 if bad else 0
-        self.skipped += bool(bad)
         return bad
 
     @property

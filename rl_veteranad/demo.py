@@ -112,7 +112,8 @@ def announce(title: str, minutes: dict[str, int]) -> None:
 
 
 # ------------------------------------------------------------------ the report
-def overall(metrics_dir: Path) -> dict[str, dict]:
+def aggregates_of(metrics_dir: Path) -> dict[str, dict]:
+    """An envs.evaluate run's aggregates: {policy: {scenario or "overall": scores}}."""
     return json.loads((metrics_dir / "metrics.json").read_text())["aggregates"]
 
 
@@ -135,30 +136,30 @@ def val_verdict(history: dict, steps: int) -> str:
 
 ROWS = (("PDMS", "pdms", "{:.3f}"), ("DS", "ds", "{:.3f}"), ("SR", "sr", "{:.2f}"),
         ("at-fault", "at_fault_collision_rate", "{:.1%}"), ("off-road", "off_road_rate", "{:.1%}"))
-SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 
 
-def score_table(rows: dict[str, dict]) -> list[str]:
+def score_table(rows: dict[str, dict], scenarios: list[str]) -> list[str]:
     """Policy rows (name -> aggregates): overall scores, then PDMS / at-fault per scenario."""
     lines = [[name, *(fmt.format(a["overall"][key]) for _, key, fmt in ROWS),
-              *(f"{a[s]['pdms']:.3f} / {a[s]['at_fault_collision_rate']:.0%}" for s in SCENARIOS if s in a)]
+              *(f"{a[s]['pdms']:.3f} / {a[s]['at_fault_collision_rate']:.0%}" for s in scenarios)]
              for name, a in rows.items()]
-    return pipe_table(["policy", *(title for title, _, _ in ROWS), *(f"{s} PDMS / at-fault" for s in SCENARIOS)],
+    return pipe_table(["policy", *(title for title, _, _ in ROWS), *(f"{s} PDMS / at-fault" for s in scenarios)],
                       lines)
 
 
 def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
-    shipped, own = overall(root / "shipped"), overall(root / "fine_tuned")
+    shipped, own = aggregates_of(root / "shipped"), aggregates_of(root / "fine_tuned")
     history = json.loads((root / "ppo" / "history.json").read_text())
     steps = history["train"][-1]["frames"] if history["train"] else 0
     rows = {"PDM-Closed-style expert (privileged)": shipped[EXPERT], f"imitation (`{IMITATION}`)":
             shipped[str(IMITATION)], f"imitation + PPO, shipped (`{FINE_TUNED}`)": shipped[str(FINE_TUNED)],
             f"imitation + PPO, this demo ({steps:,} steps, `{root / 'ppo' / 'best.pt'}`)":
             next(iter(own.values()))}
+    scenarios = [s for s in shipped[EXPERT] if s != "overall"]
     episodes = shipped[EXPERT]["overall"]["episodes"]
     videos = root / "shipped" / "videos"
     gif_rows = []
-    for scenario in SCENARIOS:
+    for scenario in scenarios:
         # envs.video names a film <policy label>_<scenario>_<seed>.gif, the label made safe as a file name
         imitation = sorted(videos.glob(f"{run_name([str(IMITATION)])}_{scenario}_*.gif"))
         fine_tuned = sorted(videos.glob(f"{run_name([str(FINE_TUNED)])}_{scenario}_*.gif"))
@@ -166,10 +167,11 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
             gif_rows.append([scenario, f"![]({imitation[0].relative_to(root)})",
                              f"![]({fine_tuned[0].relative_to(root)})"])
     lines = [val_verdict(history, steps), "", "# rl-veteranad demo", "",
-             f"## Test seeds ({episodes // len(SCENARIOS)} per scenario, the same for every policy)", "",
-             *score_table(rows), "",
+             f"## Test seeds ({episodes // len(scenarios)} per scenario, the same for every policy)", "",
+             *score_table(rows, scenarios), "",
              "## The same seed, imitation (left) and imitation + PPO (right)", "",
-             *(pipe_table(["scenario", "imitation", "imitation + PPO"], gif_rows, left=3) if gif_rows else ["(no videos)"]),
+             *(pipe_table(["scenario", "imitation", "imitation + PPO"], gif_rows, left=3) if gif_rows
+               else ["(no videos)"]),
              "", "## Plots", "", "![closed-loop comparison](shipped/plots/comparison.png)", "",
              "![the demo's PPO run](ppo/learning_curve.png)", "",
              "## Wall time per stage", "",

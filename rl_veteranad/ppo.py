@@ -257,8 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                 size = min(cfg.optim.minibatch_size, flat.numel())
                 regularize = cfg.regularization.kind != "none" and cfg.regularization.coef > 0
                 sums: dict[str, float] = {}
-                count = 0
-                non_finite.skipped = 0
+                count = skipped = 0
                 for _ in range(epochs_at(cfg, iteration)):
                     order = torch.randperm(flat.numel())
                     for start in range(0, flat.numel() - size + 1, size):
@@ -287,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                         if bad:  # the step would write NaN / inf into the weights: skip it, the schedule goes on
                             optimizer.zero_grad(set_to_none=True)
                             scheduler.step()
+                            skipped += 1
                             if non_finite.exhausted:
                                 print(f"error: {non_finite.in_row} optimizer steps in a row had non-finite "
                                       f"{', '.join(bad)} (iteration {iteration + 1}); the run stops, {run.last} "
@@ -302,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 iteration, frames = iteration + 1, frames + batch.numel()
                 stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0],
-                                                                               "skipped_steps": non_finite.skipped}
+                                                                               "skipped_steps": skipped}
                 stats |= {"frames": frames, "critic_only": float(critic_only),
                           "collect_fps": batch.numel() / collect_s,
                           "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1,

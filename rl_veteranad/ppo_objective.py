@@ -10,8 +10,7 @@ from torchrl.objectives.value import GAE
 
 from envs.metrics import STEP_SCORES
 from policies.veteranad_actor import PACKED_KEY, observation_keys
-from rl_veteranad.model.config import VeteranADConfig
-from rl_veteranad.model.losses import perception_losses, weighted_total
+from rl_veteranad.model.losses import perception_label_keys, perception_losses, weighted_total
 from rl_veteranad.run_configs import PPOConfig
 
 
@@ -68,18 +67,12 @@ def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDic
     return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
 
 
-def aux_label_keys(config: VeteranADConfig) -> tuple[str, ...]:
-    """The labels of a frame the auxiliary perception losses read: the BEV map and the boxes, and the cameras'
-    depth when the model's loss weighs it (``loss.lambda_depth``)."""
-    return ("bev_semantics", "agent_boxes", *(("depth",) if config.loss.lambda_depth > 0 else ()))
-
-
 def perception_aux_losses(model, minibatch: TensorDictBase) -> dict[str, torch.Tensor]:
     """The imitation's perception losses (``rl_veteranad.model.losses.perception_losses``) of VeteranAD's
     perception on a minibatch's frames, against the labels the training envs gave with them, and ``total``,
     their sum weighted by the model config's loss weights."""
     _, output = model.perceive({k: minibatch[k] for k in observation_keys(model)})
-    losses = perception_losses(output, {k: minibatch[k] for k in aux_label_keys(model.cfg)}, model.cfg)
+    losses = perception_losses(output, {k: minibatch[k] for k in perception_label_keys(model.cfg)}, model.cfg)
     return losses | {"total": weighted_total(losses, model.cfg)}
 
 

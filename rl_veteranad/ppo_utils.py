@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import signal
 from pathlib import Path
 
 import torch
@@ -36,12 +35,12 @@ from policies.veteranad_actor import (
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
+from rl_veteranad.common.pools import how_it_ended, single_threaded
 from rl_veteranad.data import DatasetError
-from rl_veteranad.common.pools import single_threaded
+from rl_veteranad.model.losses import perception_label_keys
 from rl_veteranad.model.planners import build_planner, check_planner_matches, planner_from_checkpoint
 from rl_veteranad.open_loop_metrics import open_loop_test_set, perception_metrics
-from rl_veteranad.ppo_objective import aux_label_keys
-from rl_veteranad.run_configs import PERCEPTION_PARTS, PPOConfig
+from rl_veteranad.run_configs import PERCEPTION_MODULES, PPOConfig
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
@@ -58,8 +57,8 @@ def training_env_overrides(cfg: PPOConfig) -> dict:
 
 def training_info_keys(cfg: PPOConfig, model: nn.Module) -> list[str]:
     """What the training envs report beside the observation: INFO_KEYS, and with aux.coef > 0 the labels of each
-    frame the auxiliary losses read (``aux_label_keys``)."""
-    return [*INFO_KEYS, *(aux_label_keys(model.cfg) if cfg.aux.coef > 0 else ())]
+    frame the auxiliary losses read (``perception_label_keys``)."""
+    return [*INFO_KEYS, *(perception_label_keys(model.cfg) if cfg.aux.coef > 0 else ())]
 
 
 def check_aux(cfg: PPOConfig, model: nn.Module) -> None:
@@ -153,8 +152,7 @@ def dead_workers(collector) -> list[str]:
         except ValueError:  # "process object is closed"
             continue
         if code is not None:
-            how = f"ended by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
-            out.append(f"worker {i} (pid {process.pid}) {how}")
+            out.append(f"worker {i} (pid {process.pid}) {how_it_ended(code)}")
     return out
 
 
@@ -288,7 +286,7 @@ def parameter_groups(actor, critic) -> dict[str, list[nn.Parameter]]:
     out when there are none) and ``critic`` (its own: every critic reads detached or privileged inputs, so its
     value head shares nothing with the actor)."""
     model = actor_params(actor).model
-    perception = trainable_parameters(*(getattr(model, part) for part in (*PERCEPTION_PARTS, "bev_head")
+    perception = trainable_parameters(*(getattr(model, part) for part in PERCEPTION_MODULES
                                         if isinstance(getattr(model, part, None), nn.Module)))
     taken = {id(p) for p in perception}
     groups = {"actor": [p for p in trainable_parameters(actor) if id(p) not in taken], "perception": perception}

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from envs.scenarios import SCENARIO_MODULES, SCENARIOS
+from envs.scenarios import OWN_SCENARIO, SCENARIOS
 from policies.veteranad_actor import ActorConfig, CriticConfig
 from rl_veteranad.common.config import ConfigError, nearest
 
@@ -22,6 +22,7 @@ IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
 Scenario = str  # a registered scenario (envs.scenarios.SCENARIOS: the built-in ones and a user's), checked below
 PERCEPTION_PARTS = ("image_encoder", "image_to_bev", "agent_decoder")  # what VeteranAD's planning reads
+PERCEPTION_MODULES = (*PERCEPTION_PARTS, "bev_head")  # the whole of its perception
 FrozenPart = Literal["image_encoder", "image_to_bev", "bev_head", "agent_decoder", "planning"]  # VeteranAD's children
 
 
@@ -40,8 +41,7 @@ def _some_scenarios(where: str, scenarios: list[str]) -> None:
     for i, scenario in enumerate(scenarios):
         if scenario not in SCENARIOS:
             raise ConfigError(f"{where}[{i}] must be one of {SCENARIOS}, got '{scenario}'{nearest(scenario, SCENARIOS)}"
-                              f" (a scenario of your own: envs.scenarios.register_scenario in a module named in "
-                              f"{SCENARIO_MODULES})")
+                              f" ({OWN_SCENARIO})")
     if not scenarios or len(set(scenarios)) != len(scenarios):
         raise ConfigError(f"{where} must be a non-empty list of distinct scenarios from {list(SCENARIOS)}, "
                           f"got {scenarios}")
@@ -183,7 +183,7 @@ class OptimConfig:
 
     def learning_perception(self) -> list[str]:
         """The parts of VeteranAD's perception (its planning reads them, or the BEV head) that are not frozen."""
-        return [part for part in (*PERCEPTION_PARTS, "bev_head") if part not in self.frozen]
+        return [part for part in PERCEPTION_MODULES if part not in self.frozen]
 
 
 @dataclass

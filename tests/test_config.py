@@ -47,9 +47,9 @@ def test_ppo_file_values_and_overrides():
     ("collector.workers=0", "collector.workers must be at least 1, got 0"),
     ("scenarios=[]", "scenarios must be a non-empty list of distinct scenarios"),
     ("anchors=3", "anchors must be a string, got 3"),
-    ("optim.frozen=[image_encoder,image_to_bev]", "optim.cache_perception reuses each frame's perception over the "
-                                                  "update, so the RL gradient does not reach it and nothing would "
-                                                  "train ['agent_decoder']: add them to optim.frozen, set aux.coef > 0"),
+    ("optim.frozen=[image_encoder,image_to_bev]",
+     "optim.cache_perception reuses each frame's perception over the update, so the RL gradient does not reach it "
+     "and nothing would train ['agent_decoder']: add them to optim.frozen, set aux.coef > 0"),
     ("aux.coef=1.0", "aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes all of it"),
     ("aux.coef=-1", "aux.coef must be at least 0, got -1"),
     ("aux.frames=0", "aux.frames must be at least 1, got 0"),

@@ -230,8 +230,9 @@ def test_a_non_finite_loss_skips_its_step_and_too_many_in_a_row_stop_the_run(tin
 
     monkeypatch.setattr(ppo, "regularization", lambda *args: original(*args) * float("nan"))  # every step
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'always'}", *TINY]) == ppo.NON_FINITE
+    err = capsys.readouterr().err
     assert (f"error: 3 optimizer steps in a row had non-finite reg_kl, actor_grad_norm (iteration 2); the run "
-            f"stops, {tmp_path / 'always' / 'last.pt'} keeps the last good state (iteration 1)") in capsys.readouterr().err
+            f"stops, {tmp_path / 'always' / 'last.pt'} keeps the last good state (iteration 1)") in err
     assert load_checkpoint(tmp_path / "always" / "last.pt")["iteration"] == 1
 
 

@@ -49,15 +49,18 @@ def _processes(pool: ProcessPoolExecutor) -> dict:
     return dict(getattr(pool, "_processes", None) or {})
 
 
+def how_it_ended(exitcode: int) -> str:
+    """A process's exit code in words: "ended by SIGKILL" (a negative code is the signal), "exited with code 1"."""
+    return f"ended by {signal.Signals(-exitcode).name}" if exitcode < 0 else f"exited with code {exitcode}"
+
+
 def _exits(processes: dict) -> list[str]:
     """How worker processes ended, e.g. "pid 123 ended by SIGKILL"; the live ones and clean exits are left out."""
     out = []
     for pid, process in processes.items():
         process.join(5)  # reaped: a broken pool ends every worker, and the exit code is set once one is joined
-        code = process.exitcode
-        if code is not None and code != 0:
-            out.append(f"pid {pid} ended by {signal.Signals(-code).name}" if code < 0
-                       else f"pid {pid} exited with code {code}")
+        if process.exitcode:
+            out.append(f"pid {pid} {how_it_ended(process.exitcode)}")
     return out
 
 
@@ -67,24 +70,25 @@ def spawn_pool(workers: int, initializer: Callable | None = None, initargs: tupl
     """A pool of ``workers`` spawned single-threaded processes, each running ``initializer(*initargs)`` first;
     its processes are ended on leaving the block, on any exception (Ctrl-C included)."""
     previous = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the spawned workers from their start
+    # inherited by each worker from its start, which the executor delays until a task needs it: set for the block
+    os.environ["OMP_NUM_THREADS"] = "1"
     try:
         pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_start_worker, initargs=(initializer, initargs))
+        try:
+            yield pool
+        finally:
+            processes = _processes(pool).values()
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:
+                if process.is_alive():
+                    process.terminate()
+                process.join(10)
     finally:
         if previous is None:
             os.environ.pop("OMP_NUM_THREADS")
         else:
             os.environ["OMP_NUM_THREADS"] = previous
-    try:
-        yield pool
-    finally:
-        processes = _processes(pool).values()
-        pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            if process.is_alive():
-                process.terminate()
-            process.join(10)
 
 
 def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Callable | None = None,

@@ -154,13 +154,18 @@ LOSS_WEIGHTS = {"bev": "lambda_bev", "agent": "lambda_agent", "reg": "lambda_reg
                 "heatmap": "lambda_heatmap", "depth": "lambda_depth"}
 
 
+def perception_label_keys(config: VeteranADConfig) -> tuple[str, ...]:
+    """The labels the perception's losses read: the BEV map, the boxes, and the cameras' depth when the loss
+    weighs it (``loss.lambda_depth``)."""
+    return ("bev_semantics", "agent_boxes", *(("depth",) if config.loss.lambda_depth > 0 else ()))
+
+
 def perception_losses(output: dict, targets: dict, config: VeteranADConfig) -> dict[str, torch.Tensor]:
     """The perception's losses of VeteranAD.perceive's (or forward's) output: {bev, agent, [heatmap,] [depth]};
     targets with bev_semantics (B, X, Y), agent_boxes (B, N_max, 8), and depth (B, N, H, W) when
-    ``loss.lambda_depth`` > 0."""
+    ``loss.lambda_depth`` > 0 (``perception_label_keys``)."""
     loss_cfg = config.loss
-    required = ("bev_semantics", "agent_boxes") + (("depth",) if loss_cfg.lambda_depth > 0 else ())
-    missing = [k for k in required if k not in targets]
+    missing = [k for k in perception_label_keys(config) if k not in targets]
     if missing:
         raise KeyError(f"perception_losses: targets lack {missing}; collect demonstrations with labels on "
                        "(env compute_labels: true, expert_plan_label: true, a camera rig for depth)")
