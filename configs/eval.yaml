@@ -2,6 +2,8 @@
 # Flags of the same name override these; trailing key=value arguments override `env`.
 episodes: 50                  # per scenario, the first seeds of `split`
 workers: 2                    # episode worker processes; 1 runs in-process
+worker_timeout_s: 120         # [s] no episode finished for this long: a worker hung, its pool is killed and the
+                              # unfinished episodes run again (twice at most); an episode takes 2-10 s here
 scenarios: [highway, merge, roundabout, intersection]
 split: test                   # seed split of the env configs (seed_splits); the benchmark uses test only
 out: runs/eval                # results go to <out>/<name>/

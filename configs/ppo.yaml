@@ -34,6 +34,11 @@ collector:
   workers: 2                  # 1: in-process; >1: MultiSyncCollector over worker processes (OMP_NUM_THREADS=1)
   frames_per_batch: 1024      # frames per iteration, over all workers and scenarios
   reset_every_iteration: true # every iteration starts fresh episodes from seeds seed + 1000 * iteration
+  timeout_s: 120              # [s] a batch not gathered within this (a batch takes ~25 s here): a worker stopped
+                              # answering (the message names each worker's state)
+  restarts: 2                 # a worker that died or hung: a new collector, with the learner's weights, collects
+                              # the iteration again from its seeds; past this many in a run, the run stops
+                              # (exit 75, last.pt holds the last finished iteration, --resume goes on)
   ray:                        # backend=ray only
     address: null             # null: start a local Ray instance; "auto" or "ray://host:10001": join a cluster
     num_cpus: null            # CPUs of the local instance (null: all); ignored when joining a cluster

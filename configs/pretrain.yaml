@@ -13,6 +13,8 @@ data:                         # rl_veteranad/data/: collection into memory-mappe
   val_seeds: 4                # episodes per scenario, the first seeds of the val split
   shard_size: 4               # episodes per shard (one worker task, held in memory: ~135 KB a frame)
   workers: 2                  # collection worker processes; 1 runs in-process
+  worker_timeout_s: 120       # [s] no shard finished for this long: a worker hung, its pool is killed and the
+                              # unfinished shards are collected again (twice at most); a shard takes ~10 s here
   env: {}                     # env-config overrides for collection (e.g. cameras: paper); part of the dataset's identity
 
 anchors:                      # rl_veteranad/anchors.py: K-means over the train frames' future plans
@@ -29,6 +31,8 @@ training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, bat
   imitation_target: driven    # driven: the future the expert drove | planned: its plan (needed with plan noise)
   weight_decay: 1.0e-4
   grad_clip: 1.0              # max gradient norm
+  max_non_finite_steps: 3     # a step with a NaN / inf loss or gradient is skipped (train/skipped_steps); this many in a
+                              # row stop the run (exit 65), last.pt keeping the last finished epoch
   seed: 0                     # model init and the per-epoch shuffles
   threads: 2                  # torch CPU threads
   device: auto                # auto (cuda when visible) | cpu | cuda

@@ -15,7 +15,8 @@ overall into RC, DS, SR, collision and comfort rates, per-step PDMS and planning
 latency (the definitions are in ``envs.metrics``).  Results go to
 ``<out>/<name>/``: ``metrics.json`` (records, aggregates, resolved config, git
 revision, command line), ``report.md`` (the comparison table) and
-``episodes.csv``; the table is also printed.
+``episodes.csv``; the table is also printed.  Ctrl-C or SIGTERM stops at the next finished episode and writes
+what finished (``metrics.json``'s ``partial``, the report says so), then exits 130 / 143.
 
 A policy that raises, or returns a plan the env rejects (``InvalidPlanError``),
 fails that episode only: the failure is recorded and the benchmark goes on.
@@ -33,6 +34,7 @@ import csv
 import dataclasses
 import io
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -42,6 +44,7 @@ from envs.rollout import episode_tasks, run_episodes
 from envs.scenarios import SCENARIOS, resolve_env_configs
 from envs.video import write_videos
 from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
+from rl_veteranad.cli import StopRequest, exits_on_failed_write
 from rl_veteranad.common.config import load_config, merge, parse_overrides
 from rl_veteranad.common.files import git_revision, run_name, write_atomic
 from rl_veteranad.common.tables import policy_scenario_table
@@ -102,6 +105,9 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
                         help="episodes per scenario, the first seeds of the split (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=defaults.workers,
                         help="worker processes; 1 runs in-process (default: %(default)s)")
+    parser.add_argument("--worker-timeout", type=float, default=defaults.worker_timeout_s, metavar="S",
+                        help="without a finished episode for S seconds a worker is taken to have hung: its pool is "
+                             "killed and the unfinished episodes run again, twice at most (default: %(default)s)")
     parser.add_argument("--split", default=defaults.split, help="seed split (default: %(default)s)")
     parser.add_argument("--out", default=defaults.out, help="parent of the run directory (default: %(default)s)")
     parser.add_argument("--name", help="run directory name (default: the policy names or checkpoint paths "
@@ -165,7 +171,8 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
             check_open_loop_policy(spec)
         policies, env_overrides, _ = checked_policies_and_envs(args, defaults)
         frames, set_configs, dataset = open_loop_test_set(args.open_loop_data, env_overrides, args.scenarios,
-                                                          args.open_loop_episodes, args.split, args.workers)
+                                                          args.open_loop_episodes, args.split, args.workers,
+                                                          worker_timeout_s=args.worker_timeout)
     except ValueError as error:  # ConfigError, DatasetError, CheckpointError, rig mismatch, live-env policy, ...
         parser.error(str(error))
     plans = {labels[spec]: frame_plans(spec, policy, frames) for spec, policy in policies.items()}
@@ -196,7 +203,8 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
               f", {len(frames)} frames of {args.open_loop_data}", ("frames.csv", open_loop_csv(reports, frames)))
 
 
-def main(argv: list[str] | None = None) -> None:
+@exits_on_failed_write
+def main(argv: list[str] | None = None) -> int:
     defaults = load_config(EvalConfig, "eval.yaml")
     parser = build_parser(defaults)
     args = parser.parse_intermixed_args(argv)  # intermixed: overrides may sit between flags
@@ -204,6 +212,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("give at least one --policy NAME or --checkpoint PATH")
     if args.episodes < 1 or args.workers < 1:
         parser.error("--episodes and --workers must be at least 1")
+    if args.worker_timeout < 1:
+        parser.error(f"--worker-timeout must be at least 1 s, got {args.worker_timeout:g}")
     if not 0 <= args.video <= args.episodes:
         parser.error(f"--video {args.video}: films some of the benchmarked episodes, so it must lie in "
                      f"[0, --episodes={args.episodes}]")
@@ -213,7 +223,8 @@ def main(argv: list[str] | None = None) -> None:
     name = args.name or run_name(list(labels.values()))
     command = [sys.executable, "-m", "envs.evaluate", *(sys.argv[1:] if argv is None else argv)]
     if args.mode == "open-loop":
-        return run_open_loop(args, defaults, parser, labels, name, command)
+        run_open_loop(args, defaults, parser, labels, name, command)
+        return 0
 
     # everything that can be wrong with the input is checked before the first episode
     try:
@@ -223,8 +234,14 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(str(error))
     del policies  # the workers build their own
 
-    records = [dataclasses.replace(r, policy=labels[r.policy]) for r in run_episodes(tasks, env_overrides,
-                                                                                      make_policy, args.workers)]
+    with StopRequest(saving="the finished episodes") as stop:
+        records = [dataclasses.replace(r, policy=labels[r.policy]) for r in run_episodes(
+            tasks, env_overrides, make_policy, args.workers, args.worker_timeout, lambda: stop.requested)]
+    if stop.requested and not records:
+        print("stopped before any episode had finished: nothing written", file=sys.stderr)
+        return stop.exit_code
+    partial = None if len(records) == len(tasks) else {
+        "episodes": len(records), "of": len(tasks), "stopped_by": signal.Signals(stop.signum).name}
 
     metrics_config = ClosedLoopMetricsConfig()
     summary = summarize(records, metrics_config)
@@ -241,16 +258,24 @@ def main(argv: list[str] | None = None) -> None:
         "aggregates": summary,
         "failures": [dataclasses.asdict(r) for r in records if r.failure is not None],
         "episodes": [dataclasses.asdict(r) for r in records],
+        "partial": partial,
     }
     run_dir = Path(args.out) / name
-    write_run(run_dir, results, report, f"Closed-loop evaluation: {name}", "", ("episodes.csv", episodes_csv(records)))
+    title = f"Closed-loop evaluation: {name}" + ("" if partial is None else (
+        f" (PARTIAL: {partial['episodes']} of {partial['of']} episodes, the first ones; stopped by "
+        f"{partial['stopped_by']})"))
+    write_run(run_dir, results, report, title, "", ("episodes.csv", episodes_csv(records)))
+    if partial is not None:
+        print(f"{title}; the plots and videos were not made", file=sys.stderr)
+        return stop.exit_code
     if args.plots:
         print("wrote " + ", ".join(str(path) for path in write_plots(summary, run_dir)))
     if args.video:
         videos = write_videos(episode_tasks(args.policies, env_configs, args.video, args.split), env_overrides,
                               env_configs, run_dir / "videos")
         print(f"wrote {len(videos)} videos to {run_dir / 'videos'}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

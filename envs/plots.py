@@ -22,6 +22,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from envs.metrics import REPORT_COLUMNS
+from rl_veteranad.common.files import replacing
 
 COMPARISON_METRICS = ("pdms", "ds", "sr", "at_fault_collision_rate")
 SUB_SCORES = ("nc", "dac", "ep", "ttc", "comfort")
@@ -68,8 +69,8 @@ def _finish(figure: Figure, axes, title: str, path: Path) -> None:
     handles, labels = axes[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 4), fontsize=8)
     figure.suptitle(title, fontsize=10)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path)
+    with replacing(path) as temporary:
+        figure.savefig(temporary)
 
 
 def comparison_plot(summary: dict, path: Path) -> None:

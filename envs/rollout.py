@@ -8,6 +8,7 @@ knows nothing of the networks or the policies above it.  A policy that raises, o
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable
@@ -18,7 +19,7 @@ from tqdm import tqdm
 from envs.driving_env import InvalidPlanError
 from envs.metrics import EpisodeRecord, episode_record
 from envs.scenarios import env_id, scenario_seeds
-from rl_veteranad.common.pools import map_in_workers
+from rl_veteranad.common.pools import TIMEOUT_S, map_in_workers
 
 
 class PolicyError(Exception):
@@ -125,11 +126,24 @@ def _run_in_worker(task: EpisodeTask) -> EpisodeRecord:
 
 
 def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Callable[[str], object],
-                 workers: int) -> list[EpisodeRecord]:
+                 workers: int, timeout_s: float = TIMEOUT_S, stopped: Callable[[], bool] = lambda: False
+                 ) -> list[EpisodeRecord]:
     """One record per task, in task order; ``workers == 1`` runs in this process.  ``build_policy`` must be a
-    module-level function when ``workers > 1`` (it is sent to the spawned workers)."""
+    module-level function when ``workers > 1`` (it is sent to the spawned workers).  ``timeout_s``: without a
+    finished episode for that long, a worker is taken to have hung (``common.pools.map_in_workers``).  Once
+    ``stopped()`` is true, the records so far are returned: the first tasks' (a Ctrl-C / SIGTERM)."""
     if workers == 1:
-        return list(tqdm(map(EpisodeRunner(env_overrides, build_policy).run, tasks), total=len(tasks),
-                         desc="episodes", unit="episode"))
-    records = map_in_workers(_run_in_worker, tasks, workers, _start_worker, (env_overrides, build_policy))
-    return list(tqdm(records, total=len(tasks), desc="episodes", unit="episode"))
+        runner = EpisodeRunner(env_overrides, build_policy)
+        results = (runner.run(task) for task in tasks)
+    else:
+        results = map_in_workers(_run_in_worker, tasks, workers, _start_worker, (env_overrides, build_policy),
+                                 timeout_s=timeout_s, stopped=stopped)
+    records = []
+    # closing: a stop ends the pool here, not whenever the generator is collected
+    with contextlib.closing(results), tqdm(total=len(tasks), desc="episodes", unit="episode") as bar:
+        for record in results:
+            records.append(record)
+            bar.update()
+            if stopped():
+                break
+    return records

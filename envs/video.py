@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 from pathlib import Path
 from typing import NamedTuple
 
@@ -53,7 +52,7 @@ from envs.tracker import PLAN_DT
 from policies import make_policy, policy_label
 from policies.checkpoint_policy import Perception
 from rl_veteranad.common.config import merge
-from rl_veteranad.common.files import run_name
+from rl_veteranad.common.files import replacing, run_name
 
 MODE_COLOUR = "#1f77b4"  # the paper's colours: modes blue, chosen plan orange, expert green
 CHOSEN_COLOUR = "#ff7f0e"
@@ -282,10 +281,9 @@ class FrameRenderer:
 def write_gif(frames: list[np.ndarray], path: Path, seconds_per_frame: float = PLAN_DT) -> None:
     """An endlessly looping GIF, written to a temporary file first so that a crash never leaves half a video."""
     images = [Image.fromarray(frame) for frame in frames]
-    temporary = path.with_name(path.name + ".tmp")
-    images[0].save(temporary, format="GIF", save_all=True, append_images=images[1:],
-                   duration=round(1000 * seconds_per_frame), loop=0)
-    os.replace(temporary, path)
+    with replacing(path) as temporary:
+        images[0].save(temporary, format="GIF", save_all=True, append_images=images[1:],
+                       duration=round(1000 * seconds_per_frame), loop=0)
 
 
 # ------------------------------------------------------------------ episodes

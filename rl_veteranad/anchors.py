@@ -23,7 +23,6 @@ File ``<data_dir>/anchors.pt`` (``torch.save`` of plain types, read with
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 
 from envs.tracker import PLAN_STEPS
+from rl_veteranad.common.files import replacing
 from rl_veteranad.data.dataset import load_dataset
 from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 
@@ -92,11 +92,8 @@ def save_anchors(path: str | Path, anchors: torch.Tensor, *, seed: int, n_init: 
         "env_config_hash": str(env_config_hash),
         "inertia": float(inertia),
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(record, tmp)
-    os.replace(tmp, path)
+    with replacing(path) as temporary:
+        torch.save(record, temporary)
     return record
 
 
@@ -184,10 +181,9 @@ def plot_anchors(anchors: torch.Tensor, run_dir: str | Path, plans=None, filenam
     ax.set_ylabel("x [m] (forward)")
     ax.set_title(f"{len(anchors)} K-means anchors (4 s)" + ("" if plans is None else f" over {len(plans)} plans"))
     ax.grid(alpha=0.3)
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    out = run_dir / filename
-    figure.savefig(out, bbox_inches="tight")
+    out = Path(run_dir) / filename
+    with replacing(out) as temporary:
+        figure.savefig(temporary, bbox_inches="tight")
     return out
 
 

@@ -1,13 +1,16 @@
-"""What the training command lines share: the typed config with its overrides, the run directory (checkpoints,
-config, provenance, logs), and Ctrl-C / SIGTERM handling."""
+"""What the command lines share: the typed config with its overrides, the run directory (checkpoints, config,
+provenance, logs), Ctrl-C / SIGTERM handling, non-finite steps and refused writes."""
 
 from __future__ import annotations
 
 import argparse
+import errno
+import functools
 import json
 import math
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +20,11 @@ from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
 from rl_veteranad.common.config import ConfigError, as_plain_data, load_config
-from rl_veteranad.common.files import git_revision, machine_description
+from rl_veteranad.common.files import (WRITE_FAILED, WriteError, git_revision, machine_description, write_atomic,
+                                       write_failure)
+
+# what a refused write raises from a library's own files (the loggers'), which do not go through common.files
+REFUSED_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
 
 
 def config_parser(prog: str, description: str, default_config: str, examples: str) -> argparse.ArgumentParser:
@@ -65,13 +72,10 @@ class RunDirectory:
 
     def start(self, config, module: str, argv: list[str] | None, **provenance) -> None:
         """Write the resolved config and the provenance, open the loggers."""
-        self.path.mkdir(parents=True, exist_ok=True)
-        with open(self.path / "config.yaml", "w") as f:
-            yaml.safe_dump(as_plain_data(config), f, sort_keys=False)
-        with open(self.path / "run.json", "w") as f:
-            json.dump({"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
-                       "git_revision": git_revision(), "machine": machine_description(), **provenance}, f,
-                      indent=2, default=str)
+        write_atomic(self.path / "config.yaml", yaml.safe_dump(as_plain_data(config), sort_keys=False))
+        write_atomic(self.path / "run.json", json.dumps(
+            {"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
+             "git_revision": git_revision(), "machine": machine_description(), **provenance}, indent=2, default=str))
         self.loggers = [CSVLogger("logs", log_dir=str(self.path)), TensorboardLogger("tensorboard",
                                                                                       log_dir=str(self.path))]
 
@@ -85,13 +89,19 @@ class RunDirectory:
 
 class StopRequest:
     """While active, SIGINT (Ctrl-C) and SIGTERM (what Slurm, Kubernetes and ``ray job stop`` send first) set a
-    flag; the loop saves at its next safe point and exits with ``exit_code``, 128 + the signal (130, 143), as a
-    process killed by it would.  A second signal gives up on saving."""
+    flag; the loop saves ``saving`` at its next safe point and exits with ``exit_code``, 128 + the signal (130,
+    143), as a process killed by it would.  A second signal gives up on saving, but the same signal again within
+    REPEAT_S of the first is the same request: a parent that forwards a signal its whole process group got (the
+    demo does, and Slurm signals every process of a job) must not turn one stop into an abort."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    REPEAT_S = 1.0
+
+    def __init__(self, saving: str = "last.pt"):
+        self.saving = saving
 
     def __enter__(self):
-        self.requested, self.signum = False, None
+        self.requested, self.signum, self._at = False, None, 0.0
         self._previous = {signum: signal.signal(signum, self._handle) for signum in self.SIGNALS}
         return self
 
@@ -105,9 +115,15 @@ class StopRequest:
 
     def _handle(self, signum, frame):
         if self.requested:
+            if signum == self.signum and time.monotonic() - self._at < self.REPEAT_S:
+                return
             raise KeyboardInterrupt
-        self.requested, self.signum = True, signum
-        tqdm.write(f"{signal.Signals(signum).name}: saving last.pt at the next safe point (a second one aborts)")
+        self.requested, self.signum, self._at = True, signum, time.monotonic()
+        tqdm.write(f"{signal.Signals(signum).name}: saving {self.saving} at the next safe point (a second one "
+                   "aborts)")
+
+
+NON_FINITE = 65  # EX_DATAERR: too many optimizer steps in a row had a NaN / inf loss or gradient
 
 
 class NonFiniteSteps:
@@ -125,3 +141,19 @@ class NonFiniteSteps:
     @property
     def exhausted(self) -> bool:
         return self.in_row >= self.limit
+
+
+def exits_on_failed_write(main):
+    """``main`` with a refused write turned into one ``error:`` line naming the path and the cause, and the exit
+    code WRITE_FAILED (74): a WriteError of ``common.files``, or a library's OSError for no space, no permission,
+    a read-only disk or a file-size limit on a named file.  The files written before are intact."""
+    @functools.wraps(main)
+    def checked(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except OSError as error:
+            if not isinstance(error, WriteError) and not (error.errno in REFUSED_WRITE_ERRNOS and error.filename):
+                raise
+            print(f"error: {write_failure(Path(error.filename or ''), error)}", file=sys.stderr)
+            return WRITE_FAILED
+    return checked

@@ -24,13 +24,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rl_veteranad.common.files import run_name
+from rl_veteranad.cli import StopRequest, exits_on_failed_write
+from rl_veteranad.common.files import run_name, write_atomic
 from rl_veteranad.common.tables import pipe_table
 
 IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
@@ -76,12 +78,26 @@ RECIPES = {
 
 
 def run(stage: str, command: list[str]) -> float:
-    """One stage as a subprocess of this interpreter; its wall minutes.  A failure ends the demo with the way on."""
+    """One stage as a subprocess of this interpreter; its wall minutes.  The demo's Ctrl-C / SIGTERM go on to the
+    stage, which stops at its safe point; the demo then exits with its code (130 / 143).  A failure ends the demo
+    with the way on."""
     print(f"\n=== {stage}: {' '.join(command)}", flush=True)
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, *command])
-    if done.returncode != 0:
-        sys.exit(f"demo: the {stage} stage failed (exit {done.returncode}); fix the error above and run the demo "
+    child = subprocess.Popen([sys.executable, *command])
+    previous = {signum: signal.signal(signum, lambda signum, frame: child.send_signal(signum))
+                for signum in StopRequest.SIGNALS}
+    try:
+        code = child.wait()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    stop = next((s for s in StopRequest.SIGNALS if code in (128 + s, -s)), None)  # -s: it died of the signal
+    if stop is not None:
+        print(f"demo: the {stage} stage stopped on {signal.Signals(stop).name}; run the demo again to go on: "
+              "finished stages are reused, an interrupted one is resumed", file=sys.stderr)
+        raise SystemExit(128 + stop)
+    if code != 0:
+        sys.exit(f"demo: the {stage} stage failed (exit {code}); fix the error above and run the demo "
                  "again: finished stages are reused, an interrupted one is resumed")
     minutes = (time.perf_counter() - start) / 60
     print(f"=== {stage} took {minutes:.1f} min", flush=True)
@@ -98,8 +114,9 @@ def training_stage(stage: str, module: str, run_dir: Path, arguments: list[str])
 
 
 def evaluation_stage(stage: str, out: Path, arguments: list[str]) -> float | None:
-    """An envs.evaluate run into ``out`` (kept when its metrics.json exists); its wall minutes."""
-    if (out / "metrics.json").exists():
+    """An envs.evaluate run into ``out`` (kept when its metrics.json exists and is not partial, from a stop);
+    its wall minutes."""
+    if (out / "metrics.json").exists() and json.loads((out / "metrics.json").read_text()).get("partial") is None:
         print(f"\n=== {stage}: reusing {out} (delete it to redo)")
         return None
     return run(stage, ["-m", "envs.evaluate", *arguments, "--out", str(out.parent), "--name", out.name])
@@ -178,7 +195,7 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
              *pipe_table(["stage", "minutes"], [[stage, "reused" if m is None else f"{m:.1f}"]
                                                 for stage, m in minutes.items()]), ""]
     report = root / "report.md"
-    report.write_text("\n".join(lines))
+    write_atomic(report, "\n".join(lines))
     return report
 
 
@@ -214,6 +231,7 @@ def chain_from_nothing(recipe: Recipe) -> Path:
     return root / "evaluate" / "report.md"
 
 
+@exits_on_failed_write
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m rl_veteranad.demo", description=__doc__.split("\n")[0])
     chain = parser.add_mutually_exclusive_group()

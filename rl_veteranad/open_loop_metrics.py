@@ -38,6 +38,7 @@ from envs.labels import BEV_CLASSES
 from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
 from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
 from envs.scenarios import SCENARIOS, scenario_seeds
+from rl_veteranad.common.pools import TIMEOUT_S
 from rl_veteranad.data import DatasetError, collect, load_dataset
 from rl_veteranad.model.config import VeteranADConfig
 from rl_veteranad.model.heads import DETECTION_THRESHOLD
@@ -256,7 +257,8 @@ TEST_SET_EXPERT = "pdm-closed"
 
 
 def open_loop_test_set(data_dir: str | Path, env_overrides: dict, scenarios: Sequence[str], episodes: int,
-                       split: str = "test", workers: int = 1, progress: bool = True):
+                       split: str = "test", workers: int = 1, progress: bool = True,
+                       worker_timeout_s: float = TIMEOUT_S):
     """The stored expert (PDM-Closed) drives of the first ``episodes`` seeds of ``split`` per scenario: frames
     (a TensorDict batch), their manifest's env configs (scenario -> overrides) and the dataset.
 
@@ -269,7 +271,7 @@ def open_loop_test_set(data_dir: str | Path, env_overrides: dict, scenarios: Seq
     overrides = {**env_overrides, "compute_labels": True}
     try:
         collect(data_dir, overrides, scenarios, episodes, split, workers, shard_size=1, expert=TEST_SET_EXPERT,
-                progress=progress)
+                progress=progress, worker_timeout_s=worker_timeout_s)
     except DatasetError as error:
         raise DatasetError(f"the stored open-loop set does not fit this run: {error}. For envs.evaluate that "
                            f"means: pass --open-loop-data NEW_DIR, or the env overrides and --scenarios it was "

@@ -43,9 +43,19 @@ import torch
 from tqdm import tqdm
 
 from policies.veteranad_actor import actor_params, add_next_scene_features, add_scenes, critic_reads_scene_feature
-from rl_veteranad.cli import NonFiniteSteps, RunDirectory, StopRequest, config_parser, parse_config, resolve_device
+from rl_veteranad.cli import (
+    NON_FINITE,
+    NonFiniteSteps,
+    RunDirectory,
+    StopRequest,
+    config_parser,
+    exits_on_failed_write,
+    parse_config,
+    resolve_device,
+)
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.config import ConfigError
+from rl_veteranad.common.files import replacing, write_atomic
 from rl_veteranad.ppo_objective import (
     add_frozen_targets,
     batch_statistics,
@@ -54,17 +64,17 @@ from rl_veteranad.ppo_objective import (
     regularization,
 )
 from rl_veteranad.ppo_utils import (
+    Collection,
+    WorkersLost,
     check_aux,
     check_env_overrides,
     check_ray_installed,
     collection_actor,
-    dead_workers,
     epochs_at,
     evaluate_closed_loop,
     evaluate_perception,
     freeze,
     learner_actor,
-    make_collector,
     make_frozen_policy,
     make_optimizer,
     make_policy_for_resume,
@@ -73,14 +83,12 @@ from rl_veteranad.ppo_utils import (
     parameter_groups,
     ppo_checkpoint,
     reference_state,
-    restart_episodes,
-    sync_collection_actor,
     val_perception_frames,
 )
 from rl_veteranad.run_configs import PPOConfig
 
-WORKER_LOST = 75  # EX_TEMPFAIL: a collector worker died; last.pt holds the last finished iteration, --resume on
-NON_FINITE = 65  # EX_DATAERR: optim.max_non_finite_steps steps in a row had a NaN / inf loss or gradient
+WORKER_LOST = 75  # EX_TEMPFAIL: workers died or hung more often than collector.restarts; last.pt holds the last
+#                   finished iteration
 EVAL_KEYS = ("pdms", "at_fault_collision_rate", "ds", "rc", "nc", "dac", "ep", "ttc", "comfort")
 UPDATE_KEYS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
 
@@ -105,10 +113,12 @@ def plot_learning_curve(history: list[dict], evals: list[dict], path: Path) -> N
         ax.set_xlabel("env steps")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    with replacing(path) as temporary:
+        fig.savefig(temporary, dpi=90)
     plt.close(fig)
 
 
+@exits_on_failed_write
 def main(argv: list[str] | None = None) -> int:
     parser = config_parser("python -m rl_veteranad.ppo", __doc__.split("\n")[0], "ppo.yaml",
                            "iterations=3 collector.workers=2 regularization.kind=bc loss.clip_epsilon=0.1")
@@ -161,8 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val_pdms"]
         print(f"resuming {run.last}: iteration {iteration}, {frames} frames")
     collecting = collection_actor(actor, device)
-    collector = make_collector(cfg, collecting)
-    collector.update_policy_weights_()  # RayCollector sets up its weight sync on the first call
+    collection = Collection(cfg, collecting)
 
     run.start(cfg, "rl_veteranad.ppo", argv, init=reference["init"])
     history_path = run.path / "history.json"
@@ -171,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         perception_frames = val_perception_frames(cfg, run.path, model)
     except ConfigError as error:
-        collector.shutdown()
+        collection.shutdown()
         print(f"error: {error}", file=sys.stderr)
         return 2
 
@@ -182,7 +191,6 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(total=cfg.iterations, initial=iteration, desc="ppo", unit="it")
     try:
         with StopRequest() as stop:
-            stream = iter(collector)
             while True:
                 # validation: the initial policy (the first candidate, so best.pt is never worse on val than it),
                 # then every eval.every iterations and the last; best.pt when val PDMS beats every earlier one
@@ -210,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
                 if trained:
                     save_checkpoint(run.last, ppo_checkpoint(cfg, model, actor, critic, optimizer, scheduler,
                                                              reference, iteration, frames, best, val or None))
-                    history_path.write_text(json.dumps(history, indent=1))
+                    write_atomic(history_path, json.dumps(history, indent=1))
                     if stop.requested and iteration < cfg.iterations:
                         print(f"saved {run.last} at iteration {iteration}; continue with --resume")
                         return stop.exit_code
@@ -218,25 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                     break
 
                 # collection, every iteration re-seeded from seed + iteration (a resumed run repeats)
-                torch.manual_seed(cfg.seed + iteration)
                 t0 = time.perf_counter()
-                lost = dead_workers(collector)  # one that died since the last batch, e.g. during the update
-                if not lost:
-                    try:
-                        if cfg.collector.reset_every_iteration:
-                            restart_episodes(collector, cfg.seed + 1000 * iteration)
-                        batch = next(stream).to(device)
-                    except RuntimeError as error:  # torchrl's faulty-process check, which names the worker
-                        if "process failed" not in str(error):
-                            raise
-                        lost = [str(error).split(". ")[0]]
-                if lost:
-                    saved = (f"{run.last} holds iteration {iteration}; continue with: python -m rl_veteranad.ppo "
-                             f"--resume {' '.join(args.overrides)}".rstrip() if run.last.exists()
-                             else "no iteration had finished, so nothing was saved: start the run again")
-                    print(f"error: the collector lost {', '.join(lost)} in iteration {iteration + 1}; {saved}",
-                          file=sys.stderr)
-                    return WORKER_LOST
+                batch = collection.next_batch(iteration).to(device)
                 collect_s = time.perf_counter() - t0
 
                 # advantages, value targets and the frozen policy's targets, once per batch
@@ -298,11 +289,12 @@ def main(argv: list[str] | None = None) -> int:
                         for k, v in values.items():
                             sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach())
                         count += 1
-                sync_collection_actor(collecting, actor, collector)
+                collection.sync(actor, iteration)
 
                 iteration, frames = iteration + 1, frames + batch.numel()
                 stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0],
-                                                                               "skipped_steps": skipped}
+                                                                               "skipped_steps": skipped,
+                                                                               "collector_restarts": collection.restarts}
                 stats |= {"frames": frames, "critic_only": float(critic_only),
                           "collect_fps": batch.numel() / collect_s,
                           "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1,
@@ -311,14 +303,19 @@ def main(argv: list[str] | None = None) -> int:
                 history["train"].append({"iteration": iteration, **stats})
                 bar.update()
                 bar.set_postfix(pdms=f"{stats['pdms']:.3f}", kl=f"{stats['kl_approx']:.2g}", fps=f"{stats['fps']:.1f}")
+    except WorkersLost as lost:  # more faults than collector.restarts
+        saved = (f"{run.last} holds iteration {iteration}; continue with: python -m rl_veteranad.ppo --resume "
+                 f"{' '.join(args.overrides)}".rstrip() if run.last.exists()
+                 else "no iteration had finished, so nothing was saved: start the run again")
+        print(f"error: {lost}; {saved}", file=sys.stderr)
+        return WORKER_LOST
     finally:
         bar.close()
-        collector.shutdown()
+        collection.shutdown()
     plot_learning_curve(history["train"], history["val"], run.path / "learning_curve.png")
     summary = {"iterations": iteration, "frames": frames, "best_val_pdms": best, "final_val": val,
                "train_fps": history["train"][-1]["fps"] if history["train"] else None}
-    with open(run.path / "metrics.json", "w") as f:
-        json.dump(summary, f, indent=2, default=str)
+    write_atomic(run.path / "metrics.json", json.dumps(summary, indent=2, default=str))
     print(json.dumps({k: summary[k] for k in ("iterations", "frames", "best_val_pdms", "train_fps")}))
     return 0
 

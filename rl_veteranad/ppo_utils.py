@@ -8,16 +8,22 @@ what a checkpoint holds, and the closed-loop evaluation of the deterministic act
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
+import signal
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import RewardSum, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
+from tqdm import tqdm
 
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
 from envs.rollout import EpisodeRunner, EpisodeTask
@@ -35,7 +41,7 @@ from policies.veteranad_actor import (
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
-from rl_veteranad.common.pools import how_it_ended, single_threaded
+from rl_veteranad.common.pools import how_it_ended, process_state, single_threaded
 from rl_veteranad.data import DatasetError
 from rl_veteranad.model.losses import perception_label_keys
 from rl_veteranad.model.planners import build_planner, check_planner_matches, planner_from_checkpoint
@@ -120,7 +126,10 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
         from torchrl.collectors.distributed import RayCollector  # imports ray, an optional dependency
 
         rcfg = ccfg.ray
-        # the workers are CPU actors: torchrl's default remote config asks for a GPU share when CUDA is visible
+        # the workers are CPU actors: torchrl's default remote config asks for a GPU share when CUDA is visible.
+        # Ray's own actor restarts (max_restarts, max_task_retries) do not serve: the retried weight update of a
+        # restarted actor reads an object torchrl 0.14.1 already released (ReferenceCountingAssertionError), so a
+        # dead remote collector is handled like a local worker, by a new collector (Collection.restart)
         remote = {"num_cpus": rcfg.cpus_per_worker, "num_gpus": 0, "memory": int(rcfg.memory_gb * 2**30)}
         # torchrl 0.14.1's RayCollector yields nothing for total_frames=-1 (it loops while collected < total)
         total = ccfg.frames_per_batch * cfg.iterations
@@ -154,6 +163,134 @@ def dead_workers(collector) -> list[str]:
         if code is not None:
             out.append(f"worker {i} (pid {process.pid}) {how_it_ended(code)}")
     return out
+
+
+def collection_errors(cfg: PPOConfig) -> tuple[type[Exception], ...]:
+    """What a collection raises when it lost a worker: torchrl's faulty-process check (a RuntimeError) and, on
+    Ray, a remote collector that died more often than Ray restarts it (RayActorError)."""
+    if cfg.collector.backend == "ray":
+        from ray.exceptions import RayActorError  # an optional dependency, there with the ray backend
+
+        return RuntimeError, RayActorError
+    return (RuntimeError,)
+
+
+def lost_worker(error: Exception) -> str | None:
+    """The lost worker a collection_errors error names, or None for a RuntimeError that is not torchrl's check."""
+    if not isinstance(error, RuntimeError):
+        return f"a Ray remote collector, dead past collector.ray.max_restarts ({str(error).splitlines()[0][:300]})"
+    if "process failed" in str(error):
+        return str(error).split(". ")[0]
+    return None
+
+
+class CollectionTimeout(Exception):
+    """The collector gathered no batch within ``collector.timeout_s``."""
+
+
+@contextlib.contextmanager
+def deadline(seconds: float) -> Iterator[None]:
+    """CollectionTimeout in the block once ``seconds`` have passed (SIGALRM: the main thread only).  torchrl's
+    gather loop polls its queue every second, so the block is left then; its own bound (MAX_IDLE_COUNT, read
+    from the environment when torchrl is imported) is unlimited by default."""
+    def expire(signum, frame):
+        raise CollectionTimeout
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def stop_hung_workers(collector) -> list[str]:
+    """The collector's live worker processes with what they are doing ("worker 1 (pid p) stopped"), each then
+    killed: one of them stopped answering, and torchrl's shutdown would wait for it."""
+    out = []
+    for i, process in enumerate(getattr(collector, "procs", None) or []):
+        if process.is_alive():
+            out.append(f"worker {i} (pid {process.pid}) {process_state(process.pid) or 'alive'}")
+            process.kill()
+            process.join(10)
+    return out
+
+
+class WorkersLost(Exception):
+    """A worker died or hung more often than ``collector.restarts`` allow; the message says which and how."""
+
+
+class Collection:
+    """The collector and its stream of batches, with the faults of its workers handled.
+
+    A worker that died, or a batch not gathered within ``collector.timeout_s`` (a worker stopped answering), is
+    said on stderr and answered by a new collector built with the collection actor's current weights, which
+    collects the iteration again from its seeds: with ``collector.reset_every_iteration`` the batch, and so the
+    run, is the one an uninterrupted run gets (the episodes in flight are dropped).  After ``collector.restarts``
+    new collectors in a run, the next fault raises WorkersLost.
+    """
+
+    def __init__(self, cfg: PPOConfig, actor):
+        self.cfg, self.actor, self.restarts = cfg, actor, 0
+        self._start()
+
+    def _start(self) -> None:
+        self.collector = make_collector(self.cfg, self.actor)
+        self.collector.update_policy_weights_()  # RayCollector sets up its weight sync on the first call
+        self.stream = iter(self.collector)
+
+    def next_batch(self, iteration: int):
+        """The iteration's batch, its collection re-seeded from ``seed + iteration`` (a resumed run repeats)."""
+        while True:
+            torch.manual_seed(self.cfg.seed + iteration)
+            batch, fault = self._collect(iteration)
+            if fault is None:
+                return batch
+            self._restart(fault, iteration)
+
+    def _collect(self, iteration: int) -> tuple[TensorDictBase | None, str | None]:
+        """The batch, or what went wrong with the workers."""
+        lost = dead_workers(self.collector)  # one that died since the last batch, e.g. during the update
+        if lost:
+            return None, f"the collector lost {', '.join(lost)}"
+        try:
+            with deadline(self.cfg.collector.timeout_s):
+                if self.cfg.collector.reset_every_iteration:
+                    restart_episodes(self.collector, self.cfg.seed + 1000 * iteration)
+                return next(self.stream), None
+        except collection_errors(self.cfg) as error:
+            if lost_worker(error) is None:
+                raise
+            return None, f"the collector lost {lost_worker(error)}"
+        except CollectionTimeout:
+            states = ", ".join(stop_hung_workers(self.collector)) or "no worker process"
+            return None, (f"the collector gathered no batch within collector.timeout_s="
+                          f"{self.cfg.collector.timeout_s:g} s, so a worker stopped answering ({states}; all killed)")
+
+    def sync(self, trained, iteration: int) -> None:
+        """After an update: the weights of ``trained`` (the learner's actor) into the collection actor and on to
+        the workers; a worker lost on the way gets a new collector, which starts with those weights."""
+        try:
+            sync_collection_actor(self.actor, trained, self.collector)
+        except collection_errors(self.cfg) as error:
+            if lost_worker(error) is None:
+                raise
+            self._restart(f"the collector lost {lost_worker(error)}", iteration)
+
+    def _restart(self, fault: str, iteration: int) -> None:
+        if self.restarts == self.cfg.collector.restarts:
+            raise WorkersLost(f"{fault} in iteration {iteration + 1}, after {self.restarts} new collectors "
+                              f"(collector.restarts={self.cfg.collector.restarts})")
+        self.restarts += 1
+        tqdm.write(f"{fault} in iteration {iteration + 1}; a new collector collects it again from its seeds (restart "
+                   f"{self.restarts} of {self.cfg.collector.restarts})", file=sys.stderr)
+        stop_hung_workers(self.collector)
+        with contextlib.suppress(Exception):  # a broken collector may fail its own shutdown; its workers are gone
+            self.collector.shutdown()
+        self._start()
+
+    def shutdown(self) -> None:
+        self.collector.shutdown()
 
 
 def restart_episodes(collector, seed: int) -> None:

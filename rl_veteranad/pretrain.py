@@ -34,8 +34,18 @@ from envs.open_loop import score_dataset
 from policies import make_policy
 from rl_veteranad.anchors import build_anchors
 from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
-from rl_veteranad.cli import RunDirectory, StopRequest, config_parser, parse_config, resolve_device
+from rl_veteranad.cli import (
+    NON_FINITE,
+    NonFiniteSteps,
+    RunDirectory,
+    StopRequest,
+    config_parser,
+    exits_on_failed_write,
+    parse_config,
+    resolve_device,
+)
 from rl_veteranad.common.config import as_plain_data
+from rl_veteranad.common.files import write_atomic
 from rl_veteranad.data.collection import collect_from_config
 from rl_veteranad.data.dataset import DemonstrationDataset, load_dataset
 from rl_veteranad.model import VeteranAD
@@ -107,6 +117,7 @@ def epoch_order(dataset: DemonstrationDataset, sampling: str, generator: torch.G
     return torch.multinomial(weights, len(dataset), replacement=True, generator=generator)
 
 
+@exits_on_failed_write
 def main(argv: list[str] | None = None) -> int:
     parser = config_parser("python -m rl_veteranad.pretrain", __doc__.split("\n")[0], "pretrain.yaml",
                            "training.epochs=2 data.train_seeds=8 model=paper")
@@ -158,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                 "global_step": global_step, "best_val_l2": best, "config": as_plain_data(cfg)}
 
     val: dict[str, float] = {}
+    non_finite, skipped = NonFiniteSteps(train_cfg.max_non_finite_steps), 0
     t0 = time.perf_counter()
     model.train()
     with StopRequest() as stop:
@@ -176,14 +188,27 @@ def main(argv: list[str] | None = None) -> int:
                                         model_cfg)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-                optimizer.step()
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+                bad = non_finite.check({**{f"loss_{k}": v.detach() for k, v in losses.items()},
+                                        "grad_norm": grad_norm})
+                if bad:  # the step would write NaN / inf into the weights: skip it, the schedule goes on
+                    optimizer.zero_grad(set_to_none=True)
+                    skipped += 1
+                    if non_finite.exhausted:
+                        print(f"error: {non_finite.in_row} optimizer steps in a row had non-finite {', '.join(bad)} "
+                              f"(epoch {epoch + 1}, step {global_step + 1}); the run stops, {run.last} keeps the "
+                              f"last good state{'' if run.last.exists() else ' (none yet: no epoch had finished)'}"
+                              ". Lower training.lr or raise training.warmup_steps, then start again or --resume",
+                              file=sys.stderr)
+                        return NON_FINITE
+                else:
+                    optimizer.step()
                 scheduler.step()
                 global_step += 1
                 bar.set_postfix(loss=f"{losses['total'].item():.3f}")
                 if global_step % train_cfg.log_every == 0:
                     run.log({f"train/{k}": v.item() for k, v in losses.items()}
-                        | {"train/lr": scheduler.get_last_lr()[0]}, global_step)
+                            | {"train/lr": scheduler.get_last_lr()[0], "train/skipped_steps": skipped}, global_step)
             epoch, batch_in_epoch = epoch + 1, 0
             val = validate(model, val_set, train_cfg.batch_size, device, train_cfg.imitation_target)
             run.log({f"val/{k}": v for k, v in val.items()}, global_step)
@@ -199,10 +224,9 @@ def main(argv: list[str] | None = None) -> int:
                        f"detection P/R {val['detection_precision_0-40m']:.2f}/{val['detection_recall_0-40m']:.2f}"
                        f"{depth}; open-loop PDMS {val['open_loop_pdms']:.3f}{' (best)' if improved else ''}")
     timings["training_s"] = time.perf_counter() - t0
-    summary = {"timings": timings, "train_frames": len(train_set), "val_frames": len(val_set),
+    summary = {"timings": timings, "train_frames": len(train_set), "val_frames": len(val_set), "skipped_steps": skipped,
                "best_val_l2_avg": best, "final_val": val, "val_baselines": baseline_scores(val_set)}
-    with open(run.path / "metrics.json", "w") as f:
-        json.dump(summary, f, indent=2)
+    write_atomic(run.path / "metrics.json", json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -16,6 +16,7 @@ from typing import Literal
 from envs.scenarios import OWN_SCENARIO, SCENARIOS
 from policies.veteranad_actor import ActorConfig, CriticConfig
 from rl_veteranad.common.config import ConfigError, nearest
+from rl_veteranad.common.pools import TIMEOUT_S
 
 # training.imitation_target -> the frame field the planning losses imitate (envs/recording.py)
 IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
@@ -60,9 +61,11 @@ class DataConfig:
     env: dict                      # env-config overrides for collection, part of the dataset's identity
     train_seeds_by_scenario: dict = field(default_factory=dict)  # {scenario: episodes} instead of train_seeds
     train_plan_noise: float = 0.0  # [rad] std of the rotation of each executed expert plan in the train split
+    worker_timeout_s: float = TIMEOUT_S  # [s] without a finished shard, a collection worker is taken to have hung
 
     def __post_init__(self):
         _some_scenarios("data.scenarios", self.scenarios)
+        _at_least(1, **{"data.worker_timeout_s": self.worker_timeout_s})
         _at_least(0, **{"data.train_seeds": self.train_seeds, "data.val_seeds": self.val_seeds,
                         "data.train_plan_noise": self.train_plan_noise})
         _at_least(1, **{"data.shard_size": self.shard_size, "data.workers": self.workers})
@@ -106,10 +109,13 @@ class TrainingConfig:
     warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
     sampling: Literal["shuffle", "balanced"] = "shuffle"  # balanced: each scenario equally often (pretrain.epoch_order)
     imitation_target: Literal["driven", "planned"] = "driven"  # the frame field imitated: IMITATION_TARGETS
+    max_non_finite_steps: int = 3  # optimizer steps in a row with a NaN / inf loss or gradient (each skipped) that
+                                   # stop the run
 
     def __post_init__(self):
         _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
-                        "training.threads": self.threads, "training.log_every": self.log_every})
+                        "training.threads": self.threads, "training.log_every": self.log_every,
+                        "training.max_non_finite_steps": self.max_non_finite_steps})
         _at_least(0, **{"training.warmup_steps": self.warmup_steps})
         _check_device("training.device", self.device)
 
@@ -144,9 +150,13 @@ class CollectorConfig:
     frames_per_batch: int
     reset_every_iteration: bool
     ray: RayConfig
+    timeout_s: float = TIMEOUT_S  # [s] a batch not gathered within this: a worker stopped answering
+    restarts: int = 2              # new collectors after a worker died or hung, in a run; past them the run stops
 
     def __post_init__(self):
-        _at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch})
+        _at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch,
+                        "collector.timeout_s": self.timeout_s})
+        _at_least(0, **{"collector.restarts": self.restarts})
 
 
 @dataclass
@@ -268,6 +278,7 @@ class EvalConfig:
     env: dict
     mode: Literal["closed-loop", "open-loop"]
     open_loop: OpenLoopSetConfig
+    worker_timeout_s: float = TIMEOUT_S  # [s] without a finished episode, a worker is taken to have hung
 
     def __post_init__(self):
         _some_scenarios("scenarios", self.scenarios)

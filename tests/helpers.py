@@ -120,6 +120,20 @@ class RaisesAtStepTwo:
         return make_policy("constant-velocity").act(observation, env)
 
 
+class SigtermInSecondEpisode:
+    """Constant velocity, which sends this process SIGTERM as its second episode starts (a scheduler's stop)."""
+
+    episodes = 0
+
+    def reset(self, env) -> None:
+        SigtermInSecondEpisode.episodes += 1
+        if SigtermInSecondEpisode.episodes == 2:
+            signal.raise_signal(signal.SIGTERM)
+
+    def act(self, observation, env):
+        return make_policy("constant-velocity").act(observation, env)
+
+
 class NanPlan:
     """A policy whose every plan is NaN."""
 
@@ -132,20 +146,27 @@ class NanPlan:
 
 # ------------------------------------------------------------------ fault injection in spawned workers
 KILL_MARK = "VETERANAD_TEST_KILL_MARK"  # a file path: the first worker to reach the fault creates it and dies
+FAULT_SIGNAL = "VETERANAD_TEST_FAULT_SIGNAL"  # the fault's signal: SIGKILL unless set (SIGSTOP: a hang, alive)
+FAULT_TARGET = "VETERANAD_TEST_FAULT_TARGET"  # "parent": the worker signals its parent, the main process
 
 
-def square_or_die(i: int) -> int:
-    """A pool task: i * i, but the worker running task 3 kills itself (SIGKILL) the first time, or every time
-    when the mark's path ends in "always"."""
+def _fault() -> None:
+    Path(os.environ[KILL_MARK]).write_text("faulted")
+    pid = os.getppid() if os.environ.get(FAULT_TARGET) == "parent" else os.getpid()
+    os.kill(pid, signal.Signals[os.environ.get(FAULT_SIGNAL, "SIGKILL")])
+
+
+def square_or_fault(i: int) -> int:
+    """A pool task: i * i, but the worker running task 3 faults (``_fault``) the first time, or every time when
+    the mark's path ends in "always"."""
     mark = Path(os.environ[KILL_MARK])
     if i == 3 and (mark.name.endswith("always") or not mark.exists()):
-        mark.write_text("died")
-        os.kill(os.getpid(), signal.SIGKILL)
+        _fault()
     return i * i
 
 
-class DiesOnce:
-    """Constant velocity, whose worker process kills itself (SIGKILL) at its first plan the first time."""
+class FaultsOnce:
+    """Constant velocity, whose worker process faults (``_fault``) at its first plan the first time."""
 
     def __init__(self):
         self.policy = make_policy("constant-velocity")
@@ -154,13 +175,11 @@ class DiesOnce:
         self.policy.reset(env)
 
     def act(self, observation, env):
-        mark = Path(os.environ[KILL_MARK])
-        if not mark.exists():
-            mark.write_text("died")
-            os.kill(os.getpid(), signal.SIGKILL)
+        if not Path(os.environ[KILL_MARK]).exists():
+            _fault()
         return self.policy.act(observation, env)
 
 
-def build_dies_once(spec: str):
-    """build_policy for envs.rollout.run_episodes: every policy is DiesOnce."""
-    return DiesOnce()
+def build_faults_once(spec: str):
+    """build_policy for envs.rollout.run_episodes: every policy is FaultsOnce."""
+    return FaultsOnce()

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
 import sys
+import textwrap
+import threading
+import time
 
 import pytest
 
@@ -125,11 +130,57 @@ def test_reproduce_chains_the_three_commands_from_nothing(tmp_path, monkeypatch)
 
 def test_a_failing_stage_stops_the_demo_with_the_way_on(monkeypatch):
     started = []
-    monkeypatch.setattr(demo.subprocess, "run",
-                        lambda command: started.append(command) or demo.subprocess.CompletedProcess(command, 3))
+
+    class Exits3:
+        def __init__(self, command):
+            started.append(command)
+
+        def wait(self):
+            return 3
+
+    monkeypatch.setattr(demo.subprocess, "Popen", Exits3)
     with pytest.raises(SystemExit, match="pretrain stage failed \\(exit 3\\).*finished stages are reused"):
         demo.run("pretrain", ["-m", "rl_veteranad.pretrain"])
     assert started == [[sys.executable, "-m", "rl_veteranad.pretrain"]]  # this interpreter: the venv's
+
+
+def test_a_sigterm_to_the_demo_goes_on_to_its_stage_which_stops_at_its_safe_point(tmp_path, capsys):
+    ready, saved = tmp_path / "ready", tmp_path / "saved"
+    stage = textwrap.dedent(f"""
+        import pathlib, sys, time
+        from rl_veteranad.cli import StopRequest
+        with StopRequest() as stop:
+            pathlib.Path({str(ready)!r}).touch()
+            while not stop.requested:
+                time.sleep(0.05)
+        pathlib.Path({str(saved)!r}).touch()  # the stage's safe-point save
+        sys.exit(stop.exit_code)
+    """)
+
+    def stop_the_demo():
+        while not ready.exists():
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)  # to the demo alone, as `kill <pid>` or Kubernetes would
+
+    threading.Thread(target=stop_the_demo, daemon=True).start()
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as exit_:
+        demo.run("pretrain", ["-c", stage])
+    assert exit_.value.code == 143 and saved.exists()
+    assert ("demo: the pretrain stage stopped on SIGTERM; run the demo again to go on: finished stages are reused, "
+            "an interrupted one is resumed") in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_partial_evaluation_is_not_reused(tmp_path, monkeypatch):
+    out = tmp_path / "shipped"
+    out.mkdir()
+    (out / "metrics.json").write_text(json.dumps({"partial": {"episodes": 3, "of": 20, "stopped_by": "SIGTERM"}}))
+    calls = []
+    monkeypatch.setattr(demo, "run", lambda stage, command: calls.append(command) or 1.0)
+    assert demo.evaluation_stage("evaluate", out, ["--episodes", "5"]) == 1.0 and len(calls) == 1
+    (out / "metrics.json").write_text(json.dumps({"partial": None}))
+    assert demo.evaluation_stage("evaluate", out, ["--episodes", "5"]) is None and len(calls) == 1
 
 
 def test_the_shipped_checkpoints_the_demo_starts_from_exist():

@@ -13,7 +13,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import SHORT, NanPlan, RaisesAtStepTwo, merge_tasks, record
+from helpers import SHORT, NanPlan, RaisesAtStepTwo, SigtermInSecondEpisode, merge_tasks, record
 
 from envs.driving_env import ROUTE_END_TOLERANCE
 from envs import metrics
@@ -185,6 +185,26 @@ def test_cli_writes_metrics_report_and_episode_rows(tmp_path, capsys):
     report = (run_dir / "report.md").read_text()
     assert "| constant-velocity | **overall** |" in report
     assert not list(run_dir.glob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_a_sigterm_writes_the_finished_episodes_marked_partial_and_exits_143(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(registry.BUILTIN_POLICIES, "stops", SigtermInSecondEpisode)
+    monkeypatch.setattr(SigtermInSecondEpisode, "episodes", 0)
+    code = main(["--policy", "stops", "--episodes", "2", "--scenarios", "merge", "highway", "--workers", "1",
+                 "--plots", "--out", str(tmp_path), "duration=3"])
+    assert code == 143
+    run_dir = tmp_path / "stops"
+    saved = json.loads((run_dir / "metrics.json").read_text())
+    assert saved["partial"] == {"episodes": 2, "of": 4, "stopped_by": "SIGTERM"}  # the one it was in finished
+    assert [(e["scenario"], e["seed"]) for e in saved["episodes"]] == [("merge", 2000000), ("merge", 2000001)]
+    assert saved["aggregates"]["stops"]["overall"]["episodes"] == 2
+    with open(run_dir / "episodes.csv") as f:
+        assert len(list(csv.DictReader(f))) == 2
+    assert ("# Closed-loop evaluation: stops (PARTIAL: 2 of 4 episodes, the first ones; stopped by SIGTERM)"
+            in (run_dir / "report.md").read_text())
+    assert "SIGTERM: saving the finished episodes at the next safe point" in capsys.readouterr().out
+    assert not (run_dir / "plots").exists()  # a partial run's plots would mislead
 
 
 # ------------------------------------------------------------ checkpoint policies

@@ -3,6 +3,7 @@ runs/pretrain/best.pt): train, interrupt, resume, refuse mismatched checkpoints 
 
 from __future__ import annotations
 
+import errno
 import importlib.util
 import json
 import multiprocessing
@@ -16,7 +17,7 @@ import torch
 from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 
 from policies.veteranad_actor import actor_params
-from rl_veteranad import ppo
+from rl_veteranad import ppo, ppo_utils
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import load_config
 from rl_veteranad.ppo_utils import (
@@ -42,6 +43,13 @@ def straight(tiny_checkpoint, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("straight")
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TINY]) == 0
     return run_dir
+
+
+def assert_same_policy(resumed: dict, reference: dict) -> None:
+    """A resumed run's policy equals the uninterrupted run's: the weights, the refinement head, the critic."""
+    for key in ("model_state", "actor_state", "critic_state"):
+        for name, value in reference[key].items():
+            torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
 
 
 @pytest.mark.slow
@@ -177,38 +185,92 @@ def test_interrupt_then_resume_matches_an_uninterrupted_run(tiny_checkpoint, str
     steps = lambda c: [int(s["step"]) for s in c["optimizer_state"]["state"].values()]
     assert steps(resumed) == steps(reference)
     assert resumed["scheduler_state"]["last_epoch"] == reference["scheduler_state"]["last_epoch"]
-    for key in ("model_state", "actor_state", "critic_state"):
-        for name, value in reference[key].items():
-            torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
+    assert_same_policy(resumed, reference)
+
+
+def faulting_statistics(monkeypatch, signum: int) -> list[int]:
+    """ppo.batch_statistics that first sends ``signum`` to one collector worker process, between its first and
+    second batch; returns the list that gets the worker's pid."""
+    statistics, faulted = ppo.batch_statistics, []
+
+    def fault_then_statistics(*args, **kwargs):
+        if not faulted:
+            victim = multiprocessing.active_children()[0]
+            os.kill(victim.pid, signum)
+            if signum == signal.SIGKILL:
+                victim.join(10)
+            faulted.append(victim.pid)
+        return statistics(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "batch_statistics", fault_then_statistics)
+    return faulted
 
 
 @pytest.mark.slow
-def test_a_killed_collector_worker_ends_the_run_naming_it_and_resume_finishes_it(tiny_checkpoint, straight, tmp_path,
-                                                                                  monkeypatch, capsys):
-    statistics = ppo.batch_statistics
-    killed = []
-
-    def killing_statistics(*args, **kwargs):
-        if not killed:  # kill -9 of one collector worker, between its first and second batch
-            victim = multiprocessing.active_children()[0]
-            os.kill(victim.pid, signal.SIGKILL)
-            victim.join(10)
-            killed.append(victim.pid)
-        return statistics(*args, **kwargs)
-
-    monkeypatch.setattr(ppo, "batch_statistics", killing_statistics)
-    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == ppo.WORKER_LOST
+def test_a_killed_collector_worker_gets_a_new_collector_and_the_run_is_the_uninterrupted_one(
+        tiny_checkpoint, straight, tmp_path, monkeypatch, capsys):
+    killed = faulting_statistics(monkeypatch, signal.SIGKILL)
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == 0
     err = capsys.readouterr().err
-    assert re.search(rf"error: the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2; "
-                     rf"{tmp_path / 'last.pt'} holds iteration 1; continue with: python -m rl_veteranad.ppo --resume",
-                     err), err
-    monkeypatch.setattr(ppo, "batch_statistics", statistics)
-    assert ppo.main(["--resume", f"run_dir={tmp_path}", *TINY]) == 0
-    resumed, reference = load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt")
+    assert re.search(rf"the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2; a new "
+                     rf"collector collects it again from its seeds \(restart 1 of 2\)", err), err
+    history = json.loads((tmp_path / "history.json").read_text())["train"]
+    assert [h["collector_restarts"] for h in history] == [0, 1]
+    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt"))
+
+
+@pytest.mark.slow
+def test_a_killed_worker_past_the_restarts_ends_the_run_naming_it_and_resume_finishes_it(
+        tiny_checkpoint, straight, tmp_path, monkeypatch, capsys):
+    killed = faulting_statistics(monkeypatch, signal.SIGKILL)
+    no_restart = [*TINY, "collector.restarts=0"]
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *no_restart]) == ppo.WORKER_LOST
+    err = capsys.readouterr().err
+    assert re.search(rf"error: the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2, "
+                     rf"after 0 new collectors \(collector.restarts=0\); {tmp_path / 'last.pt'} holds iteration 1; "
+                     rf"continue with: python -m rl_veteranad.ppo --resume", err), err
+    monkeypatch.undo()
+    assert ppo.main(["--resume", f"run_dir={tmp_path}", *no_restart]) == 0
+    resumed = load_checkpoint(tmp_path / "last.pt")
     assert (resumed["iteration"], resumed["frames"]) == (2, 32)  # nothing lost beyond the iteration it was in
-    for key in ("model_state", "actor_state", "critic_state"):
-        for name, value in reference[key].items():
-            torch.testing.assert_close(resumed[key][name], value, rtol=1e-4, atol=1e-5, msg=f"{key} {name}")
+    assert_same_policy(resumed, load_checkpoint(straight / "last.pt"))
+
+
+@pytest.mark.slow
+def test_a_hung_collector_worker_is_noticed_within_the_timeout_and_the_run_is_the_uninterrupted_one(
+        tiny_checkpoint, straight, tmp_path, monkeypatch, capsys):
+    stopped = faulting_statistics(monkeypatch, signal.SIGSTOP)  # alive, never answering
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, "collector.timeout_s=15"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(rf"the collector gathered no batch within collector.timeout_s=15 s, so a worker stopped "
+                     rf"answering \((worker \d \(pid \d+\) \w+, )*worker \d \(pid {stopped[0]}\) stopped"
+                     rf"(, worker \d \(pid \d+\) \w+)*; all killed\) in iteration 2; a new collector collects it "
+                     rf"again from its seeds \(restart 1 of 2\)", err), err
+    assert stopped[0] not in [p.pid for p in multiprocessing.active_children()]  # killed, not left behind
+    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt"))
+
+
+@pytest.mark.slow
+def test_a_full_disk_at_a_checkpoint_stops_the_run_and_resume_finishes_it(tiny_checkpoint, straight, tmp_path,
+                                                                         monkeypatch, capsys):
+    save = torch.save
+
+    def disk_full_at_iteration_2(obj, f, *args, **kwargs):
+        if isinstance(obj, dict) and obj.get("kind") == "ppo" and obj.get("iteration") == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return save(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", disk_full_at_iteration_2)
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == 74
+    err = capsys.readouterr().err
+    # the first write of iteration 2 refused: best.pt where its val beat iteration 1's, else last.pt
+    assert re.search(rf"error: cannot write {tmp_path}/(best|last).pt: No space left on device \(ENOSPC\); the "
+                     rf"previous (best|last).pt, if any, is intact", err), err
+    assert load_checkpoint(tmp_path / "last.pt")["iteration"] == 1
+    assert not [p.name for p in tmp_path.iterdir() if ".tmp" in p.name]
+    monkeypatch.setattr(torch, "save", save)
+    assert ppo.main(["--resume", f"run_dir={tmp_path}", *TINY]) == 0
+    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt"))
 
 
 @pytest.mark.slow
@@ -322,6 +384,36 @@ def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_p
     # the two remote collectors' batches (one scenario each) were both used: every ended-or-not step was scored
     assert all(0.0 <= h["pdms"] <= 1.0 for h in history) and history[1]["kl_approx"] != 0.0
     assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
+def test_a_killed_ray_collector_gets_a_new_collector_and_the_run_goes_on(tiny_checkpoint, tmp_path, monkeypatch):
+    import ray
+
+    collectors, pids = [], []
+    make, statistics = ppo_utils.make_collector, ppo.batch_statistics
+    monkeypatch.setattr(ppo_utils, "make_collector", lambda *args: collectors.append(make(*args)) or collectors[-1])
+
+    def pid_of_the_first_remote_collector() -> int:
+        return ray.get(collectors[-1].remote_collectors[0].__ray_call__.remote(lambda self: os.getpid()))
+
+    def killing_statistics(*args, **kwargs):  # kill -9 of a remote collector's process after its first batch
+        pids.append(pid_of_the_first_remote_collector())
+        if len(pids) == 1:
+            os.kill(pids[0], signal.SIGKILL)
+        return statistics(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "batch_statistics", killing_statistics)
+    ray_run = ["collector.backend=ray", "collector.workers=2", "collector.ray.num_cpus=2",
+               "collector.ray.memory_gb=0.5"]
+    try:
+        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *ray_run]) == 0
+    finally:
+        ray.shutdown()
+    assert len(collectors) == 2 and len(pids) == 2 and pids[0] != pids[1]  # a new one gave the second batch
+    last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
+    assert (last["iteration"], last["frames"]) == (2, 32)
 
 
 def collected_log_probs_match_the_learner(batch, actor) -> bool:

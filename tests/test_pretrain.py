@@ -1,15 +1,20 @@
-"""python -m rl_veteranad.pretrain end to end on a tiny dataset: train, interrupt, resume, refuse bad checkpoints."""
+"""python -m rl_veteranad.pretrain end to end on a tiny dataset: train, interrupt, resume, refuse bad checkpoints,
+skip non-finite steps, stop cleanly on a refused write."""
 
 from __future__ import annotations
 
+import errno
 import json
+import re
 import signal
 
 import pytest
 import torch
 
 from rl_veteranad import pretrain
+from rl_veteranad.cli import NON_FINITE
 from rl_veteranad.common.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
+from rl_veteranad.common.files import WriteError
 
 # two short expert episodes per split and scenario: about 150 train frames, collected once per module
 DATA_OVERRIDES = ["data.train_seeds=2", "data.val_seeds=1", "data.workers=1", "data.shard_size=2",
@@ -25,6 +30,27 @@ def data_root(tmp_path_factory):
 def run(data_root, run_dir, *extra, resume=False) -> int:
     argv = (["--resume"] if resume else []) + [f"data.root={data_root}", f"run_dir={run_dir}", *DATA_OVERRIDES, *extra]
     return pretrain.main(argv)
+
+
+@pytest.fixture(scope="module")
+def two_epochs(data_root, tmp_path_factory):
+    """The last.pt of an uninterrupted 2-epoch run, which a stopped and resumed one must equal."""
+    run_dir = tmp_path_factory.mktemp("two_epochs")
+    assert run(data_root, run_dir, "training.epochs=2") == 0
+    return load_checkpoint(run_dir / "last.pt")
+
+
+def assert_same_training_state(resumed: dict, straight: dict) -> None:
+    """The same batches in the same order from the same state: the same weights and optimizer moments."""
+    assert resumed["global_step"] == straight["global_step"]
+    assert resumed["scheduler_state"]["last_epoch"] == straight["scheduler_state"]["last_epoch"]
+    for key, value in straight["model_state"].items():
+        torch.testing.assert_close(resumed["model_state"][key], value, rtol=1e-4, atol=1e-5)
+    exp_avg = [s["exp_avg"] for s in straight["optimizer_state"]["state"].values()]
+    resumed_avg = [s["exp_avg"] for s in resumed["optimizer_state"]["state"].values()]
+    assert len(resumed_avg) == len(exp_avg) > 0
+    for a, b in zip(exp_avg, resumed_avg):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.slow
@@ -49,10 +75,7 @@ def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
 
 
 @pytest.mark.slow
-def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, monkeypatch):
-    assert run(data_root, tmp_path / "straight", "training.epochs=2") == 0
-    straight = load_checkpoint(tmp_path / "straight" / "last.pt")
-
+def test_interrupt_then_resume_continues_the_same_schedule(data_root, two_epochs, tmp_path, monkeypatch):
     calls = {"n": 0}
     loss = pretrain.veteranad_loss
     handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when pytest runs as a background job
@@ -71,18 +94,61 @@ def test_interrupt_then_resume_continues_the_same_schedule(data_root, tmp_path, 
     assert signal.getsignal(signal.SIGINT) is handler_before  # the run put Ctrl-C back as it was
 
     assert run(data_root, tmp_path / "cut", "training.epochs=2", resume=True) == 0
-    resumed = load_checkpoint(tmp_path / "cut" / "last.pt")
-    assert resumed["global_step"] == straight["global_step"]
-    assert resumed["scheduler_state"]["last_epoch"] == straight["scheduler_state"]["last_epoch"]
-    # same batches in the same order from the same state: the same weights and optimizer moments
-    for key, value in straight["model_state"].items():
-        torch.testing.assert_close(resumed["model_state"][key], value, rtol=1e-4, atol=1e-5)
-    exp_avg = [s["exp_avg"] for s in straight["optimizer_state"]["state"].values()]
-    resumed_avg = [s["exp_avg"] for s in resumed["optimizer_state"]["state"].values()]
-    assert len(resumed_avg) == len(exp_avg) > 0
-    for a, b in zip(exp_avg, resumed_avg):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
+    assert_same_training_state(load_checkpoint(tmp_path / "cut" / "last.pt"), two_epochs)
 
+
+@pytest.mark.slow
+def test_a_full_disk_at_a_checkpoint_stops_the_run_and_resume_finishes_it(data_root, two_epochs, tmp_path,
+                                                                         monkeypatch, capsys):
+    save = torch.save
+
+    def disk_full_in_epoch_2(obj, f, *args, **kwargs):  # the disk fills up before epoch 2's last.pt
+        if isinstance(obj, dict) and obj.get("epoch") == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return save(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", disk_full_in_epoch_2)
+    assert run(data_root, tmp_path, "training.epochs=2") == 74
+    last = tmp_path / "last.pt"
+    assert (f"error: cannot write {last}: No space left on device (ENOSPC); the previous last.pt, if any, is "
+            f"intact. Free disk space or make {tmp_path} writable, then run the command again (--resume continues "
+            "a training run from its last.pt)") in capsys.readouterr().err
+    assert load_checkpoint(last)["epoch"] == 1  # epoch 1's, loadable
+    assert not [p.name for p in tmp_path.iterdir() if ".tmp" in p.name]  # no half-written file left
+    monkeypatch.setattr(torch, "save", save)
+    assert run(data_root, tmp_path, "training.epochs=2", resume=True) == 0
+    assert_same_training_state(load_checkpoint(last), two_epochs)
+
+
+@pytest.mark.slow
+def test_a_non_finite_loss_skips_its_step_and_too_many_in_a_row_stop_the_run(data_root, tmp_path, monkeypatch,
+                                                                              capsys):
+    loss, validate, calls, validated = pretrain.veteranad_loss, pretrain.validate, [], []
+
+    def nan_at_the_third_step(*args, **kwargs):
+        calls.append(1)
+        losses = loss(*args, **kwargs)
+        return losses | {"total": losses["total"] * float("nan")} if len(calls) == 3 else losses
+
+    monkeypatch.setattr(pretrain, "veteranad_loss", nan_at_the_third_step)
+    assert run(data_root, tmp_path / "once", "training.epochs=1") == 0
+    assert json.loads((tmp_path / "once" / "metrics.json").read_text())["skipped_steps"] == 1
+    weights = load_checkpoint(tmp_path / "once" / "last.pt")["model_state"].values()
+    assert all(torch.isfinite(w).all() for w in weights if w.is_floating_point())  # the NaN step never landed
+
+    def nan_after_the_first_epoch(*args, **kwargs):
+        losses = loss(*args, **kwargs)
+        return losses | {"total": losses["total"] * float("nan")} if validated else losses
+
+    monkeypatch.setattr(pretrain, "veteranad_loss", nan_after_the_first_epoch)
+    monkeypatch.setattr(pretrain, "validate", lambda *args: validated.append(1) or validate(*args))
+    assert run(data_root, tmp_path / "always", "training.epochs=2") == NON_FINITE == 65
+    last = tmp_path / "always" / "last.pt"
+    err = capsys.readouterr().err
+    assert re.search(rf"error: 3 optimizer steps in a row had non-finite loss_total, grad_norm \(epoch 2, step "
+                     rf"\d+\); the run stops, {re.escape(str(last))} keeps the last good state. Lower training.lr",
+                     err), err
+    assert load_checkpoint(last)["epoch"] == 1
 
 @pytest.mark.slow
 def test_a_second_run_into_the_same_directory_is_refused(data_root, tmp_path, capsys):
@@ -130,7 +196,7 @@ def test_an_interrupted_write_keeps_the_previous_checkpoint(tmp_path, monkeypatc
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", crash)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(WriteError, match=rf"cannot write {path}: disk full; the previous last.pt, if any, is intact"):
         save_checkpoint(path, {**first, "model_state": {"w": torch.zeros(2)}})
     monkeypatch.undo()
     assert torch.equal(load_checkpoint(path)["model_state"]["w"], torch.ones(2))

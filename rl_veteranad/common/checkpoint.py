@@ -1,8 +1,8 @@
 """Checkpoints: data, never code.
 
 A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts,
-written atomically (a temporary file in the same directory, then
-``os.replace``, so a crash mid-write leaves the previous file intact) and read
+written atomically (``common.files.replacing``: a crash or a refused write
+leaves the previous file intact, and the latter is one WriteError) and read
 with ``torch.load(weights_only=True)``, which refuses anything that would run
 code.  Every read error is one message that names the file and what to do.
 """
@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from rl_veteranad.common.config import ABSENT, differences
+from rl_veteranad.common.files import replacing
 
 FORMAT_VERSION = 1
 REQUIRED_KEYS = ("format_version", "kind", "model_config", "model_state", "anchors")
@@ -34,17 +34,10 @@ def save_checkpoint(path: str | Path, checkpoint: dict[str, Any]) -> None:
     missing = [k for k in REQUIRED_KEYS if k not in checkpoint]
     if missing:
         raise CheckpointError(f"refusing to write a checkpoint without {missing}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(checkpoint, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with replacing(path) as temporary, open(temporary, "wb") as f:
+        torch.save(checkpoint, f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]:

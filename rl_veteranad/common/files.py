@@ -1,23 +1,79 @@
-"""Files every stage writes: atomic text writes, and the git revision and machine a run records."""
+"""Files every stage writes: atomic writes that fail with one clear error, and the git revision and machine a run
+records.
+
+Every file a run writes goes to a temporary name beside its place and is renamed over it once complete
+(``os.replace``), so an interrupted or failed write leaves the previous file or the new one, never half.  A write
+the system refuses (no space, no permission, a read-only disk, a file-size limit) is one ``WriteError`` naming
+the path and the cause; the commands turn it into ``error: ...`` and exit ``WRITE_FAILED`` (74, sysexits'
+EX_IOERR).
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import platform
 import re
+import shutil
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+WRITE_FAILED = 74
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write to a temporary file, then rename: an interrupted run leaves the old file or the new one, never half."""
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+class WriteError(OSError):
+    """A file that could not be written; the message names it, the cause and the way on."""
+
+
+def write_failure(path: Path, error: OSError) -> WriteError:
+    """``error`` (writing ``path`` or its temporary) as one WriteError that names ``path`` and the cause."""
+    if isinstance(error, WriteError):
+        return error
+    code = f" ({errno.errorcode[error.errno]})" if error.errno in errno.errorcode else ""
+    return WriteError(f"cannot write {path}: {error.strerror or error}{code}; the previous {path.name}, if any, is "
+                      f"intact. Free disk space or make {path.parent} writable, then run the command again "
+                      "(--resume continues a training run from its last.pt)")
+
+
+@contextlib.contextmanager
+def replacing(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` (same suffix, so writers that go by it still do) to write the new file
+    or directory into; once the block ends it replaces ``path``.  On any failure the temporary is removed, and
+    an OSError becomes a WriteError naming ``path``."""
+    path = Path(path)
+    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        yield temporary
+        if path.is_dir() and temporary.is_dir():  # os.replace moves a directory only onto nothing or an empty one
+            previous = path.with_name(f".{path.stem}.{os.getpid()}.old.tmp")
+            os.replace(path, previous)
+            try:
+                os.replace(temporary, path)
+            except OSError:
+                os.replace(previous, path)
+                raise
+            shutil.rmtree(previous, ignore_errors=True)
+        else:
+            os.replace(temporary, path)
+    except OSError as error:
+        raise write_failure(path, error) from error
+    finally:
+        if temporary.is_dir():
+            shutil.rmtree(temporary, ignore_errors=True)
+        else:
+            temporary.unlink(missing_ok=True)
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """``text`` as the whole of ``path``, atomically (see ``replacing``)."""
+    with replacing(path) as temporary:
+        temporary.write_text(text)
 
 
 def git_revision() -> str:

@@ -6,8 +6,12 @@ fight over the cores (measured: a 2-thread job beside another on two cores ran 5
 The pool is ``concurrent.futures.ProcessPoolExecutor``, not ``multiprocessing.Pool``: a Pool whose worker is
 killed replaces the worker and loses its task, so ``imap`` waits for it forever (issue 17: an evaluation hung
 with nothing said); the executor notices the dead process and fails the pending tasks at once
-(``BrokenProcessPool``).  ``map_in_workers`` then reruns the unfinished tasks in a fresh pool, which gives the
-same results since every task is seeded, and says so.
+(``BrokenProcessPool``).  A worker that lives but stops answering (stopped, deadlocked) is noticed when no task
+finishes within ``timeout_s``; its pool's processes are then killed.  Either way ``map_in_workers`` reruns the
+unfinished tasks in a fresh pool, which gives the same results since every task is seeded, and says so.
+
+The workers ignore SIGINT: Ctrl-C reaches the whole process group, and the main process, which owns the pool,
+decides what stops (``stopped``).  They keep SIGTERM's default, which the executor uses to end a broken pool.
 """
 
 from __future__ import annotations
@@ -20,11 +24,20 @@ import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-RESTARTS = 2  # fresh pools after a worker died, per map_in_workers call
+RESTARTS = 2  # fresh pools after a worker died or hung, per map_in_workers call
+TIMEOUT_S = 120.0  # [s] without any finished task (a worker's start counts), a worker is taken to have hung; a
+#                   task takes 2-20 s here, starting a worker 3-10 s
+PROCESS_STATES = {"R": "running", "S": "sleeping", "D": "in an uninterruptible wait", "T": "stopped",
+                  "t": "stopped by a debugger", "Z": "a zombie"}  # /proc/<pid>/stat's third field
+
+
+class _Hung(Exception):
+    """No task of a pool finished within its timeout."""
 
 
 class WorkerLost(RuntimeError):
@@ -39,6 +52,7 @@ def single_threaded() -> None:
 
 def _start_worker(initializer: Callable | None, initargs: tuple) -> None:
     single_threaded()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if initializer is not None:
         initializer(*initargs)
 
@@ -52,6 +66,19 @@ def _processes(pool: ProcessPoolExecutor) -> dict:
 def how_it_ended(exitcode: int) -> str:
     """A process's exit code in words: "ended by SIGKILL" (a negative code is the signal), "exited with code 1"."""
     return f"ended by {signal.Signals(-exitcode).name}" if exitcode < 0 else f"exited with code {exitcode}"
+
+
+def process_state(pid: int) -> str:
+    """What a live process is doing, from /proc ("stopped", "sleeping", ...); "" where /proc does not say."""
+    try:
+        return PROCESS_STATES.get(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0], "")
+    except (OSError, IndexError):
+        return ""
+
+
+def _states(processes: dict) -> list[str]:
+    """The live worker processes, e.g. "pid 123 stopped"."""
+    return [f"pid {pid} {process_state(pid) or 'alive'}" for pid, process in processes.items() if process.is_alive()]
 
 
 def _exits(processes: dict) -> list[str]:
@@ -84,6 +111,9 @@ def spawn_pool(workers: int, initializer: Callable | None = None, initargs: tupl
                 if process.is_alive():
                     process.terminate()
                 process.join(10)
+                if process.is_alive():  # stopped or stuck: SIGTERM waits for it, SIGKILL does not
+                    process.kill()
+                    process.join(10)
     finally:
         if previous is None:
             os.environ.pop("OMP_NUM_THREADS")
@@ -92,10 +122,13 @@ def spawn_pool(workers: int, initializer: Callable | None = None, initargs: tupl
 
 
 def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Callable | None = None,
-                   initargs: tuple = (), ordered: bool = True, restarts: int = RESTARTS) -> Iterator:
+                   initargs: tuple = (), ordered: bool = True, restarts: int = RESTARTS, timeout_s: float = TIMEOUT_S,
+                   stopped: Callable[[], bool] = lambda: False) -> Iterator:
     """``fn(task)`` of every task in ``workers`` spawned processes: the results in task order (``ordered``) or as
-    they finish.  When a worker dies, the tasks not finished run again in a fresh pool (said on stderr), at most
-    ``restarts`` times; after that, WorkerLost names how the workers ended."""
+    they finish.  When a worker dies, or no task finishes within ``timeout_s`` (a hung worker), the tasks not
+    finished run again in a fresh pool (said on stderr), at most ``restarts`` times; after that, WorkerLost names
+    how the workers ended.  Once ``stopped()`` is true (the caller was asked to stop) a broken pool ends the
+    results instead of restarting: the workers may have been signalled with the caller's process group."""
     pending = dict(enumerate(tasks))
     ready: dict[int, object] = {}
     next_out = 0
@@ -105,8 +138,10 @@ def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Cal
             processes = _processes(pool)  # the executor starts them on demand and forgets them once broken
             try:
                 while futures:
-                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                    done, _ = wait(futures, timeout=timeout_s, return_when=FIRST_COMPLETED)
                     processes |= _processes(pool)
+                    if not done:
+                        raise _Hung
                     for future in done:
                         i = futures.pop(future)
                         ready[i] = future.result()  # BrokenProcessPool when a worker died
@@ -119,9 +154,18 @@ def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Cal
                         yield from (ready.pop(i) for i in list(ready))
                 return
             except BrokenProcessPool:
-                exits = ", ".join(_exits(processes)) or "how, the pool does not say"
+                if stopped():
+                    return
+                fault = f"a worker process died ({', '.join(_exits(processes)) or 'how, the pool does not say'})"
+                advice = "Out of memory? Run with fewer workers, or look for a crash in the tasks"
+            except _Hung:
+                fault = (f"no task finished within {timeout_s:g} s, so a worker hung "
+                         f"({', '.join(_states(processes)) or 'no worker alive'})")
+                advice = "If a task can take that long, raise the worker timeout; else look for a deadlock"
+                for process in processes.values():
+                    process.kill()
         if attempt == restarts:
-            raise WorkerLost(f"a worker process died {restarts + 1} times ({exits}); {len(pending)} tasks did not "
-                             f"finish. Out of memory? Run with fewer workers, or look for a crash in the tasks")
-        tqdm.write(f"a worker process died ({exits}); running the {len(pending)} unfinished tasks again in a "
-                   f"fresh pool (restart {attempt + 1} of {restarts})", file=sys.stderr)
+            times = "once" if restarts == 0 else f"{restarts + 1} times"
+            raise WorkerLost(f"{fault}, {times}; {len(pending)} tasks did not finish. {advice}")
+        tqdm.write(f"{fault}; running the {len(pending)} unfinished tasks again in a fresh pool (restart "
+                   f"{attempt + 1} of {restarts})", file=sys.stderr)

@@ -20,7 +20,7 @@ from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds
 from envs.tracker import PLAN_DT
 from policies import make_policy
 from rl_veteranad.common.config import ConfigError
-from rl_veteranad.common.pools import map_in_workers
+from rl_veteranad.common.pools import TIMEOUT_S, map_in_workers
 from rl_veteranad.data.identity import check_env_configs, code_hash
 from rl_veteranad.data.layout import FORMAT_VERSION, MANIFEST, SHARDS, TMP_SUFFIX, DatasetError, shard_name
 from rl_veteranad.data.manifest import collection_lock, new_manifest, read_manifest, write_manifest
@@ -183,11 +183,14 @@ def collect(
     on_shard: Callable[[dict], None] | None = None,
     future_agents: int = FUTURE_AGENTS,
     plan_noise: float = 0.0,
+    worker_timeout_s: float = TIMEOUT_S,
 ) -> CollectionSummary:
     """Collect (or finish collecting) the expert's demonstrations of ``split`` into ``data_dir``.
 
     ``plan_noise`` [rad]: the std of the rotation each executed expert plan is perturbed by
-    (``envs.recording.run_expert_episode``); one split holds one noise level.
+    (``envs.recording.run_expert_episode``); one split holds one noise level.  ``worker_timeout_s``: without a
+    finished shard for that long, a worker is taken to have hung and its shards are collected again
+    (``common.pools.map_in_workers``).
 
     Resumable: complete shards are skipped, half-written ones redone.  ``on_shard(record)`` is called after
     each shard is recorded in the manifest.  Refuses (DatasetError) a ``data_dir`` collected with another
@@ -260,7 +263,7 @@ def collect(
                     markers = (collect_shard(task, scenario_envs) for task in tasks)
                 else:
                     markers = map_in_workers(_collect_in_worker, tasks, workers, _start_worker, (env_overrides,),
-                                             ordered=False)
+                                             ordered=False, timeout_s=worker_timeout_s)
                 for marker in markers:
                     record = _record(marker)
                     verify_shard(data_dir / SHARDS / marker["name"], record)
@@ -286,5 +289,6 @@ def collect_from_config(data: DataConfig, progress: bool = True) -> dict[str, Co
         out[split] = collect(data.root, env_overrides=data.env, scenarios=data.scenarios,
                              seeds_per_scenario=data.seeds_per_scenario(split),
                              split=split, workers=data.workers, shard_size=data.shard_size, expert=data.expert,
-                             progress=progress, plan_noise=data.train_plan_noise if split == "train" else 0.0)
+                             progress=progress, plan_noise=data.train_plan_noise if split == "train" else 0.0,
+                             worker_timeout_s=data.worker_timeout_s)
     return out

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
-from rl_veteranad.data.layout import FORMAT_VERSION, MARKER, TMP_SUFFIX, DatasetError
+from rl_veteranad.common.files import replacing
+from rl_veteranad.data.layout import FORMAT_VERSION, MARKER, DatasetError
 
 
 def _files(shard_dir: Path) -> dict[str, int]:
@@ -32,30 +31,27 @@ def _checksum(path: Path) -> str:
 def write_shard(shard_dir: str | Path, frames: dict[str, torch.Tensor], marker: dict) -> dict:
     """Write ``frames`` (key -> (N, ...) tensor) as a complete shard at ``shard_dir``; returns the marker.
 
-    Written into ``<shard_dir>.tmp`` with the marker last, then renamed into place: ``shard_dir`` either
-    does not exist or is complete.
+    Written into a temporary directory beside it with the marker last, then renamed into place
+    (``common.files.replacing``): ``shard_dir`` either does not exist or is complete; a write the disk refuses
+    is one WriteError naming the shard.
     """
     shard_dir = Path(shard_dir)
-    tmp = shard_dir.with_name(shard_dir.name + TMP_SUFFIX)
-    shutil.rmtree(tmp, ignore_errors=True)
     count = {int(v.shape[0]) for v in frames.values()}
     if len(count) != 1:
         raise ValueError(f"all frame tensors need the same length, got {sorted(count)}")
     n = count.pop()
-    TensorDict({k: torch.as_tensor(v) for k, v in frames.items()}, batch_size=[n]).memmap(tmp)
-    files = _files(tmp)
-    marker = {
-        **marker,
-        "format_version": FORMAT_VERSION,
-        "frames": n,
-        "keys": {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in frames.items()},
-        "files": files,
-        "checksums": {name: _checksum(tmp / name) for name in files},
-    }
-    (tmp / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True))
-    if shard_dir.exists():
-        shutil.rmtree(shard_dir)
-    os.replace(tmp, shard_dir)
+    with replacing(shard_dir) as tmp:
+        TensorDict({k: torch.as_tensor(v) for k, v in frames.items()}, batch_size=[n]).memmap(tmp)
+        files = _files(tmp)
+        marker = {
+            **marker,
+            "format_version": FORMAT_VERSION,
+            "frames": n,
+            "keys": {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in frames.items()},
+            "files": files,
+            "checksums": {name: _checksum(tmp / name) for name in files},
+        }
+        (tmp / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True))
     return marker
 
 

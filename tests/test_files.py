@@ -1,0 +1,71 @@
+"""rl_veteranad.common.files: a write either lands whole or leaves the previous file as it was, and a write the
+system refuses is one WriteError naming the path and the cause (a real file-size limit, and a full disk)."""
+
+from __future__ import annotations
+
+import errno
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from rl_veteranad.common import files
+from rl_veteranad.common.files import WriteError, replacing, write_atomic
+
+
+def test_a_write_lands_whole_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "report.md"
+    write_atomic(path, "old")
+    write_atomic(path, "new")
+    assert path.read_text() == "new"
+    assert [p.name for p in tmp_path.iterdir()] == ["report.md"]
+
+
+def test_a_file_size_limit_refuses_the_write_and_the_previous_file_stays(tmp_path):
+    # RLIMIT_FSIZE makes the kernel refuse the write (EFBIG; Python ignores SIGXFSZ), in a child process so that
+    # pytest's own files are not limited
+    path = tmp_path / "metrics.json"
+    path.write_text("previous")
+    child = textwrap.dedent(f"""
+        import resource, sys
+        from rl_veteranad.common.files import WriteError, write_atomic
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+        try:
+            write_atomic({str(path)!r}, "x" * 100_000)
+        except WriteError as error:
+            sys.exit(str(error))
+    """)
+    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True)
+    assert done.returncode == 1
+    assert done.stderr.startswith(f"cannot write {path}: File too large (EFBIG); the previous metrics.json, if "
+                                  f"any, is intact. Free disk space or make {tmp_path} writable"), done.stderr
+    assert path.read_text() == "previous"
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]  # the cut temporary was removed
+
+
+def test_a_full_disk_while_writing_a_directory_keeps_the_old_one(tmp_path, monkeypatch):
+    shard = tmp_path / "shard_0001"
+    with replacing(shard) as temporary:
+        temporary.mkdir()
+        (temporary / "frames.memmap").write_text("old")
+    assert (shard / "frames.memmap").read_text() == "old"
+
+    def full_disk(source, target):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(files.os, "replace", full_disk)
+    with pytest.raises(WriteError, match=rf"cannot write {shard}: No space left on device \(ENOSPC\)"):
+        with replacing(shard) as temporary:
+            temporary.mkdir()
+            (temporary / "frames.memmap").write_text("new")
+    assert (shard / "frames.memmap").read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["shard_0001"]
+
+
+def test_an_error_that_is_not_a_write_passes_unchanged_and_cleans_up(tmp_path):
+    with pytest.raises(ValueError, match="not a write"):
+        with replacing(tmp_path / "plot.png") as temporary:
+            temporary.write_bytes(b"half")
+            raise ValueError("not a write")
+    assert list(tmp_path.iterdir()) == []
