@@ -89,8 +89,9 @@ def training_cost(row: dict) -> tuple[str, str]:
     checkpoint by val, which can come before the end of the run)."""
     steps, minutes = [], []
     imitation_s = 0.0
-    if "pretrain" in row:
-        frames, imitation_s = imitation_cost(Path(row["pretrain"]) / "metrics.json")
+    if "pretrain" in row:  # the run directory, or its metrics.json as shipped under another name
+        path = Path(row["pretrain"])
+        frames, imitation_s = imitation_cost(path if path.suffix == ".json" else path / "metrics.json")
         steps.append(f"{frames:,} expert")
     if "ppo" in row:
         frames, seconds, run_frames, run_seconds = ppo_cost(Path(row["ppo"]))

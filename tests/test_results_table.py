@@ -56,6 +56,9 @@ def test_rows_carry_scores_and_training_cost_up_to_the_checkpoint(tmp_path, caps
                              "5.0 % | 0.800 | 2.35 | 3,502 expert + 2,048 PPO (of 3,072) | 13 (of 30) |")
     assert fine_tuned[1] == "| fine-tuned | 0.700 / 0 % | 0.750 / 10 % | 0.800 / 20 % | 0.850 / 30 % |"
     assert f"| absent | missing: {tmp_path / 'nowhere' / 'metrics.json'} |" in text
+    # a shipped pretrain run's metrics.json under another name, named as the file: the same cost
+    shipped = {**rows[0], "pretrain": str(tmp_path / "pre" / "metrics.json")}
+    assert results_table.training_cost(shipped) == results_table.training_cost(rows[0])
 
 
 ROOT = Path(__file__).resolve().parents[1]
