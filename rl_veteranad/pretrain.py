@@ -14,9 +14,13 @@ open-loop metrics every epoch (perception also per distance band), ``last.pt`` a
 (lowest val average L2) written atomically.  Ctrl-C (or SIGTERM) saves ``last.pt`` at
 the current batch and exits with 130 (143); ``--resume`` continues the same schedule from there
 (each epoch's shuffle is seeded by the epoch, so a resumed epoch sees the same
-batches).  The imitation target is the future the expert actually drove
-(``future_plan``), or with ``training.imitation_target: planned`` what it planned (``expert_plan``): the
-target of demonstrations whose executed plans were perturbed (``data.train_plan_noise``).
+batches).  A step whose loss or gradient norm is NaN or infinite is skipped (the
+schedule goes on), and ``training.max_non_finite_steps`` of them in a row stop the
+run (exit 65); a write the disk refuses stops it with one message naming the file
+(exit 74), the previous checkpoint intact.  The imitation target is the future the
+expert actually drove (``future_plan``), or with ``training.imitation_target: planned``
+what it planned (``expert_plan``): the target of demonstrations whose executed plans
+were perturbed (``data.train_plan_noise``).
 """
 
 from __future__ import annotations

@@ -311,6 +311,17 @@ def test_hungarian_matching_undoes_a_permutation():
     assert float(agent_loss(boxes, logits, targets)) < 1e-5
 
 
+def test_non_finite_predictions_reach_the_agent_loss_as_nan_instead_of_failing_the_matching():
+    targets = torch.zeros(1, 4, 8)
+    targets[0, :2] = torch.tensor([[10.0, 2.0, 0.1, 4.5, 1.9, 20.0, 0.5, 1.0],
+                                   [35.0, -3.5, -0.2, 5.0, 2.0, 25.0, -0.3, 1.0]])
+    boxes, logits = torch.zeros(1, 3, 8), torch.zeros(1, 3)
+    boxes[0, 0, 0], boxes[0, 1, 1] = float("nan"), float("inf")  # a diverged step's predictions
+    query, target = match_agents(boxes[0], logits[0], targets[0, :2])
+    assert sorted(target.tolist()) == [0, 1] and len(set(query.tolist())) == 2  # a matching, however poor
+    assert not torch.isfinite(agent_loss(boxes, logits, targets))  # what the training loops skip and count
+
+
 def test_winner_takes_all_trains_the_closest_mode_only():
     model = make_model().eval()
     out = model(camera_inputs(B=2))

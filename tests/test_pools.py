@@ -28,12 +28,12 @@ def test_a_killed_workers_tasks_run_again_in_a_fresh_pool(tmp_path, monkeypatch,
     # executor's process table held them when it was looked at; it forgets them once broken
     assert re.search(r"a worker process died \(((pid \d+ ended by SIG[A-Z]+(, )?)+|how, the pool does not say)\); "
                      r"running the \d unfinished "
-                     r"tasks again in a fresh pool \(restart 1 of 2\)", capsys.readouterr().err)
+                     r"tasks? again in a fresh pool \(restart 1 of 2\)", capsys.readouterr().err)
 
 
 def test_a_worker_that_dies_every_time_is_one_error(tmp_path, monkeypatch):
     monkeypatch.setenv(KILL_MARK, str(tmp_path / "mark_always"))
-    with pytest.raises(WorkerLost, match=r"a worker process died \(.*\), 3 times; \d tasks did not finish"):
+    with pytest.raises(WorkerLost, match=r"a worker process died \(.*\), 3 times; \d tasks? did not finish"):
         list(map_in_workers(square_or_fault, range(8), 2))
 
 
@@ -44,7 +44,7 @@ def test_a_hung_worker_is_noticed_within_the_timeout_and_its_tasks_run_again(tmp
     monkeypatch.setenv(FAULT_SIGNAL, "SIGSTOP")  # alive, but it never answers again
     assert list(map_in_workers(square_or_fault, range(8), 2, timeout_s=20)) == [i * i for i in range(8)]
     assert re.search(r"no task finished within 20 s, so a worker hung \((pid \d+ \w+, )*pid \d+ stopped(, pid \d+ "
-                     r"\w+)*\); running the \d unfinished tasks again in a fresh pool \(restart 1 of 2\)",
+                     r"\w+)*\); running the \d unfinished tasks? again in a fresh pool \(restart 1 of 2\)",
                      capsys.readouterr().err)
 
 
@@ -53,7 +53,7 @@ def test_a_worker_that_hangs_with_no_restart_left_is_one_error_and_no_process_is
     monkeypatch.setenv(KILL_MARK, str(tmp_path / "mark"))
     monkeypatch.setenv(FAULT_SIGNAL, "SIGSTOP")
     with pytest.raises(WorkerLost, match=r"no task finished within 20 s, so a worker hung \(.*stopped.*\), once; "
-                                         r"\d tasks did not finish. If a task can take that long, raise the worker "
+                                         r"\d tasks? did not finish. If a task can take that long, raise the worker "
                                          r"timeout"):
         list(map_in_workers(square_or_fault, range(8), 2, timeout_s=20, restarts=0))
     assert multiprocessing.active_children() == []  # the stopped one was killed, not left behind

@@ -68,6 +68,10 @@ def how_it_ended(exitcode: int) -> str:
     return f"ended by {signal.Signals(-exitcode).name}" if exitcode < 0 else f"exited with code {exitcode}"
 
 
+def _tasks(count: int, what: str = "") -> str:
+    return f"{count} {what}task{'' if count == 1 else 's'}"
+
+
 def process_state(pid: int) -> str:
     """What a live process is doing, from /proc ("stopped", "sleeping", ...); "" where /proc does not say."""
     try:
@@ -127,8 +131,8 @@ def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Cal
     """``fn(task)`` of every task in ``workers`` spawned processes: the results in task order (``ordered``) or as
     they finish.  When a worker dies, or no task finishes within ``timeout_s`` (a hung worker), the tasks not
     finished run again in a fresh pool (said on stderr), at most ``restarts`` times; after that, WorkerLost names
-    how the workers ended.  Once ``stopped()`` is true (the caller was asked to stop) a broken pool ends the
-    results instead of restarting: the workers may have been signalled with the caller's process group."""
+    how the workers ended.  Once ``stopped()`` is true (the caller was asked to stop) a broken or hung pool ends
+    the results instead of restarting: the workers may have been signalled with the caller's process group."""
     pending = dict(enumerate(tasks))
     ready: dict[int, object] = {}
     next_out = 0
@@ -154,8 +158,6 @@ def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Cal
                         yield from (ready.pop(i) for i in list(ready))
                 return
             except BrokenProcessPool:
-                if stopped():
-                    return
                 fault = f"a worker process died ({', '.join(_exits(processes)) or 'how, the pool does not say'})"
                 advice = "Out of memory? Run with fewer workers, or look for a crash in the tasks"
             except _Hung:
@@ -164,8 +166,10 @@ def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Cal
                 advice = "If a task can take that long, raise the worker timeout; else look for a deadlock"
                 for process in processes.values():
                     process.kill()
+        if stopped():
+            return
         if attempt == restarts:
             times = "once" if restarts == 0 else f"{restarts + 1} times"
-            raise WorkerLost(f"{fault}, {times}; {len(pending)} tasks did not finish. {advice}")
-        tqdm.write(f"{fault}; running the {len(pending)} unfinished tasks again in a fresh pool (restart "
+            raise WorkerLost(f"{fault}, {times}; {_tasks(len(pending))} did not finish. {advice}")
+        tqdm.write(f"{fault}; running the {_tasks(len(pending), 'unfinished ')} again in a fresh pool (restart "
                    f"{attempt + 1} of {restarts})", file=sys.stderr)

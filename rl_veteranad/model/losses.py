@@ -27,6 +27,7 @@ from scipy.optimize import linear_sum_assignment
 from rl_veteranad.model.config import LSSConfig, VeteranADConfig
 
 BOX_REGRESSION = slice(0, 7)  # x, y, heading, length, width, vx, vy of an agent_boxes row
+UNMATCHABLE = 1e9  # the matching cost that stands in for a non-finite one
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -44,7 +45,10 @@ def match_agents(boxes: torch.Tensor, logits: torch.Tensor, targets: torch.Tenso
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Hungarian matching of one sample: boxes (Q, 8), logits (Q,), valid targets (G, 8) -> query, target indices."""
     cost = box_l1(boxes[:, None, BOX_REGRESSION], targets[None, :, BOX_REGRESSION]) - torch.sigmoid(logits)[:, None]
-    rows, cols = linear_sum_assignment(cost.detach().cpu().numpy())
+    # non-finite predictions (a diverged step) match somehow and reach the loss as NaN / inf, which the training
+    # loops skip and count; scipy would refuse the whole matrix
+    cost = torch.nan_to_num(cost.detach(), nan=UNMATCHABLE, posinf=UNMATCHABLE, neginf=-UNMATCHABLE)
+    rows, cols = linear_sum_assignment(cost.cpu().numpy())
     return torch.as_tensor(rows, device=boxes.device), torch.as_tensor(cols, device=boxes.device)
 
 
