@@ -9,8 +9,10 @@ import sys
 import textwrap
 
 import pytest
+import torch
 
 from rl_veteranad.common import files
+from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
 from rl_veteranad.common.files import WriteError, replacing, write_atomic
 
 
@@ -22,26 +24,47 @@ def test_a_write_lands_whole_and_leaves_no_temporary(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["report.md"]
 
 
-def test_a_file_size_limit_refuses_the_write_and_the_previous_file_stays(tmp_path):
-    # RLIMIT_FSIZE makes the kernel refuse the write (EFBIG; Python ignores SIGXFSZ), in a child process so that
-    # pytest's own files are not limited
-    path = tmp_path / "metrics.json"
-    path.write_text("previous")
-    child = textwrap.dedent(f"""
-        import resource, sys
+def refused_by_a_file_size_limit(write: str) -> subprocess.CompletedProcess:
+    """Run ``write`` (Python code) in a child process whose files may not grow past 4 KB (RLIMIT_FSIZE: the
+    kernel refuses the write with EFBIG, as Python ignores SIGXFSZ); a child, so pytest's own files are free.
+    The child exits with the WriteError's message."""
+    child = textwrap.dedent("""
+        import resource, sys, torch
+        from rl_veteranad.common.checkpoint import save_checkpoint
         from rl_veteranad.common.files import WriteError, write_atomic
         resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
         try:
-            write_atomic({str(path)!r}, "x" * 100_000)
+            {write}
         except WriteError as error:
             sys.exit(str(error))
-    """)
-    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True)
+    """).format(write=write)
+    return subprocess.run([sys.executable, "-c", child], capture_output=True, text=True)
+
+
+def test_a_file_size_limit_refuses_the_write_and_the_previous_file_stays(tmp_path):
+    path = tmp_path / "metrics.json"
+    path.write_text("previous")
+    done = refused_by_a_file_size_limit(f"write_atomic({str(path)!r}, 'x' * 100_000)")
     assert done.returncode == 1
     assert done.stderr.startswith(f"cannot write {path}: File too large (EFBIG); the previous metrics.json, if "
                                   f"any, is intact. Free disk space or make {tmp_path} writable"), done.stderr
     assert path.read_text() == "previous"
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]  # the cut temporary was removed
+
+
+def test_a_checkpoint_refused_inside_torch_save_is_the_same_write_error(tmp_path):
+    # torch.save's zip writer reports the refused write as a RuntimeError ("unexpected pos") raised while
+    # handling the OSError: measured by a by-hand pretraining run under `ulimit -f`
+    path = tmp_path / "last.pt"
+    previous = {"kind": "pretrain", "model_config": {}, "model_state": {"w": torch.ones(3)}, "anchors": torch.zeros(1)}
+    save_checkpoint(path, previous)
+    done = refused_by_a_file_size_limit(
+        f"save_checkpoint({str(path)!r}, {{'kind': 'pretrain', 'model_config': {{}}, 'anchors': torch.zeros(1), "
+        f"'model_state': {{'w': torch.zeros(100_000)}}}})")
+    assert done.returncode == 1
+    assert done.stderr.startswith(f"cannot write {path}: File too large (EFBIG); the previous last.pt"), done.stderr
+    assert torch.equal(load_checkpoint(path)["model_state"]["w"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
 
 
 def test_a_full_disk_while_writing_a_directory_keeps_the_old_one(tmp_path, monkeypatch):

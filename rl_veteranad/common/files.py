@@ -40,11 +40,22 @@ def write_failure(path: Path, error: OSError) -> WriteError:
                       "(--resume continues a training run from its last.pt)")
 
 
+def os_error_behind(error: BaseException) -> OSError | None:
+    """The OSError ``error`` is or was raised from: torch.save reports a refused write of its zip writer as a
+    RuntimeError ("unexpected pos ...") raised while handling the OSError (measured with a file-size limit)."""
+    seen = 0
+    while error is not None and seen < 8:
+        if isinstance(error, OSError):
+            return error
+        error, seen = error.__cause__ or error.__context__, seen + 1
+    return None
+
+
 @contextlib.contextmanager
 def replacing(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` (same suffix, so writers that go by it still do) to write the new file
     or directory into; once the block ends it replaces ``path``.  On any failure the temporary is removed, and
-    an OSError becomes a WriteError naming ``path``."""
+    an OSError (or an error raised while handling one) becomes a WriteError naming ``path``."""
     path = Path(path)
     temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
@@ -61,8 +72,11 @@ def replacing(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(previous, ignore_errors=True)
         else:
             os.replace(temporary, path)
-    except OSError as error:
-        raise write_failure(path, error) from error
+    except Exception as error:
+        refused = os_error_behind(error)
+        if refused is None:
+            raise
+        raise write_failure(path, refused) from error
     finally:
         if temporary.is_dir():
             shutil.rmtree(temporary, ignore_errors=True)
