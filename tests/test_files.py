@@ -67,6 +67,18 @@ def test_a_checkpoint_refused_inside_torch_save_is_the_same_write_error(tmp_path
     assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
 
 
+def test_a_shard_refused_inside_torchs_memory_mapping_is_the_same_write_error(tmp_path):
+    # tensordict's memmap fails in torch's C++ ("unable to resize file <...> to the right size: File too large
+    # (27)", a RuntimeError without an OSError behind it): measured by a by-hand collection under `ulimit -f`
+    shard = tmp_path / "train-merge-0000000-0000003"
+    done = refused_by_a_file_size_limit(
+        "from rl_veteranad.data.shards import write_shard\n"
+        f"    write_shard({str(shard)!r}, {{'images': torch.zeros(100_000, 8, dtype=torch.uint8)}}, {{}})")
+    assert done.returncode == 1
+    assert done.stderr.startswith(f"cannot write {shard}: File too large (EFBIG)"), done.stderr
+    assert list(tmp_path.iterdir()) == []  # no half-written shard
+
+
 def test_a_full_disk_while_writing_a_directory_keeps_the_old_one(tmp_path, monkeypatch):
     shard = tmp_path / "shard_0001"
     with replacing(shard) as temporary:

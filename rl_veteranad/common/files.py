@@ -40,13 +40,22 @@ def write_failure(path: Path, error: OSError) -> WriteError:
                       "(--resume continues a training run from its last.pt)")
 
 
+# torch's own file errors (a memory-mapped tensor that cannot grow): "unable to resize file <path> to the right
+# size: File too large (27)", a RuntimeError with the system's message and errno at its end
+TORCH_FILE_ERROR = re.compile(r"file <(?P<path>[^>]*)>.*: (?P<strerror>[^:()]+) \((?P<errno>\d+)\)$")
+
+
 def os_error_behind(error: BaseException) -> OSError | None:
-    """The OSError ``error`` is or was raised from: torch.save reports a refused write of its zip writer as a
-    RuntimeError ("unexpected pos ...") raised while handling the OSError (measured with a file-size limit)."""
+    """The OSError ``error`` is, was raised from, or reports (both measured with a file-size limit): torch.save
+    re-raises a refused write of its zip writer as a RuntimeError ("unexpected pos ...") while handling the
+    OSError, and tensordict's memory-mapped files fail in torch's C++ with TORCH_FILE_ERROR's message."""
     seen = 0
     while error is not None and seen < 8:
         if isinstance(error, OSError):
             return error
+        reported = TORCH_FILE_ERROR.search(str(error)) if isinstance(error, RuntimeError) else None
+        if reported:
+            return OSError(int(reported["errno"]), reported["strerror"], reported["path"])
         error, seen = error.__cause__ or error.__context__, seen + 1
     return None
 
