@@ -203,6 +203,13 @@ class AnchoredModeRefinement(Distribution):
     @torch.no_grad()
     def sample(self, sample_shape: torch.Size | tuple = ()):
         sample_shape = torch.Size(sample_shape)
+        if not (torch.isfinite(self.mode_logits).all() and torch.isfinite(self.delta_loc).all()):
+            # a diverged policy: mode 0 unrefined, whose log-prob is NaN, so that the loss reports the divergence
+            # (the training loop skips the step) rather than the sampler failing on it; torchrl's PPO loss samples
+            # for its entropy exactly when the analytic one is not finite
+            mode = torch.zeros(sample_shape + self.batch_shape, dtype=torch.long, device=self.mode_logits.device)
+            return self._output(mode, torch.zeros(mode.shape + (self.T, self.F), dtype=self.delta_loc.dtype,
+                                                  device=self.delta_loc.device))
         mode = self.categorical.sample(sample_shape)
         loc, scale = self._gather(self.delta_loc, mode), self.delta_scale.expand(mode.shape + (self.T, self.F))
         u = loc + scale * torch.randn_like(loc)

@@ -167,7 +167,7 @@ def dead_workers(collector) -> list[str]:
 
 def collection_errors(cfg: PPOConfig) -> tuple[type[Exception], ...]:
     """What a collection raises when it lost a worker: torchrl's faulty-process check (a RuntimeError) and, on
-    Ray, a remote collector that died more often than Ray restarts it (RayActorError)."""
+    Ray, a remote collector that died (RayActorError)."""
     if cfg.collector.backend == "ray":
         from ray.exceptions import RayActorError  # an optional dependency, there with the ray backend
 
@@ -178,7 +178,7 @@ def collection_errors(cfg: PPOConfig) -> tuple[type[Exception], ...]:
 def lost_worker(error: Exception) -> str | None:
     """The lost worker a collection_errors error names, or None for a RuntimeError that is not torchrl's check."""
     if not isinstance(error, RuntimeError):
-        return f"a Ray remote collector, dead past collector.ray.max_restarts ({str(error).splitlines()[0][:300]})"
+        return f"a Ray remote collector ({str(error).splitlines()[0][:300]})"
     if "process failed" in str(error):
         return str(error).split(". ")[0]
     return None

@@ -170,6 +170,18 @@ def test_log_prob_matches_categorical_plus_tanh_normal():
     assert torch.isfinite(dist.entropy()).all()
 
 
+def test_a_diverged_policy_samples_a_placeholder_whose_log_prob_is_nan():
+    # what torchrl's PPO loss does when the analytic entropy is not finite: sample, then take the log-prob; a
+    # policy whose weights blew up must reach the loss as NaN (a skipped step), not fail in the sampler
+    B, dmax = 3, torch.tensor([1.0, 0.5, 0.05])
+    logits, plans = torch.randn(B, M), torch.randn(B, M, T, 3)
+    logits[1, 4] = float("nan")
+    dist = AnchoredModeRefinement(logits, plans, torch.zeros(B, M, T, 3), torch.ones(B, T, 3), delta_max=dmax)
+    packed = dist.sample((2,))
+    assert packed.shape == (2, B, 1 + T * 3) and torch.equal(packed, torch.zeros_like(packed))
+    assert torch.isnan(dist.log_prob(packed)[:, 1]).all() and not torch.isfinite(dist.entropy()).all()
+
+
 # ------------------------------------------------------------------ the untrained actor is the pretrained planner
 def test_low_noise_actor_executes_the_pretrained_argmax_plan():
     model = make_model(2)
