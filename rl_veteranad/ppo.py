@@ -279,9 +279,11 @@ def main(argv: list[str] | None = None) -> int:
                             scheduler.step()
                             skipped += 1
                             if non_finite.exhausted:
+                                kept = (f"{run.last} keeps the last good state (iteration {iteration})"
+                                        if run.last.exists() else "no iteration had finished, so nothing was saved")
                                 print(f"error: {non_finite.in_row} optimizer steps in a row had non-finite "
-                                      f"{', '.join(bad)} (iteration {iteration + 1}); the run stops, {run.last} "
-                                      f"keeps the last good state (iteration {iteration})", file=sys.stderr)
+                                      f"{', '.join(bad)} (iteration {iteration + 1}); the run stops, {kept}",
+                                      file=sys.stderr)
                                 return NON_FINITE
                             continue
                         optimizer.step()
