@@ -134,7 +134,12 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- stage 1: demonstrations
     t0 = time.perf_counter()
-    collection = collect_from_config(cfg.data)
+    with StopRequest(saving="the finished shards") as stop:
+        collection = collect_from_config(cfg.data, stopped=lambda: stop.requested)
+    if stop.requested:
+        print(f"stopped during the collection; the finished shards in {cfg.data.root} are kept: run the command "
+              "again to go on", file=sys.stderr)
+        return stop.exit_code
     timings = {"collection_s": time.perf_counter() - t0}
     train_set = load_dataset(cfg.data.root, "train")
     val_set = load_dataset(cfg.data.root, "val")

@@ -8,6 +8,9 @@ import dataclasses
 import multiprocessing
 import re
 import signal
+import subprocess
+import sys
+import time
 
 import pytest
 from helpers import FAULT_SIGNAL, FAULT_TARGET, KILL_MARK, SHORT, build_faults_once, merge_tasks, square_or_fault
@@ -15,7 +18,7 @@ from helpers import FAULT_SIGNAL, FAULT_TARGET, KILL_MARK, SHORT, build_faults_o
 from envs.rollout import run_episodes
 from policies import make_policy
 from rl_veteranad.cli import StopRequest
-from rl_veteranad.common.pools import WorkerLost, map_in_workers
+from rl_veteranad.common.pools import PARENT_POLL_S, WorkerLost, map_in_workers, process_state
 
 
 @pytest.mark.parametrize("ordered", [True, False])
@@ -83,3 +86,19 @@ def test_a_sigterm_to_the_main_process_ends_the_episodes_with_the_first_ones(tmp
     plain = run_episodes(tasks[:len(stopped)], SHORT, make_policy, workers=1)
     drop_latency = lambda r: dataclasses.replace(r, planning_latency_ms=0.0)  # noqa: E731
     assert [drop_latency(r) for r in stopped] == [drop_latency(r) for r in plain]  # the first tasks', whole
+
+
+def test_the_workers_of_a_killed_main_process_exit_instead_of_waiting_forever():
+    main = subprocess.Popen([sys.executable, "-c", (
+        "import os, time\n"
+        "from rl_veteranad.common.pools import spawn_pool\n"
+        "with spawn_pool(1) as pool:\n"
+        "    print(pool.submit(os.getpid).result(), flush=True)\n"
+        "    time.sleep(600)\n")], stdout=subprocess.PIPE, text=True)
+    worker = int(main.stdout.readline())
+    main.kill()  # SIGKILL: no chance to end its pool
+    main.wait()
+    deadline = time.monotonic() + 10 * PARENT_POLL_S
+    while process_state(worker) not in ("", "a zombie") and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert process_state(worker) in ("", "a zombie")  # gone (or gone and not yet reaped by init)

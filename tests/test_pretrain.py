@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from rl_veteranad import pretrain
+from rl_veteranad.data import collection
 from rl_veteranad.cli import NON_FINITE
 from rl_veteranad.common.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
 from rl_veteranad.common.files import WriteError
@@ -149,6 +150,29 @@ def test_a_non_finite_loss_skips_its_step_and_too_many_in_a_row_stop_the_run(dat
                      rf"\d+\); the run stops, {re.escape(str(last))} keeps the last good state. Lower training.lr",
                      err), err
     assert load_checkpoint(last)["epoch"] == 1
+
+@pytest.mark.slow
+def test_a_sigterm_during_the_collection_keeps_the_finished_shards_and_a_rerun_goes_on(tmp_path, monkeypatch,
+                                                                                      capsys):
+    shard = collection.collect_shard
+
+    def sigterm_after_the_first_shard(*args, **kwargs):
+        marker = shard(*args, **kwargs)
+        signal.raise_signal(signal.SIGTERM)
+        return marker
+
+    monkeypatch.setattr(collection, "collect_shard", sigterm_after_the_first_shard)
+    data = tmp_path / "demos"
+    assert run(data, tmp_path / "run", "training.epochs=1") == 143
+    assert (f"stopped during the collection; the finished shards in {data} are kept: run the command again to go "
+            "on") in capsys.readouterr().err
+    assert len(json.loads((data / "manifest.json").read_text())["shards"]) == 1
+    assert not (tmp_path / "run" / "last.pt").exists()
+    monkeypatch.undo()
+    assert run(data, tmp_path / "run", "training.epochs=1") == 0
+    summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert summary["train_frames"] > 100  # all of the train split, the first shard reused
+
 
 @pytest.mark.slow
 def test_a_second_run_into_the_same_directory_is_refused(data_root, tmp_path, capsys):

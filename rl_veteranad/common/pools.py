@@ -12,6 +12,9 @@ unfinished tasks in a fresh pool, which gives the same results since every task 
 
 The workers ignore SIGINT: Ctrl-C reaches the whole process group, and the main process, which owns the pool,
 decides what stops (``stopped``).  They keep SIGTERM's default, which the executor uses to end a broken pool.
+A worker whose main process is gone (killed before it could end its pool) exits within PARENT_POLL_S: it would
+otherwise wait on its task queue forever, holding its memory (measured: orphans of SIGTERM'd runs, 600 MB each,
+were still there 1.5 h later).
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -30,6 +35,7 @@ import torch
 from tqdm import tqdm
 
 RESTARTS = 2  # fresh pools after a worker died or hung, per map_in_workers call
+PARENT_POLL_S = 2.0  # [s] how often a worker looks whether its main process is still there
 TIMEOUT_S = 120.0  # [s] without any finished task (a worker's start counts), a worker is taken to have hung; a
 #                   task takes 2-20 s here, starting a worker 3-10 s
 PROCESS_STATES = {"R": "running", "S": "sleeping", "D": "in an uninterruptible wait", "T": "stopped",
@@ -50,9 +56,20 @@ def single_threaded() -> None:
     torch.set_num_threads(1)
 
 
-def _start_worker(initializer: Callable | None, initargs: tuple) -> None:
+def exit_with_parent(parent: int) -> None:
+    """This process ends (exit code 1) once ``parent`` is no longer its parent, i.e. has died."""
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
+def _start_worker(parent: int, initializer: Callable | None, initargs: tuple) -> None:
     single_threaded()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_with_parent(parent)
     if initializer is not None:
         initializer(*initargs)
 
@@ -105,7 +122,7 @@ def spawn_pool(workers: int, initializer: Callable | None = None, initargs: tupl
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
         pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_start_worker, initargs=(initializer, initargs))
+                                   initializer=_start_worker, initargs=(os.getpid(), initializer, initargs))
         try:
             yield pool
         finally:

@@ -184,13 +184,15 @@ def collect(
     future_agents: int = FUTURE_AGENTS,
     plan_noise: float = 0.0,
     worker_timeout_s: float = TIMEOUT_S,
+    stopped: Callable[[], bool] = lambda: False,
 ) -> CollectionSummary:
     """Collect (or finish collecting) the expert's demonstrations of ``split`` into ``data_dir``.
 
     ``plan_noise`` [rad]: the std of the rotation each executed expert plan is perturbed by
     (``envs.recording.run_expert_episode``); one split holds one noise level.  ``worker_timeout_s``: without a
     finished shard for that long, a worker is taken to have hung and its shards are collected again
-    (``common.pools.map_in_workers``).
+    (``common.pools.map_in_workers``).  Once ``stopped()`` is true (Ctrl-C / SIGTERM) it returns after the
+    shard in hand, the finished ones recorded.
 
     Resumable: complete shards are skipped, half-written ones redone.  ``on_shard(record)`` is called after
     each shard is recorded in the manifest.  Refuses (DatasetError) a ``data_dir`` collected with another
@@ -263,7 +265,8 @@ def collect(
                     markers = (collect_shard(task, scenario_envs) for task in tasks)
                 else:
                     markers = map_in_workers(_collect_in_worker, tasks, workers, _start_worker, (env_overrides,),
-                                             ordered=False, timeout_s=worker_timeout_s)
+                                             ordered=False, timeout_s=worker_timeout_s, stopped=stopped)
+                    stack.callback(markers.close)  # a stop ends the pool here
                 for marker in markers:
                     record = _record(marker)
                     verify_shard(data_dir / SHARDS / marker["name"], record)
@@ -276,19 +279,25 @@ def collect(
                     bar.set_postfix(frames=frames)
                     if on_shard is not None:
                         on_shard(record)
+                    if stopped():
+                        break
         total = sum(r["frames"] for r in manifest["shards"].values()
                     if r["split"] == split and r["scenario"] in env_configs)
     return CollectionSummary(str(data_dir), split, skipped, collected, episodes, frames, total,
                              time.perf_counter() - start, notes)
 
 
-def collect_from_config(data: DataConfig, progress: bool = True) -> dict[str, CollectionSummary]:
-    """Collect the train and val splits as configs/pretrain.yaml's ``data`` section says."""
+def collect_from_config(data: DataConfig, progress: bool = True, stopped: Callable[[], bool] = lambda: False
+                        ) -> dict[str, CollectionSummary]:
+    """Collect the train and val splits as configs/pretrain.yaml's ``data`` section says (``stopped``: see
+    ``collect``; the val split is not started once it is true)."""
     out = {}
     for split in ("train", "val"):
+        if stopped():
+            break
         out[split] = collect(data.root, env_overrides=data.env, scenarios=data.scenarios,
                              seeds_per_scenario=data.seeds_per_scenario(split),
                              split=split, workers=data.workers, shard_size=data.shard_size, expert=data.expert,
                              progress=progress, plan_noise=data.train_plan_noise if split == "train" else 0.0,
-                             worker_timeout_s=data.worker_timeout_s)
+                             worker_timeout_s=data.worker_timeout_s, stopped=stopped)
     return out
