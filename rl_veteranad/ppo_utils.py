@@ -50,6 +50,7 @@ from rl_veteranad.run_configs import PERCEPTION_MODULES, PPOConfig
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
+PING_S = 30.0  # [s] a Ray remote collector that does not answer a ping within this is taken to be dead
 
 
 # ------------------------------------------------------------------ envs and collector
@@ -175,13 +176,32 @@ def collection_errors(cfg: PPOConfig) -> tuple[type[Exception], ...]:
     return (RuntimeError,)
 
 
-def lost_worker(error: Exception) -> str | None:
-    """The lost worker a collection_errors error names, or None for a RuntimeError that is not torchrl's check."""
-    if not isinstance(error, RuntimeError):
-        return f"a Ray remote collector ({str(error).splitlines()[0][:300]})"
-    if "process failed" in str(error):
+def dead_remote_collectors(collector) -> list[str]:
+    """The Ray remote collectors that no longer answer ("Ray remote collector 1"); empty for a local collector."""
+    remote = getattr(collector, "remote_collectors", None)
+    if not remote:
+        return []
+    import ray  # only a RayCollector has remote collectors
+    from ray.exceptions import RayActorError
+
+    out = []
+    for i, actor in enumerate(remote):
+        try:
+            ray.get(actor.__ray_call__.remote(lambda self: None), timeout=PING_S)
+        except (RayActorError, ray.exceptions.GetTimeoutError):
+            out.append(f"Ray remote collector {i}")
+    return out
+
+
+def lost_worker(error: Exception, collector) -> str | None:
+    """The lost worker a collection_errors error stands for, or None for an error that is not about one: torchrl's
+    faulty-process check names a local worker; on Ray, the error depends on where the dead collector was met (a
+    RayActorError, or gloo's "Connection closed by peer" in the weight sync, both measured), so the remote
+    collectors are asked."""
+    if isinstance(error, RuntimeError) and "process failed" in str(error):
         return str(error).split(". ")[0]
-    return None
+    dead = dead_remote_collectors(collector)
+    return f"{', '.join(dead)} ({str(error).splitlines()[0][:200]})" if dead else None
 
 
 class CollectionTimeout(Exception):
@@ -259,9 +279,10 @@ class Collection:
                     restart_episodes(self.collector, self.cfg.seed + 1000 * iteration)
                 return next(self.stream), None
         except collection_errors(self.cfg) as error:
-            if lost_worker(error) is None:
+            lost = lost_worker(error, self.collector)
+            if lost is None:
                 raise
-            return None, f"the collector lost {lost_worker(error)}"
+            return None, f"the collector lost {lost}"
         except CollectionTimeout:
             states = ", ".join(stop_hung_workers(self.collector)) or "no worker process"
             return None, (f"the collector gathered no batch within collector.timeout_s="
@@ -273,9 +294,10 @@ class Collection:
         try:
             sync_collection_actor(self.actor, trained, self.collector)
         except collection_errors(self.cfg) as error:
-            if lost_worker(error) is None:
+            lost = lost_worker(error, self.collector)
+            if lost is None:
                 raise
-            self._restart(f"the collector lost {lost_worker(error)}", iteration)
+            self._restart(f"the collector lost {lost}", iteration)
 
     def _restart(self, fault: str, iteration: int) -> None:
         if self.restarts == self.cfg.collector.restarts:
