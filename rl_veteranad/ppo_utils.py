@@ -297,15 +297,17 @@ class Collection:
             lost = lost_worker(error, self.collector)
             if lost is None:
                 raise
-            self._restart(f"the collector lost {lost}", iteration)
+            self._restart(f"the collector lost {lost}", iteration,
+                          then="a new collector with the updated weights collects the next one")
 
-    def _restart(self, fault: str, iteration: int) -> None:
+    def _restart(self, fault: str, iteration: int, then: str = "a new collector collects it again from its seeds"
+                 ) -> None:
         if self.restarts == self.cfg.collector.restarts:
             raise WorkersLost(f"{fault} in iteration {iteration + 1}, after {self.restarts} new collectors "
                               f"(collector.restarts={self.cfg.collector.restarts})")
         self.restarts += 1
-        tqdm.write(f"{fault} in iteration {iteration + 1}; a new collector collects it again from its seeds (restart "
-                   f"{self.restarts} of {self.cfg.collector.restarts})", file=sys.stderr)
+        tqdm.write(f"{fault} in iteration {iteration + 1}; {then} (restart {self.restarts} of "
+                   f"{self.cfg.collector.restarts})", file=sys.stderr)
         stop_hung_workers(self.collector)
         with contextlib.suppress(Exception):  # a broken collector may fail its own shutdown; its workers are gone
             self.collector.shutdown()
