@@ -367,17 +367,22 @@ def test_unknown_key_and_help(tiny_checkpoint, tmp_path, capsys):
     assert "--init" in out and "--resume" in out and "key.sub=value" in out
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
-def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_path):
+def run_on_a_local_two_cpu_ray(tiny_checkpoint, run_dir) -> None:
+    """The TINY run with two remote collectors on a local Ray instance, shut down after it."""
     import ray
 
     ray_run = ["collector.backend=ray", "collector.workers=2", "collector.ray.num_cpus=2",
                "collector.ray.memory_gb=0.5"]
     try:
-        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *ray_run]) == 0
+        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TINY, *ray_run]) == 0
     finally:
         ray.shutdown()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
+def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_path):
+    run_on_a_local_two_cpu_ray(tiny_checkpoint, tmp_path)
     last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (last["iteration"], last["frames"]) == (2, 32)
     history = json.loads((tmp_path / "history.json").read_text())["train"]
@@ -405,12 +410,7 @@ def test_a_killed_ray_collector_gets_a_new_collector_and_the_run_goes_on(tiny_ch
         return statistics(*args, **kwargs)
 
     monkeypatch.setattr(ppo, "batch_statistics", killing_statistics)
-    ray_run = ["collector.backend=ray", "collector.workers=2", "collector.ray.num_cpus=2",
-               "collector.ray.memory_gb=0.5"]
-    try:
-        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *ray_run]) == 0
-    finally:
-        ray.shutdown()
+    run_on_a_local_two_cpu_ray(tiny_checkpoint, tmp_path)
     assert len(collectors) == 2 and len(pids) == 2 and pids[0] != pids[1]  # a new one gave the second batch
     last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (last["iteration"], last["frames"]) == (2, 32)
