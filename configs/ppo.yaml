@@ -89,3 +89,5 @@ eval:
   perception_episodes: 1      # VeteranAD's perception measured on the stored expert drives of this many val seeds
                               # per scenario (<run_dir>/val_frames, made once): val/perception/* (0: off)
   env: {}                     # extra env overrides for evaluation only
+  best_by: at_fault_then_pdms # best.pt keeps the val with the fewest at-fault collisions, then the highest PDMS
+                              # (per-step PDMS barely charges a collision: the episode ends there) | pdms

@@ -9,8 +9,9 @@ The demo (runs/demo/report.md) starts from what the repository ships (README "Sh
 1. ``python -m envs.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <imitation + PPO>
    --episodes 5 --video 1 --plots``: the expert, the imitation model and its PPO fine-tuning on the same test
    seeds, each first seed filmed;
-2. ``python -m rl_veteranad.ppo --init <imitation> iterations=12``: a fine-tuning run of its own from the
-   shipped imitation model, validated on val seeds before its first update and every 4 iterations;
+2. ``python -m rl_veteranad.ppo --init <imitation> iterations=12 ...`` (``Demo.ppo``, the short-run recipe): a
+   fine-tuning run of its own from the shipped imitation model, validated on val seeds before its first update
+   and every 4 iterations;
 3. ``python -m envs.evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
 
 The report's first line says whether the demo's own PPO beat the imitation model on val; then the test table,
@@ -31,9 +32,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
+
 from rl_veteranad.cli import StopRequest, exits_on_failed_write
 from rl_veteranad.common.files import run_name, write_atomic
 from rl_veteranad.common.tables import pipe_table
+from rl_veteranad.ppo_utils import val_rank
 
 IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
 FINE_TUNED = Path("results/issue15_ppo/penalty0/best.pt")
@@ -46,7 +50,11 @@ class Demo:
 
     root: str = "runs/demo"
     evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
-    ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4"])
+    # the short-run recipe (README "PPO in 12 iterations"): less exploration noise than configs/ppo.yaml's, and a
+    # KL pull scaled to it (the KL of a mean shift grows as 1 / sigma^2), so the first updates already move the
+    # deterministic policy the val and test drive
+    ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4", "actor.init_sigma=0.1",
+                                                    "actor.temperature=0.5", "regularization.coef=0.01"])
     minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 12, "fine-tuned": 1})
 
 
@@ -134,21 +142,21 @@ def aggregates_of(metrics_dir: Path) -> dict[str, dict]:
     return json.loads((metrics_dir / "metrics.json").read_text())["aggregates"]
 
 
-def val_verdict(history: dict, steps: int) -> str:
+def val_verdict(history: dict, steps: int, best_by: str) -> str:
     """The report's first line: did the run's PPO beat its initial (imitation) policy on val closed-loop PDMS
-    and at-fault collisions?"""
+    and at-fault collisions?  Its fine-tuned candidate is the later val ranked first in the run's
+    ``eval.best_by`` order, the one its best.pt holds unless the initial policy ranks above it."""
     initial, *later = history["val"]
     if not later:
         return "The demo's PPO run has no validation after its first update; nothing to compare."
-    best = max(later, key=lambda v: v["pdms"])
-    pdms_better = best["pdms"] > initial["pdms"]
-    fault_better = best["at_fault_collision_rate"] <= initial["at_fault_collision_rate"]
+    best = max(later, key=lambda v: val_rank(v, best_by))
+    fine_tuned_kept = val_rank(best, best_by) > val_rank(initial, best_by)
     figures = (f"val closed-loop PDMS {initial['pdms']:.3f} -> {best['pdms']:.3f} (iteration {best['iteration']}), "
                f"at-fault {initial['at_fault_collision_rate']:.0%} -> {best['at_fault_collision_rate']:.0%}")
-    if pdms_better and fault_better:
+    if best["pdms"] > initial["pdms"] and best["at_fault_collision_rate"] <= initial["at_fault_collision_rate"]:
         return f"PPO at the demo's budget ({steps:,} env steps) beat the imitation model on val: {figures}."
     return (f"PPO at the demo's budget ({steps:,} env steps) did NOT beat the imitation model on val "
-            f"({figures}), so its best.pt is {'a fine-tuned' if pdms_better else 'the imitation'} policy.")
+            f"({figures}), so its best.pt is {'a fine-tuned' if fine_tuned_kept else 'the imitation'} policy.")
 
 
 ROWS = (("PDMS", "pdms", "{:.3f}"), ("DS", "ds", "{:.3f}"), ("SR", "sr", "{:.2f}"),
@@ -167,6 +175,7 @@ def score_table(rows: dict[str, dict], scenarios: list[str]) -> list[str]:
 def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
     shipped, own = aggregates_of(root / "shipped"), aggregates_of(root / "fine_tuned")
     history = json.loads((root / "ppo" / "history.json").read_text())
+    best_by = yaml.safe_load((root / "ppo" / "config.yaml").read_text())["eval"]["best_by"]
     steps = history["train"][-1]["frames"] if history["train"] else 0
     rows = {"PDM-Closed-style expert (privileged)": shipped[EXPERT], f"imitation (`{IMITATION}`)":
             shipped[str(IMITATION)], f"imitation + PPO, shipped (`{FINE_TUNED}`)": shipped[str(FINE_TUNED)],
@@ -183,7 +192,7 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
         if imitation and fine_tuned:
             gif_rows.append([scenario, f"![]({imitation[0].relative_to(root)})",
                              f"![]({fine_tuned[0].relative_to(root)})"])
-    lines = [val_verdict(history, steps), "", "# rl-veteranad demo", "",
+    lines = [val_verdict(history, steps, best_by), "", "# rl-veteranad demo", "",
              f"## Test seeds ({episodes // len(scenarios)} per scenario, the same for every policy)", "",
              *score_table(rows, scenarios), "",
              "## The same seed, imitation (left) and imitation + PPO (right)", "",

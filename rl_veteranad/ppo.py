@@ -80,10 +80,12 @@ from rl_veteranad.ppo_utils import (
     make_policy_for_resume,
     make_policy_from_init,
     make_policy_from_scratch,
+    best_scores,
     parameter_groups,
     ppo_checkpoint,
     reference_state,
     val_perception_frames,
+    val_rank,
 )
 from rl_veteranad.run_configs import PPOConfig
 
@@ -140,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(cfg.seed)
 
     # ---------------------------------------------------------------- policy, frozen reference, loss, optimizer
-    iteration, frames, best, resumed = 0, 0, float("-inf"), None
+    iteration, frames, best, resumed = 0, 0, None, None
     try:
         if args.resume:
             resumed = load_checkpoint(run.last, kind="ppo")
@@ -168,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer_state"])
         scheduler.load_state_dict(resumed["scheduler_state"])
-        iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val_pdms"]
+        iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val"]
         print(f"resuming {run.last}: iteration {iteration}, {frames} frames")
     collecting = collection_actor(actor, device)
     collection = Collection(cfg, collecting)
@@ -193,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         with StopRequest() as stop:
             while True:
                 # validation: the initial policy (the first candidate, so best.pt is never worse on val than it),
-                # then every eval.every iterations and the last; best.pt when val PDMS beats every earlier one
+                # then every eval.every iterations and the last; best.pt when a val ranks above every earlier one
+                # (eval.best_by)
                 trained = iteration > start_iteration
                 if iteration == 0 or trained and (iteration % cfg.eval.every == 0 or iteration == cfg.iterations):
                     val = evaluate_closed_loop(cfg, collecting)
@@ -205,9 +208,9 @@ def main(argv: list[str] | None = None) -> int:
                     history["val"].append({"iteration": iteration, "frames": frames,
                                            **{k: overall[k] for k in EVAL_KEYS},
                                            **({"perception": perception} if perception else {})})
-                    improved = overall["pdms"] is not None and overall["pdms"] > best
+                    improved = val_rank(overall, cfg.eval.best_by) > val_rank(best, cfg.eval.best_by)
                     if improved:
-                        best = overall["pdms"]
+                        best = best_scores(overall)
                         save_checkpoint(run.best, ppo_checkpoint(cfg, model, actor, critic, optimizer, scheduler,
                                                                  reference, iteration, frames, best, val))
                     seen = "" if not perception else (f", vehicle IoU {perception['iou_vehicle']:.2f}, detection "
@@ -315,10 +318,10 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
         collection.shutdown()
     plot_learning_curve(history["train"], history["val"], run.path / "learning_curve.png")
-    summary = {"iterations": iteration, "frames": frames, "best_val_pdms": best, "final_val": val,
+    summary = {"iterations": iteration, "frames": frames, "best_val": best, "final_val": val,
                "train_fps": history["train"][-1]["fps"] if history["train"] else None}
     write_atomic(run.path / "metrics.json", json.dumps(summary, indent=2, default=str))
-    print(json.dumps({k: summary[k] for k in ("iterations", "frames", "best_val_pdms", "train_fps")}))
+    print(json.dumps({k: summary[k] for k in ("iterations", "frames", "best_val", "train_fps")}))
     return 0
 
 

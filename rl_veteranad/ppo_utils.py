@@ -370,6 +370,9 @@ def make_policy_from_scratch(cfg: PPOConfig):
 
 def make_policy_for_resume(cfg: PPOConfig, checkpoint: dict, where: str):
     """The planner, actor and critic of a ppo checkpoint (last.pt), refused if the run's model or anchors differ."""
+    if "best_val" not in checkpoint:
+        raise CheckpointError(f"{where} predates eval.best_by (it keeps only the best val PDMS, not its at-fault "
+                              "rate), so --resume cannot go on ranking best.pt; start the run again from its --init")
     model = planner_from_checkpoint(checkpoint)
     actor, critic = make_actor_critic(model, cfg)
     load_policy_state(actor, critic, checkpoint)
@@ -482,14 +485,33 @@ def make_optimizer(cfg: PPOConfig, groups: dict[str, list[nn.Parameter]]):
 
 
 # ------------------------------------------------------------------ checkpoints
+BEST_KEYS = ("pdms", "at_fault_collision_rate")  # of the overall val scores, what ranks a val (val_rank)
+
+
+def best_scores(scores: dict | None) -> dict | None:
+    """What a checkpoint keeps of the val best.pt holds."""
+    return None if scores is None else {k: scores[k] for k in BEST_KEYS}
+
+
+def val_rank(scores: dict | None, best_by: str) -> tuple[float, ...]:
+    """Where a val evaluation's overall ``scores`` stand in the order ``eval.best_by`` (larger is better; None,
+    nothing validated yet, stands below all): ``pdms`` by val PDMS; ``at_fault_then_pdms`` by fewer at-fault
+    collisions first, then PDMS, because per-step PDMS barely charges a collision: the episode ends there."""
+    length = 1 if best_by == "pdms" else 2
+    if scores is None or scores["pdms"] is None:
+        return (float("-inf"),) * length
+    return (scores["pdms"],) if best_by == "pdms" else (-scores["at_fault_collision_rate"], scores["pdms"])
+
+
 def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, reference: dict, iteration: int,
-                   frames: int, best: float, val: dict | None = None) -> dict:
-    """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``."""
+                   frames: int, best: dict | None, val: dict | None = None) -> dict:
+    """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``; ``best``: the overall val
+    scores best.pt holds (None before the first val)."""
     return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
             "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
             "anchors": model.anchors.cpu().clone(), **policy_state(actor, critic),
             "optimizer_state": optimizer.state_dict(), "scheduler_state": scheduler.state_dict(),
-            "iteration": iteration, "frames": frames, "best_val_pdms": best, "reference": reference,
+            "iteration": iteration, "frames": frames, "best_val": best_scores(best), "reference": reference,
             "config": as_plain_data(cfg), **({"val_metrics": val} if val is not None else {})}
 
 

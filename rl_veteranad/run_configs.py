@@ -218,6 +218,7 @@ class PPOEvalConfig:
     episodes: int                  # val episodes per scenario
     perception_episodes: int       # stored expert drives per scenario (val seeds) the perception is measured on
     env: dict                      # env overrides for evaluation only
+    best_by: Literal["at_fault_then_pdms", "pdms"]  # the val order best.pt keeps (ppo_utils.val_rank)
 
     def __post_init__(self):
         _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes})

@@ -56,6 +56,7 @@ def recorded(tmp_path, monkeypatch):
             for name in ("last.pt", "best.pt", "metrics.json"):
                 (run_dir / name).write_text("x")
             (run_dir / "history.json").write_text(json.dumps({"train": [{"frames": 12288}], "val": val}))
+            (run_dir / "config.yaml").write_text("eval: {best_by: at_fault_then_pdms}\n")
         return 1.0
 
     monkeypatch.setattr(demo, "run", fake_run)
@@ -74,9 +75,10 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     assert ppo[-1] == f"run_dir={root / 'ppo'}"
     assert own[own.index("--checkpoint") + 1] == str(root / "ppo" / "best.pt")
     report = (root / "report.md").read_text().splitlines()
-    # best val PDMS 0.72 at iteration 4 with the same at-fault rate: a win, said first
+    # iteration 8 ranks first (fewest at-fault collisions, then PDMS) and beats the initial policy on both: a win,
+    # said first; iteration 4's higher PDMS came with the initial policy's collisions
     assert report[0] == ("PPO at the demo's budget (12,288 env steps) beat the imitation model on val: val "
-                         "closed-loop PDMS 0.700 -> 0.720 (iteration 4), at-fault 5% -> 5%.")
+                         "closed-loop PDMS 0.700 -> 0.710 (iteration 8), at-fault 5% -> 0%.")
     assert any(line.startswith("| PDM-Closed-style expert (privileged) | 0.820 |") for line in report)
     assert any(line.startswith("| imitation + PPO, this demo (12,288 steps") for line in report)
     gif_row = next(line for line in report if line.startswith("| roundabout | ![]("))
@@ -87,11 +89,18 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
 
 def test_a_demo_whose_ppo_did_not_beat_imitation_says_so_first(recorded):
     root, calls, val = recorded
-    val[1:] = [val_entry(4, 0.69, 0.0), val_entry(8, 0.72, 0.10)]  # the best PDMS came with more collisions
+    val[1:] = [val_entry(4, 0.69, 0.0), val_entry(8, 0.72, 0.10)]  # fewer collisions at a lower PDMS, and the reverse
     demo.main([])
     first = (root / "report.md").read_text().splitlines()[0]
-    assert first.startswith("PPO at the demo's budget (12,288 env steps) did NOT beat the imitation model on val")
-    assert "at-fault 5% -> 10%" in first
+    assert first == ("PPO at the demo's budget (12,288 env steps) did NOT beat the imitation model on val (val "
+                     "closed-loop PDMS 0.700 -> 0.690 (iteration 4), at-fault 5% -> 0%), so its best.pt is a "
+                     "fine-tuned policy.")
+    val[1:] = [val_entry(4, 0.69, 0.10), val_entry(8, 0.72, 0.10)]  # every later val collided more
+    (root / "ppo" / "history.json").write_text(json.dumps({"train": [{"frames": 12288}], "val": val}))
+    demo.main([])  # the stages reused, the report written again
+    first = (root / "report.md").read_text().splitlines()[0]
+    assert first.endswith("(val closed-loop PDMS 0.700 -> 0.720 (iteration 8), at-fault 5% -> 10%), so its best.pt "
+                          "is the imitation policy.")
 
 
 def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):

@@ -26,6 +26,7 @@ from rl_veteranad.ppo_utils import (
     make_collector,
     make_policy_from_init,
     sync_collection_actor,
+    val_rank,
 )
 from rl_veteranad.run_configs import PPOConfig
 
@@ -80,8 +81,10 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
     assert set(evals[0]["perception"]) == set(VAL_PERCEPTION_KEYS)
     assert 0.0 <= evals[0]["perception"]["iou_drivable"] <= 1.0 and evals[0]["perception"]["depth_abs_rel"] > 0
     assert evals[0]["perception"] == evals[1]["perception"] == evals[2]["perception"]
-    assert best["best_val_pdms"] == pytest.approx(max(v["pdms"] for v in evals))
-    assert best["frames"] == next(v["frames"] for v in evals if v["pdms"] == max(e["pdms"] for e in evals))
+    # configs/ppo.yaml's eval.best_by: the fewest at-fault collisions, then the highest PDMS (the first of equals)
+    ranked = max(evals, key=lambda v: (-v["at_fault_collision_rate"], v["pdms"]))
+    assert best["best_val"] == {"pdms": ranked["pdms"], "at_fault_collision_rate": ranked["at_fault_collision_rate"]}
+    assert best["frames"] == ranked["frames"]
     val = best["val_metrics"]
     assert set(val) == {"merge", "highway", "overall"}
     for scenario in ("merge", "highway"):
@@ -510,3 +513,14 @@ def test_after_an_update_every_remote_ray_collector_samples_with_the_learners_we
                           "collector.ray.memory_gb=0.5")
     finally:
         ray.shutdown()
+
+
+def test_best_pt_ranks_fewer_at_fault_collisions_first_then_pdms():
+    safe, reckless = {"pdms": 0.69, "at_fault_collision_rate": 0.0}, {"pdms": 0.72, "at_fault_collision_rate": 0.1}
+    assert val_rank(safe, "at_fault_then_pdms") > val_rank(reckless, "at_fault_then_pdms")
+    assert val_rank(reckless, "pdms") > val_rank(safe, "pdms")
+    better = {"pdms": 0.70, "at_fault_collision_rate": 0.0}
+    assert val_rank(better, "at_fault_then_pdms") > val_rank(safe, "at_fault_then_pdms")
+    for best_by in ("pdms", "at_fault_then_pdms"):  # nothing validated, or no step scored, ranks below any val
+        assert val_rank(None, best_by) < val_rank(safe, best_by)
+        assert val_rank({"pdms": None, "at_fault_collision_rate": 0.0}, best_by) == val_rank(None, best_by)
