@@ -108,10 +108,10 @@ def test_gradients_reach_every_parameter():
 
 
 @pytest.mark.slow
-def test_overfits_a_batch_of_four():
+def test_overfits_a_batch_of_eight():
     model = make_model(seed=1)
-    batch, targets = camera_inputs(B=4, seed=1), make_targets(B=4, seed=1)
-    steps = 100
+    batch, targets = camera_inputs(B=8, seed=1), make_targets(B=8, seed=1)
+    steps = 120
     optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3, weight_decay=0.0)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=5e-3, total_steps=steps, pct_start=0.2)
     history = []
