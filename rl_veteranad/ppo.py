@@ -66,6 +66,7 @@ from rl_veteranad.ppo_objective import (
 from rl_veteranad.ppo_utils import (
     Collection,
     WorkersLost,
+    best_scores,
     check_aux,
     check_env_overrides,
     check_ray_installed,
@@ -80,7 +81,6 @@ from rl_veteranad.ppo_utils import (
     make_policy_for_resume,
     make_policy_from_init,
     make_policy_from_scratch,
-    best_scores,
     parameter_groups,
     ppo_checkpoint,
     reference_state,

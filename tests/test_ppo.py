@@ -319,6 +319,18 @@ def test_mismatched_or_missing_init_is_refused_naming_the_difference(tiny_checkp
 
 
 @pytest.mark.slow
+def test_resuming_a_last_pt_from_before_eval_best_by_is_refused(straight, tmp_path, capsys):
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    old = load_checkpoint(straight / "last.pt", kind="ppo")
+    old["best_val_pdms"] = old.pop("best_val")["pdms"]  # what a checkpoint held before eval.best_by
+    torch.save(old, run_dir / "last.pt")
+    assert ppo.main(["--resume", f"run_dir={run_dir}", *TINY]) == 2
+    assert f"{run_dir / 'last.pt'} predates eval.best_by" in capsys.readouterr().err
+    assert sorted(p.name for p in run_dir.iterdir()) == ["last.pt"]  # refused before anything was written
+
+
+@pytest.mark.slow
 def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):
     updates = []  # per update: the regularization the update added, and the same L1 worked out here
 
