@@ -182,13 +182,13 @@ def dead_remote_collectors(collector) -> list[str]:
     if not remote:
         return []
     import ray  # only a RayCollector has remote collectors
-    from ray.exceptions import RayActorError
+    from ray.exceptions import GetTimeoutError, RayActorError
 
     out = []
     for i, actor in enumerate(remote):
         try:
             ray.get(actor.__ray_call__.remote(lambda self: None), timeout=PING_S)
-        except (RayActorError, ray.exceptions.GetTimeoutError):
+        except (RayActorError, GetTimeoutError):
             out.append(f"Ray remote collector {i}")
     return out
 
@@ -505,13 +505,13 @@ def val_rank(scores: dict | None, best_by: str) -> tuple[float, ...]:
 
 def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, reference: dict, iteration: int,
                    frames: int, best: dict | None, val: dict | None = None) -> dict:
-    """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``; ``best``: the overall val
-    scores best.pt holds (None before the first val)."""
+    """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``; ``best``: what best.pt
+    holds of its val (``best_scores``; None before the first val)."""
     return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
             "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
             "anchors": model.anchors.cpu().clone(), **policy_state(actor, critic),
             "optimizer_state": optimizer.state_dict(), "scheduler_state": scheduler.state_dict(),
-            "iteration": iteration, "frames": frames, "best_val": best_scores(best), "reference": reference,
+            "iteration": iteration, "frames": frames, "best_val": best, "reference": reference,
             "config": as_plain_data(cfg), **({"val_metrics": val} if val is not None else {})}
 
 
