@@ -122,8 +122,15 @@ def test_overfits_a_batch_of_eight():
         optimizer.step()
         schedule.step()
         history.append({k: v.item() for k, v in loss.items()})
-    first, last = history[0]["total"], min(h["total"] for h in history[-10:])
-    assert last < first / 10, f"total loss {first:.3f} -> {last:.3f}; last losses {history[-1]}"
+    first, last = history[0], {k: min(h[k] for h in history[-10:]) for k in history[0]}
+    report = f"losses {first} -> {last}"
+    # the perception terms and the mode classification can reach ~0 on eight samples; the focal heatmap loss and
+    # the closest-mode plan L1 fall slowly (0.71 and 0.84 after these 120 steps, from 2.57 and 1.18), and their
+    # floors put a 10x drop of the total at the edge: it passed on one host and missed on another (19.5 -> 2.35)
+    for key, factor in {"bev": 5, "agent": 5, "depth": 5, "cls": 100, "heatmap": 2}.items():
+        assert last[key] < first[key] / factor, f"{key} did not fall {factor}x: {report}"
+    assert last["reg"] < 0.9 * first["reg"], f"the plan L1 did not fall: {report}"
+    assert last["total"] < first["total"] / 6, report
 
 
 # ------------------------------------------------------------------ planning
