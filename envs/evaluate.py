@@ -46,7 +46,7 @@ from envs.video import write_videos
 from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
 from rl_veteranad.cli import StopRequest, exits_on_failed_write
 from rl_veteranad.common.config import load_config, merge, parse_overrides
-from rl_veteranad.common.files import git_revision, run_name, write_atomic
+from rl_veteranad.common.files import git_revision, machine_description, run_name, write_atomic
 from rl_veteranad.common.tables import policy_scenario_table
 from rl_veteranad.model.veteranad import VeteranAD
 from rl_veteranad.open_loop_metrics import (OPEN_LOOP_COLUMNS, PERCEPTION_COLUMNS, check_open_loop_policy, frame_plans,
@@ -188,6 +188,7 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
     results = {
         "command": command,
         "git_revision": git_revision(),
+        "machine": machine_description(),
         "mode": "open-loop",
         "config": {
             "eval": {key: value for key, value in vars(args).items() if key != "overrides"} | {"name": name},
@@ -249,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {
         "command": command,
         "git_revision": git_revision(),
+        "machine": machine_description(),
         "config": {
             "eval": {key: value for key, value in vars(args).items() if key != "overrides"} | {"name": name},
             "env_overrides": env_overrides,

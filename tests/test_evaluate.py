@@ -13,6 +13,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from helpers import SHORT, NanPlan, RaisesAtStepTwo, SigtermInSecondEpisode, merge_tasks, record
 
 from envs.driving_env import ROUTE_END_TOLERANCE
@@ -175,7 +176,7 @@ def test_cli_writes_metrics_report_and_episode_rows(tmp_path, capsys):
     assert saved["config"]["env"]["merge"]["duration"] == 3 and saved["config"]["env_overrides"]["duration"] == 3
     assert saved["config"]["eval"]["workers"] == 2
     assert saved["command"][-5:] == ["duration=3", "--workers", "2", "--out", str(tmp_path)]
-    assert saved["git_revision"]
+    assert saved["git_revision"] and saved["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     merge = saved["aggregates"]["constant-velocity"]["merge"]
     assert merge["rc"] == pytest.approx(60.0 / (390.0 - ROUTE_END_TOLERANCE), rel=1e-3) and merge["episodes"] == 1
 

@@ -38,6 +38,7 @@ def run(tmp_path_factory):
 def test_the_report_has_every_column_per_scenario_and_overall(run):
     root, results = run
     assert results["mode"] == "open-loop" and results["config"]["open_loop_set"]["expert"] == "pdm-closed"
+    assert results["machine"]["cpus"] >= 1 and results["machine"]["cpu_capability"]  # what the scores depend on
     aggregates = results["aggregates"]
     assert list(aggregates) == ["pdm-closed", "constant-velocity"]
     frames = results["config"]["open_loop_set"]["frames"]

@@ -109,8 +109,13 @@ def git_revision() -> str:
 
 
 def machine_description() -> dict[str, str | int | None]:
-    """What a run's timings depend on: the platform, the CPUs this process may use, torch, the CUDA device."""
+    """What a run's timings depend on: the platform, the CPUs this process may use, torch, the CUDA device; and
+    the SIMD kernels torch picked (``cpu_capability``), which its numbers may depend on too: kernels of another
+    width round differently, a near-tie of the argmax mode can flip, and a closed loop drives on from there
+    (measured: the same checkpoint on the same val seeds scored 0.684 on an earlier host, whose capability was
+    not recorded, and 0.689 on an AVX512 one)."""
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
             "python": platform.python_version(), "torch": torch.__version__,
             "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
