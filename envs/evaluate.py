@@ -114,7 +114,7 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
                                        "joined by '-vs-', '/' as '_')")
     parser.add_argument("--video", type=int, default=0, metavar="N",
                         help="also film the first N episodes of each policy and scenario (N <= --episodes) as "
-                             "GIFs in <run>/videos/, after the benchmark, in this process (envs.video)")
+                             "GIFs in <run>/videos/, after the benchmark, with its --workers (envs.video)")
     parser.add_argument("--plots", action="store_true",
                         help="also draw the comparison and sub-score bar charts into <run>/plots/ (envs.plots)")
     parser.add_argument("--mode", choices=("closed-loop", "open-loop"), default=defaults.mode,
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         print("wrote " + ", ".join(str(path) for path in write_plots(summary, run_dir)))
     if args.video:
         videos = write_videos(episode_tasks(args.policies, env_configs, args.video, args.split), env_overrides,
-                              env_configs, run_dir / "videos")
+                              env_configs, run_dir / "videos", args.workers)
         print(f"wrote {len(videos)} videos to {run_dir / 'videos'}")
     return 0
 

@@ -16,9 +16,9 @@ policies perceive nothing, so nothing more is drawn).  Beside the top view are t
 captioned with how it ended (route completed, collision, off road, time limit, or the failure), so a video has
 ``steps + 1`` frames, one per 0.5 s of simulated time.
 
-The episodes run through ``envs.rollout.EpisodeRunner``, the benchmark's own episode loop, in the main process
-after the benchmark, on the same seeds and with the same env overrides plus ``expert_plan_label=true`` (and the
-default camera rig where the benchmark ran without cameras).  Neither changes the simulation, so a video shows
+The episodes run through ``envs.rollout.EpisodeRunner``, the benchmark's own episode loop, after the benchmark
+and with as many worker processes, on the same seeds and with the same env overrides plus
+``expert_plan_label=true`` (and the default camera rig where the benchmark ran without cameras).  Neither changes the simulation, so a video shows
 the very episode the benchmark scored, and the benchmark numbers do not depend on ``--video``.
 
 Frames are drawn with matplotlib (Agg canvas, no display) rather than highway-env's pygame viewer: that works
@@ -53,6 +53,7 @@ from policies import make_policy, policy_label
 from policies.checkpoint_policy import Perception
 from rl_veteranad.common.config import merge
 from rl_veteranad.common.files import replacing, run_name
+from rl_veteranad.common.pools import map_in_workers
 
 MODE_COLOUR = "#1f77b4"  # the paper's colours: modes blue, chosen plan orange, expert green
 CHOSEN_COLOUR = "#ff7f0e"
@@ -376,26 +377,52 @@ def video_path(out_dir: Path, task: EpisodeTask) -> Path:
     return out_dir / f"{run_name([policy_label(task.policy)])}_{task.scenario}_{task.seed}.gif"
 
 
-def write_videos(tasks: list[EpisodeTask], env_overrides: dict, env_configs: dict[str, dict],
-                 out_dir: Path) -> list[Video]:
-    """Film each task's episode into ``out_dir`` (``video_path``), in this process, one after the other."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    runner = EpisodeRunner(env_overrides, make_policy)
-    videos = []
-    for task in tasks:
-        # the runner's caches are filled with a filming env and the policy it films, so the episode runs
-        # through the benchmark's own loop
-        if task.scenario not in runner.envs:
-            config = filming_overrides(env_overrides, env_configs[task.scenario])
-            runner.envs[task.scenario] = FilmingEnv(gym.make(env_id(task.scenario), config=config))
-        filming = runner.envs[task.scenario]
-        filming.start(runner.policy(task.policy),
-                      f"{policy_label(task.policy)} | {task.scenario} seed {task.seed}")
-        record = runner.run(task)
+class Filmer:
+    """Films episodes through the benchmark's own loop: an ``EpisodeRunner`` whose env cache holds a
+    ``FilmingEnv`` per scenario, so the filmed episode is the one the benchmark scored."""
+
+    def __init__(self, env_overrides: dict, env_configs: dict[str, dict], out_dir: Path):
+        self.env_overrides, self.env_configs, self.out_dir = env_overrides, env_configs, out_dir
+        self.runner = EpisodeRunner(env_overrides, make_policy)
+
+    def film(self, task: EpisodeTask) -> Video:
+        if task.scenario not in self.runner.envs:
+            config = filming_overrides(self.env_overrides, self.env_configs[task.scenario])
+            self.runner.envs[task.scenario] = FilmingEnv(gym.make(env_id(task.scenario), config=config))
+        filming = self.runner.envs[task.scenario]
+        filming.start(self.runner.policy(task.policy), f"{policy_label(task.policy)} | {task.scenario} seed {task.seed}")
+        record = self.runner.run(task)
         if record.failure is not None:
             filming.finish(f"failed at {record.failure}"[:120])
-        path = video_path(out_dir, task)
+        path = video_path(self.out_dir, task)
         write_gif(filming.frames, path)
-        videos.append(Video(path, len(filming.frames), record))
-    runner.close()
-    return videos
+        return Video(path, len(filming.frames), record)
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+_worker_filmer: Filmer | None = None  # one per worker process, so its filming envs and policies live there
+
+
+def _start_filming_worker(env_overrides: dict, env_configs: dict[str, dict], out_dir: Path) -> None:
+    global _worker_filmer
+    _worker_filmer = Filmer(env_overrides, env_configs, out_dir)
+
+
+def _film_in_worker(task: EpisodeTask) -> Video:
+    return _worker_filmer.film(task)
+
+
+def write_videos(tasks: list[EpisodeTask], env_overrides: dict, env_configs: dict[str, dict],
+                 out_dir: Path, workers: int = 1) -> list[Video]:
+    """Film each task's episode into ``out_dir`` (``video_path``), in task order: in this process for
+    ``workers == 1``, else in that many worker processes (rendering a frame costs more than simulating it)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if workers == 1:
+        filmer = Filmer(env_overrides, env_configs, out_dir)
+        videos = [filmer.film(task) for task in tasks]
+        filmer.close()
+        return videos
+    return list(map_in_workers(_film_in_worker, tasks, min(workers, len(tasks)), _start_filming_worker,
+                               (env_overrides, env_configs, out_dir)))

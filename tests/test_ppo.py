@@ -31,18 +31,29 @@ from rl_veteranad.ppo_utils import (
 from rl_veteranad.run_configs import PPOConfig
 
 # 2 scenarios side by side, 8 steps each per iteration, 3 s episodes (6 plans); 5 s val episodes (the val frames
-# the perception is measured on need a logged 4 s future)
-TINY = ["iterations=2", "collector.frames_per_batch=16", "optim.minibatch_size=8", "optim.epochs=2",
-        "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3", "scenarios=[merge,highway]",
-        "eval.every=1", "eval.episodes=1", "env={duration: 3}", "eval.env={duration: 5}", "threads=1",
-        "regularization.kind=kl",
-        "regularization.coef=0.1"]
+# the perception is measured on need a logged 4 s future).  One collector in this process: starting the worker
+# processes costs more than such a run (measured: 11.5 s against 20.6 s), so only the tests of the workers
+# themselves (TWO_WORKERS: one scenario each, the configs/ppo.yaml default) start them
+TINY = ["iterations=2", "collector.frames_per_batch=16", "collector.workers=1", "optim.minibatch_size=8",
+        "optim.epochs=2", "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3",
+        "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1", "env={duration: 3}",
+        "eval.env={duration: 5}", "threads=1", "regularization.kind=kl", "regularization.coef=0.1"]
+TWO_WORKERS = [*TINY, "collector.workers=2"]
 
 
 @pytest.fixture(scope="module")
 def straight(tiny_checkpoint, tmp_path_factory):
+    """The uninterrupted TINY run."""
     run_dir = tmp_path_factory.mktemp("straight")
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TINY]) == 0
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def straight_in_two_workers(tiny_checkpoint, tmp_path_factory):
+    """The uninterrupted TWO_WORKERS run: what a run whose worker process faulted must equal."""
+    run_dir = tmp_path_factory.mktemp("straight_in_two_workers")
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TWO_WORKERS]) == 0
     return run_dir
 
 
@@ -211,22 +222,22 @@ def faulting_statistics(monkeypatch, signum: int) -> list[int]:
 
 @pytest.mark.slow
 def test_a_killed_collector_worker_gets_a_new_collector_and_the_run_is_the_uninterrupted_one(
-        tiny_checkpoint, straight, tmp_path, monkeypatch, capsys):
+        tiny_checkpoint, straight_in_two_workers, tmp_path, monkeypatch, capsys):
     killed = faulting_statistics(monkeypatch, signal.SIGKILL)
-    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY]) == 0
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TWO_WORKERS]) == 0
     err = capsys.readouterr().err
     assert re.search(rf"the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2; a new "
                      rf"collector collects it again from its seeds \(restart 1 of 2\)", err), err
     history = json.loads((tmp_path / "history.json").read_text())["train"]
     assert [h["collector_restarts"] for h in history] == [0, 1]
-    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt"))
+    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight_in_two_workers / "last.pt"))
 
 
 @pytest.mark.slow
 def test_a_killed_worker_past_the_restarts_ends_the_run_naming_it_and_resume_finishes_it(
-        tiny_checkpoint, straight, tmp_path, monkeypatch, capsys):
+        tiny_checkpoint, straight_in_two_workers, tmp_path, monkeypatch, capsys):
     killed = faulting_statistics(monkeypatch, signal.SIGKILL)
-    no_restart = [*TINY, "collector.restarts=0"]
+    no_restart = [*TWO_WORKERS, "collector.restarts=0"]
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *no_restart]) == ppo.WORKER_LOST
     err = capsys.readouterr().err
     assert re.search(rf"error: the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2, "
@@ -236,21 +247,22 @@ def test_a_killed_worker_past_the_restarts_ends_the_run_naming_it_and_resume_fin
     assert ppo.main(["--resume", f"run_dir={tmp_path}", *no_restart]) == 0
     resumed = load_checkpoint(tmp_path / "last.pt")
     assert (resumed["iteration"], resumed["frames"]) == (2, 32)  # nothing lost beyond the iteration it was in
-    assert_same_policy(resumed, load_checkpoint(straight / "last.pt"))
+    assert_same_policy(resumed, load_checkpoint(straight_in_two_workers / "last.pt"))
 
 
 @pytest.mark.slow
 def test_a_hung_collector_worker_is_noticed_within_the_timeout_and_the_run_is_the_uninterrupted_one(
-        tiny_checkpoint, straight, tmp_path, monkeypatch, capsys):
+        tiny_checkpoint, straight_in_two_workers, tmp_path, monkeypatch, capsys):
     stopped = faulting_statistics(monkeypatch, signal.SIGSTOP)  # alive, never answering
-    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, "collector.timeout_s=15"]) == 0
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TWO_WORKERS,
+                     "collector.timeout_s=15"]) == 0
     err = capsys.readouterr().err
     assert re.search(rf"the collector gathered no batch within collector.timeout_s=15 s, so a worker stopped "
                      rf"answering \((worker \d \(pid \d+\) \w+, )*worker \d \(pid {stopped[0]}\) stopped"
                      rf"(, worker \d \(pid \d+\) \w+)*; all killed\) in iteration 2; a new collector collects it "
                      rf"again from its seeds \(restart 1 of 2\)", err), err
     assert stopped[0] not in [p.pid for p in multiprocessing.active_children()]  # killed, not left behind
-    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight / "last.pt"))
+    assert_same_policy(load_checkpoint(tmp_path / "last.pt"), load_checkpoint(straight_in_two_workers / "last.pt"))
 
 
 @pytest.mark.slow
@@ -386,29 +398,17 @@ def run_on_a_local_two_cpu_ray(tiny_checkpoint, run_dir) -> None:
     """The TINY run with two remote collectors on a local Ray instance, shut down after it."""
     import ray
 
-    ray_run = ["collector.backend=ray", "collector.workers=2", "collector.ray.num_cpus=2",
-               "collector.ray.memory_gb=0.5"]
+    ray_run = ["collector.backend=ray", "collector.ray.num_cpus=2", "collector.ray.memory_gb=0.5"]
     try:
-        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TINY, *ray_run]) == 0
+        assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TWO_WORKERS, *ray_run]) == 0
     finally:
         ray.shutdown()
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
-def test_ray_backend_collects_on_a_local_two_cpu_instance(tiny_checkpoint, tmp_path):
-    run_on_a_local_two_cpu_ray(tiny_checkpoint, tmp_path)
-    last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
-    assert (last["iteration"], last["frames"]) == (2, 32)
-    history = json.loads((tmp_path / "history.json").read_text())["train"]
-    # the two remote collectors' batches (one scenario each) were both used: every ended-or-not step was scored
-    assert all(0.0 <= h["pdms"] <= 1.0 for h in history) and history[1]["kl_approx"] != 0.0
-    assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install .[ray])")
-def test_a_killed_ray_collector_gets_a_new_collector_and_the_run_goes_on(tiny_checkpoint, tmp_path, monkeypatch):
+def test_ray_backend_collects_on_a_local_two_cpu_instance_and_a_killed_collector_is_replaced(
+        tiny_checkpoint, tmp_path, monkeypatch):
     import ray
 
     collectors, pids = [], []
@@ -429,6 +429,12 @@ def test_a_killed_ray_collector_gets_a_new_collector_and_the_run_goes_on(tiny_ch
     assert len(collectors) == 2 and len(pids) == 2 and pids[0] != pids[1]  # a new one gave the second batch
     last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
     assert (last["iteration"], last["frames"]) == (2, 32)
+    history = json.loads((tmp_path / "history.json").read_text())["train"]
+    # the two remote collectors' batches (one scenario each) were both used: every ended-or-not step was scored
+    assert all(0.0 <= h["pdms"] <= 1.0 for h in history) and history[1]["kl_approx"] != 0.0
+    # the loss surfaced in iteration 1's weight sync, which a new collector then took over
+    assert [h["collector_restarts"] for h in history] == [1, 1]
+    assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
 
 
 def collected_log_probs_match_the_learner(batch, actor) -> bool:
@@ -444,7 +450,7 @@ def check_weight_sync(tiny_checkpoint, *backend):
     sampled with the moved weights (its stored log-probs are the learner's), the first must not match them.
     Without the sync call the Ray check fails (measured); the local worker processes pass even without it, since
     MultiSyncCollector's workers read the learner's parameters from shared memory."""
-    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TINY, "collector.workers=2", *backend])
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TWO_WORKERS, *backend])
     _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
     collector = make_collector(cfg, actor)
     try:
@@ -498,7 +504,7 @@ def test_a_learner_off_the_cpu_collects_with_a_cpu_copy_synced_after_each_update
 
 
 def test_the_worker_processes_leave_the_learner_its_threads(tiny_checkpoint):
-    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TINY, "collector.workers=2", "threads=2"])
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TWO_WORKERS, "threads=2"])
     _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
     before = torch.get_num_threads()
     torch.set_num_threads(2)

@@ -180,6 +180,21 @@ def test_a_benchmark_without_cameras_is_filmed_with_the_default_rig(tmp_path):
         benchmarked, planning_latency_ms=None)  # cameras only look: the simulation is the same
 
 
+@pytest.mark.slow
+def test_videos_filmed_in_two_workers_are_the_in_process_ones_in_task_order(tmp_path):
+    configs = resolve_env_configs(["merge"], SHORT)
+    tasks = [*merge_tasks("constant-velocity", 2), *merge_tasks("idm", 1)]
+    alone = write_videos(tasks, SHORT, configs, tmp_path / "alone")
+    pooled = write_videos(tasks, SHORT, configs, tmp_path / "pooled", workers=2)
+    assert [v.path.name for v in pooled] == [v.path.name for v in alone] == [
+        "constant-velocity_merge_2000000.gif", "constant-velocity_merge_2000001.gif", "idm_merge_2000000.gif"]
+    assert all(v.path.parent == tmp_path / "pooled" for v in pooled)
+    timing_free = lambda r: dataclasses.replace(r, planning_latency_ms=None)  # noqa: E731
+    for a, p in zip(alone, pooled):
+        assert (p.frames, timing_free(p.record)) == (a.frames, timing_free(a.record))
+        assert p.path.read_bytes() == a.path.read_bytes()  # the same pictures, byte for byte
+
+
 @pytest.mark.parametrize("policy, steps, failure", [(RaisesAtStepTwo, 2, "RuntimeError: planner blew up"),
                                                      (NanPlan, 0, "the plan has non-finite values")])
 def test_video_of_a_failing_policy_ends_with_the_state_it_failed_in(policy, steps, failure, tmp_path, monkeypatch):
