@@ -19,11 +19,12 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # two pytest workers, one test file each at a time (a file's module fixtures are built once): most tests run one
-# single-threaded process, so one worker would leave a core idle (measured: 7.0 against 11.3 min)
+# single-threaded process, so one worker would leave a core idle (measured: 7.0 against 11.3 min).  The 20 slowest
+# tests are listed at the end: what the suite's wall time rests on
 test: $(STAMP)
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile --durations=20
 
-# the shipped checkpoints beside the expert, then a short fine-tuning of its own: runs/demo/report.md (about 17 min);
+# the shipped checkpoints beside the expert, then a short fine-tuning of its own: runs/demo/report.md (17-21 min);
 # QUICK=1: pretrain -> PPO -> evaluate from nothing at a toy budget under runs/demo_quick (a few minutes)
 demo: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m rl_veteranad.demo $(if $(QUICK),--quick)

@@ -1,6 +1,6 @@
 """python -m rl_veteranad.demo (``make demo``, ``make reproduce``, ``make demo QUICK=1``): what RL fine-tuning does.
 
-    python -m rl_veteranad.demo               # ~17 min: the shipped checkpoints, then a short fine-tuning of its own
+    python -m rl_veteranad.demo               # 17-21 min: the shipped checkpoints, then a short fine-tuning of its own
     python -m rl_veteranad.demo --reproduce   # the full chain from nothing at the default budgets (~1.5 h)
     python -m rl_veteranad.demo --quick       # the chain from nothing at a toy budget (~6 min)
 
@@ -57,7 +57,8 @@ class Demo:
     ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4", "actor.init_sigma=0.1",
                                                     "actor.temperature=0.5", "regularization.coef=0.01",
                                                     "eval.perception_episodes=0"])
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 13, "fine-tuned": 1})
+    # measured on the slower of the hosts this ran on (a PPO iteration 72 s; 47 s on the faster one)
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 17, "fine-tuned": 1})
 
 
 @dataclass
