@@ -18,8 +18,9 @@ captioned with how it ended (route completed, collision, off road, time limit, o
 
 The episodes run through ``envs.rollout.EpisodeRunner``, the benchmark's own episode loop, after the benchmark
 and with as many worker processes, on the same seeds and with the same env overrides plus
-``expert_plan_label=true`` (and the default camera rig where the benchmark ran without cameras).  Neither changes the simulation, so a video shows
-the very episode the benchmark scored, and the benchmark numbers do not depend on ``--video``.
+``expert_plan_label=true`` (and the default camera rig where the benchmark ran without cameras).  Neither changes
+the simulation, so a video shows the very episode the benchmark scored, and the benchmark numbers do not depend on
+``--video``.
 
 Frames are drawn with matplotlib (Agg canvas, no display) rather than highway-env's pygame viewer: that works
 headless too, but draws a world-aligned, fixed-scale view with no plans on it.  GIF, not MP4: Pillow (with
@@ -390,7 +391,8 @@ class Filmer:
             config = filming_overrides(self.env_overrides, self.env_configs[task.scenario])
             self.runner.envs[task.scenario] = FilmingEnv(gym.make(env_id(task.scenario), config=config))
         filming = self.runner.envs[task.scenario]
-        filming.start(self.runner.policy(task.policy), f"{policy_label(task.policy)} | {task.scenario} seed {task.seed}")
+        filming.start(self.runner.policy(task.policy),
+                      f"{policy_label(task.policy)} | {task.scenario} seed {task.seed}")
         record = self.runner.run(task)
         if record.failure is not None:
             filming.finish(f"failed at {record.failure}"[:120])

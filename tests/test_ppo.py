@@ -395,7 +395,7 @@ def test_unknown_key_and_help(tiny_checkpoint, tmp_path, capsys):
 
 
 def run_on_a_local_two_cpu_ray(tiny_checkpoint, run_dir) -> None:
-    """The TINY run with two remote collectors on a local Ray instance, shut down after it."""
+    """The TWO_WORKERS run with its two workers as remote collectors on a local Ray instance, shut down after it."""
     import ray
 
     ray_run = ["collector.backend=ray", "collector.ray.num_cpus=2", "collector.ray.memory_gb=0.5"]
