@@ -506,8 +506,10 @@ def pdm_score(
     route: Route,
     reference_progress: float | None = None,
     config: PDMConfig = DEFAULT_CONFIG,
+    comfort_states: np.ndarray | None = None,
 ) -> PDMResult:
-    """All sub-scores and PDMS (``combine``)."""
+    """All sub-scores and PDMS (``combine``).  ``comfort_states`` (P, N, 4): the states C is judged on instead of
+    ``ego`` (a closed-loop segment's recent history: its own few states are too short for the derivatives)."""
     ego = _validated_ego(ego)
     _check_agents(agents, ego.shape[1])
     geometry = _ego_geometry(ego, road_map, config)
@@ -516,7 +518,7 @@ def pdm_score(
     multiplier = collisions.nc * dac
     ep, progress = ego_progress(ego, route, reference_progress, multiplier, config)
     ttc = _time_to_collision(geometry, agents, road_map, config)
-    c = comfort(ego, config)
+    c = comfort(ego if comfort_states is None else comfort_states, config)
     return PDMResult(
         nc=collisions.nc,
         dac=dac,

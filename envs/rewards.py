@@ -72,9 +72,8 @@ def segment_scores(segment: np.ndarray, agents: pdms.AgentTracks, comfort_window
     """
     duration = (segment.shape[1] - 1) * config.dt
     segment_config = dataclasses.replace(config, progress_threshold=config.progress_threshold * duration / 4.0)
-    result = pdms.pdm_score(segment, agents, road_map, route, reference, segment_config)
-    comfort = float(pdms.comfort(comfort_window, config)[0])
-    nc, dac, ep, ttc = (float(x[0]) for x in (result.nc, result.dac, result.ep, result.ttc))
+    result = pdms.pdm_score(segment, agents, road_map, route, reference, segment_config, comfort_states=comfort_window)
+    nc, dac, ep, ttc, comfort = (float(x[0]) for x in (result.nc, result.dac, result.ep, result.ttc, result.comfort))
     at_fault = bool(result.collisions.at_fault[0])
     return SegmentScores(
         nc=nc, dac=dac, ep=ep, ttc=ttc, comfort=comfort, pdms=pdms.combine(nc, dac, ep, ttc, comfort, config),

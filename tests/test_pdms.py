@@ -313,6 +313,19 @@ def test_failing_only_comfort_scores_ten_twelfths(road):
     assert result.score[0] == pytest.approx(10.0 / 12.0)
 
 
+def test_comfort_states_judge_comfort_in_place_of_the_scored_states(road):
+    road_map, route = road
+    cruising = drive(50.0, 0.0, 20.0, states=6)[None]  # a 0.5 s segment, comfortable on its own
+    braking_history = drive(20.0, 0.0, 30.0, accel=-6.0)[None]  # the window it ends: braking harder than 4.05 m/s^2
+    alone = pdm_score(cruising, AgentTracks.empty(6), road_map, route)
+    judged = pdm_score(cruising, AgentTracks.empty(6), road_map, route, comfort_states=braking_history)
+    assert (alone.comfort[0], judged.comfort[0]) == (1.0, 0.0)
+    for name in ("nc", "dac", "ep", "ttc", "progress"):
+        np.testing.assert_array_equal(getattr(judged, name), getattr(alone, name), err_msg=name)
+    assert judged.score[0] == combine(alone.nc[0], alone.dac[0], alone.ep[0], alone.ttc[0], 0.0)
+    assert judged.score[0] < alone.score[0]
+
+
 def test_one_weighting_serves_the_scorer_and_the_step_score_bit_for_bit(road):
     """``combine`` is pdm_score's PDMS and the env's step PDMS; the env computed it as NC x DAC x (weighted sum)
     / 12 in that order, pdm_score as (NC x DAC) x (weighted sum / 12): the bits must not depend on the order."""

@@ -1,0 +1,111 @@
+"""The road the traffic drives on: highway-env's ``Road`` with its neighbour search memoized within one ``act()``.
+
+In ``Road.act()`` every IDM / MOBIL vehicle asks ``neighbour_vehicles`` for its leader and follower on its lane,
+its target lane and each side lane, and each ask projects every other vehicle onto that lane.  No vehicle moves
+during ``act()``, so with ~20 vehicles asking about a handful of lanes most projections are repeats: they were
+half of ``Road.act()`` and 30 % of an env step (py-spy, benchmarks/collection_fps.py's rollout).
+``MemoRoad`` projects each (lane, vehicle) pair once per ``act()``; the search over the projections is
+highway-env 1.12.1's own, line for line, so the traffic drives exactly as on the road it replaces
+(tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
+``with_neighbour_memo`` gives a scenario's road (``Road``, or the intersection's ``RegulatedRoad``) the memo.
+"""
+
+from __future__ import annotations
+
+from highway_env.road.lane import AbstractLane
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.road.road import LaneIndex, Road
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
+
+ON_LANE_MARGIN = 1.0  # [m] highway-env's neighbour search counts a vehicle on a lane up to this far outside it
+
+
+class MemoRoad(Road):
+    """highway-env's Road whose ``neighbour_vehicles`` reuses each (lane, vehicle) projection within one ``act()``."""
+
+    _projections: dict[tuple[int, int], tuple[float, bool]] | None = None
+
+    def act(self) -> None:
+        self._projections = {}
+        try:
+            super().act()
+        finally:
+            self._projections = None
+
+    def _projection(self, lane: AbstractLane, thing) -> tuple[float, bool]:
+        """The longitudinal coordinate of ``thing`` on ``lane`` and whether it is on the lane (within the margin)."""
+        key = (id(lane), id(thing))
+        if self._projections is not None and key in self._projections:
+            return self._projections[key]
+        s, lateral = lane.local_coordinates(thing.position)
+        projection = (s, lane.on_lane(thing.position, s, lateral, margin=ON_LANE_MARGIN))
+        if self._projections is not None:
+            self._projections[key] = projection
+        return projection
+
+    def neighbour_vehicles(self, vehicle: Vehicle, lane_index: LaneIndex = None
+                           ) -> tuple[Vehicle | None, Vehicle | None]:
+        """``Road.neighbour_vehicles``: the preceding and following vehicle of ``vehicle`` on ``lane_index`` (its
+        own lane by default), the connected lanes searched too when ``neighbour_vehicles_connected_lanes``."""
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        s = self._projection(lane, vehicle)[0]
+        s_front = s_rear = None
+        v_front = v_rear = None
+        lanes_offsets: list[tuple[AbstractLane, float]] = [(lane, 0)]
+        if self.neighbour_vehicles_connected_lanes:
+            _from, _to, _id = lane_index
+            for next_lanes in self.network.graph.get(_to, {}).values():
+                if _id < len(next_lanes):
+                    lanes_offsets.append((next_lanes[_id], lane.length))
+                elif next_lanes:
+                    lanes_offsets.append((next_lanes[0], lane.length))
+            for to_dict in self.network.graph.values():
+                if _from in to_dict:
+                    prev_lanes = to_dict[_from]
+                    if _id < len(prev_lanes):
+                        prev_lane = prev_lanes[_id]
+                    elif prev_lanes:
+                        prev_lane = prev_lanes[0]
+                    else:
+                        continue
+                    lanes_offsets.append((prev_lane, -prev_lane.length))
+        for v in self.vehicles + self.objects:
+            if v is vehicle or isinstance(v, Landmark):
+                continue
+            for search_lane, offset in lanes_offsets:
+                s_v, on_lane = self._projection(search_lane, v)
+                if not on_lane:
+                    continue
+                s_v += offset
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front = s_v
+                    v_front = v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear = s_v
+                    v_rear = v
+                break  # matched on this lane, no need to check others
+        return v_front, v_rear
+
+
+class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
+    """The intersection's RegulatedRoad (its yielding rules) with MemoRoad's neighbour search."""
+
+
+MEMO_ROADS: dict[type[Road], type[Road]] = {Road: MemoRoad, RegulatedRoad: MemoRegulatedRoad}
+
+
+def with_neighbour_memo(road: Road) -> Road:
+    """The same road (all its state: network, vehicles, objects, random state, a RegulatedRoad's step count) with
+    the memo, and what it holds pointing at it; a road of another class (a scenario's own) is returned as it is."""
+    memo_class = MEMO_ROADS.get(type(road))
+    if memo_class is None:
+        return road
+    memo = memo_class.__new__(memo_class)
+    memo.__dict__.update(vars(road))
+    for thing in memo.vehicles + memo.objects:
+        thing.road = memo
+    return memo
