@@ -7,11 +7,15 @@ half of ``Road.act()`` and 30 % of an env step (py-spy, benchmarks/collection_fp
 ``MemoRoad`` projects each (lane, vehicle) pair once per ``act()``; the search over the projections is
 highway-env 1.12.1's own, line for line, so the traffic drives exactly as on the road it replaces
 (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
-``with_neighbour_memo`` gives a scenario's road (``Road``, or the intersection's ``RegulatedRoad``) the memo.
+The intersection's ``RegulatedRoad`` checks every pair of vehicles for a conflict once per step, predicting both
+paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  ``with_neighbour_memo`` gives a
+scenario's road (``Road``, or the intersection's ``RegulatedRoad``) the memo.
 """
 
 from __future__ import annotations
 
+import numpy as np
+from highway_env import utils
 from highway_env.road.lane import AbstractLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import LaneIndex, Road
@@ -92,7 +96,45 @@ class MemoRoad(Road):
 
 
 class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
-    """The intersection's RegulatedRoad (its yielding rules) with MemoRoad's neighbour search."""
+    """The intersection's RegulatedRoad with MemoRoad's neighbour search, and its yielding rules predicting each
+    vehicle's path once per enforcement: ``RegulatedRoad.is_conflict_possible`` predicts both vehicles of every
+    pair, and predicting the ego deep-copies it (highway-env's ``Vehicle.predict_trajectory_constant_speed``),
+    which made the pair checks 60 % of an intersection step (py-spy).  The rules change who yields and their
+    target speeds, which no prediction reads."""
+
+    _predictions: dict[tuple[int, int, float], tuple] | None = None
+
+    def enforce_road_rules(self) -> None:
+        self._predictions = {}
+        try:
+            super().enforce_road_rules()
+        finally:
+            self._predictions = None
+
+    def _predicted(self, vehicle: Vehicle, horizon: int, step: float) -> tuple:
+        key = (id(vehicle), horizon, step)
+        if self._predictions is not None and key in self._predictions:
+            return self._predictions[key]
+        prediction = vehicle.predict_trajectory_constant_speed(np.arange(step, horizon, step))
+        if self._predictions is not None:
+            self._predictions[key] = prediction
+        return prediction
+
+    def is_conflict_possible(self, v1: Vehicle, v2: Vehicle, horizon: int = 3, step: float = 0.25) -> bool:
+        """``RegulatedRoad.is_conflict_possible`` (highway-env 1.12.1, line for line) on the memoized predictions:
+        whether the two vehicles' constant-speed paths overlap within ``horizon`` seconds."""
+        positions_1, headings_1 = self._predicted(v1, horizon, step)
+        positions_2, headings_2 = self._predicted(v2, horizon, step)
+        for position_1, heading_1, position_2, heading_2 in zip(positions_1, headings_1, positions_2, headings_2,
+                                                                strict=False):
+            if np.linalg.norm(position_2 - position_1) > v1.LENGTH:  # the library's fast spherical pre-check
+                continue
+            if utils.rotated_rectangles_intersect(
+                (position_1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, heading_1),
+                (position_2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, heading_2),
+            ):
+                return True
+        return False
 
 
 MEMO_ROADS: dict[type[Road], type[Road]] = {Road: MemoRoad, RegulatedRoad: MemoRegulatedRoad}

@@ -1,5 +1,5 @@
-"""envs.traffic: the memoized neighbour search gives highway-env's own answers, so the traffic drives exactly as on
-the road it replaces, in every scenario."""
+"""envs.traffic: the memoized neighbour search and yielding rules give highway-env's own answers, so the traffic
+drives exactly as on the road it replaces, in every scenario."""
 
 from __future__ import annotations
 
@@ -85,3 +85,20 @@ def test_neighbours_inside_and_outside_act_are_highway_envs_for_every_vehicle_an
     found = sum(front is not None or rear is not None for front, rear in expected)
     assert found > len(asks) // 4  # the scene has neighbours to find
     assert outside == expected and inside == expected and again == expected
+
+
+def test_conflicts_within_an_enforcement_are_highway_envs_for_every_pair():
+    env = make_env("intersection")
+    observation, _ = env.reset(seed=0)
+    for _ in range(6):  # after step 6 of seed 0, 3 of the 45 pairs conflict
+        observation = env.step(make_policy("constant-velocity").act(observation, env))[0]
+    road = env.road
+    pairs = [(a, b) for i, a in enumerate(road.vehicles) for b in road.vehicles[i + 1:]]
+    expected = [bool(RegulatedRoad.is_conflict_possible(a, b)) for a, b in pairs]
+    outside = [road.is_conflict_possible(a, b) for a, b in pairs]
+    road._predictions = {}  # as inside enforce_road_rules(): each vehicle predicted once
+    inside = [road.is_conflict_possible(a, b) for a, b in pairs]
+    assert len(road._predictions) == len(road.vehicles)
+    road._predictions = None
+    assert 0 < sum(expected) < len(pairs)  # the scene has conflicts and pairs without one
+    assert outside == expected and inside == expected
