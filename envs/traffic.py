@@ -28,6 +28,7 @@ ON_LANE_MARGIN = 1.0  # [m] highway-env's neighbour search counts a vehicle on a
 class MemoRoad(Road):
     """highway-env's Road whose ``neighbour_vehicles`` reuses each (lane, vehicle) projection within one ``act()``."""
 
+    MEMOS: tuple[str, ...] = ("_projections",)  # its memo attributes: None outside the calls that fill them
     _projections: dict[tuple[int, int], tuple[float, bool]] | None = None
 
     def act(self) -> None:
@@ -102,6 +103,7 @@ class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
     which made the pair checks 60 % of an intersection step (py-spy).  The rules change who yields and their
     target speeds, which no prediction reads."""
 
+    MEMOS = (*MemoRoad.MEMOS, "_predictions")
     _predictions: dict[tuple[int, int, float], tuple] | None = None
 
     def enforce_road_rules(self) -> None:
@@ -148,6 +150,7 @@ def with_neighbour_memo(road: Road) -> Road:
         return road
     memo = memo_class.__new__(memo_class)
     memo.__dict__.update(vars(road))
+    memo.__dict__.update(dict.fromkeys(memo_class.MEMOS))  # its attributes stay the same set from here on
     for thing in memo.vehicles + memo.objects:
         thing.road = memo
     return memo

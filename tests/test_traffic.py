@@ -48,13 +48,19 @@ def test_traffic_on_the_memo_road_drives_exactly_as_on_highway_envs_road(scenari
 
 @pytest.mark.parametrize("scenario, road_class", [("highway", Road), ("intersection", RegulatedRoad)])
 def test_a_scenario_road_gets_the_memo_and_keeps_its_class_and_state(scenario, road_class):
-    env = make_env(scenario)
-    env.reset(seed=0)
+    env, policy = make_env(scenario), make_policy("idm")
+    observation, _ = env.reset(seed=0)
+    policy.reset(env)
     road = env.road
     assert isinstance(road, traffic.MemoRoad) and isinstance(road, road_class)
     assert type(road) is traffic.MEMO_ROADS[road_class]
     assert all(thing.road is road for thing in road.vehicles + road.objects)
     assert len(road.vehicles) > 5
+    attributes = set(vars(road))
+    for _ in range(2):
+        observation = env.step(policy.act(observation, env))[0]
+    # the memos are emptied after each act() and check: nothing of one step is read in the next
+    assert set(vars(road)) == attributes and all(getattr(road, name) is None for name in type(road).MEMOS)
 
 
 def test_a_road_of_another_class_is_left_as_it_is():
