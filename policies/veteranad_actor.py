@@ -330,9 +330,11 @@ class StoredScenePlanning(nn.Module):
 
 
 @torch.no_grad()
-def add_scenes(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 64) -> None:
+def add_scenes(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 32) -> None:
     """Write each frame's perceived Scene (``SCENE_KEY``: the tensors of ``Scene.stored``) into a collected batch,
-    for the ``stored_scene_actor``; VeteranAD's perception runs once per frame, ``chunk`` frames at a time."""
+    for the ``stored_scene_actor``; VeteranAD's perception runs once per frame, ``chunk`` frames at a time (on 256
+    frames, two threads: 1.5 s in chunks of 8-32, 2.5 s in chunks of 64, whose activations outgrow the caches;
+    the same scenes to the bit)."""
     model = actor_params(actor).model
     keys = observation_keys(model)
     flat = batch.reshape(-1)

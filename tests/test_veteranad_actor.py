@@ -42,6 +42,7 @@ from policies.veteranad_actor import (
     run_planner,
     stored_scene_actor,
 )
+from rl_veteranad.model.perception import SCENE_STORED
 
 
 # ------------------------------------------------------------------ helpers
@@ -259,6 +260,10 @@ def test_the_policy_on_stored_scenes_is_the_policy_on_the_cameras(ppo_setup):
     stored = batch.clone()
     add_scenes(stored, actor, chunk=3)  # chunks of 3 over the 8 frames: the last one is short
     assert stored[SCENE_KEY, "F_BEV"].shape[:1] == batch.shape
+    at_once = batch.clone()
+    add_scenes(at_once, actor, chunk=batch.numel())
+    for name in SCENE_STORED:  # the chunk size is a matter of speed alone
+        assert torch.equal(stored[SCENE_KEY, name], at_once[SCENE_KEY, name]), name
     learner = stored_scene_actor(actor)
     assert actor_params(learner) is actor_params(actor)  # the same parameters
     assert "images" not in learner.in_keys and ("scene", "F_BEV") in learner.in_keys
