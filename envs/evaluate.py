@@ -115,6 +115,9 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
     parser.add_argument("--video", type=int, default=0, metavar="N",
                         help="also film the first N episodes of each policy and scenario (N <= --episodes) as "
                              "GIFs in <run>/videos/, after the benchmark, with its --workers (envs.video)")
+    parser.add_argument("--film", action="append", metavar="POLICY",
+                        help="with --video: film only this policy, named as the table names it (a built-in name "
+                             "or a checkpoint's path); repeatable (default: every policy)")
     parser.add_argument("--plots", action="store_true",
                         help="also draw the comparison and sub-score bar charts into <run>/plots/ (envs.plots)")
     parser.add_argument("--mode", choices=("closed-loop", "open-loop"), default=defaults.mode,
@@ -221,6 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     if len(set(args.policies)) != len(args.policies):
         parser.error(f"a policy is given twice: {[policy_label(p) for p in args.policies]}")
     labels = {spec: policy_label(spec) for spec in args.policies}
+    if args.film and not args.video:
+        parser.error("--film chooses which policies --video films; give --video N too")
+    if args.film and set(args.film) - set(labels.values()):
+        parser.error(f"--film {sorted(set(args.film) - set(labels.values()))[0]} is not an evaluated policy; "
+                     f"name one of {list(labels.values())}")
     name = args.name or run_name(list(labels.values()))
     command = [sys.executable, "-m", "envs.evaluate", *(sys.argv[1:] if argv is None else argv)]
     if args.mode == "open-loop":
@@ -273,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.plots:
         print("wrote " + ", ".join(str(path) for path in write_plots(summary, run_dir)))
     if args.video:
-        videos = write_videos(episode_tasks(args.policies, env_configs, args.video, args.split), env_overrides,
+        filmed = [spec for spec in args.policies if not args.film or labels[spec] in args.film]
+        videos = write_videos(episode_tasks(filmed, env_configs, args.video, args.split), env_overrides,
                               env_configs, run_dir / "videos", args.workers)
         print(f"wrote {len(videos)} videos to {run_dir / 'videos'}")
     return 0

@@ -7,8 +7,8 @@
 The demo (runs/demo/report.md) starts from what the repository ships (README "Shipped checkpoints"):
 
 1. ``python -m envs.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <imitation + PPO>
-   --episodes 5 --video 1 --plots``: the expert, the imitation model and its PPO fine-tuning on the same test
-   seeds, each first seed filmed;
+   --episodes 5 --video 1 --film <imitation> --film <imitation + PPO> --plots``: the expert, the imitation model
+   and its PPO fine-tuning on the same test seeds, each checkpoint's first seed filmed;
 2. ``python -m rl_veteranad.ppo --init <imitation> iterations=12 ...`` (``Demo.ppo``, the short-run recipe): a
    fine-tuning run of its own from the shipped imitation model, validated on val seeds before its first update
    and every 4 iterations;
@@ -222,7 +222,7 @@ def shipped_demo(demo: Demo) -> Path:
         "evaluate the shipped checkpoints": evaluation_stage(
             "evaluate the shipped checkpoints", root / "shipped",
             ["--policy", EXPERT, "--checkpoint", str(IMITATION), "--checkpoint", str(FINE_TUNED), *demo.evaluate,
-             "--video", "1", "--plots"]),
+             "--video", "1", "--film", str(IMITATION), "--film", str(FINE_TUNED), "--plots"]),
         "fine-tune the imitation model": training_stage("fine-tune the imitation model", "rl_veteranad.ppo",
                                                         root / "ppo", ["--init", str(IMITATION), *demo.ppo]),
         "evaluate the demo's PPO": evaluation_stage("evaluate the demo's PPO", root / "fine_tuned",

@@ -71,6 +71,8 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     shipped, ppo, own = (command for _, command in calls)
     checkpoints = [shipped[i + 1] for i, arg in enumerate(shipped) if arg == "--checkpoint"]
     assert checkpoints == [str(demo.IMITATION), str(demo.FINE_TUNED)] and "--video" in shipped
+    # the report shows the two checkpoints' films side by side: the expert is not filmed
+    assert [shipped[i + 1] for i, arg in enumerate(shipped) if arg == "--film"] == checkpoints
     assert ppo[:4] == ["-m", "rl_veteranad.ppo", "--init", str(demo.IMITATION)] and "iterations=12" in ppo
     assert ppo[-1] == f"run_dir={root / 'ppo'}"
     assert own[own.index("--checkpoint") + 1] == str(root / "ppo" / "best.pt")

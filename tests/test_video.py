@@ -323,3 +323,19 @@ def test_video_count_outside_the_benchmarked_episodes_is_one_clear_error(video, 
     assert f"--video {video}: films some of the benchmarked episodes, so it must lie in [0, --episodes=1]" in \
         capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_film_names_the_policies_video_films_and_a_wrong_one_is_one_clear_error(tmp_path, capsys):
+    common = ["--policy", "constant-velocity", "--policy", "idm", "--scenarios", "merge", "--episodes", "1",
+              "--workers", "1", "--out", str(tmp_path), "duration=2"]
+    main(common + ["--name", "one", "--video", "1", "--film", "idm"])
+    assert [p.name for p in (tmp_path / "one" / "videos").iterdir()] == ["idm_merge_2000000.gif"]
+    metrics = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    assert sorted(metrics["aggregates"]) == ["constant-velocity", "idm"]  # both benchmarked, one filmed
+    for extra, message in ((["--video", "1", "--film", "pdm-closed"],
+                            "--film pdm-closed is not an evaluated policy; name one of ['constant-velocity', 'idm']"),
+                           (["--film", "idm"], "--film chooses which policies --video films; give --video N too")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(common + ["--name", "refused", *extra])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
