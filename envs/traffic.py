@@ -14,6 +14,10 @@ scenario's road (``Road``, or the intersection's ``RegulatedRoad``) the memo.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
+from typing import Any
+
 import numpy as np
 from highway_env import utils
 from highway_env.road.lane import AbstractLane
@@ -31,23 +35,35 @@ class MemoRoad(Road):
     MEMOS: tuple[str, ...] = ("_projections",)  # its memo attributes: None outside the calls that fill them
     _projections: dict[tuple[int, int], tuple[float, bool]] | None = None
 
-    def act(self) -> None:
-        self._projections = {}
+    @contextlib.contextmanager
+    def _memo(self, name: str) -> Iterator[None]:
+        """The memo ``name`` keeps what is computed while the block runs, and is emptied after it."""
+        setattr(self, name, {})
         try:
-            super().act()
+            yield
         finally:
-            self._projections = None
+            setattr(self, name, None)
+
+    def _memoized(self, name: str, key: tuple, compute: Callable[[], Any]) -> Any:
+        """``compute()``, taken from the memo ``name`` when it is filling and holds ``key``."""
+        memo = getattr(self, name)
+        if memo is None:
+            return compute()
+        if key not in memo:
+            memo[key] = compute()
+        return memo[key]
+
+    def act(self) -> None:
+        with self._memo("_projections"):
+            super().act()
 
     def _projection(self, lane: AbstractLane, thing) -> tuple[float, bool]:
         """The longitudinal coordinate of ``thing`` on ``lane`` and whether it is on the lane (within the margin)."""
-        key = (id(lane), id(thing))
-        if self._projections is not None and key in self._projections:
-            return self._projections[key]
-        s, lateral = lane.local_coordinates(thing.position)
-        projection = (s, lane.on_lane(thing.position, s, lateral, margin=ON_LANE_MARGIN))
-        if self._projections is not None:
-            self._projections[key] = projection
-        return projection
+        def project() -> tuple[float, bool]:
+            s, lateral = lane.local_coordinates(thing.position)
+            return s, lane.on_lane(thing.position, s, lateral, margin=ON_LANE_MARGIN)
+
+        return self._memoized("_projections", (id(lane), id(thing)), project)
 
     def neighbour_vehicles(self, vehicle: Vehicle, lane_index: LaneIndex = None
                            ) -> tuple[Vehicle | None, Vehicle | None]:
@@ -107,20 +123,12 @@ class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
     _predictions: dict[tuple[int, int, float], tuple] | None = None
 
     def enforce_road_rules(self) -> None:
-        self._predictions = {}
-        try:
+        with self._memo("_predictions"):
             super().enforce_road_rules()
-        finally:
-            self._predictions = None
 
     def _predicted(self, vehicle: Vehicle, horizon: int, step: float) -> tuple:
-        key = (id(vehicle), horizon, step)
-        if self._predictions is not None and key in self._predictions:
-            return self._predictions[key]
-        prediction = vehicle.predict_trajectory_constant_speed(np.arange(step, horizon, step))
-        if self._predictions is not None:
-            self._predictions[key] = prediction
-        return prediction
+        return self._memoized("_predictions", (id(vehicle), horizon, step),
+                              lambda: vehicle.predict_trajectory_constant_speed(np.arange(step, horizon, step)))
 
     def is_conflict_possible(self, v1: Vehicle, v2: Vehicle, horizon: int = 3, step: float = 0.25) -> bool:
         """``RegulatedRoad.is_conflict_possible`` (highway-env 1.12.1, line for line) on the memoized predictions:

@@ -59,7 +59,12 @@ def test_a_worker_that_hangs_with_no_restart_left_is_one_error_and_no_process_is
                                          r"\d tasks? did not finish. If a task can take that long, raise the worker "
                                          r"timeout"):
         list(map_in_workers(square_or_fault, range(8), 2, timeout_s=20, restarts=0))
-    assert multiprocessing.active_children() == []  # the stopped one was killed, not left behind
+    # the stopped one was killed, not left behind: a leak stays, while on a loaded machine a child can take seconds
+    # to be gone (an immediate check failed twice with the suite sharing both cores; alone it never did)
+    deadline = time.monotonic() + 30
+    while multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert multiprocessing.active_children() == []
 
 
 @pytest.mark.slow

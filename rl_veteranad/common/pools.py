@@ -183,6 +183,8 @@ def map_in_workers(fn: Callable, tasks: Iterable, workers: int, initializer: Cal
                 advice = "If a task can take that long, raise the worker timeout; else look for a deadlock"
                 for process in processes.values():
                     process.kill()
+                for process in processes.values():  # reaped before the restart or the error: none is left behind
+                    process.join(5)
         if stopped():
             return
         if attempt == restarts:
