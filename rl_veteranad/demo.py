@@ -57,8 +57,9 @@ class Demo:
     ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4", "actor.init_sigma=0.1",
                                                     "actor.temperature=0.5", "regularization.coef=0.01",
                                                     "eval.perception_episodes=0"])
-    # measured on the slower of the hosts this ran on (a PPO iteration 72 s; 47 s on the faster one)
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 17, "fine-tuned": 1})
+    # measured on the slower hosts this ran on (a PPO iteration 62-72 s; 47 s on the fastest one): the PPO stage
+    # took 13.8-16.7 min there
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 16, "fine-tuned": 1})
 
 
 @dataclass
