@@ -3,7 +3,7 @@
 In ``Road.act()`` every IDM / MOBIL vehicle asks ``neighbour_vehicles`` for its leader and follower on its lane,
 its target lane and each side lane, and each ask projects every other vehicle onto that lane.  No vehicle moves
 during ``act()``, so with ~20 vehicles asking about a handful of lanes most projections are repeats: they were
-half of ``Road.act()`` and 30 % of an env step (py-spy, benchmarks/collection_fps.py's rollout).
+half of ``Road.act()`` and 30 % of an env step (py-spy, a sampling actor's rollout of two envs).
 ``MemoRoad`` projects each (lane, vehicle) pair once per ``act()``; the search over the projections is
 highway-env 1.12.1's own, line for line, so the traffic drives exactly as on the road it replaces
 (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
