@@ -33,7 +33,7 @@ from rl_veteranad.common.config import ConfigError, check_choices, load_yaml, me
 from envs.road_map import RoadMap, Route, lanes_to
 from envs.sensors import load_rig
 from envs.tracker import PLAN_DT, PLAN_STEPS, Reference, TrackerConfig, control
-from envs.traffic import with_neighbour_memo
+from envs.traffic import with_memos
 
 EGO_STATUS_FIELDS = ("speed", "acceleration", "yaw_rate", "command_left", "command_straight", "command_right")
 ROUTE_END_TOLERANCE = 1.0  # [m]
@@ -202,7 +202,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self.pdm_config = pdms.PDMConfig(dt=self.dt)
         self.tracker_config = TrackerConfig(dt=self.dt)
         self._make_road()
-        self.road = with_neighbour_memo(self.road)
+        self.road = with_memos(self.road)
         lanes, length = self._make_vehicles()
         network = self.road.network
         self.road_map = _road_map_for(self._road_key(), network)

@@ -226,9 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     labels = {spec: policy_label(spec) for spec in args.policies}
     if args.film and not args.video:
         parser.error("--film chooses which policies --video films; give --video N too")
-    if args.film and set(args.film) - set(labels.values()):
-        parser.error(f"--film {sorted(set(args.film) - set(labels.values()))[0]} is not an evaluated policy; "
-                     f"name one of {list(labels.values())}")
+    unknown_films = sorted(set(args.film or []) - set(labels.values()))
+    if unknown_films:
+        parser.error(f"--film {unknown_films[0]} is not an evaluated policy; name one of {list(labels.values())}")
     name = args.name or run_name(list(labels.values()))
     command = [sys.executable, "-m", "envs.evaluate", *(sys.argv[1:] if argv is None else argv)]
     if args.mode == "open-loop":

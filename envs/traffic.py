@@ -8,8 +8,8 @@ half of ``Road.act()`` and 30 % of an env step (py-spy, a sampling actor's rollo
 highway-env 1.12.1's own, line for line, so the traffic drives exactly as on the road it replaces
 (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
 The intersection's ``RegulatedRoad`` checks every pair of vehicles for a conflict once per step, predicting both
-paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  ``with_neighbour_memo`` gives a
-scenario's road (``Road``, or the intersection's ``RegulatedRoad``) the memo.
+paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  ``with_memos`` gives a
+scenario's road (``Road``, or the intersection's ``RegulatedRoad``) its memos.
 """
 
 from __future__ import annotations
@@ -150,9 +150,9 @@ class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
 MEMO_ROADS: dict[type[Road], type[Road]] = {Road: MemoRoad, RegulatedRoad: MemoRegulatedRoad}
 
 
-def with_neighbour_memo(road: Road) -> Road:
+def with_memos(road: Road) -> Road:
     """The same road (all its state: network, vehicles, objects, random state, a RegulatedRoad's step count) with
-    the memo, and what it holds pointing at it; a road of another class (a scenario's own) is returned as it is."""
+    its memos, and what it holds pointing at it; a road of another class (a scenario's own) is returned as it is."""
     memo_class = MEMO_ROADS.get(type(road))
     if memo_class is None:
         return road

@@ -68,7 +68,7 @@ def test_a_road_of_another_class_is_left_as_it_is():
         pass
 
     road = OwnRoad()
-    assert traffic.with_neighbour_memo(road) is road
+    assert traffic.with_memos(road) is road
 
 
 @pytest.mark.parametrize("connected_lanes", [False, True])
