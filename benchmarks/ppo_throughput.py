@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rl_veteranad import ppo  # noqa: E402
 
-FAST_VALIDATION = ["eval.episodes=1", "eval.env={duration: 2}", "eval.perception_episodes=0"]
+FAST_VALIDATION = ["eval.episodes=1", "eval.workers=1", "eval.env={duration: 2}", "eval.perception_episodes=0"]
 
 
 def main() -> None:

@@ -39,6 +39,10 @@ collector:
   restarts: 2                 # a worker that died or hung: a new collector, with the learner's weights, collects
                               # the iteration again from its seeds; past this many in a run, the run stops
                               # (exit 75, last.pt holds the last finished iteration, --resume goes on)
+  scenes: true                # with optim.cache_perception: the collectors send each frame's perceived Scene with
+                              # the batch (the tiny model's: 640 KB a frame), so the learner perceives no frame
+                              # again (~7 s of a ~60 s iteration here); false: the learner perceives the batch
+                              # (add_scenes), for a model whose scenes would not fit memory
   ray:                        # backend=ray only
     address: null             # null: start a local Ray instance; "auto" or "ray://host:10001": join a cluster
     num_cpus: null            # CPUs of the local instance (null: all); ignored when joining a cluster
@@ -86,6 +90,8 @@ aux:                          # the imitation's perception losses (rl_veteranad/
 eval:
   every: 8                    # iterations between closed-loop evaluations (and at the last iteration)
   episodes: 3                 # val-seed episodes per scenario, deterministic actor
+  workers: 2                  # processes the val episodes run in, one thread each (1: in the learner's process,
+                              # on its threads; measured on the demo's 12 episodes: 24 s in 2, 31 s in 1)
   perception_episodes: 1      # VeteranAD's perception measured on the stored expert drives of this many val seeds
                               # per scenario (<run_dir>/val_frames, made once): val/perception/* (0: off)
   env: {}                     # extra env overrides for evaluation only

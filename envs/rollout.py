@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import gymnasium as gym
 from tqdm import tqdm
@@ -125,6 +125,15 @@ def _run_in_worker(task: EpisodeTask) -> EpisodeRecord:
     return _worker_runner.run(task)
 
 
+def _run_in_process(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Callable[[str], object]
+                    ) -> Iterator[EpisodeRecord]:
+    runner = EpisodeRunner(env_overrides, build_policy)
+    try:
+        yield from (runner.run(task) for task in tasks)
+    finally:
+        runner.close()
+
+
 def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Callable[[str], object],
                  workers: int, timeout_s: float = TIMEOUT_S, stopped: Callable[[], bool] = lambda: False
                  ) -> list[EpisodeRecord]:
@@ -133,8 +142,7 @@ def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Ca
     finished episode for that long, a worker is taken to have hung (``common.pools.map_in_workers``).  Once
     ``stopped()`` is true, the records so far are returned: the first tasks' (a Ctrl-C / SIGTERM)."""
     if workers == 1:
-        runner = EpisodeRunner(env_overrides, build_policy)
-        results = (runner.run(task) for task in tasks)
+        results = _run_in_process(tasks, env_overrides, build_policy)
     else:
         results = map_in_workers(_run_in_worker, tasks, workers, _start_worker, (env_overrides, build_policy),
                                  timeout_s=timeout_s, stopped=stopped)

@@ -277,14 +277,19 @@ def observation_keys(model: nn.Module) -> list[str]:
     return list(model.observation_shapes)
 
 
-def run_planner(model: nn.Module, *observations: torch.Tensor) -> dict[str, torch.Tensor]:
+def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool = False) -> dict[str, torch.Tensor]:
     """A planner on its observations (``observation_keys(model)`` order) with any leading batch shape (none,
-    (B,), (B, T), ...)."""
+    (B,), (B, T), ...); ``with_scene`` (VeteranAD): also the tensors of the Scene it perceived (SCENE_STORED), by
+    their names."""
     shapes = model.observation_shapes
     first = observations[0]
     lead = first.shape[:first.ndim - len(next(iter(shapes.values())))]
-    out = model({k: x.reshape((-1,) + x.shape[x.ndim - len(shape):])
-                 for (k, shape), x in zip(shapes.items(), observations)})
+    batch = {k: x.reshape((-1,) + x.shape[x.ndim - len(shape):]) for (k, shape), x in zip(shapes.items(), observations)}
+    if with_scene:
+        scene, perception = model.perceive(batch)
+        out = {**perception, **model.plan(scene, batch["ego_status"]), **scene.stored()}
+    else:
+        out = model(batch)
     return {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
 
 
@@ -327,6 +332,29 @@ class StoredScenePlanning(nn.Module):
         scene = Scene.from_stored(tensors, (cams.height, cams.width))
         out = model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1]))
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
+
+
+class SceneWritingParams(nn.Module):
+    """ActorParams that also write the Scene the perception saw (``SCENE_KEY``), for a collector whose learner
+    plans on stored scenes (``stored_scene_actor``): the learner then perceives no frame again.  The same
+    parameters; the scene is the one the sampled action was planned on."""
+
+    def __init__(self, params: ActorParams):
+        super().__init__()
+        self.params = params
+
+    def forward(self, *observations):
+        out = run_planner(self.params.model, *observations, with_scene=True)
+        return (*self.params.distribution_params(out), *(out[name].detach() for name in SCENE_STORED))
+
+
+def scene_writing_actor(actor: ProbabilisticActor) -> ProbabilisticActor:
+    """The same VeteranAD policy (the same parameters, inputs and samples) writing each frame's Scene beside its
+    action: ``SCENE_KEY``, as ``add_scenes`` would (a frame of the tiny model's scene is 640 KB)."""
+    params = actor_params(actor)
+    return probabilistic_actor(SceneWritingParams(params), observation_keys(params.model),
+                               (*params.perception_keys, *((SCENE_KEY, name) for name in SCENE_STORED)),
+                               actor.module[-1].distribution_kwargs)
 
 
 @torch.no_grad()
@@ -428,11 +456,12 @@ def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_percept
                                {"delta_max": torch.tensor(config.delta_max), "with_plan": True})
 
 
-def probabilistic_actor(params: nn.Module, in_keys: list, perception_keys: tuple[str, ...],
-                        distribution_kwargs: dict) -> ProbabilisticActor:
-    """The ProbabilisticActor over ``params`` (a module writing DIST_KEYS, the scene feature and perception_keys)
-    and the AnchoredModeRefinement of ``distribution_kwargs`` (delta_max, with_plan)."""
-    module = TensorDictModule(params, in_keys=in_keys, out_keys=[*DIST_KEYS, FEATURE_KEY, *perception_keys])
+def probabilistic_actor(params: nn.Module, in_keys: list, written: tuple, distribution_kwargs: dict
+                        ) -> ProbabilisticActor:
+    """The ProbabilisticActor over ``params`` (a module writing DIST_KEYS, the scene feature and the ``written``
+    keys: perception outputs, a scene) and the AnchoredModeRefinement of ``distribution_kwargs`` (delta_max,
+    with_plan)."""
+    module = TensorDictModule(params, in_keys=in_keys, out_keys=[*DIST_KEYS, FEATURE_KEY, *written])
     return ProbabilisticActor(
         module,
         in_keys=list(DIST_KEYS),
@@ -466,10 +495,10 @@ def critic_reads_privileged_state(critic_config: CriticConfig) -> bool:
 
 
 def actor_params(actor: ProbabilisticActor) -> ActorParams:
-    """The ActorParams module inside a make_actor or stored_scene_actor actor (refinement head, log_std, the
-    planner)."""
+    """The ActorParams module inside a make_actor, stored_scene_actor or scene_writing_actor actor (refinement
+    head, log_std, the planner)."""
     module = actor.module[0].module
-    return module.params if isinstance(module, StoredScenePlanning) else module
+    return module.params if isinstance(module, (StoredScenePlanning, SceneWritingParams)) else module
 
 
 def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None

@@ -21,9 +21,9 @@ truncated episode keeps its V(next)) gives advantages and value targets; ClipPPO
 runs minibatch epochs with gradient clipping and a linearly decaying learning rate, plus a KL (or BC) term
 toward a frozen copy of the initial actor, plus (``aux.coef`` > 0) the imitation's perception losses on the
 labels the training envs gave with each frame; the first iterations update only the critic.  Every ``eval.every``
-iterations the deterministic actor drives the val seeds of each scenario (envs.metrics: PDMS, at-fault rate,
-DS), and VeteranAD's perception is measured on stored expert drives of val seeds (BEV IoU, detection, depth),
-also once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
+iterations the deterministic actor drives the val seeds of each scenario in ``eval.workers`` processes
+(envs.metrics: PDMS, at-fault rate, DS), and VeteranAD's perception is measured on stored expert drives of val
+seeds (BEV IoU, detection, depth), also once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
 is the first candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C (or
 SIGTERM) finishes the current iteration's update, saves ``last.pt`` and exits with 130 (143); a collector worker
 that dies ends the run at the next collection with one message naming it, ``last.pt`` holding the last finished
@@ -42,7 +42,14 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from policies.veteranad_actor import actor_params, add_next_scene_features, add_scenes, critic_reads_scene_feature
+from policies.veteranad_actor import (
+    SCENE_KEY,
+    actor_params,
+    add_next_scene_features,
+    add_scenes,
+    critic_reads_scene_feature,
+    scene_writing_actor,
+)
 from rl_veteranad.cli import (
     NON_FINITE,
     NonFiniteSteps,
@@ -173,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val"]
         print(f"resuming {run.last}: iteration {iteration}, {frames} frames")
     collecting = collection_actor(actor, device)
-    collection = Collection(cfg, collecting)
+    # with stored scenes, the collectors' own perception of each frame is the one the learner reads
+    scenes_collected = learner is not actor and cfg.collector.scenes
+    collection = Collection(cfg, scene_writing_actor(collecting) if scenes_collected else collecting)
 
     run.start(cfg, "rl_veteranad.ppo", argv, init=reference["init"])
     history_path = run.path / "history.json"
@@ -240,14 +249,15 @@ def main(argv: list[str] | None = None) -> int:
                         add_next_scene_features(batch, actor)
                     gae(batch)
                     if not critic_only:
-                        if learner is not actor:
+                        if learner is not actor and not scenes_collected:
                             add_scenes(batch, actor)  # the frozen perception, once per frame
                         add_frozen_targets(cfg.regularization.kind, frozen, batch)
                 stats = batch_statistics(batch)
 
                 # the update: epochs x minibatches of the clipped objective + value loss + entropy + regularization
                 t1 = time.perf_counter()
-                flat = batch.reshape(-1)
+                # the critic warm-up reads no scene: its minibatches leave the collected ones out (640 KB a frame)
+                flat = batch.reshape(-1).exclude(SCENE_KEY) if critic_only else batch.reshape(-1)
                 size = min(cfg.optim.minibatch_size, flat.numel())
                 regularize = cfg.regularization.kind != "none" and cfg.regularization.coef > 0
                 sums: dict[str, float] = {}
@@ -255,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(epochs_at(cfg, iteration)):
                     order = torch.randperm(flat.numel())
                     for start in range(0, flat.numel() - size + 1, size):
-                        minibatch = flat[order[start:start + size]].clone()
+                        minibatch = flat[order[start:start + size]]  # indexing by a tensor copies
                         reg, aux_values = torch.zeros(()), {}
                         if critic_only:  # critic warm-up: the value loss alone, without running the actor
                             total = loss_module.loss_critic(minibatch)[0].mean()

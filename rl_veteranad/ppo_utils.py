@@ -26,7 +26,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from envs.metrics import STEP_SCORES, aggregate, mean_step_score
-from envs.rollout import EpisodeRunner, EpisodeTask
+from envs.rollout import EpisodeTask, run_episodes
 from envs.scenarios import resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
@@ -409,8 +409,9 @@ def collection_actor(actor, device: torch.device):
 def sync_collection_actor(collection, actor, collector) -> None:
     """After an update: the learner's weights into the collection actor (when it is a copy), then the collector's
     own sync to its workers."""
-    if collection is not actor:
-        collection.load_state_dict(actor.state_dict())
+    copy, trained = actor_params(collection), actor_params(actor)  # a scene_writing_actor wraps the same params
+    if copy is not trained:
+        copy.load_state_dict(trained.state_dict())
     collector.update_policy_weights_()
 
 
@@ -542,16 +543,18 @@ def evaluate_perception(model: nn.Module, frames) -> dict[str, float]:
     return {k: band[k] for k in VAL_PERCEPTION_KEYS if k in band}
 
 
+def _val_policy(actor, spec: str) -> ActorPolicy:
+    return ActorPolicy(actor)
+
+
 def evaluate_closed_loop(cfg: PPOConfig, actor) -> dict:
-    """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds."""
+    """Per-scenario and overall closed-loop metrics (envs.metrics) of the deterministic actor on val seeds, the
+    episodes in ``eval.workers`` processes (each is sent the actor: its weights as they are now)."""
     overrides = eval_env_overrides(cfg)
-    policy = ActorPolicy(actor)
-    runner = EpisodeRunner(overrides, lambda spec: policy)
-    configs = {scenario: runner.env(scenario).unwrapped.config for scenario in cfg.scenarios}  # the seed splits
-    records = [runner.run(EpisodeTask("ppo", scenario, seed))
-               for scenario, config in configs.items()
-               for seed in scenario_seeds(config, "val", cfg.eval.episodes)]
-    runner.close()
+    configs = resolve_env_configs(cfg.scenarios, overrides)  # the seed splits
+    tasks = [EpisodeTask("ppo", scenario, seed) for scenario, config in configs.items()
+             for seed in scenario_seeds(config, "val", cfg.eval.episodes)]
+    records = run_episodes(tasks, overrides, functools.partial(_val_policy, actor), cfg.eval.workers)
     out = {scenario: aggregate([r for r in records if r.scenario == scenario]) for scenario in configs}
     out["overall"] = aggregate(records)
     out["overall"]["pdms"] = mean_step_score(records, "pdms")

@@ -152,6 +152,7 @@ class CollectorConfig:
     ray: RayConfig
     timeout_s: float = TIMEOUT_S  # [s] a batch not gathered within this: a worker stopped answering
     restarts: int = 2              # new collectors after a worker died or hung, in a run; past them the run stops
+    scenes: bool = True            # with optim.cache_perception: each frame's perceived scene comes with the batch
 
     def __post_init__(self):
         _at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch,
@@ -216,12 +217,13 @@ class AuxConfig:
 class PPOEvalConfig:
     every: int                     # iterations between val evaluations (and at the last)
     episodes: int                  # val episodes per scenario
+    workers: int                   # processes the val episodes run in (1: in this process)
     perception_episodes: int       # stored expert drives per scenario (val seeds) the perception is measured on
     env: dict                      # env overrides for evaluation only
     best_by: Literal["at_fault_then_pdms", "pdms"]  # the val order best.pt keeps (ppo_utils.val_rank)
 
     def __post_init__(self):
-        _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes})
+        _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes, "eval.workers": self.workers})
         _at_least(0, **{"eval.perception_episodes": self.perception_episodes})
 
 

@@ -99,7 +99,7 @@ def test_config_refusals():
 # ------------------------------------------------------------------ PPO, evaluation, checkpoints
 TINY = ["--init", "scratch", "model=agents_mlp", "regularization.kind=none", "iterations=2",
         "collector.frames_per_batch=16", "collector.workers=1", "optim.minibatch_size=8", "optim.epochs=1",
-        "optim.critic_warmup_iterations=0", "scenarios=[merge]", "eval.every=2", "eval.episodes=1",
+        "optim.critic_warmup_iterations=0", "scenarios=[merge]", "eval.every=2", "eval.episodes=1", "eval.workers=1",
         "env={duration: 3}", "env.cameras=null", "threads=1"]
 
 

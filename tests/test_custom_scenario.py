@@ -62,7 +62,7 @@ def test_a_scenario_of_your_own_goes_through_pretrain_ppo_and_evaluate(tmp_path,
     assert set(manifest["env_configs"]) == {"bend"}
     assert ppo.main(["--init", str(tmp_path / "pretrain" / "best.pt"), f"run_dir={tmp_path / 'ppo'}",
                      "scenarios=[bend]", "iterations=1", "collector.workers=2", "collector.frames_per_batch=16",
-                     "optim.minibatch_size=8", "optim.critic_warmup_iterations=0", "eval.episodes=1",
+                     "optim.minibatch_size=8", "optim.critic_warmup_iterations=0", "eval.episodes=1", "eval.workers=1",
                      "eval.perception_episodes=0", "env={duration: 5}", "threads=1"]) == 0
     evaluate.main(["--checkpoint", str(tmp_path / "ppo" / "best.pt"), "--policy", "pdm-closed", "--scenarios",
                    "bend", "--episodes", "2", "--workers", "2", "--out", str(tmp_path), "--name", "bend",

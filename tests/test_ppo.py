@@ -3,6 +3,7 @@ runs/pretrain/best.pt): train, interrupt, resume, refuse mismatched checkpoints 
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import importlib.util
 import json
@@ -16,13 +17,14 @@ import pytest
 import torch
 from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 
-from policies.veteranad_actor import actor_params
+from policies.veteranad_actor import actor_params, scene_writing_actor
 from rl_veteranad import ppo, ppo_utils
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import load_config
 from rl_veteranad.ppo_utils import (
     VAL_PERCEPTION_KEYS,
     collection_actor,
+    evaluate_closed_loop,
     make_collector,
     make_policy_from_init,
     sync_collection_actor,
@@ -36,7 +38,7 @@ from rl_veteranad.run_configs import PPOConfig
 # themselves (TWO_WORKERS: one scenario each, the configs/ppo.yaml default) start them
 TINY = ["iterations=2", "collector.frames_per_batch=16", "collector.workers=1", "optim.minibatch_size=8",
         "optim.epochs=2", "optim.critic_warmup_iterations=1", "optim.critic_warmup_epochs=3",
-        "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1", "env={duration: 3}",
+        "scenarios=[merge,highway]", "eval.every=1", "eval.episodes=1", "eval.workers=1", "env={duration: 3}",
         "eval.env={duration: 5}", "threads=1", "regularization.kind=kl", "regularization.coef=0.1"]
 TWO_WORKERS = [*TINY, "collector.workers=2"]
 
@@ -469,6 +471,29 @@ def check_weight_sync(tiny_checkpoint, *backend):
         collector.shutdown()
 
 
+def without_latency(val: dict) -> dict:
+    return {scenario: {k: v for k, v in metrics.items() if k != "planning_latency_ms"}
+            for scenario, metrics in val.items()}
+
+
+def test_val_episodes_in_worker_processes_score_as_in_this_process_with_the_weights_of_now(tiny_checkpoint):
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=TINY)  # threads=1, as each worker has
+    in_workers = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, workers=2))
+    _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        here = without_latency(evaluate_closed_loop(cfg, actor))
+        assert without_latency(evaluate_closed_loop(in_workers, actor)) == here
+        assert [here[s]["episodes"] for s in ("merge", "highway", "overall")] == [1, 1, 2]
+        with torch.no_grad():  # what an update does to the refinement: the workers must drive the new plans
+            actor_params(actor).refinement.out.bias.add_(0.5)
+        moved = without_latency(evaluate_closed_loop(in_workers, actor))
+        assert moved["overall"]["pdms"] != here["overall"]["pdms"]
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal of a CUDA device that is not there")
 def test_device_auto_is_cpu_here_and_cuda_without_one_is_refused(tiny_checkpoint, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -501,6 +526,10 @@ def test_a_learner_off_the_cpu_collects_with_a_cpu_copy_synced_after_each_update
     sync_collection_actor(copy, actor, collector)
     assert collector.synced == 1
     assert all(torch.equal(a, b) for a, b in zip(copy.state_dict().values(), actor.state_dict().values()))
+    with torch.no_grad():  # the collectors of a learner on stored scenes run the copy writing its scenes
+        actor_params(actor).log_std.sub_(0.5)
+    sync_collection_actor(scene_writing_actor(copy), actor, collector)
+    assert collector.synced == 2 and torch.equal(actor_params(copy).log_std, actor_params(actor).log_std)
 
 
 def test_the_worker_processes_leave_the_learner_its_threads(tiny_checkpoint):

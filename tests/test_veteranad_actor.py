@@ -40,6 +40,7 @@ from policies.veteranad_actor import (
     add_scenes,
     make_critic,
     run_planner,
+    scene_writing_actor,
     stored_scene_actor,
 )
 from rl_veteranad.model.perception import SCENE_STORED
@@ -279,6 +280,28 @@ def test_the_policy_on_stored_scenes_is_the_policy_on_the_cameras(ppo_setup):
     learner.get_dist(without_cameras.clone()).log_prob(batch[PACKED_KEY]).sum().backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.planning.parameters())
     assert all(p.grad is None for p in model.image_encoder.parameters())
+
+
+def test_the_scenes_a_collector_writes_are_the_ones_the_learner_would_perceive(ppo_setup):
+    _, actor, _, _ = ppo_setup
+    writing = scene_writing_actor(actor)
+    assert actor_params(writing) is actor_params(actor)  # the same parameters: the weight sync reaches it
+    env = make_torchrl_env("merge", {"plan": {"invalid": "clip"}, "privileged_state": True})
+    env.set_seed(0)
+    collector = Collector(env, writing, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.RANDOM,
+                          auto_register_policy_transforms=False)
+    collected = next(iter(collector))
+    collector.shutdown()
+    env.close()
+    assert collected[SCENE_KEY, "F_BEV"].shape[:1] == (8,) and ("next", SCENE_KEY) not in collected.keys(True)
+    perceived = collected.exclude(SCENE_KEY)
+    add_scenes(perceived, actor)
+    for name in SCENE_STORED:  # one frame at a time in the collector, in chunks in add_scenes
+        torch.testing.assert_close(collected[SCENE_KEY, name], perceived[SCENE_KEY, name], atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        on_scenes = stored_scene_actor(actor).get_dist(collected.exclude("images").clone())
+    torch.testing.assert_close(on_scenes.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-5,
+                               rtol=1e-5)
 
 
 def test_config_file_and_refusals():
