@@ -138,7 +138,7 @@ def run_episodes(tasks: list[EpisodeTask], env_overrides: dict, build_policy: Ca
                  workers: int, timeout_s: float = TIMEOUT_S, stopped: Callable[[], bool] = lambda: False
                  ) -> list[EpisodeRecord]:
     """One record per task, in task order; ``workers == 1`` runs in this process.  ``build_policy`` must be a
-    module-level function when ``workers > 1`` (it is sent to the spawned workers).  ``timeout_s``: without a
+    module-level function when ``workers > 1`` (it is sent to the worker processes).  ``timeout_s``: without a
     finished episode for that long, a worker is taken to have hung (``common.pools.map_in_workers``).  Once
     ``stopped()`` is true, the records so far are returned: the first tasks' (a Ctrl-C / SIGTERM)."""
     if workers == 1:

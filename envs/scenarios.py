@@ -8,7 +8,7 @@ and the ego and returns the route (lanes, length).  Everything else is
 command takes by name (``scenarios=[...]``, ``--scenarios``): the four built-in
 ones here, and a user's own from the modules named in the environment variable
 ``VETERANAD_SCENARIOS`` (comma-separated), which this module imports last, so that
-every process (spawned workers too) registers the same scenarios in the same order.
+every process (worker processes too) registers the same scenarios in the same order.
 """
 
 from __future__ import annotations
@@ -37,6 +37,10 @@ OWN_SCENARIO = f"a scenario of your own: envs.scenarios.register_scenario in a m
 
 
 def env_id(scenario: str) -> str:
+    if scenario not in SCENARIOS:
+        # VETERANAD_SCENARIOS may name it since this module was imported: a worker process takes its caller's
+        # environment after its imports (rl_veteranad.common.pools)
+        import_scenario_modules()
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario '{scenario}'; choose one of {SCENARIOS} ({OWN_SCENARIO})")
     return f"veteranad/{scenario}-v0"

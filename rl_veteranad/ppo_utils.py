@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import os
 import signal
 import sys
 from collections.abc import Iterator
@@ -41,7 +42,13 @@ from policies.veteranad_actor import (
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data, merge
-from rl_veteranad.common.pools import how_it_ended, process_state, single_threaded
+from rl_veteranad.common.pools import (
+    adopt_environment,
+    how_it_ended,
+    process_state,
+    single_threaded,
+    use_the_forkserver,
+)
 from rl_veteranad.data import DatasetError
 from rl_veteranad.model.losses import perception_label_keys
 from rl_veteranad.model.planners import build_planner, check_planner_matches, planner_from_checkpoint
@@ -86,8 +93,10 @@ def check_env_overrides(cfg: PPOConfig) -> None:
     resolve_env_configs(cfg.scenarios, eval_env_overrides(cfg))
 
 
-def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str]):
-    """One worker's envs: its scenarios side by side (a SerialEnv for several), with the episode return."""
+def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str], environment: dict[str, str]):
+    """One worker's envs: its scenarios side by side (a SerialEnv for several), with the episode return; the
+    worker takes ``environment``, its caller's variables (a custom scenario's VETERANAD_SCENARIOS among them)."""
+    adopt_environment(environment)
     single_threaded()
     if len(scenarios) == 1:
         env = make_torchrl_env(scenarios[0], overrides, info_keys)
@@ -120,7 +129,7 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
     ccfg = cfg.collector
     info_keys = training_info_keys(cfg, actor_params(actor).model)
-    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys)
+    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys, dict(os.environ))
            for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]
     per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
     if ccfg.backend == "ray":
@@ -141,6 +150,7 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     common = {"frames_per_batch": ccfg.frames_per_batch, "total_frames": -1, **per_worker}
     if len(fns) == 1:
         return Collector(fns[0], actor, **common)
+    use_the_forkserver()  # torchrl starts the workers by multiprocessing's default
     # num_threads: torchrl otherwise sets the learner's own torch threads to (threads - envs), 1 on two cores,
     # for the whole run; the workers wait while the learner updates, so it may take every thread it was given.
     # sync=False: torchrl 0.14.1's default scheme waits for every worker's acknowledgement of new weights with no

@@ -144,15 +144,15 @@ class NanPlan:
         return np.full((8, 3), np.nan, dtype=np.float32)
 
 
-# ------------------------------------------------------------------ fault injection in spawned workers
+# ------------------------------------------------------------------ fault injection in worker processes
 KILL_MARK = "VETERANAD_TEST_KILL_MARK"  # a file path: the first worker to reach the fault creates it and dies
 FAULT_SIGNAL = "VETERANAD_TEST_FAULT_SIGNAL"  # the fault's signal: SIGKILL unless set (SIGSTOP: a hang, alive)
-FAULT_TARGET = "VETERANAD_TEST_FAULT_TARGET"  # "parent": the worker signals its parent, the main process
+FAULT_TARGET = "VETERANAD_TEST_FAULT_TARGET"  # a pid (the main process's): the worker signals it, not itself
 
 
 def _fault() -> None:
     Path(os.environ[KILL_MARK]).write_text("faulted")
-    pid = os.getppid() if os.environ.get(FAULT_TARGET) == "parent" else os.getpid()
+    pid = int(os.environ.get(FAULT_TARGET, os.getpid()))
     os.kill(pid, signal.Signals[os.environ.get(FAULT_SIGNAL, "SIGKILL")])
 
 

@@ -1,5 +1,5 @@
 """A scenario of your own (README "Your own scenario"): examples/bend_scenario.py registered like the built-in
-ones, driven through pretrain -> ppo -> evaluate at a toy budget, its module imported in spawned workers too."""
+ones, driven through pretrain -> ppo -> evaluate at a toy budget, its module imported in the worker processes too."""
 
 from __future__ import annotations
 
@@ -53,7 +53,7 @@ def test_registration_refuses_a_taken_name_a_bad_name_and_a_missing_module(monke
 
 @pytest.mark.slow
 def test_a_scenario_of_your_own_goes_through_pretrain_ppo_and_evaluate(tmp_path, monkeypatch):
-    monkeypatch.setenv(SCENARIO_MODULES, "examples.bend_scenario")  # the spawned workers register it too
+    monkeypatch.setenv(SCENARIO_MODULES, "examples.bend_scenario")  # the worker processes register it too
     assert pretrain.main([f"data.root={tmp_path / 'data'}", f"run_dir={tmp_path / 'pretrain'}",
                           "data.scenarios=[bend]", "data.train_seeds=2", "data.val_seeds=1", "data.workers=2",
                           "data.shard_size=1", "data.env={duration: 20}", "anchors.n_init=2", "training.threads=1",

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import os
 import re
 import signal
 import subprocess
@@ -18,7 +19,7 @@ from helpers import FAULT_SIGNAL, FAULT_TARGET, KILL_MARK, SHORT, build_faults_o
 from envs.rollout import run_episodes
 from policies import make_policy
 from rl_veteranad.cli import StopRequest
-from rl_veteranad.common.pools import PARENT_POLL_S, WorkerLost, map_in_workers, process_state
+from rl_veteranad.common.pools import MAIN_POLL_S, WorkerLost, map_in_workers, process_state
 
 
 @pytest.mark.parametrize("ordered", [True, False])
@@ -40,7 +41,8 @@ def test_a_worker_that_dies_every_time_is_one_error(tmp_path, monkeypatch):
         list(map_in_workers(square_or_fault, range(8), 2))
 
 
-# the timeout covers the workers' start (spawn, imports: several seconds here), so it is not set lower
+# the timeout covers the workers' start (the first pool also starts the forkserver, importing the libraries:
+# several seconds here), so it is not set lower
 @pytest.mark.slow
 def test_a_hung_worker_is_noticed_within_the_timeout_and_its_tasks_run_again(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv(KILL_MARK, str(tmp_path / "mark"))
@@ -82,7 +84,7 @@ def test_an_evaluation_whose_worker_is_killed_finishes_with_the_same_records(tmp
 def test_a_sigterm_to_the_main_process_ends_the_episodes_with_the_first_ones(tmp_path, monkeypatch):
     monkeypatch.setenv(KILL_MARK, str(tmp_path / "mark"))
     monkeypatch.setenv(FAULT_SIGNAL, "SIGTERM")
-    monkeypatch.setenv(FAULT_TARGET, "parent")  # a worker signals the main process at its first plan
+    monkeypatch.setenv(FAULT_TARGET, str(os.getpid()))  # a worker signals the main process at its first plan
     tasks = merge_tasks("constant-velocity", 6)
     with StopRequest() as stop:
         stopped = run_episodes(tasks, SHORT, build_faults_once, workers=2, stopped=lambda: stop.requested)
@@ -96,14 +98,14 @@ def test_a_sigterm_to_the_main_process_ends_the_episodes_with_the_first_ones(tmp
 def test_the_workers_of_a_killed_main_process_exit_instead_of_waiting_forever():
     main = subprocess.Popen([sys.executable, "-c", (
         "import os, time\n"
-        "from rl_veteranad.common.pools import spawn_pool\n"
-        "with spawn_pool(1) as pool:\n"
+        "from rl_veteranad.common.pools import worker_pool\n"
+        "with worker_pool(1) as pool:\n"
         "    print(pool.submit(os.getpid).result(), flush=True)\n"
         "    time.sleep(600)\n")], stdout=subprocess.PIPE, text=True)
     worker = int(main.stdout.readline())
     main.kill()  # SIGKILL: no chance to end its pool
     main.wait()
-    deadline = time.monotonic() + 10 * PARENT_POLL_S
+    deadline = time.monotonic() + 10 * MAIN_POLL_S
     while process_state(worker) not in ("", "a zombie") and time.monotonic() < deadline:
         time.sleep(0.2)
     assert process_state(worker) in ("", "a zombie")  # gone (or gone and not yet reaped by init)

@@ -6,7 +6,7 @@
 **Collection.** The expert (PDM-Closed by default, any built-in policy by name)
 drives the first ``seeds_per_scenario`` seeds of a split of every scenario.
 Episodes are grouped into shards of ``shard_size`` seeds; each shard is one task
-of a spawn pool (one thread per worker, ``OMP_NUM_THREADS=1``), run in-process
+of a worker pool (one thread per worker, ``OMP_NUM_THREADS=1``), run in-process
 when ``workers == 1``.  A worker keeps a shard's frames in memory (about 135 KB a
 frame with the tiny rig) and writes them once.
 

@@ -1,4 +1,4 @@
-"""Collection: the expert's episodes of every scenario, in shards, on a spawn pool; resumable."""
+"""Collection: the expert's episodes of every scenario, in shards, on a worker pool; resumable."""
 
 from __future__ import annotations
 
