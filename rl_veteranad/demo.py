@@ -1,6 +1,6 @@
 """python -m rl_veteranad.demo (``make demo``, ``make reproduce``, ``make demo QUICK=1``): what RL fine-tuning does.
 
-    python -m rl_veteranad.demo               # 17-21 min: the shipped checkpoints, then a short fine-tuning of its own
+    python -m rl_veteranad.demo               # about 16 min: the shipped checkpoints, then a short fine-tuning of its own
     python -m rl_veteranad.demo --reproduce   # the full chain from nothing at the default budgets (~1.5 h)
     python -m rl_veteranad.demo --quick       # the chain from nothing at a toy budget (~6 min)
 
@@ -59,7 +59,7 @@ class Demo:
                                                     "eval.perception_episodes=0"])
     # measured on the slower hosts this ran on (a PPO iteration 62-72 s; 47 s on the fastest one): the PPO stage
     # took 13.8-16.7 min there
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 16, "fine-tuned": 1})
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 13, "fine-tuned": 1})
 
 
 @dataclass

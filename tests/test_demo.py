@@ -86,7 +86,7 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     gif_row = next(line for line in report if line.startswith("| roundabout | ![]("))
     assert "imitation.pt_roundabout_2000000.gif" in gif_row and "best.pt_roundabout_2000000.gif" in gif_row
     out = capsys.readouterr().out
-    assert "about 20 min" in out.splitlines()[0]  # Demo.minutes, announced first
+    assert "about 17 min" in out.splitlines()[0]  # Demo.minutes, announced first
 
 
 def test_a_demo_whose_ppo_did_not_beat_imitation_says_so_first(recorded):

@@ -7,6 +7,7 @@ import errno
 import json
 import re
 import signal
+from pathlib import Path
 
 import pytest
 import torch
@@ -34,11 +35,17 @@ def run(data_root, run_dir, *extra, resume=False) -> int:
 
 
 @pytest.fixture(scope="module")
-def two_epochs(data_root, tmp_path_factory):
-    """The last.pt of an uninterrupted 2-epoch run, which a stopped and resumed one must equal."""
+def two_epochs_run(data_root, tmp_path_factory) -> Path:
+    """The run directory of an uninterrupted 2-epoch run; read it, never write it."""
     run_dir = tmp_path_factory.mktemp("two_epochs")
     assert run(data_root, run_dir, "training.epochs=2") == 0
-    return load_checkpoint(run_dir / "last.pt")
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def two_epochs(two_epochs_run):
+    """The last.pt of the uninterrupted 2-epoch run, which a stopped and resumed one must equal."""
+    return load_checkpoint(two_epochs_run / "last.pt")
 
 
 def assert_same_training_state(resumed: dict, straight: dict) -> None:
@@ -55,9 +62,8 @@ def assert_same_training_state(resumed: dict, straight: dict) -> None:
 
 
 @pytest.mark.slow
-def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
-    assert run(data_root, tmp_path / "run", "training.epochs=2") == 0
-    summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
+def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(two_epochs_run):
+    summary = json.loads((two_epochs_run / "metrics.json").read_text())
     assert summary["train_frames"] > 100 and summary["val_frames"] > 0
     for name in ("l2_1s", "l2_4s", "min_ade", "iou_drivable", "detection_recall", "open_loop_nc"):
         assert name in summary["final_val"]
@@ -65,13 +71,13 @@ def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(data_root, tmp_path):
     baselines = summary["val_baselines"]
     assert baselines["pdm-closed"]["PDMS"] > baselines["constant-velocity"]["PDMS"]
     assert summary["final_val"]["l2_1s"] < summary["final_val"]["l2_4s"]  # errors grow with the horizon
-    best = load_checkpoint(tmp_path / "run" / "best.pt", kind="pretrain")
-    last = load_checkpoint(tmp_path / "run" / "last.pt", kind="pretrain")
+    best = load_checkpoint(two_epochs_run / "best.pt", kind="pretrain")
+    last = load_checkpoint(two_epochs_run / "last.pt", kind="pretrain")
     assert last["epoch"] == 2 and last["batch_in_epoch"] == 0
     assert best["val_metrics"]["l2_avg"] == pytest.approx(summary["best_val_l2_avg"])
-    assert (tmp_path / "run" / "anchors.png").stat().st_size > 0
-    assert list((tmp_path / "run" / "logs").rglob("*.csv")) and list((tmp_path / "run" / "tensorboard").rglob("*"))
-    run_info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert (two_epochs_run / "anchors.png").stat().st_size > 0
+    assert list((two_epochs_run / "logs").rglob("*.csv")) and list((two_epochs_run / "tensorboard").rglob("*"))
+    run_info = json.loads((two_epochs_run / "run.json").read_text())
     assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.pretrain"] and run_info["git_revision"]
 
 

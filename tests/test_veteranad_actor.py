@@ -63,10 +63,8 @@ def stored_log_prob(actor, td: TensorDict) -> torch.Tensor:
         return actor.get_dist(td.clone()).log_prob(td[PACKED_KEY])
 
 
-@pytest.fixture(scope="module")
-def ppo_setup():
-    model = make_model()
-    actor, critic = make_actor_critic(model, "configs/ppo.yaml")
+def collect_eight_merge_frames(actor) -> TensorDict:
+    """8 frames the sampling ``actor`` drove in merge, seed 0."""
     env = make_torchrl_env("merge", {"plan": {"invalid": "clip"}, "privileged_state": True})  # the critic's inputs
     env.set_seed(0)
     collector = Collector(env, actor, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.RANDOM,
@@ -74,6 +72,14 @@ def ppo_setup():
     batch = next(iter(collector))
     collector.shutdown()
     env.close()
+    return batch
+
+
+@pytest.fixture(scope="module")
+def ppo_setup():
+    model = make_model()
+    actor, critic = make_actor_critic(model, "configs/ppo.yaml")
+    batch = collect_eight_merge_frames(actor)
     gae = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False, deactivate_vmap=True)
     with torch.no_grad():
         add_next_scene_features(batch, actor)
@@ -286,13 +292,7 @@ def test_the_scenes_a_collector_writes_are_the_ones_the_learner_would_perceive(p
     _, actor, _, _ = ppo_setup
     writing = scene_writing_actor(actor)
     assert actor_params(writing) is actor_params(actor)  # the same parameters: the weight sync reaches it
-    env = make_torchrl_env("merge", {"plan": {"invalid": "clip"}, "privileged_state": True})
-    env.set_seed(0)
-    collector = Collector(env, writing, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.RANDOM,
-                          auto_register_policy_transforms=False)
-    collected = next(iter(collector))
-    collector.shutdown()
-    env.close()
+    collected = collect_eight_merge_frames(writing)
     assert collected[SCENE_KEY, "F_BEV"].shape[:1] == (8,) and ("next", SCENE_KEY) not in collected.keys(True)
     perceived = collected.exclude(SCENE_KEY)
     add_scenes(perceived, actor)
