@@ -23,8 +23,9 @@ toward a frozen copy of the initial actor, plus (``aux.coef`` > 0) the imitation
 labels the training envs gave with each frame; the first iterations update only the critic.  Every ``eval.every``
 iterations the deterministic actor drives the val seeds of each scenario in ``eval.workers`` processes
 (envs.metrics: PDMS, at-fault rate, DS), and VeteranAD's perception is measured on stored expert drives of val
-seeds (BEV IoU, detection, depth), also once before the first update; ``last.pt`` and ``best.pt`` (by val closed-loop PDMS; the initial policy
-is the first candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C (or
+seeds (BEV IoU, detection, depth), also once before the first update; ``last.pt`` and ``best.pt`` (by val
+closed-loop PDMS; the initial policy is the first candidate, so a run that never beats it on val keeps it) are
+written atomically.  Ctrl-C (or
 SIGTERM) finishes the current iteration's update, saves ``last.pt`` and exits with 130 (143); a collector worker
 that dies ends the run at the next collection with one message naming it, ``last.pt`` holding the last finished
 iteration (exit 75).  ``--resume`` continues from ``last.pt`` with the same optimizer state, schedule and

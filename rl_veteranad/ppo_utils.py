@@ -93,10 +93,13 @@ def check_env_overrides(cfg: PPOConfig) -> None:
     resolve_env_configs(cfg.scenarios, eval_env_overrides(cfg))
 
 
-def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str], environment: dict[str, str]):
-    """One worker's envs: its scenarios side by side (a SerialEnv for several), with the episode return; the
-    worker takes ``environment``, its caller's variables (a custom scenario's VETERANAD_SCENARIOS among them)."""
-    adopt_environment(environment)
+def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str],
+                    environment: dict[str, str] | None = None):
+    """One worker's envs: its scenarios side by side (a SerialEnv for several), with the episode return; a local
+    worker process takes ``environment``, its caller's variables (a custom scenario's VETERANAD_SCENARIOS among
+    them; a Ray node keeps its own)."""
+    if environment is not None:
+        adopt_environment(environment)
     single_threaded()
     if len(scenarios) == 1:
         env = make_torchrl_env(scenarios[0], overrides, info_keys)
@@ -129,7 +132,8 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
     ccfg = cfg.collector
     info_keys = training_info_keys(cfg, actor_params(actor).model)
-    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys, dict(os.environ))
+    environment = dict(os.environ) if ccfg.backend == "local" else None
+    fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys, environment)
            for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]
     per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
     if ccfg.backend == "ray":
@@ -419,9 +423,10 @@ def collection_actor(actor, device: torch.device):
 def sync_collection_actor(collection, actor, collector) -> None:
     """After an update: the learner's weights into the collection actor (when it is a copy), then the collector's
     own sync to its workers."""
-    copy, trained = actor_params(collection), actor_params(actor)  # a scene_writing_actor wraps the same params
-    if copy is not trained:
-        copy.load_state_dict(trained.state_dict())
+    # the params, since a scene_writing_actor wraps those of the actor it was made of
+    collecting, trained = actor_params(collection), actor_params(actor)
+    if collecting is not trained:
+        collecting.load_state_dict(trained.state_dict())
     collector.update_policy_weights_()
 
 
