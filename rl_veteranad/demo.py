@@ -57,8 +57,8 @@ class Demo:
     ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4", "actor.init_sigma=0.1",
                                                     "actor.temperature=0.5", "regularization.coef=0.01",
                                                     "eval.perception_episodes=0"])
-    # measured on the slower hosts this ran on (a PPO iteration 62-72 s; 47 s on the fastest one): the PPO stage
-    # took 13.8-16.7 min there
+    # measured in the two fresh-clone runs after issue 16's speed changes (a PPO iteration about 60 s): the PPO
+    # stage took 12.6-12.8 min
     minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 13, "fine-tuned": 1})
 
 

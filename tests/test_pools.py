@@ -19,7 +19,7 @@ from helpers import FAULT_SIGNAL, FAULT_TARGET, KILL_MARK, SHORT, build_faults_o
 from envs.rollout import run_episodes
 from policies import make_policy
 from rl_veteranad.cli import StopRequest
-from rl_veteranad.common.pools import MAIN_POLL_S, WorkerLost, map_in_workers, process_state
+from rl_veteranad.common.pools import MAIN_POLL_S, WorkerLost, has_ended, map_in_workers
 
 
 @pytest.mark.parametrize("ordered", [True, False])
@@ -106,6 +106,6 @@ def test_the_workers_of_a_killed_main_process_exit_instead_of_waiting_forever():
     main.kill()  # SIGKILL: no chance to end its pool
     main.wait()
     deadline = time.monotonic() + 10 * MAIN_POLL_S
-    while process_state(worker) not in ("", "a zombie") and time.monotonic() < deadline:
+    while not has_ended(worker) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert process_state(worker) in ("", "a zombie")  # gone (or gone and not yet reaped by init)
+    assert has_ended(worker)  # gone (or gone and not yet reaped by init)
