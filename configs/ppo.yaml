@@ -7,6 +7,8 @@ actor:                        # packed action (mode k, refinement delta): plan =
   init_sigma: 0.3             # initial std of the refinement, pre-tanh (learned log_std, per waypoint coordinate)
   delta_max: [1.0, 0.5, 0.05] # [m, m, rad] delta = delta_max * tanh(u) on x, y, heading of every waypoint
   refinement_hidden: 64       # refinement head MLP width on Q_traj (0: one linear layer); its output layer starts at 0
+  mode_residual_hidden: 64    # the residual added to each mode's logit, an MLP on its Q_traj (0: one linear layer);
+                              # its output layer starts at 0, so the initial policy is the planner's
 
 critic:                       # ValueOperator (policies/veteranad_actor.py make_critic)
   hidden: 64                  # value MLP hidden width
@@ -72,6 +74,10 @@ optim:
                               # stays as imitation left it, and an update costs 0.65x (README: the PPO update's cost)
   max_non_finite_steps: 3     # a step with a NaN / inf loss or gradient is skipped (train/skipped_steps); this
                               # many in a row stop the run, last.pt keeping the last finished iteration
+  train: planning             # what the RL gradient trains: planning (the planning and the heads; the perception as
+                              # optim.frozen says) | heads (the planner frozen whole: the refinement head, the mode
+                              # residual, log_std and the critic learn on the planner outputs the collectors store
+                              # with each frame, 7 KB; an update is small MLPs only)
   cache_perception: true      # the perception runs once per frame and batch, not in every pass and for the KL
                               # targets: the RL gradient stops at the scene it perceived, so what of image_encoder,
                               # image_to_bev, agent_decoder is not frozen learns from the aux losses alone

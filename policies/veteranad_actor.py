@@ -7,8 +7,8 @@ scene_feature, so one actor, critic and PPO loop serve them all.
 Action semantics.  VeteranAD gives M refined trajectories P_f (B, M, T, 3) and their logits S_f (B, M).  The
 actor samples
 
-    k     ~ Categorical(logits = S_f / temperature)
-    u     ~ Normal(mu_k, sigma)                     mu = RefinementHead(Q_traj), zero at initialization
+    k     ~ Categorical(logits = S_f / temperature + r)   r = ResidualHead(Q_traj) per mode, zero at initialization
+    u     ~ Normal(mu_k, sigma)                     mu = ResidualHead(Q_traj), zero at initialization
     delta = delta_max * tanh(u)                     bounded, per waypoint coordinate (x, y, heading)
     plan  = P_f[k] + delta                          the env's "action", ego frame (T, 3)
 
@@ -76,7 +76,12 @@ LOG_PROB_KEY = "sample_log_prob"
 VALUE_KEY = "state_value"
 DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
 FEATURE_KEY = "scene_feature"  # written by the actor beside DIST_KEYS, read by the critic
-SCENE_KEY = "scene"  # a batch's stored perception (add_scenes), read by stored_scene_actor
+SCENE_KEY = "scene"  # a batch's stored perception (add_scenes, storing_actor), read by stored_input_actor
+PLAN_KEY = "planner"  # a batch's stored planner outputs (storing_actor), read by stored_input_actor
+PLAN_STORED = ("trajectories", "scores", "features", "scene_feature")  # P_f, S_f, Q_traj and the scene feature:
+#                                                                         all the actor reads of a planner
+STORED_INPUTS = {SCENE_KEY: SCENE_STORED, PLAN_KEY: PLAN_STORED}
+MODE_RESIDUAL = "mode_residual"  # ActorParams' residual on the mode logits, absent from checkpoints before it
 PRIVILEGED_KEYS = ("agents", "ego_status", "privileged_state")  # the env's true state, for the critic only
 CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS,
                  "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}
@@ -94,6 +99,7 @@ class ActorConfig:
     init_sigma: float = 0.3                  # initial std of u (pre-tanh, in units of delta_max)
     delta_max: float | list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] on x, y, heading
     refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
+    mode_residual_hidden: int = 64           # hidden width of the residual on the mode logits (0: one linear layer)
 
     def __post_init__(self):
         if not self.temperature > 0:
@@ -104,8 +110,9 @@ class ActorConfig:
             self.delta_max = [float(self.delta_max)] * 3
         if len(self.delta_max) != 3 or not all(d > 0 for d in self.delta_max):
             raise ConfigError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
-        if self.refinement_hidden < 0:
-            raise ConfigError(f"actor.refinement_hidden must be >= 0, got {self.refinement_hidden}")
+        for name in ("refinement_hidden", "mode_residual_hidden"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -255,13 +262,14 @@ class AnchoredModeRefinement(Distribution):
 
 
 # ------------------------------------------------------------------ modules
-class RefinementHead(nn.Module):
-    """Q_traj (..., M, C) -> mu (..., M, T, 3), pre-tanh; the last layer is zero, so mu == 0 at initialization."""
+class ResidualHead(nn.Module):
+    """Q_traj (..., M, C) -> (..., M, *shape); the last layer is zero, so the output is 0 at initialization: the
+    refinement mu (shape (T, 3), pre-tanh) and the residual on the mode logits (shape ())."""
 
-    def __init__(self, channels: int, steps: int, hidden: int):
+    def __init__(self, channels: int, hidden: int, shape: tuple[int, ...]):
         super().__init__()
-        self.steps = steps
-        net = MLP(channels, *([hidden] if hidden else []), steps * 3, activation=nn.GELU)
+        self.shape = shape
+        net = MLP(channels, *([hidden] if hidden else []), math.prod(shape), activation=nn.GELU)
         # out is registered before net, so the parameters come in the order of saved optimizer states
         self.out = net[-1]
         nn.init.zeros_(self.out.weight)
@@ -269,7 +277,7 @@ class RefinementHead(nn.Module):
         self.net = net
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.net(features).unflatten(-1, (self.steps, 3))
+        return self.net(features).view(*features.shape[:-1], *self.shape)
 
 
 def observation_keys(model: nn.Module) -> list[str]:
@@ -294,8 +302,9 @@ def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool 
 
 
 class ActorParams(nn.Module):
-    """Observations -> the distribution params: mode logits S_f / temperature, P_f, mu, sigma; then the scene
-    feature and the planner's outputs named in ``perception_keys`` (``make_actor(keep_perception=True)``)."""
+    """Observations -> the distribution params: mode logits S_f / temperature + the mode residual, P_f, mu, sigma;
+    then the scene feature and the planner's outputs named in ``perception_keys`` (``make_actor(keep_perception=
+    True)``).  What the heads read of the planner is PLAN_STORED, so they also run on stored planner outputs."""
 
     def __init__(self, model: nn.Module, config: ActorConfig, perception_keys: tuple[str, ...] = ()):
         super().__init__()
@@ -303,21 +312,25 @@ class ActorParams(nn.Module):
         self.perception_keys = perception_keys
         self.temperature = config.temperature
         steps = model.anchors.shape[-2]
-        self.refinement = RefinementHead(model.cfg.channels, steps, config.refinement_hidden)
+        self.refinement = ResidualHead(model.cfg.channels, config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
+        # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
+        self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
 
     def forward(self, *observations):
         return self.distribution_params(run_planner(self.model, *observations))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        """The planner's outputs -> DIST_KEYS, the scene feature and the perception_keys outputs."""
+        """The planner's outputs (PLAN_STORED at least) -> DIST_KEYS, the scene feature and the perception_keys
+        outputs."""
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
-        return (out["scores"] / self.temperature, out["trajectories"], self.refinement(out["features"]), scale,
+        logits = out["scores"] / self.temperature + self.mode_residual(out["features"])
+        return (logits, out["trajectories"], self.refinement(out["features"]), scale,
                 out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 
 
 class StoredScenePlanning(nn.Module):
-    """ActorParams on stored scenes (``add_scenes``): VeteranAD's planning alone, with the same parameters; for the
+    """ActorParams on stored scenes (SCENE_KEY): VeteranAD's planning alone, with the same parameters; for the
     learner when the perception is frozen, so that it perceives each frame once per batch, not once per pass."""
 
     def __init__(self, params: ActorParams):
@@ -334,35 +347,47 @@ class StoredScenePlanning(nn.Module):
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
 
 
-class SceneWritingParams(nn.Module):
-    """ActorParams that also write the Scene the perception saw (``SCENE_KEY``), for a collector whose learner
-    plans on stored scenes (``stored_scene_actor``): the learner then perceives no frame again.  The same
-    parameters; the scene is the one the sampled action was planned on."""
+class StoredPlanHeads(nn.Module):
+    """ActorParams on stored planner outputs (PLAN_KEY): the heads alone, with the same parameters; for the learner
+    when the planner is frozen whole (``optim.train: heads``), so that an update runs small MLPs only."""
 
     def __init__(self, params: ActorParams):
         super().__init__()
         self.params = params
 
+    def forward(self, *stored: torch.Tensor):
+        return self.params.distribution_params(dict(zip(PLAN_STORED, stored)))
+
+
+class StoringParams(nn.Module):
+    """ActorParams that also write what a learner on stored inputs reads (STORED_INPUTS[key]: the Scene the
+    perception saw, or the planner's outputs), for a collector whose learner reads them: the learner then runs no
+    frame through what is frozen again.  The same parameters; what is stored is what the action was sampled from."""
+
+    def __init__(self, params: ActorParams, key: str):
+        super().__init__()
+        self.params, self.key = params, key
+
     def forward(self, *observations):
-        out = run_planner(self.params.model, *observations, with_scene=True)
-        return (*self.params.distribution_params(out), *(out[name].detach() for name in SCENE_STORED))
+        out = run_planner(self.params.model, *observations, with_scene=self.key == SCENE_KEY)
+        return (*self.params.distribution_params(out), *(out[name].detach() for name in STORED_INPUTS[self.key]))
 
 
-def scene_writing_actor(actor: ProbabilisticActor) -> ProbabilisticActor:
-    """The same VeteranAD policy (the same parameters, inputs and samples) writing each frame's Scene beside its
-    action: ``SCENE_KEY``, as ``add_scenes`` would (a frame of the tiny model's scene is 640 KB)."""
+def storing_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActor:
+    """The same policy (the same parameters, inputs and samples) writing each frame's stored inputs under ``key``
+    (SCENE_KEY: as ``add_scenes`` would, 640 KB a frame of the tiny model; PLAN_KEY: 7 KB)."""
     params = actor_params(actor)
-    return probabilistic_actor(SceneWritingParams(params), observation_keys(params.model),
-                               (*params.perception_keys, *((SCENE_KEY, name) for name in SCENE_STORED)),
+    return probabilistic_actor(StoringParams(params, key), observation_keys(params.model),
+                               (*params.perception_keys, *((key, name) for name in STORED_INPUTS[key])),
                                actor.module[-1].distribution_kwargs)
 
 
 @torch.no_grad()
 def add_scenes(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 32) -> None:
     """Write each frame's perceived Scene (``SCENE_KEY``: the tensors of ``Scene.stored``) into a collected batch,
-    for the ``stored_scene_actor``; VeteranAD's perception runs once per frame, ``chunk`` frames at a time (on 256
-    frames, two threads: 1.5 s in chunks of 8-32, 2.5 s in chunks of 64, whose activations outgrow the caches;
-    the same scenes to the bit)."""
+    for ``stored_input_actor(actor, SCENE_KEY)``; VeteranAD's perception runs once per frame, ``chunk`` frames at
+    a time (on 256 frames, two threads: 1.5 s in chunks of 8-32, 2.5 s in chunks of 64, whose activations outgrow
+    the caches; the same scenes to the bit)."""
     model = actor_params(actor).model
     keys = observation_keys(model)
     flat = batch.reshape(-1)
@@ -372,13 +397,16 @@ def add_scenes(batch: TensorDictBase, actor: ProbabilisticActor, chunk: int = 32
         batch.set((SCENE_KEY, name), values.reshape(batch.shape + values.shape[1:]))
 
 
-def stored_scene_actor(actor: ProbabilisticActor) -> ProbabilisticActor:
-    """The same VeteranAD policy (the same parameters) reading ``SCENE_KEY`` and ego_status instead of the
-    cameras."""
+def stored_input_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActor:
+    """The same policy (the same parameters) reading the stored inputs under ``key`` instead of the cameras: the
+    planning on stored scenes (SCENE_KEY, with ego_status), or the heads on stored planner outputs (PLAN_KEY)."""
     params = actor_params(actor)
-    in_keys = ["ego_status", *((SCENE_KEY, name) for name in SCENE_STORED)]
-    return probabilistic_actor(StoredScenePlanning(params), in_keys, params.perception_keys,
-                               actor.module[-1].distribution_kwargs)
+    stored = [(key, name) for name in STORED_INPUTS[key]]
+    if key == SCENE_KEY:
+        module, in_keys = StoredScenePlanning(params), ["ego_status", *stored]
+    else:
+        module, in_keys = StoredPlanHeads(params), stored
+    return probabilistic_actor(module, in_keys, params.perception_keys, actor.module[-1].distribution_kwargs)
 
 
 class ValueHead(nn.Module):
@@ -495,10 +523,10 @@ def critic_reads_privileged_state(critic_config: CriticConfig) -> bool:
 
 
 def actor_params(actor: ProbabilisticActor) -> ActorParams:
-    """The ActorParams module inside a make_actor, stored_scene_actor or scene_writing_actor actor (refinement
-    head, log_std, the planner)."""
+    """The ActorParams module inside a make_actor, stored_input_actor or storing_actor actor (the heads, log_std,
+    the planner)."""
     module = actor.module[0].module
-    return module.params if isinstance(module, (StoredScenePlanning, SceneWritingParams)) else module
+    return module.params if isinstance(module, (StoredScenePlanning, StoredPlanHeads, StoringParams)) else module
 
 
 def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None
@@ -510,7 +538,8 @@ def make_actor_critic(model: nn.Module, config: str | Path | dict | None = None
 
 # ------------------------------------------------------------------ the heads' state in checkpoints
 def heads_state(module: nn.Module) -> dict:
-    """A state dict without the shared planner (``model.*``): refinement head + log_std, or the value head."""
+    """A state dict without the shared planner (``model.*``): refinement head, log_std and mode residual, or the
+    value head."""
     return {k: v.detach().cpu().clone() for k, v in module.state_dict().items() if not k.startswith("model.")}
 
 
@@ -519,8 +548,9 @@ def policy_state(actor: ProbabilisticActor, critic: ValueOperator) -> dict:
 
 
 def load_heads_state(module: nn.Module, checkpoint: dict, key: str, where: str) -> None:
-    """Load a ppo checkpoint's ``actor_state`` (refinement head, log_std) or ``critic_state`` (value head) into
-    the make_actor / make_critic ``module``; the shared planner (``model.*``) is loaded on its own."""
+    """Load a ppo checkpoint's ``actor_state`` (refinement head, log_std, mode residual) or ``critic_state`` (value
+    head) into the make_actor / make_critic ``module``; the shared planner (``model.*``) is loaded on its own.  An
+    actor_state saved before the mode residual existed loads with the residual at zero."""
     if key not in checkpoint:
         raise CheckpointError(f"{where} lacks {key!r}; it was not written by rl_veteranad.ppo")
     try:
@@ -529,6 +559,12 @@ def load_heads_state(module: nn.Module, checkpoint: dict, key: str, where: str) 
         raise CheckpointError(f"{where}: its {key} does not fit the actor/critic ({str(error)[:300]}); use the "
                               "actor/critic config it was saved with") from error
     missing = [k for k in missing if not k.startswith("model.")]
+    residual = [k for k in missing if k.startswith(MODE_RESIDUAL + ".")]
+    if residual and len(residual) == sum(k.startswith(MODE_RESIDUAL + ".") for k in module.state_dict()):
+        # saved before the mode residual existed: a zero residual is the policy it saved
+        nn.init.zeros_(module.mode_residual.out.weight)
+        nn.init.zeros_(module.mode_residual.out.bias)
+        missing = [k for k in missing if k not in residual]
     if missing or unexpected:
         raise CheckpointError(f"{where}: its {key} does not fit the actor/critic (missing {missing}, unexpected "
                               f"{unexpected}); use the actor/critic config it was saved with")

@@ -49,7 +49,6 @@ from policies.veteranad_actor import (
     add_next_scene_features,
     add_scenes,
     critic_reads_scene_feature,
-    scene_writing_actor,
 )
 from rl_veteranad.cli import (
     NON_FINITE,
@@ -78,6 +77,8 @@ from rl_veteranad.ppo_utils import (
     check_aux,
     check_env_overrides,
     check_ray_installed,
+    collected_inputs,
+    collecting_actor,
     collection_actor,
     epochs_at,
     evaluate_closed_loop,
@@ -167,9 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     actor, critic = actor.to(device), critic.to(device)
-    # the initial policy, which the regularization pulls toward; both run on stored scenes with cache_perception
+    # the initial policy, which the regularization pulls toward; both read the stored inputs (stored_inputs)
     frozen = learner_actor(cfg, make_frozen_policy(actor, reference))
-    freeze(model, cfg.optim.frozen)
+    freeze(cfg, model)
     learner = learner_actor(cfg, actor)
     groups = parameter_groups(learner, critic)
     optimizer, scheduler = make_optimizer(cfg, groups)
@@ -181,9 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         iteration, frames, best = resumed["iteration"], resumed["frames"], resumed["best_val"]
         print(f"resuming {run.last}: iteration {iteration}, {frames} frames")
     collecting = collection_actor(actor, device)
-    # with stored scenes, the collectors' own perception of each frame is the one the learner reads
-    scenes_collected = learner is not actor and cfg.collector.scenes
-    collection = Collection(cfg, scene_writing_actor(collecting) if scenes_collected else collecting)
+    # what the learner reads, from the collectors' own forward of each frame (collected_inputs) or computed here
+    inputs_collected = collected_inputs(cfg, model) is not None
+    collection = Collection(cfg, collecting_actor(cfg, collecting))
 
     run.start(cfg, "rl_veteranad.ppo", argv, init=reference["init"])
     history_path = run.path / "history.json"
@@ -250,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
                         add_next_scene_features(batch, actor)
                     gae(batch)
                     if not critic_only:
-                        if learner is not actor and not scenes_collected:
+                        if learner is not actor and not inputs_collected:
                             add_scenes(batch, actor)  # the frozen perception, once per frame
                         add_frozen_targets(cfg.regularization.kind, frozen, batch)
                 stats = batch_statistics(batch)

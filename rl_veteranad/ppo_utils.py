@@ -37,7 +37,10 @@ from policies.veteranad_actor import (
     load_policy_state,
     make_actor_critic,
     policy_state,
-    stored_scene_actor,
+    PLAN_KEY,
+    SCENE_KEY,
+    stored_input_actor,
+    storing_actor,
 )
 from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
@@ -423,27 +426,47 @@ def collection_actor(actor, device: torch.device):
 def sync_collection_actor(collection, actor, collector) -> None:
     """After an update: the learner's weights into the collection actor (when it is a copy), then the collector's
     own sync to its workers."""
-    # the params, since a scene_writing_actor wraps those of the actor it was made of
+    # the params, since a storing_actor wraps those of the actor it was made of
     collecting, trained = actor_params(collection), actor_params(actor)
     if collecting is not trained:
         collecting.load_state_dict(trained.state_dict())
     collector.update_policy_weights_()
 
 
+def stored_inputs(cfg: PPOConfig, model: nn.Module) -> str | None:
+    """What the learner reads in place of the observations: the frozen planner's outputs (PLAN_KEY) with
+    ``optim.train: heads``; with ``optim.cache_perception`` and a planner that perceives (VeteranAD), the scenes
+    its frozen perception saw (SCENE_KEY), so that it perceives once per frame and batch instead of once per pass;
+    else None (the observations themselves)."""
+    if cfg.optim.train == "heads":
+        return PLAN_KEY
+    return SCENE_KEY if cfg.optim.cache_perception and hasattr(model, "perceive") else None
+
+
 def learner_actor(cfg: PPOConfig, actor):
-    """The actor the loss and the frozen policy's targets run: with ``optim.cache_perception``, and a planner that
-    perceives (VeteranAD), the same policy on the scenes ``add_scenes`` stored in the batch, so that its frozen
-    perception runs once per frame and batch instead of once per pass; else the actor itself."""
-    if cfg.optim.cache_perception and hasattr(actor_params(actor).model, "perceive"):
-        return stored_scene_actor(actor)
-    return actor
+    """The actor the loss and the frozen policy's targets run: the same policy on the ``stored_inputs``."""
+    key = stored_inputs(cfg, actor_params(actor).model)
+    return actor if key is None else stored_input_actor(actor, key)
 
 
-def freeze(model: nn.Module, parts: list[str]) -> None:
-    """No gradients for the named parts of VeteranAD (``optim.frozen``); a planner without them (AgentsMLP, which
-    has no image encoder) trains whole."""
-    for name in parts:
-        part = getattr(model, name, None)
+def collected_inputs(cfg: PPOConfig, model: nn.Module) -> str | None:
+    """The ``stored_inputs`` the collectors send with each frame: the planner's outputs always (7 KB a frame),
+    the scenes with ``collector.scenes`` (640 KB); None: the learner computes what it reads (``add_scenes``)."""
+    key = stored_inputs(cfg, model)
+    return key if key == PLAN_KEY or key == SCENE_KEY and cfg.collector.scenes else None
+
+
+def collecting_actor(cfg: PPOConfig, actor):
+    """The actor the collectors run: the collection actor, writing the ``collected_inputs`` beside its action."""
+    key = collected_inputs(cfg, actor_params(actor).model)
+    return actor if key is None else storing_actor(actor, key)
+
+
+def freeze(cfg: PPOConfig, model: nn.Module) -> None:
+    """No gradients for the whole planner with ``optim.train: heads``, else for the named parts of VeteranAD
+    (``optim.frozen``); a planner without them (AgentsMLP, which has no image encoder) trains whole."""
+    parts = [model] if cfg.optim.train == "heads" else [getattr(model, name, None) for name in cfg.optim.frozen]
+    for part in parts:
         if isinstance(part, nn.Module):
             for p in part.parameters():
                 p.requires_grad_(False)

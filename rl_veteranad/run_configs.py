@@ -185,6 +185,8 @@ class OptimConfig:
     cache_perception: bool         # perceive each frame once per batch: the RL gradient stops at the scene
     max_non_finite_steps: int      # optimizer steps in a row with a NaN / inf loss or gradient (each skipped) that
                                    # stop the run
+    train: Literal["planning", "heads"] = "planning"  # what the RL gradient trains: the planning and the heads, or
+                                   # the heads alone on the frozen planner's stored outputs (ppo_utils.stored_inputs)
 
     def __post_init__(self):
         _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
@@ -252,12 +254,15 @@ class PPOConfig:
         _at_least(1, iterations=self.iterations, threads=self.threads)
         _check_device("device", self.device)
         learning = self.optim.learning_perception()
+        if self.optim.train == "heads" and self.aux.coef > 0:
+            raise ConfigError("optim.train=heads freezes the whole planner, its perception included, so the aux "
+                              "losses would train nothing: set aux.coef=0, or optim.train=planning")
         if self.aux.coef > 0 and not learning:
             raise ConfigError("aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes "
                               "all of it: take parts out of optim.frozen (e.g. optim.frozen=[image_encoder]), or "
                               "set aux.coef=0")
         untrained = [part for part in learning if part in PERCEPTION_PARTS]
-        if self.optim.cache_perception and untrained and self.aux.coef == 0:
+        if self.optim.train == "planning" and self.optim.cache_perception and untrained and self.aux.coef == 0:
             raise ConfigError(f"optim.cache_perception reuses each frame's perception over the update, so the RL "
                               f"gradient does not reach it and nothing would train {untrained}: add them to "
                               f"optim.frozen, set aux.coef > 0 (the perception then learns from the auxiliary "

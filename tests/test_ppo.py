@@ -17,7 +17,7 @@ import pytest
 import torch
 from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 
-from policies.veteranad_actor import actor_params, scene_writing_actor
+from policies.veteranad_actor import SCENE_KEY, actor_params, storing_actor
 from rl_veteranad import ppo, ppo_utils
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import load_config
@@ -528,7 +528,7 @@ def test_a_learner_off_the_cpu_collects_with_a_cpu_copy_synced_after_each_update
     assert all(torch.equal(a, b) for a, b in zip(copy.state_dict().values(), actor.state_dict().values()))
     with torch.no_grad():  # the collectors of a learner on stored scenes run the copy writing its scenes
         actor_params(actor).log_std.sub_(0.5)
-    sync_collection_actor(scene_writing_actor(copy), actor, collector)
+    sync_collection_actor(storing_actor(copy, SCENE_KEY), actor, collector)
     assert collector.synced == 2 and torch.equal(actor_params(copy).log_std, actor_params(actor).log_std)
 
 

@@ -27,6 +27,8 @@ from policies.veteranad_actor import (
     ACTION_KEY,
     LOG_PROB_KEY,
     PACKED_KEY,
+    PLAN_KEY,
+    PLAN_STORED,
     ActionError,
     ActorConfig,
     AnchoredModeRefinement,
@@ -38,11 +40,14 @@ from policies.veteranad_actor import (
     SCENE_KEY,
     CriticConfig,
     add_scenes,
+    heads_state,
+    load_heads_state,
     make_critic,
     run_planner,
-    scene_writing_actor,
-    stored_scene_actor,
+    stored_input_actor,
+    storing_actor,
 )
+from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.model.perception import SCENE_STORED
 
 
@@ -271,7 +276,7 @@ def test_the_policy_on_stored_scenes_is_the_policy_on_the_cameras(ppo_setup):
     add_scenes(at_once, actor, chunk=batch.numel())
     for name in SCENE_STORED:  # the chunk size is a matter of speed alone
         assert torch.equal(stored[SCENE_KEY, name], at_once[SCENE_KEY, name]), name
-    learner = stored_scene_actor(actor)
+    learner = stored_input_actor(actor, SCENE_KEY)
     assert actor_params(learner) is actor_params(actor)  # the same parameters
     assert "images" not in learner.in_keys and ("scene", "F_BEV") in learner.in_keys
     without_cameras = stored.exclude("images", "camera_intrinsics", "camera_to_ego")
@@ -290,7 +295,7 @@ def test_the_policy_on_stored_scenes_is_the_policy_on_the_cameras(ppo_setup):
 
 def test_the_scenes_a_collector_writes_are_the_ones_the_learner_would_perceive(ppo_setup):
     _, actor, _, _ = ppo_setup
-    writing = scene_writing_actor(actor)
+    writing = storing_actor(actor, SCENE_KEY)
     assert actor_params(writing) is actor_params(actor)  # the same parameters: the weight sync reaches it
     collected = collect_eight_merge_frames(writing)
     assert collected[SCENE_KEY, "F_BEV"].shape[:1] == (8,) and ("next", SCENE_KEY) not in collected.keys(True)
@@ -299,9 +304,42 @@ def test_the_scenes_a_collector_writes_are_the_ones_the_learner_would_perceive(p
     for name in SCENE_STORED:  # one frame at a time in the collector, in chunks in add_scenes
         torch.testing.assert_close(collected[SCENE_KEY, name], perceived[SCENE_KEY, name], atol=1e-5, rtol=1e-5)
     with torch.no_grad():
-        on_scenes = stored_scene_actor(actor).get_dist(collected.exclude("images").clone())
+        on_scenes = stored_input_actor(actor, SCENE_KEY).get_dist(collected.exclude("images").clone())
     torch.testing.assert_close(on_scenes.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-5,
                                rtol=1e-5)
+
+
+def test_the_heads_on_the_planner_outputs_a_collector_writes_are_the_policy_on_the_cameras(ppo_setup):
+    model, actor, _, _ = ppo_setup
+    writing = storing_actor(actor, PLAN_KEY)
+    assert actor_params(writing) is actor_params(actor)
+    collected = collect_eight_merge_frames(writing)
+    assert collected[PLAN_KEY, "trajectories"].shape == (8, M, T, 3)
+    assert collected[PLAN_KEY, "features"].shape == (8, M, model.cfg.channels)
+    learner = stored_input_actor(actor, PLAN_KEY)
+    assert learner.in_keys == [(PLAN_KEY, name) for name in PLAN_STORED]  # no camera, no scene
+    stored = collected.select(*learner.in_keys)
+    with torch.no_grad():
+        on_cameras = actor.get_dist(collected.clone())
+        on_outputs = learner.get_dist(stored.clone())
+    torch.testing.assert_close(on_outputs.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-5,
+                               rtol=1e-5)
+    torch.testing.assert_close(on_outputs.mode_logits, on_cameras.mode_logits, atol=1e-5, rtol=1e-5)
+    # the gradient reaches the heads and log_std, and nothing of the planner
+    params = actor_params(actor)
+    for p in actor.parameters():
+        p.grad = None
+    with torch.no_grad():  # a residual and a refinement that depend on Q_traj, so both carry a gradient
+        params.mode_residual.out.weight.normal_(std=0.1)
+        params.refinement.out.weight.normal_(std=0.1)
+    learner.get_dist(stored.clone()).log_prob(collected[PACKED_KEY]).sum().backward()
+    for head in (params.mode_residual, params.refinement):
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+    assert params.log_std.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.parameters())
+    with torch.no_grad():
+        params.mode_residual.out.weight.zero_()
+        params.refinement.out.weight.zero_()
 
 
 def test_config_file_and_refusals():
@@ -368,8 +406,6 @@ def test_next_scene_features_equal_the_trunk_on_the_next_observations(ppo_setup)
 
 
 def test_heads_state_loads_back_and_a_mismatched_one_is_refused_naming_the_key():
-    from policies.veteranad_actor import load_heads_state
-    from rl_veteranad.common.checkpoint import CheckpointError
 
     actor, critic = make_actor_critic(make_model())
     params = actor_params(actor)
@@ -391,7 +427,31 @@ def test_heads_keep_the_parameter_names_and_order_of_saved_checkpoints():
     heads = [name for name, _ in actor_params(actor).named_parameters() if not name.startswith("model.")]
     # optimizer states are saved by parameter position, so the order is part of the checkpoint format
     assert heads == ["log_std", "refinement.out.weight", "refinement.out.bias", "refinement.net.0.weight",
-                     "refinement.net.0.bias"]
+                     "refinement.net.0.bias", "mode_residual.out.weight", "mode_residual.out.bias",
+                     "mode_residual.net.0.weight", "mode_residual.net.0.bias"]
     assert [name for name in critic.module.state_dict() if not name.startswith("model.")] == [
         "net.0.weight", "net.0.bias", "net.1.weight", "net.1.bias", "net.3.weight", "net.3.bias"]
     assert actor_params(actor).refinement.out.weight.abs().sum() == 0  # mu == 0 at initialization
+    assert actor_params(actor).mode_residual.out.weight.abs().sum() == 0  # the planner's own logits
+
+
+def test_an_actor_state_from_before_the_mode_residual_loads_as_the_policy_it_saved():
+    model = make_model()
+    saved, _ = make_actor_critic(model)
+    with torch.no_grad():
+        actor_params(saved).refinement.out.bias.fill_(0.3)
+    old = {k: v for k, v in heads_state(actor_params(saved)).items() if not k.startswith("mode_residual.")}
+    actor, _ = make_actor_critic(model)
+    params = actor_params(actor)
+    with torch.no_grad():  # a residual that had learned something before the load
+        params.mode_residual.out.bias.fill_(1.0)
+        params.mode_residual.out.weight.normal_()
+    load_heads_state(params, {"actor_state": old}, "actor_state", "old.pt")
+    obs = make_obs(2)
+    with torch.no_grad():
+        loaded, reference = actor.get_dist(obs.clone()), saved.get_dist(obs.clone())
+    torch.testing.assert_close(loaded.mode_logits, reference.mode_logits, rtol=0, atol=0)
+    torch.testing.assert_close(loaded.delta_loc, reference.delta_loc, rtol=0, atol=0)
+    half = {**old, "mode_residual.out.bias": torch.zeros(1)}  # a part of it only: not from before it
+    with pytest.raises(CheckpointError, match=r"missing \['mode_residual.out.weight'"):
+        load_heads_state(params, {"actor_state": half}, "actor_state", "half.pt")
