@@ -1,0 +1,94 @@
+"""PPO moves the policy the way its advantages say (rl_veteranad/ppo_objective.py, policies/veteranad_actor.py).
+
+On a fixed batch sampled from a tiny random VeteranAD actor, the advantages favour one mode and, within it, one
+direction of the refinement (forward).  A few updates of the project's own loss and optimizer (ClipPPOLoss, Adam over
+``parameter_groups``) must raise that mode's probability and move its mean refinement that way; with the
+advantages' sign flipped both must move the other way.  A cut gradient (a head that does not learn) leaves both
+where they were, and the assertions fail.  Both ``optim.train`` modes: the heads on the stored planner outputs,
+and the planning on the stored scenes.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import camera_inputs, make_model
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from envs.driving_env import PRIVILEGED_STATE_FIELDS
+from policies.veteranad_actor import PACKED_KEY, actor_params, make_actor_critic
+from rl_veteranad.common.config import load_config
+from rl_veteranad.ppo_objective import make_loss
+from rl_veteranad.ppo_utils import collecting_actor, freeze, learner_actor, make_optimizer, parameter_groups
+from rl_veteranad.run_configs import PPOConfig
+
+FAVOURED = 3  # the mode the advantages favour
+FRAMES, UPDATES = 128, 10
+
+
+def favoured_probability_and_refinement(learner, batch: TensorDict) -> tuple[float, float]:
+    """The mean probability of the FAVOURED mode, and its mean refinement of x (delta_max tanh(mu), metres)."""
+    with torch.no_grad():
+        dist = learner.get_dist(batch.select(*learner.in_keys).clone())
+        x = (dist.delta_max[..., 0] * torch.tanh(dist.delta_loc[:, FAVOURED, :, 0])).mean()
+        return dist.categorical.probs[:, FAVOURED].mean().item(), x.item()
+
+
+def updated(train: str, sign: float, lr: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(probability, refinement) of the FAVOURED mode before and after UPDATES steps on advantages of ``sign``."""
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=[f"optim.train={train}", f"optim.lr={lr}",
+                                                           "regularization.kind=none", "threads=1"])
+    model = make_model(seed=1)
+    actor, critic = make_actor_critic(model, cfg)
+    observations = TensorDict(camera_inputs(FRAMES, seed=2), batch_size=[FRAMES])
+    torch.manual_seed(0)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        # flat logits: every mode is sampled often enough for the advantages to tell them apart
+        # with what each mode's learner reads: the planner outputs (heads) or the scenes (planning)
+        batch = collecting_actor(cfg, actor)(observations.clone())
+    freeze(cfg, model)
+    learner = learner_actor(cfg, actor)
+    mode = batch[PACKED_KEY][:, 0].long()
+    delta_x = batch[PACKED_KEY][:, 1:].unflatten(-1, (-1, 3))[..., 0].mean(-1)
+    # the favoured mode: good, every other: bad; a plan refined forward: good, backward: bad
+    batch["advantage"] = sign * ((mode == FAVOURED).float() * 2 - 1 + (delta_x > 0).float() * 2 - 1)[:, None]
+    batch["value_target"] = torch.zeros(FRAMES, 1)
+    batch["state_value"] = torch.zeros(FRAMES, 1)
+    # the privileged critic's inputs: it learns beside the actor, but the advantages are given
+    batch["agents"] = torch.zeros(FRAMES, 16, 8)
+    batch["privileged_state"] = torch.zeros(FRAMES, len(PRIVILEGED_STATE_FIELDS))
+    loss_module, _ = make_loss(cfg, learner, critic)
+    groups = parameter_groups(learner, critic)
+    optimizer, _ = make_optimizer(cfg, groups)
+    before = favoured_probability_and_refinement(learner, batch)
+    for _ in range(UPDATES):
+        out = loss_module(batch)
+        optimizer.zero_grad()
+        (out["loss_objective"] + out["loss_critic"]).backward()
+        optimizer.step()
+    return before, favoured_probability_and_refinement(learner, batch)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("train, lr", [("heads", 1e-2), ("planning", 1e-3)])  # the planning: 0.3 M parameters
+def test_ppo_raises_the_favoured_mode_and_refines_it_the_favoured_way(train, lr):
+    (p0, x0), (p1, x1) = updated(train, 1.0, lr)
+    assert p1 > p0 * 1.1, (p0, p1)
+    assert x1 > x0 + 0.01, (x0, x1)
+    (q0, y0), (q1, y1) = updated(train, -1.0, lr)
+    assert (q0, y0) == pytest.approx((p0, x0))  # the same batch and start
+    assert q1 < q0 / 1.1, (q0, q1)
+    assert y1 < y0 - 0.01, (y0, y1)
+
+
+def test_the_heads_mode_moves_only_the_heads():
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=["optim.train=heads"])
+    model = make_model()
+    actor, critic = make_actor_critic(model, cfg)
+    freeze(cfg, model)
+    groups = parameter_groups(learner_actor(cfg, actor), critic)
+    params = actor_params(actor)
+    heads = {id(p) for module in (params.refinement, params.mode_residual) for p in module.parameters()}
+    assert {id(p) for p in groups["actor"]} == heads | {id(params.log_std)}
+    assert "perception" not in groups and not any(p.requires_grad for p in model.parameters())
