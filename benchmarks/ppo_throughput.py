@@ -1,14 +1,17 @@
 """End-to-end PPO throughput: env steps per second of collection, of the update and of the whole iteration, from
-a short ``python -m rl_veteranad.ppo`` run (its own per-iteration timings; prints figures, asserts nothing).
+a short ``python -m rl_veteranad.ppo`` run (its own per-iteration timings), beside the collection rate of the
+constant-velocity policy on the same collector (this machine's simulator limit); prints figures, asserts nothing.
 
-    .venv/bin/python benchmarks/ppo_throughput.py [--init results/issue14_default_pretrain/imitation.pt]
-        [--iterations 3] [key=value ...]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ppo_throughput.py [--init results/issue14_default_pretrain/imitation.pt]
+        [--iterations 3] [key=value ...]                       # e.g. optim.train=heads actor.compile=true
 
 The run uses configs/ppo.yaml with the overrides given (e.g. ``optim.minibatch_size=256 collector.workers=2``)
 in a temporary run directory; its validation episodes are cut to one 2 s episode per scenario and its val perception set
 is off, since they are not part of an iteration's time.  Iteration 1 is the critic warm-up (no actor update) when
 ``optim.critic_warmup_iterations`` > 0, so the table shows every iteration and the mean of the full ones.
-An env step is one 0.5 s plan step of one env.
+The constant-velocity rate is measured first, with the run's collector settings (workers, frames per batch, the
+scenario mix, the env overrides): one warm-up batch, then ``--reference-batches`` timed ones.  An env step is one
+0.5 s plan step of one env.
 """
 
 from __future__ import annotations
@@ -21,7 +24,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from collection_fps import ConstantVelocityPlan, frames_per_second  # noqa: E402
+from tensordict.nn import TensorDictModule  # noqa: E402
+
 from rl_veteranad import ppo  # noqa: E402
+from rl_veteranad.common.config import load_config  # noqa: E402
+from rl_veteranad.run_configs import PPOConfig  # noqa: E402
 
 FAST_VALIDATION = ["eval.episodes=1", "eval.workers=1", "eval.env={duration: 2}", "eval.perception_episodes=0"]
 
@@ -31,8 +39,14 @@ def main() -> None:
     parser.add_argument("--init", default="results/issue14_default_pretrain/imitation.pt",
                         help="the checkpoint to fine-tune (default: %(default)s)")
     parser.add_argument("--iterations", type=int, default=3, help="PPO iterations (default: %(default)s)")
+    parser.add_argument("--reference-batches", type=int, default=2,
+                        help="timed batches of the constant-velocity policy (default: %(default)s)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="configs/ppo.yaml overrides")
     args = parser.parse_args()
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=args.overrides)
+    constant_velocity = TensorDictModule(ConstantVelocityPlan(), ["ego_status"], ["action"])
+    reference = frames_per_second(cfg, constant_velocity, args.reference_batches)
+    print(f"constant-velocity collection, {cfg.collector.workers} workers: {reference:.1f} env steps/s", flush=True)
     with tempfile.TemporaryDirectory() as run_dir:
         code = ppo.main(["--init", args.init, f"run_dir={run_dir}", f"iterations={args.iterations}",
                          f"eval.every={args.iterations}", *FAST_VALIDATION, *args.overrides])
@@ -53,7 +67,9 @@ def main() -> None:
     if full:
         mean = {key: sum(row[key] for row in full) / len(full) for key in ("collect_fps", "fps")}
         print(f"mean of the {len(full)} full iterations: collection {mean['collect_fps']:.1f}, "
-              f"iteration {mean['fps']:.1f} env steps/s")
+              f"iteration {mean['fps']:.1f} env steps/s; constant-velocity collection {reference:.1f}; "
+              f"ratio iteration / constant velocity {mean['fps'] / reference:.2f}, collection / constant velocity "
+              f"{mean['collect_fps'] / reference:.2f}")
 
 
 if __name__ == "__main__":

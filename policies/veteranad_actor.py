@@ -100,6 +100,7 @@ class ActorConfig:
     delta_max: float | list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] on x, y, heading
     refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
     mode_residual_hidden: int = 64           # hidden width of the residual on the mode logits (0: one linear layer)
+    compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
         if not self.temperature > 0:
@@ -285,17 +286,19 @@ def observation_keys(model: nn.Module) -> list[str]:
     return list(model.observation_shapes)
 
 
-def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool = False) -> dict[str, torch.Tensor]:
+def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool = False,
+                compiled: bool = False) -> dict[str, torch.Tensor]:
     """A planner on its observations (``observation_keys(model)`` order) with any leading batch shape (none,
     (B,), (B, T), ...); ``with_scene`` (VeteranAD): also the tensors of the Scene it perceived (SCENE_STORED), by
-    their names."""
+    their names; ``compiled`` (VeteranAD): its planning compiled (``VeteranAD.compiled_planning``)."""
     shapes = model.observation_shapes
     first = observations[0]
     lead = first.shape[:first.ndim - len(next(iter(shapes.values())))]
     batch = {k: x.reshape((-1,) + x.shape[x.ndim - len(shape):]) for (k, shape), x in zip(shapes.items(), observations)}
-    if with_scene:
+    if with_scene or compiled and hasattr(model, "perceive"):
         scene, perception = model.perceive(batch)
-        out = {**perception, **model.plan(scene, batch["ego_status"]), **scene.stored()}
+        out = {**perception, **model.plan(scene, batch["ego_status"], compiled)}
+        out |= scene.stored() if with_scene else {}
     else:
         out = model(batch)
     return {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
@@ -311,6 +314,7 @@ class ActorParams(nn.Module):
         self.model = model
         self.perception_keys = perception_keys
         self.temperature = config.temperature
+        self.compiled = config.compile
         steps = model.anchors.shape[-2]
         self.refinement = ResidualHead(model.cfg.channels, config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
@@ -318,7 +322,7 @@ class ActorParams(nn.Module):
         self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
 
     def forward(self, *observations):
-        return self.distribution_params(run_planner(self.model, *observations))
+        return self.distribution_params(run_planner(self.model, *observations, compiled=self.compiled))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """The planner's outputs (PLAN_STORED at least) -> DIST_KEYS, the scene feature and the perception_keys
@@ -369,7 +373,8 @@ class StoringParams(nn.Module):
         self.params, self.key = params, key
 
     def forward(self, *observations):
-        out = run_planner(self.params.model, *observations, with_scene=self.key == SCENE_KEY)
+        out = run_planner(self.params.model, *observations, with_scene=self.key == SCENE_KEY,
+                          compiled=self.params.compiled)
         return (*self.params.distribution_params(out), *(out[name].detach() for name in STORED_INPUTS[self.key]))
 
 

@@ -72,10 +72,11 @@ def training_env_overrides(cfg: PPOConfig) -> dict:
     return merge(cfg.env, needed, strict=False)
 
 
-def training_info_keys(cfg: PPOConfig, model: nn.Module) -> list[str]:
+def training_info_keys(cfg: PPOConfig, actor) -> list[str]:
     """What the training envs report beside the observation: INFO_KEYS, and with aux.coef > 0 the labels of each
-    frame the auxiliary losses read (``perception_label_keys``)."""
-    return [*INFO_KEYS, *(perception_label_keys(model.cfg) if cfg.aux.coef > 0 else ())]
+    frame the auxiliary losses of the actor's planner read (``perception_label_keys``; any policy collects
+    without them, benchmarks/collection_fps.py's constant velocity among them)."""
+    return [*INFO_KEYS, *(perception_label_keys(actor_params(actor).model.cfg) if cfg.aux.coef > 0 else ())]
 
 
 def check_aux(cfg: PPOConfig, model: nn.Module) -> None:
@@ -134,7 +135,7 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     """The collector over the scenario mix: in-process for one worker, MultiSyncCollector for several, or
     torchrl's RayCollector (one remote Collector per worker) for ``collector.backend=ray``."""
     ccfg = cfg.collector
-    info_keys = training_info_keys(cfg, actor_params(actor).model)
+    info_keys = training_info_keys(cfg, actor)
     environment = dict(os.environ) if ccfg.backend == "local" else None
     fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys, environment)
            for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]

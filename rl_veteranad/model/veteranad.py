@@ -28,6 +28,11 @@ from rl_veteranad.model.perception import Scene, bev_tokens
 from rl_veteranad.model.planning import TrajectoryPlanner
 
 
+# inductor with its C++ wrapper (measured: the Python wrapper's calls of the kernels took half the gain away);
+# dynamic=False: a process plans at one or two batch sizes (its envs; the val episodes' one)
+PLANNING_COMPILE = {"dynamic": False, "fullgraph": True, "options": {"cpp_wrapper": True}}
+
+
 class ModelInputError(ValueError):
     """A batch or an anchor set the model cannot take; the message says what is wrong and how to fix it."""
 
@@ -85,11 +90,30 @@ class VeteranAD(nn.Module):
         scene, perception = self.perceive(batch)
         return {**perception, **self.plan(scene, batch["ego_status"])}
 
-    def plan(self, scene: Scene, ego_status: torch.Tensor) -> dict[str, torch.Tensor]:
+    def plan(self, scene: Scene, ego_status: torch.Tensor, compiled: bool = False) -> dict[str, torch.Tensor]:
         """The planning alone (forward's second half) on a perceived Scene: trajectories, scores, features,
-        scene_feature as forward returns them."""
-        P_f, S_f, Q_traj = self.planning(self.anchors, ego_status.float(), scene)
+        scene_feature as forward returns them; ``compiled``: by ``compiled_planning`` where no gradient is taken."""
+        planning = self.compiled_planning() if compiled and not torch.is_grad_enabled() else self.planning
+        P_f, S_f, Q_traj = planning(self.anchors, ego_status.float(), scene)
         return {"trajectories": P_f, "scores": S_f, "features": Q_traj, "scene_feature": Q_traj.mean(dim=1)}
+
+    def compiled_planning(self) -> nn.Module:
+        """The planning compiled by torch.compile (PLANNING_COMPILE), made at the first call in each process and
+        compiled again for each new batch size, with the same parameters.  The autoregressive loop's T steps of
+        small ops are most of a batch-1 forward, and it is one graph with no break (the input checks are
+        perceive's): measured at batch 1 on one thread, 8.5 -> 4 ms (README: the actor's forward).  The
+        compilation (minutes cold; inductor's cache on disk serves later processes) is not pickled: a worker
+        process compiles its own."""
+        compiled = self.__dict__.get("_compiled_planning")
+        if compiled is None:
+            compiled = torch.compile(self.planning, **PLANNING_COMPILE)
+            self.__dict__["_compiled_planning"] = compiled  # not a submodule: not in the state dict
+        return compiled
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_compiled_planning", None)
+        return state
 
     def perceive(self, batch: dict[str, torch.Tensor]) -> tuple[Scene, dict[str, torch.Tensor]]:
         """The image encoding alone (forward's first half): the Scene the planner reads, and forward's perception
