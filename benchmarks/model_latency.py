@@ -2,12 +2,16 @@
 
     .venv/bin/python benchmarks/model_latency.py                  # tiny and paper on CPU (and GPU if present)
     .venv/bin/python benchmarks/model_latency.py --models tiny --threads 2
+    .venv/bin/python benchmarks/model_latency.py --models tiny --tiny-batches 1 --compile   # + compiled planning
 
 Inputs are random images with the matching camera rig's real calibration
 (configs/env/cameras/<model>.yaml); the anchors are zeros, as the cost does not
 depend on their values.  CPU timings use --threads threads (1 by default: PPO
 runs one environment worker per core).  The paper config is a GPU config: on
-CPU it is timed at the small batches given by --paper-batches.
+CPU it is timed at the small batches given by --paper-batches.  ``--compile`` adds, for each row, the forward
+with the planning compiled (``VeteranAD.compiled_planning``, as ``actor.compile`` runs it; its compilation is not
+timed), and the largest difference of its outputs from eager.  The rows alternate eager and compiled passes
+``--rounds`` times, so that a host whose speed drifts (this one's does, by up to 2x) charges both alike.
 """
 
 from __future__ import annotations
@@ -37,20 +41,31 @@ def make_batch(rig_name: str, batch: int, device: torch.device) -> dict[str, tor
     }
 
 
-def time_forward(model: VeteranAD, batch: dict, device: torch.device, repeats: int) -> float:
-    """Median seconds of one forward pass (after one warm-up pass)."""
+def compiled_forward(model: VeteranAD, batch: dict) -> dict[str, torch.Tensor]:
+    scene, perception = model.perceive(batch)
+    return {**perception, **model.plan(scene, batch["ego_status"], compiled=True)}
+
+
+def time_forward(forward, batch: dict, device: torch.device, repeats: int) -> float:
+    """Median seconds of one ``forward(batch)`` (after one warm-up pass)."""
     times = []
     with torch.inference_mode():
         for k in range(repeats + 1):
             if device.type == "cuda":
                 torch.cuda.synchronize()
             start = time.perf_counter()
-            model(batch)
+            forward(batch)
             if device.type == "cuda":
                 torch.cuda.synchronize()
             if k:
                 times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def largest_difference(model: VeteranAD, batch: dict) -> float:
+    with torch.inference_mode():
+        eager, compiled = model(batch), compiled_forward(model, batch)
+    return max((compiled[k] - eager[k]).abs().max().item() for k in eager)
 
 
 def count(*modules: torch.nn.Module) -> int:
@@ -81,6 +96,8 @@ def main() -> None:
     parser.add_argument("--gpu-batches", nargs="+", type=int, default=[1, 32])
     parser.add_argument("--repeats", type=int, default=20, help="timed passes per row (paper on CPU: 2)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--compile", action="store_true", help="also time the forward with the planning compiled")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating eager / compiled rounds (--compile)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
@@ -98,14 +115,32 @@ def main() -> None:
                 batches = args.tiny_batches if name == "tiny" else args.paper_batches
                 repeats = args.repeats if name == "tiny" else 2
             for size in batches:
-                seconds = time_forward(model, make_batch(name, size, device), device, repeats)
+                batch = make_batch(name, size, device)
                 label = f"cpu x{args.threads}" if device.type == "cpu" else torch.cuda.get_device_name(device)
-                rows.append((name, label, size, seconds * 1e3, size / seconds))
-                print(f"  measured {name} on {label}, batch {size}: {seconds * 1e3:.1f} ms", flush=True)
+                if not args.compile:
+                    seconds = time_forward(model, batch, device, repeats)
+                    rows.append((name, label, size, seconds * 1e3, size / seconds, "", ""))
+                    print(f"  measured {name} on {label}, batch {size}: {seconds * 1e3:.1f} ms", flush=True)
+                    continue
+                start = time.perf_counter()
+                difference = largest_difference(model, batch)  # compiles
+                print(f"  compiled the planning for {name} on {label}, batch {size}: "
+                      f"{time.perf_counter() - start:.0f} s", flush=True)
+                eager, compiled = [], []
+                for _ in range(args.rounds):
+                    eager.append(time_forward(model, batch, device, repeats))
+                    compiled.append(time_forward(lambda b: compiled_forward(model, b), batch, device, repeats))
+                seconds = statistics.median(eager)
+                rows.append((name, label, size, seconds * 1e3, size / seconds,
+                             f"{statistics.median(compiled) * 1e3:.1f}", f"{difference:.1e}"))
+                print(f"  measured {name} on {label}, batch {size}: eager {[f'{t * 1e3:.1f}' for t in eager]} ms, "
+                      f"compiled {[f'{t * 1e3:.1f}' for t in compiled]} ms", flush=True)
 
-    print(f"\n{'model':<7} {'device':<24} {'batch':>5} {'forward ms':>11} {'samples/s':>10}")
-    for name, label, size, ms, rate in rows:
-        print(f"{name:<7} {label:<24} {size:>5} {ms:>11.1f} {rate:>10.1f}")
+    print(f"\n{'model':<7} {'device':<24} {'batch':>5} {'forward ms':>11} {'samples/s':>10}"
+          + (f" {'compiled ms':>12} {'max |diff|':>10}" if args.compile else ""))
+    for name, label, size, ms, rate, compiled_ms, difference in rows:
+        print(f"{name:<7} {label:<24} {size:>5} {ms:>11.1f} {rate:>10.1f}"
+              + (f" {compiled_ms:>12} {difference:>10}" if args.compile else ""))
     print(f"\n{'parameters':<26}" + "".join(f"{name:>13}" for name in counts))
     for key in next(iter(counts.values())):
         print(f"{key:<26}" + "".join(f"{c[key]:>13,}" for c in counts.values()))

@@ -41,6 +41,14 @@ Critic (``make_critic``, ``critic.inputs``): a ``ValueOperator``, one of
   env has the state anyway, and it needs no trunk pass for the "next" values.
 - ``both``: the privileged inputs and the scene feature.
 
+Stored inputs (``storing_actor`` / ``stored_input_actor``): the collectors' actor can write, beside its action,
+what a learner that keeps part of the policy frozen reads in place of the cameras, and the learner runs the same
+parameters on it: the Scene the frozen perception saw (SCENE_KEY; the learner runs the planning) or the frozen
+planner's outputs P_f, S_f, Q_traj and the scene feature (PLAN_KEY, ``optim.train: heads``; the learner runs the
+mode residual, the refinement head and log_std, small MLPs: RAD-2's scorer over a frozen generator, ResiP's bounded
+residual over a frozen policy).  ``ActorConfig.compile`` plans with ``VeteranAD.compiled_planning`` wherever no
+gradient is taken (the collectors, the val episodes).
+
 For the PPO loop: VeteranAD's input checks are data-dependent, so torch.vmap cannot run the critic; build the
 advantage with ``GAE(..., value_network=critic, deactivate_vmap=True)`` (ClipPPOLoss's default estimator uses
 vmap).  Pass ``auto_register_policy_transforms=False`` to torchrl's Collector (the actor needs no InitTracker).

@@ -342,6 +342,37 @@ def test_the_heads_on_the_planner_outputs_a_collector_writes_are_the_policy_on_t
         params.refinement.out.weight.zero_()
 
 
+def test_the_compiled_planning_plans_as_eager_once_per_process_and_batch_size(monkeypatch):
+    """actor.compile: the same plans within 1e-5, one graph with no break (fullgraph), compiled once per batch size
+    and never pickled (a worker process compiles its own).  aot_eager traces the graph as inductor gets it without
+    inductor's minutes of C++ compilation; inductor's own outputs: benchmarks/model_latency.py --compile."""
+    import pickle
+
+    from rl_veteranad.model import veteranad
+
+    monkeypatch.setitem(veteranad.PLANNING_COMPILE, "backend", "aot_eager")
+    torch._dynamo.reset()
+    model = make_model()
+    eager, compiled = make_actor(model), make_actor(model, ActorConfig(compile=True))
+    compiles = []
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda module, **kw: compiles.append(module) or real_compile(module, **kw))
+    for B in (1, 2, 1):
+        obs = make_obs(B, seed=B)
+        with torch.no_grad():
+            a, b = eager.get_dist(obs.clone()), compiled.get_dist(obs.clone())
+        torch.testing.assert_close(b.mode_plans, a.mode_plans, atol=1e-5, rtol=0)
+        torch.testing.assert_close(b.mode_logits, a.mode_logits, atol=1e-5, rtol=0)
+    assert compiles == [model.planning]  # one compiled module; dynamo keeps a graph per batch size
+    assert "_compiled_planning" in model.__dict__
+    assert "_compiled_planning" not in pickle.loads(pickle.dumps(model)).__dict__
+    assert not any("_compiled" in key for key in model.state_dict())
+    # with a gradient (a learner on the cameras) the planning runs eager: the compiled graphs are inference ones
+    compiled.get_dist(make_obs(1).clone()).mode_logits.sum().backward()
+    assert model.planning.score_head[-1].weight.grad is not None
+    torch._dynamo.reset()
+
+
 def test_config_file_and_refusals():
     actor_cfg, critic_cfg = load_policy_config("configs/ppo.yaml")
     sections = yaml.safe_load(Path("configs/ppo.yaml").read_text())
