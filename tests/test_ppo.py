@@ -123,6 +123,33 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
 
 
 @pytest.mark.slow
+def test_a_heads_only_run_moves_the_heads_and_leaves_the_planner_as_it_was(tiny_checkpoint, tmp_path, monkeypatch,
+                                                                           capsys):
+    perceived = []  # the learner side must never run the planner: the collectors stored what the heads read
+    real_add_scenes = ppo.add_scenes
+    monkeypatch.setattr(ppo, "add_scenes", lambda *a, **k: perceived.append(1) or real_add_scenes(*a, **k))
+    heads = [*TINY, "eval.perception_episodes=0", "optim.train=heads"]
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *heads]) == 0
+    last = load_checkpoint(tmp_path / "last.pt", kind="ppo")
+    start = load_checkpoint(tiny_checkpoint)["model_state"]
+    assert all(torch.equal(v, start[k]) for k, v in last["model_state"].items())  # the planner as imitation left it
+    for head in ("refinement.out.weight", "mode_residual.out.weight"):
+        assert last["actor_state"][head].abs().sum() > 0, head  # zero at the start, moved by the update
+    actor_group, critic_group = last["optimizer_state"]["param_groups"]
+    assert len(actor_group["params"]) == 9  # log_std and the two heads' 4 tensors each: no planner parameter
+    assert not perceived
+    history = json.loads((tmp_path / "history.json").read_text())["train"]
+    assert history[1]["kl_approx"] != 0.0  # the actor moved in its full iteration
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:  # the config is refused before any work
+        ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'aux'}", *heads,
+                  "aux.coef=1", "optim.frozen=[image_encoder]"])
+    assert refused.value.code == 2 and not (tmp_path / "aux").exists()
+    assert "optim.train=heads freezes the whole planner, its perception included, so the aux losses would train " \
+           "nothing: set aux.coef=0, or optim.train=planning" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_aux_losses_train_the_perception_on_the_labels_the_rollouts_carry(tiny_checkpoint, tmp_path, monkeypatch):
     batches, aux_calls = [], []
     statistics, aux_losses = ppo.batch_statistics, ppo.perception_aux_losses

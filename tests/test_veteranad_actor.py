@@ -342,6 +342,7 @@ def test_the_heads_on_the_planner_outputs_a_collector_writes_are_the_policy_on_t
         params.refinement.out.weight.zero_()
 
 
+@pytest.mark.slow
 def test_the_compiled_planning_plans_as_eager_once_per_process_and_batch_size(monkeypatch):
     """actor.compile: the same plans within 1e-5, one graph with no break (fullgraph), compiled once per batch size
     and never pickled (a worker process compiles its own).  aot_eager traces the graph as inductor gets it without
