@@ -44,6 +44,8 @@ collector:
   restarts: 2                 # a worker that died or hung: a new collector, with the learner's weights, collects
                               # the iteration again from its seeds; past this many in a run, the run stops
                               # (exit 75, last.pt holds the last finished iteration, --resume goes on)
+  envs_per_scenario: 1        # envs of each scenario side by side in its worker (a SerialEnv): the actor plans for all
+                              # of a worker's envs in one batch, which shares the planning's per-op cost among them
   scenes: true                # with optim.cache_perception: the collectors send each frame's perceived Scene with
                               # the batch (the tiny model's: 640 KB a frame), so the learner perceives no frame
                               # again (~7 s of a ~60 s iteration here); false: the learner perceives the batch

@@ -78,7 +78,7 @@ from rl_veteranad.ppo_utils import (
     check_env_overrides,
     check_ray_installed,
     collected_inputs,
-    collecting_actor,
+    collector_policy,
     collection_actor,
     epochs_at,
     evaluate_closed_loop,
@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     collecting = collection_actor(actor, device)
     # what the learner reads, from the collectors' own forward of each frame (collected_inputs) or computed here
     inputs_collected = collected_inputs(cfg, model) is not None
-    collection = Collection(cfg, collecting_actor(cfg, collecting))
+    collection = Collection(cfg, collector_policy(cfg, collecting))
 
     run.start(cfg, "rl_veteranad.ppo", argv, init=reference["init"])
     history_path = run.path / "history.json"

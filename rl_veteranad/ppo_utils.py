@@ -113,13 +113,14 @@ def make_worker_env(scenarios: list[str], overrides: dict, info_keys: list[str],
     return TransformedEnv(env, RewardSum())
 
 
-def worker_scenarios(scenarios: list[str], workers: int) -> list[list[str]]:
-    """Round-robin scenarios over the workers; every worker gets at least one."""
+def worker_scenarios(scenarios: list[str], workers: int, envs_per_scenario: int = 1) -> list[list[str]]:
+    """Round-robin scenarios over the workers, every worker at least one, each in ``envs_per_scenario`` envs side
+    by side (their actor plans for all of a worker's envs in one batch)."""
     if workers < 1:
         raise ConfigError(f"collector.workers must be >= 1, got {workers}")
     if workers > len(scenarios):
         scenarios = [scenarios[i % len(scenarios)] for i in range(workers)]
-    return [scenarios[i::workers] for i in range(workers)]
+    return [[s for s in scenarios[i::workers] for _ in range(envs_per_scenario)] for i in range(workers)]
 
 
 def check_ray_installed(cfg: PPOConfig) -> None:
@@ -138,7 +139,7 @@ def make_collector(cfg: PPOConfig, actor) -> Collector | MultiSyncCollector:
     info_keys = training_info_keys(cfg, actor)
     environment = dict(os.environ) if ccfg.backend == "local" else None
     fns = [functools.partial(make_worker_env, group, training_env_overrides(cfg), info_keys, environment)
-           for group in worker_scenarios(list(cfg.scenarios), ccfg.workers)]
+           for group in worker_scenarios(list(cfg.scenarios), ccfg.workers, ccfg.envs_per_scenario)]
     per_worker = {"exploration_type": ExplorationType.RANDOM, "auto_register_policy_transforms": False}
     if ccfg.backend == "ray":
         from torchrl.collectors.distributed import RayCollector  # imports ray, an optional dependency
@@ -457,7 +458,7 @@ def collected_inputs(cfg: PPOConfig, model: nn.Module) -> str | None:
     return key if key == PLAN_KEY or key == SCENE_KEY and cfg.collector.scenes else None
 
 
-def collecting_actor(cfg: PPOConfig, actor):
+def collector_policy(cfg: PPOConfig, actor):
     """The actor the collectors run: the collection actor, writing the ``collected_inputs`` beside its action."""
     key = collected_inputs(cfg, actor_params(actor).model)
     return actor if key is None else storing_actor(actor, key)

@@ -153,10 +153,11 @@ class CollectorConfig:
     timeout_s: float = TIMEOUT_S  # [s] a batch not gathered within this: a worker stopped answering
     restarts: int = 2              # new collectors after a worker died or hung, in a run; past them the run stops
     scenes: bool = True            # with optim.cache_perception: each frame's perceived scene comes with the batch
+    envs_per_scenario: int = 1     # envs of each scenario side by side in its worker, planned for in one batch
 
     def __post_init__(self):
         _at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch,
-                        "collector.timeout_s": self.timeout_s})
+                        "collector.timeout_s": self.timeout_s, "collector.envs_per_scenario": self.envs_per_scenario})
         _at_least(0, **{"collector.restarts": self.restarts})
 
 

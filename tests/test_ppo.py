@@ -20,7 +20,7 @@ from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 from policies.veteranad_actor import SCENE_KEY, actor_params, storing_actor
 from rl_veteranad import ppo, ppo_utils
 from rl_veteranad.common.checkpoint import load_checkpoint
-from rl_veteranad.common.config import load_config
+from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.ppo_utils import (
     VAL_PERCEPTION_KEYS,
     collection_actor,
@@ -598,3 +598,13 @@ def test_best_pt_ranks_fewer_at_fault_collisions_first_then_pdms():
     for best_by in ("pdms", "at_fault_then_pdms"):  # nothing validated, or no step scored, ranks below any val
         assert val_rank(None, best_by) < val_rank(safe, best_by)
         assert val_rank({"pdms": None, "at_fault_collision_rate": 0.0}, best_by) == val_rank(None, best_by)
+
+
+def test_each_worker_runs_its_scenarios_in_envs_per_scenario_envs_side_by_side():
+    assert ppo_utils.worker_scenarios(["highway", "merge", "roundabout", "intersection"], 2) == [
+        ["highway", "roundabout"], ["merge", "intersection"]]
+    assert ppo_utils.worker_scenarios(["highway", "merge", "roundabout", "intersection"], 2, 2) == [
+        ["highway", "highway", "roundabout", "roundabout"], ["merge", "merge", "intersection", "intersection"]]
+    assert ppo_utils.worker_scenarios(["merge"], 2, 3) == [["merge"] * 3, ["merge"] * 3]
+    with pytest.raises(ConfigError, match="collector.envs_per_scenario must be at least 1, got 0"):
+        load_config(PPOConfig, "ppo.yaml", overrides=["collector.envs_per_scenario=0"])

@@ -20,7 +20,7 @@ from envs.driving_env import PRIVILEGED_STATE_FIELDS
 from policies.veteranad_actor import PACKED_KEY, actor_params, make_actor_critic
 from rl_veteranad.common.config import load_config
 from rl_veteranad.ppo_objective import make_loss
-from rl_veteranad.ppo_utils import collecting_actor, freeze, learner_actor, make_optimizer, parameter_groups
+from rl_veteranad.ppo_utils import collector_policy, freeze, learner_actor, make_optimizer, parameter_groups
 from rl_veteranad.run_configs import PPOConfig
 
 FAVOURED = 3  # the mode the advantages favour
@@ -46,7 +46,7 @@ def updated(train: str, sign: float, lr: float) -> tuple[tuple[float, float], tu
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         # flat logits: every mode is sampled often enough for the advantages to tell them apart
         # with what each mode's learner reads: the planner outputs (heads) or the scenes (planning)
-        batch = collecting_actor(cfg, actor)(observations.clone())
+        batch = collector_policy(cfg, actor)(observations.clone())
     freeze(cfg, model)
     learner = learner_actor(cfg, actor)
     mode = batch[PACKED_KEY][:, 0].long()
