@@ -4,9 +4,9 @@ In ``Road.act()`` every IDM / MOBIL vehicle asks ``neighbour_vehicles`` for its 
 its target lane and each side lane, and each ask projects every other vehicle onto that lane.  No vehicle moves
 during ``act()``, so with ~20 vehicles asking about a handful of lanes most projections are repeats: they were
 half of ``Road.act()`` and 30 % of an env step (py-spy, a sampling actor's rollout of two envs).
-``MemoRoad`` projects each (lane, vehicle) pair once per ``act()``; the search over the projections is
-highway-env 1.12.1's own, line for line, so the traffic drives exactly as on the road it replaces
-(tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
+``MemoRoad`` projects each (lane, vehicle) pair once per ``act()``, and lists the vehicles on each asked lane (with
+its connected lanes) once per ``act()``; the search over that list is highway-env 1.12.1's own, in its order, so the
+traffic drives exactly as on the road it replaces (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
 The intersection's ``RegulatedRoad`` checks every pair of vehicles for a conflict once per step, predicting both
 paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  ``with_memos`` gives a
 scenario's road (``Road``, or the intersection's ``RegulatedRoad``) its memos.
@@ -32,8 +32,9 @@ ON_LANE_MARGIN = 1.0  # [m] highway-env's neighbour search counts a vehicle on a
 class MemoRoad(Road):
     """highway-env's Road whose ``neighbour_vehicles`` reuses each (lane, vehicle) projection within one ``act()``."""
 
-    MEMOS: tuple[str, ...] = ("_projections",)  # its memo attributes: None outside the calls that fill them
+    MEMOS: tuple[str, ...] = ("_projections", "_lane_vehicles")  # its memos: None outside the calls that fill them
     _projections: dict[tuple[int, int], tuple[float, bool]] | None = None
+    _lane_vehicles: dict[LaneIndex, list] | None = None
 
     @contextlib.contextmanager
     def _memo(self, name: str) -> Iterator[None]:
@@ -54,7 +55,7 @@ class MemoRoad(Road):
         return memo[key]
 
     def act(self) -> None:
-        with self._memo("_projections"):
+        with self._memo("_projections"), self._memo("_lane_vehicles"):
             super().act()
 
     def _projection(self, lane: AbstractLane, thing) -> tuple[float, bool]:
@@ -76,6 +77,40 @@ class MemoRoad(Road):
         s = self._projection(lane, vehicle)[0]
         s_front = s_rear = None
         v_front = v_rear = None
+        # the order of highway-env's loop: the last of equal fronts wins (<=), the first of equal rears (>)
+        for v, s_v in self._on_lanes(lane_index, lane):
+            if v is vehicle:
+                continue
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front = s_v
+                v_front = v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear = s_v
+                v_rear = v
+        return v_front, v_rear
+
+    def _on_lanes(self, lane_index: LaneIndex, lane: AbstractLane) -> list[tuple[Any, float]]:
+        """Every vehicle and object (not Landmarks) on the lane ``lane_index`` or, with
+        ``neighbour_vehicles_connected_lanes``, on a lane connected to it, with its longitudinal coordinate in the
+        lane's frame (highway-env's search: the first of the lanes it is on counts), in the road's order.  It
+        depends on the lane alone, so one ``act()`` computes it once per lane, for every vehicle that asks."""
+        def compute() -> list[tuple[Any, float]]:
+            lanes_offsets = self._search_lanes(lane_index, lane)
+            found = []
+            for v in self.vehicles + self.objects:
+                if isinstance(v, Landmark):
+                    continue
+                for search_lane, offset in lanes_offsets:
+                    s_v, on_lane = self._projection(search_lane, v)
+                    if on_lane:
+                        found.append((v, s_v + offset))
+                        break  # matched on this lane, no need to check others
+            return found
+
+        return self._memoized("_lane_vehicles", lane_index, compute)
+
+    def _search_lanes(self, lane_index: LaneIndex, lane: AbstractLane) -> list[tuple[AbstractLane, float]]:
+        """The lanes searched for neighbours on ``lane_index``, each with the offset of its coordinate in the lane's."""
         lanes_offsets: list[tuple[AbstractLane, float]] = [(lane, 0)]
         if self.neighbour_vehicles_connected_lanes:
             _from, _to, _id = lane_index
@@ -94,22 +129,7 @@ class MemoRoad(Road):
                     else:
                         continue
                     lanes_offsets.append((prev_lane, -prev_lane.length))
-        for v in self.vehicles + self.objects:
-            if v is vehicle or isinstance(v, Landmark):
-                continue
-            for search_lane, offset in lanes_offsets:
-                s_v, on_lane = self._projection(search_lane, v)
-                if not on_lane:
-                    continue
-                s_v += offset
-                if s <= s_v and (s_front is None or s_v <= s_front):
-                    s_front = s_v
-                    v_front = v
-                if s_v < s and (s_rear is None or s_v > s_rear):
-                    s_rear = s_v
-                    v_rear = v
-                break  # matched on this lane, no need to check others
-        return v_front, v_rear
+        return lanes_offsets
 
 
 class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
