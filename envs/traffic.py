@@ -8,8 +8,10 @@ half of ``Road.act()`` and 30 % of an env step (py-spy, a sampling actor's rollo
 its connected lanes) once per ``act()``; the search over that list is highway-env 1.12.1's own, in its order, so the
 traffic drives exactly as on the road it replaces (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
 The intersection's ``RegulatedRoad`` checks every pair of vehicles for a conflict once per step, predicting both
-paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  ``with_memos`` gives a
-scenario's road (``Road``, or the intersection's ``RegulatedRoad``) its memos.
+paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  Every vehicle looks for its lane after
+each sub-step among all lanes of the network; ``NearestLaneNetwork`` measures only those near it.  ``with_memos``
+gives a scenario's road (``Road``, or the intersection's ``RegulatedRoad``) its memos and its network the nearest
+lane search.
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ from typing import Any
 
 import numpy as np
 from highway_env import utils
-from highway_env.road.lane import AbstractLane
+from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
-from highway_env.road.road import LaneIndex, Road
+from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
@@ -167,6 +169,58 @@ class MemoRegulatedRoad(MemoRoad, RegulatedRoad):
         return False
 
 
+ARC_SAMPLES = 64  # chords per circular lane in its bounding box
+
+
+def lane_box(lane: AbstractLane) -> tuple[float, float, float, float]:
+    """(x_min, y_min, x_max, y_max) holding the centre curve of a straight, sine or circular lane (for a sine lane,
+    every point its local coordinates refer to); no box (all infinite) for another kind."""
+    if isinstance(lane, StraightLane):
+        ends = np.array([lane.start, lane.end], dtype=float)
+        pad = abs(lane.amplitude) if isinstance(lane, SineLane) else 0.0
+    elif isinstance(lane, CircularLane):
+        angles = np.linspace(lane.start_phase, lane.end_phase, ARC_SAMPLES + 1)
+        ends = lane.center + lane.radius * np.stack([np.cos(angles), np.sin(angles)], -1)
+        # the arc between two samples stays within its sagitta of their chord
+        pad = lane.radius * (1 - np.cos(abs(lane.end_phase - lane.start_phase) / ARC_SAMPLES / 2))
+    else:
+        return -np.inf, -np.inf, np.inf, np.inf
+    pad += 1e-6  # [m] rounding
+    return (*(ends.min(0) - pad), *(ends.max(0) + pad))
+
+
+class NearestLaneNetwork(RoadNetwork):
+    """highway-env's RoadNetwork whose ``get_closest_lane_index`` computes the distance to the lanes near the
+    position only.  Every vehicle asks it after each of its 10 Hz sub-steps, and highway-env measures the distance
+    to every lane of the network: 45 % of a roundabout step (cProfile, constant velocity).  A lane's distance
+    (``distance_with_heading``: |lateral| + the longitudinal overshoot + the heading error) is at least the
+    Euclidean distance of the position to the lane's centre curve, so at least its distance to the curve's
+    bounding box (``lane_box``); lanes are measured nearest box first, and those whose box lies farther than the
+    best distance so far cannot win.  Of equal distances the first lane in the network's order wins, as
+    highway-env's argmin has it, so the answer is highway-env's (tests/test_traffic.py).  The boxes are made at
+    the first call: the network is complete before a vehicle moves."""
+
+    _boxes: tuple[list[LaneIndex], list[AbstractLane], np.ndarray] | None = None
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        if self._boxes is None:
+            indexes = [(_from, _to, _id) for _from, to_dict in self.graph.items() for _to, lanes in to_dict.items()
+                       for _id in range(len(lanes))]
+            lanes = [self.graph[_from][_to][_id] for _from, _to, _id in indexes]
+            self._boxes = indexes, lanes, np.array([lane_box(lane) for lane in lanes])
+        indexes, lanes, boxes = self._boxes
+        outside = np.maximum(np.maximum(boxes[:, :2] - position, position - boxes[:, 2:]), 0.0)
+        bounds = np.hypot(outside[:, 0], outside[:, 1])
+        best, best_order = np.inf, -1
+        for order in np.argsort(bounds, kind="stable"):
+            if bounds[order] > best:
+                break
+            distance = lanes[order].distance_with_heading(position, heading)
+            if distance < best or distance == best and order < best_order:
+                best, best_order = distance, order
+        return indexes[best_order]
+
+
 MEMO_ROADS: dict[type[Road], type[Road]] = {Road: MemoRoad, RegulatedRoad: MemoRegulatedRoad}
 
 
@@ -179,6 +233,8 @@ def with_memos(road: Road) -> Road:
     memo = memo_class.__new__(memo_class)
     memo.__dict__.update(vars(road))
     memo.__dict__.update(dict.fromkeys(memo_class.MEMOS))  # its attributes stay the same set from here on
+    if type(memo.network) is RoadNetwork:
+        memo.network.__class__ = NearestLaneNetwork
     for thing in memo.vehicles + memo.objects:
         thing.road = memo
     return memo

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from highway_env.road.regulation import RegulatedRoad
-from highway_env.road.road import Road
+from highway_env.road.road import Road, RoadNetwork
 
 import envs  # noqa: F401  (registers the scenarios)
 from envs import traffic
@@ -108,3 +108,21 @@ def test_conflicts_within_an_enforcement_are_highway_envs_for_every_pair():
     road._predictions = None
     assert 0 < sum(expected) < len(pairs)  # the scene has conflicts and pairs without one
     assert outside == expected and inside == expected
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_the_nearest_lane_is_highway_envs_anywhere_on_the_network(scenario):
+    env = make_env(scenario)
+    env.reset(seed=0)
+    network = env.road.network
+    assert type(network) is traffic.NearestLaneNetwork
+    rng = np.random.default_rng(0)
+    lanes = [lane for to_dict in network.graph.values() for lanes in to_dict.values() for lane in lanes]
+    # points on, beside and far from every lane, with any heading and without one; and the exact lane ends, where
+    # two lanes meet at the same distance (the first in the network's order wins)
+    points = [lane.position(s, lateral) for lane in lanes for s in (0.0, lane.length / 3, lane.length)
+              for lateral in (0.0, 2.0, -7.0)] + list(rng.uniform(-150, 400, (200, 2)))
+    for point in points:
+        for heading in (None, float(rng.uniform(-np.pi, np.pi))):
+            assert network.get_closest_lane_index(point, heading) == \
+                RoadNetwork.get_closest_lane_index(network, point, heading), (point, heading)
