@@ -32,13 +32,13 @@ from envs.scenarios import resolve_env_configs, scenario_seeds
 from envs.torchrl_env import make_torchrl_env
 from policies.checkpoint_policy import ActorPolicy
 from policies.veteranad_actor import (
+    PLAN_KEY,
+    SCENE_KEY,
     actor_params,
     critic_reads_privileged_state,
     load_policy_state,
     make_actor_critic,
     policy_state,
-    PLAN_KEY,
-    SCENE_KEY,
     stored_input_actor,
     storing_actor,
 )
