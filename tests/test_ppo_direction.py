@@ -24,7 +24,7 @@ from rl_veteranad.ppo_utils import collector_policy, freeze, learner_actor, make
 from rl_veteranad.run_configs import PPOConfig
 
 FAVOURED = 3  # the mode the advantages favour
-FRAMES, UPDATES = 128, 10
+UPDATES = 10
 
 
 def favoured_probability_and_refinement(learner, batch: TensorDict) -> tuple[float, float]:
@@ -35,13 +35,13 @@ def favoured_probability_and_refinement(learner, batch: TensorDict) -> tuple[flo
         return dist.categorical.probs[:, FAVOURED].mean().item(), x.item()
 
 
-def updated(train: str, sign: float, lr: float) -> tuple[tuple[float, float], tuple[float, float]]:
+def updated(train: str, sign: float, lr: float, frames: int) -> tuple[tuple[float, float], tuple[float, float]]:
     """(probability, refinement) of the FAVOURED mode before and after UPDATES steps on advantages of ``sign``."""
     cfg = load_config(PPOConfig, "ppo.yaml", overrides=[f"optim.train={train}", f"optim.lr={lr}",
                                                            "regularization.kind=none", "threads=1"])
     model = make_model(seed=1)
     actor, critic = make_actor_critic(model, cfg)
-    observations = TensorDict(camera_inputs(FRAMES, seed=2), batch_size=[FRAMES])
+    observations = TensorDict(camera_inputs(frames, seed=2), batch_size=[frames])
     torch.manual_seed(0)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         # flat logits: every mode is sampled often enough for the advantages to tell them apart
@@ -53,11 +53,11 @@ def updated(train: str, sign: float, lr: float) -> tuple[tuple[float, float], tu
     delta_x = batch[PACKED_KEY][:, 1:].unflatten(-1, (-1, 3))[..., 0].mean(-1)
     # the favoured mode: good, every other: bad; a plan refined forward: good, backward: bad
     batch["advantage"] = sign * ((mode == FAVOURED).float() * 2 - 1 + (delta_x > 0).float() * 2 - 1)[:, None]
-    batch["value_target"] = torch.zeros(FRAMES, 1)
-    batch["state_value"] = torch.zeros(FRAMES, 1)
+    batch["value_target"] = torch.zeros(frames, 1)
+    batch["state_value"] = torch.zeros(frames, 1)
     # the privileged critic's inputs: it learns beside the actor, but the advantages are given
-    batch["agents"] = torch.zeros(FRAMES, 16, 8)
-    batch["privileged_state"] = torch.zeros(FRAMES, len(PRIVILEGED_STATE_FIELDS))
+    batch["agents"] = torch.zeros(frames, 16, 8)
+    batch["privileged_state"] = torch.zeros(frames, len(PRIVILEGED_STATE_FIELDS))
     loss_module, _ = make_loss(cfg, learner, critic)
     groups = parameter_groups(learner, critic)
     optimizer, _ = make_optimizer(cfg, groups)
@@ -71,12 +71,13 @@ def updated(train: str, sign: float, lr: float) -> tuple[tuple[float, float], tu
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("train, lr", [("heads", 1e-2), ("planning", 1e-3)])  # the planning: 0.3 M parameters
-def test_ppo_raises_the_favoured_mode_and_refines_it_the_favoured_way(train, lr):
-    (p0, x0), (p1, x1) = updated(train, 1.0, lr)
+# the planning: 0.3 M parameters, a smaller step; and fewer frames, each a forward and backward of the planning
+@pytest.mark.parametrize("train, lr, frames", [("heads", 1e-2, 128), ("planning", 1e-3, 64)])
+def test_ppo_raises_the_favoured_mode_and_refines_it_the_favoured_way(train, lr, frames):
+    (p0, x0), (p1, x1) = updated(train, 1.0, lr, frames)
     assert p1 > p0 * 1.1, (p0, p1)
     assert x1 > x0 + 0.01, (x0, x1)
-    (q0, y0), (q1, y1) = updated(train, -1.0, lr)
+    (q0, y0), (q1, y1) = updated(train, -1.0, lr, frames)
     assert (q0, y0) == pytest.approx((p0, x0))  # the same batch and start
     assert q1 < q0 / 1.1, (q0, q1)
     assert y1 < y0 - 0.01, (y0, y1)

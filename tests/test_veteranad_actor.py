@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from helpers import M, T, camera_inputs, make_model, save_tiny_checkpoint
+from helpers import M, T, camera_inputs, make_model, plausible_anchors, save_tiny_checkpoint, tiny_config
 from tensordict import TensorDict
 from torch import distributions as D
 from torchrl.collectors import Collector
@@ -48,6 +48,7 @@ from policies.veteranad_actor import (
     storing_actor,
 )
 from rl_veteranad.common.checkpoint import CheckpointError
+from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.perception import SCENE_STORED
 
 
@@ -353,7 +354,8 @@ def test_the_compiled_planning_plans_as_eager_once_per_process_and_batch_size(mo
 
     monkeypatch.setitem(veteranad.PLANNING_COMPILE, "backend", "aot_eager")
     torch._dynamo.reset()
-    model = make_model()
+    torch.manual_seed(0)  # two planning steps: dynamo traces the loop unrolled, and the plumbing is the same
+    model = VeteranAD.from_config(tiny_config(steps=2), plausible_anchors(steps=2))
     eager, compiled = make_actor(model), make_actor(model, ActorConfig(compile=True))
     compiles = []
     real_compile = torch.compile
