@@ -2,8 +2,9 @@
 a short ``python -m rl_veteranad.ppo`` run (its own per-iteration timings), beside the collection rate of the
 constant-velocity policy on the same collector (this machine's simulator limit); prints figures, asserts nothing.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ppo_throughput.py [--init results/issue14_default_pretrain/imitation.pt]
-        [--iterations 3] [key=value ...]                       # e.g. optim.train=heads actor.compile=true
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ppo_throughput.py \
+        [--init results/issue14_default_pretrain/imitation.pt] [--iterations 3] [key=value ...]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ppo_throughput.py --iterations 4 optim.train=heads
 
 The run uses configs/ppo.yaml with the overrides given (e.g. ``optim.minibatch_size=256 collector.workers=2``)
 in a temporary run directory; its validation episodes are cut to one 2 s episode per scenario and its val perception set

@@ -6,7 +6,8 @@ during ``act()``, so with ~20 vehicles asking about a handful of lanes most proj
 half of ``Road.act()`` and 30 % of an env step (py-spy, a sampling actor's rollout of two envs).
 ``MemoRoad`` projects each (lane, vehicle) pair once per ``act()``, and lists the vehicles on each asked lane (with
 its connected lanes) once per ``act()``; the search over that list is highway-env 1.12.1's own, in its order, so the
-traffic drives exactly as on the road it replaces (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow vehicle between two sub-steps) it projects afresh.
+traffic drives exactly as on the road it replaces (tests/test_traffic.py).  Outside ``act()`` (an expert's shadow
+vehicle between two sub-steps) it projects afresh.
 The intersection's ``RegulatedRoad`` checks every pair of vehicles for a conflict once per step, predicting both
 paths each time; ``MemoRegulatedRoad`` predicts each vehicle once per check.  Every vehicle looks for its lane after
 each sub-step among all lanes of the network; ``NearestLaneNetwork`` measures only those near it.  ``with_memos``

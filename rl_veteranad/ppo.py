@@ -21,9 +21,9 @@ truncated episode keeps its V(next)) gives advantages and value targets; ClipPPO
 runs minibatch epochs with gradient clipping and a linearly decaying learning rate, plus a KL (or BC) term
 toward a frozen copy of the initial actor, plus (``aux.coef`` > 0) the imitation's perception losses on the
 labels the training envs gave with each frame; the first iterations update only the critic.  What the learner
-runs is ``optim.train``'s: the planning on the scenes the collectors stored (``planning``), or the heads alone on the
-frozen planner's outputs they stored (``heads``: an update of small MLPs, ppo_utils.stored_inputs).  Every ``eval.every``
-iterations the deterministic actor drives the val seeds of each scenario in ``eval.workers`` processes
+runs is ``optim.train``'s: the planning on the scenes the collectors stored (``planning``), or the heads alone on
+the frozen planner's outputs they stored (``heads``: an update of small MLPs, ppo_utils.stored_inputs).  Every
+``eval.every`` iterations the deterministic actor drives the val seeds of each scenario in ``eval.workers`` processes
 (envs.metrics: PDMS, at-fault rate, DS), and VeteranAD's perception is measured on stored expert drives of val
 seeds (BEV IoU, detection, depth), also once before the first update; ``last.pt`` and ``best.pt`` (by val
 closed-loop PDMS; the initial policy is the first candidate, so a run that never beats it on val keeps it) are

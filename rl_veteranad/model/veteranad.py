@@ -101,9 +101,9 @@ class VeteranAD(nn.Module):
         """The planning compiled by torch.compile (PLANNING_COMPILE), made at the first call in each process and
         compiled again for each new batch size, with the same parameters.  The autoregressive loop's T steps of
         small ops are most of a batch-1 forward, and it is one graph with no break (the input checks are
-        perceive's): measured at batch 1 on one thread, 8.5 -> 4 ms (README: the actor's forward).  The
-        compilation (minutes cold; inductor's cache on disk serves later processes) is not pickled: a worker
-        process compiles its own."""
+        perceive's): measured at batch 1 on one thread, 9.9-13.7 -> 4.9-5.4 ms (README: "PPO at the simulator's
+        speed").  The compilation (minutes cold; inductor's cache on disk serves later processes) is not pickled:
+        a worker process compiles its own."""
         compiled = self.__dict__.get("_compiled_planning")
         if compiled is None:
             compiled = torch.compile(self.planning, **PLANNING_COMPILE)
