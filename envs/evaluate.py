@@ -5,8 +5,11 @@
 
 A policy spec is a built-in policy name or ``checkpoint:<path>`` (what ``--checkpoint PATH`` adds): a
 "pretrain" or "ppo" checkpoint driven deterministically (policies.checkpoint_policy), shown in the table by
-its path.  Each checkpoint is loaded once in the main process and checked against every scenario's camera
-rig before any episode runs.
+its path.  ``oracle-mode:<path>`` and ``oracle-refine[@DX,DY,DHEADING]:<path>`` (policies.oracles, closed loop
+only) drive that checkpoint's mode nearest the privileged PDM-Closed plan, unrefined or moved toward it within the
+bounds (default: the checkpoint's actor delta_max), shown by their whole spec: upper bounds that split a
+checkpoint's failure between scorer, refinement and generator.  Each checkpoint is loaded once in the main process
+and checked against every scenario's camera rig before any episode runs.
 
 Every (policy, scenario, seed) of the seed split (``test`` by default) is one
 episode, run in a pool of worker processes.  Each episode is summarized into an
@@ -92,8 +95,8 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
                "since --scenarios takes every word that follows it.",
     )
     parser.add_argument("--policy", action="append", dest="policies", metavar="NAME",
-                        help=f"policy to evaluate, one of {sorted(BUILTIN_POLICIES)} or checkpoint:PATH; "
-                             "repeat to compare several")
+                        help=f"policy to evaluate, one of {sorted(BUILTIN_POLICIES)}, checkpoint:PATH, "
+                             "oracle-mode:PATH or oracle-refine[@DX,DY,DHEADING]:PATH; repeat to compare several")
     parser.add_argument("--checkpoint", action="append", dest="policies", metavar="PATH",
                         type=lambda path: CHECKPOINT_PREFIX + path,
                         help="a pretrain or ppo checkpoint to evaluate (deterministic: argmax mode, mean "

@@ -1,15 +1,15 @@
 """A trained planner checkpoint as a driving policy for envs.evaluate (``--checkpoint PATH``).
 
 ``CheckpointPolicy(path)`` reads a "pretrain" or "ppo" checkpoint (rl_veteranad.common.checkpoint, weights only),
-rebuilds its planner (rl_veteranad/model/planners.py: VeteranAD, or AgentsMLP for a checkpoint whose ``planner`` says so)
-from the checkpoint's own model config and anchors, and wraps it in the PPO actor
+rebuilds its planner (rl_veteranad/model/planners.py: VeteranAD, or AgentsMLP for a checkpoint whose ``planner``
+says so) from the checkpoint's own model config and anchors, and wraps it in the PPO actor
 (policies.veteranad_actor.make_actor).  It drives deterministically: the argmax mode with the mean refinement,
 
     plan = P_f[k] + delta_max * tanh(mu_k),    k = argmax S_f.
 
 A pretrain checkpoint has no refinement head: the actor's is zero-initialized, so its plan is P_f[argmax S_f].
 A ppo checkpoint also restores the actor's refinement head and log_std (``actor_state``) with the actor config
-it was trained with (the ``actor`` section of its saved ``config``).
+it was trained with (the ``actor`` section of its saved ``config``); ``actor_config`` is the one the policy drives with.
 
 After each ``act``, ``last_modes`` holds what the plan was chosen from (for envs.video's pictures): the M modes
 P_f (M, T, 3) and the index of the chosen one; ``last_perception`` what a VeteranAD planner perceived in the same
@@ -123,12 +123,11 @@ class CheckpointPolicy(ActorPolicy):
         except (ValueError, KeyError, RuntimeError, TypeError) as error:
             raise CheckpointError(f"checkpoint {self.path}: its model cannot be rebuilt from its model_config, "
                                   f"anchors and model_state ({type(error).__name__}: {str(error)[:300]})") from error
+        # a pretrain checkpoint's actor takes the defaults (its refinement is zero: P_f[argmax S_f])
+        self.actor_config = self._ppo_actor_config(checkpoint) if self.kind == "ppo" else ActorConfig()
+        super().__init__(make_actor(model, self.actor_config, keep_perception=True))
         if self.kind == "ppo":
-            super().__init__(make_actor(model, self._ppo_actor_config(checkpoint), keep_perception=True))
             load_heads_state(actor_params(self.actor), checkpoint, "actor_state", f"ppo checkpoint {self.path}")
-        else:
-            # zero refinement: P_f[argmax S_f]
-            super().__init__(make_actor(model, ActorConfig(), keep_perception=True))
         self.actor.eval()
         self.model = model.eval()
         cams = getattr(model.cfg, "cameras", None)

@@ -1,0 +1,80 @@
+"""Privileged oracles on a checkpoint's modes: closed-loop upper bounds that split where a planner fails.
+
+A VeteranAD checkpoint drives by three parts: a generator plans M modes P_f (M, T, 3), a scorer picks one (argmax
+S_f) and the actor's refinement moves it (by at most delta_max per coordinate).  An oracle keeps the generator and
+replaces what follows by the privileged PDM-Closed plan from the current state (policies.experts.PDMClosedPolicy),
+so that each closed-loop gap is one part's:
+
+- ``oracle-mode``: the mode nearest the expert plan (mean Euclidean distance of the (x, y) waypoints), unrefined:
+  a perfect scorer on these modes.  Its gain over the checkpoint is what the scorer loses;
+- ``oracle-refine``: that mode moved toward the expert plan, each waypoint coordinate (x [m], y [m], heading [rad])
+  by at most ``bounds`` (expert - mode clipped to [-bounds, bounds]): a perfect refinement of that reach.  Its gain
+  over oracle-mode is what a refinement bounded so could add; what it still lacks against PDM-Closed is the
+  generator's (no mode comes within reach of the plan the expert drives).
+
+Oracles read the simulator through ``env`` (the unwrapped TrajectoryDrivingEnv), so they drive closed loop only,
+never on stored frames, and their planning latency includes the expert's.  Their specs (``oracle-mode:<path>``,
+``oracle-refine[@DX,DY,DHEADING]:<path>``) are parsed in policies.registry.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from policies.checkpoint_policy import CheckpointPolicy, Perception, PlannedModes
+from policies.experts import PDMClosedPolicy
+
+
+def nearest_mode(modes: np.ndarray, plan: np.ndarray) -> int:
+    """The index of the mode (M, T, 3) whose (x, y) waypoints lie nearest ``plan``'s (T, 3), on average."""
+    return int(np.linalg.norm(modes[:, :, :2] - plan[None, :, :2], axis=-1).mean(-1).argmin())
+
+
+def refined_toward(mode: np.ndarray, plan: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """``mode`` (T, 3) moved toward ``plan`` by at most ``bounds`` (3,) per coordinate."""
+    # clipping the target, not the difference, gives the plan exactly where it lies within reach
+    return np.clip(plan, mode - bounds, mode + bounds).astype(np.float32)
+
+
+class OraclePolicy:
+    """A checkpoint policy that drives its mode nearest the PDM-Closed plan, refined toward that plan within
+    ``refine_bounds`` (x [m], y [m], heading [rad]; None: unrefined).  Privileged: ``act`` reads ``env``.
+
+    ``reset``, ``check_observation_space``, ``model`` and ``last_perception`` are the wrapped policy's, so
+    envs.evaluate checks and films it as that checkpoint; ``last_modes`` names the mode the oracle chose.
+    """
+
+    def __init__(self, policy: CheckpointPolicy, refine_bounds: Sequence[float] | None = None):
+        self.policy = policy
+        self.refine_bounds = None if refine_bounds is None else np.asarray(refine_bounds, dtype=np.float32)
+        self.expert = PDMClosedPolicy()
+        self.last_modes: PlannedModes | None = None
+
+    @property
+    def model(self):
+        return self.policy.model
+
+    @property
+    def last_perception(self) -> Perception | None:
+        return self.policy.last_perception
+
+    def check_observation_space(self, observation_space, env_config: dict | None = None,
+                                where: str = "the env") -> None:
+        self.policy.check_observation_space(observation_space, env_config, where)
+
+    def reset(self, env) -> None:
+        self.policy.reset(env)
+        self.expert.reset(env)
+        self.last_modes = None
+
+    def act(self, observation: dict, env) -> np.ndarray:
+        self.policy.act(observation, env)  # its plan is not driven: the forward pass gives the modes and perception
+        modes = self.policy.last_modes.plans
+        expert_plan = self.expert.act(observation, env)
+        chosen = nearest_mode(modes, expert_plan)
+        self.last_modes = PlannedModes(modes, chosen)
+        if self.refine_bounds is None:
+            return modes[chosen].copy()
+        return refined_toward(modes[chosen], expert_plan, self.refine_bounds)
