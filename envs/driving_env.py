@@ -9,7 +9,10 @@ One ``step`` = one plan: an (8, 3) ego-frame trajectory (x, y, heading at
 segment is scored with the PDM sub-metrics and the step reward is formed
 (``envs.rewards``, DESIGN.md section 5); the labels come from ``envs.labels``.
 At-fault collisions and leaving the drivable area terminate; the time limit
-and route completion truncate.  A collision the ego
+and route completion truncate.  With ``lane_departure.terminate`` a departure (the ego's centre too far
+from the route's or its lane's centreline, or its heading too far from theirs) also
+terminates, with ``lane_departure.penalty``: RAD's (2025) early
+failure signal, which ends a drift before it reaches the road's edge.  A collision the ego
 is not at fault for also terminates (highway-env disables a crashed vehicle),
 but with NC = 1 and no penalty.
 """
@@ -54,7 +57,7 @@ STEP_INFO_FIELDS = {
     "pdms": np.float32, "nc": np.float32, "dac": np.float32, "ep": np.float32,
     "ttc": np.float32, "comfort": np.float32, "progress": np.float32, "route_progress": np.float32,
     "speed": np.float32, "distance": np.float32, "collision": np.bool_, "at_fault_collision": np.bool_,
-    "static_collision": np.bool_, "off_road": np.bool_, "route_completed": np.bool_,
+    "static_collision": np.bool_, "off_road": np.bool_, "lane_departure": np.bool_, "route_completed": np.bool_,
 }
 
 
@@ -107,7 +110,7 @@ def object_states(objects: list) -> np.ndarray:
 
 # env-config keys that name one of a few choices (envs/rewards.py, the plan check below)
 CONFIG_CHOICES = {"reward.form": ("pdms", "progress"), "reward.progress_reference": ("speed_limit", "pdm_closed"),
-                  "plan.invalid": ("raise", "clip")}
+                  "plan.invalid": ("raise", "clip"), "lane_departure.reference": ("route", "lanes")}
 
 
 class TrajectoryDrivingEnv(AbstractEnv):
@@ -272,13 +275,41 @@ class TrajectoryDrivingEnv(AbstractEnv):
         self._after_step()
         self._plan_reference()
 
-        terminated = bool(scores["collision"] or scores["dac"] == 0.0)
+        failed = bool(scores["collision"] or scores["dac"] == 0.0)
+        # a departure counts only where no collision or off-road ended the episode already, and not past the route's
+        # end, where the distance to the route is its end point's
+        scores["lane_departure"] = not failed and not scores["route_completed"] and self._departed_lane()
+        if scores["lane_departure"]:
+            scores["reward"] -= self.config["lane_departure"]["penalty"]
+        terminated = failed or scores["lane_departure"]
         route_completed = bool(scores["route_completed"])
         truncated = bool(not terminated and (route_completed or self.time >= self.config["duration"] - 1e-9))
         # numpy scalars, not Python ones: torchrl's info readers need a dtype
         info = {name: np.asarray(scores[name], dtype=dtype) for name, dtype in STEP_INFO_FIELDS.items()}
         info.update(self._labels())
         return self._observe(), float(scores["reward"]), terminated, truncated, info
+
+    def deviation(self) -> tuple[float, float]:
+        """The ego's distance [m] from ``lane_departure.reference`` and the absolute angle [rad] between its heading
+        and the reference's: the route's centreline near the ego's route position (``route``), or the centreline of
+        the ego's nearest lane (``lanes``: highway-env's ``vehicle.lane``, kept after every sub-step by position and
+        heading, so a lane change passes to the next lane halfway, at 2 m on 4 m lanes)."""
+        ego = self.vehicle
+        if self.config["lane_departure"]["reference"] == "route":
+            _, distance = self.route.project(ego.position, near_s=self.route_s)
+            _, heading = self.route.pose_at(self.route_s)
+        else:
+            longitudinal, distance = ego.lane.local_coordinates(ego.position)
+            heading = ego.lane.heading_at(longitudinal)
+        error = (ego.heading - heading + np.pi) % (2 * np.pi) - np.pi
+        return abs(float(distance)), abs(float(error))
+
+    def _departed_lane(self) -> bool:
+        limits = self.config["lane_departure"]
+        if not limits["terminate"]:
+            return False
+        distance, heading = self.deviation()
+        return distance > limits["max_distance"] or heading > np.radians(limits["max_heading"])
 
     def validate_plan(self, action: Any) -> np.ndarray:
         """The plan as float64 (8, 3), or InvalidPlanError; absurd plans are clipped if the config says so."""

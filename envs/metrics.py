@@ -10,7 +10,8 @@ so it can be recomputed from a saved ``metrics.json`` without the simulator.
 - DS (driving score) per episode: RC x 0.60^(at-fault vehicle collisions) x
   0.65^(static collisions); the benchmark DS is its mean over episodes.
 - SR (success rate): the fraction of episodes that completed the route with no
-  at-fault collision, no off-road and no failure.
+  at-fault collision, no off-road and no failure (an episode a lane departure
+  ended has not completed it).
 - A *failed* episode (the policy raised or produced an invalid plan) keeps the
   RC it reached, so RC still says how far the planner got, but scores DS 0 and
   SR 0: a planner that breaks down has not driven the route.
@@ -66,6 +67,8 @@ class EpisodeRecord:
     comfort: float | None
     planning_latency_ms: float | None  # [ms] mean wall time of one successful ``act`` call
     failure: str | None = None  # why the episode failed (policy exception, invalid plan); None if it ran to its end
+    lane_departure: bool = False  # a lane departure ended it (env config lane_departure.terminate; False in records
+                                  # written before it existed)
 
     @property
     def collisions(self) -> int:
@@ -99,6 +102,7 @@ def episode_record(policy: str, scenario: str, seed: int, step_infos: Sequence[d
         static_collisions=int(at_fault_static),
         collisions_not_at_fault=int(ever("collision") and not ever("at_fault_collision")),
         off_road=ever("off_road"),
+        lane_departure=ever("lane_departure"),
         timed_out=timed_out,
         mean_speed=distance / duration if duration > 0 else 0.0,
         comfort_violations=sum(float(info["comfort"]) == 0.0 for info in step_infos),
@@ -153,6 +157,10 @@ def off_road_rate(records: Sequence[EpisodeRecord]) -> float:
     return float(np.mean([r.off_road for r in records]))
 
 
+def lane_departure_rate(records: Sequence[EpisodeRecord]) -> float:
+    return float(np.mean([r.lane_departure for r in records]))
+
+
 def mean_speed(records: Sequence[EpisodeRecord]) -> float:
     """[m/s] mean over episodes of each episode's distance / duration."""
     return float(np.mean([r.mean_speed for r in records]))
@@ -185,6 +193,7 @@ def aggregate(records: Sequence[EpisodeRecord], config: ClosedLoopMetricsConfig 
         "sr": success_rate(records),
         "at_fault_collision_rate": at_fault_collision_rate(records),
         "off_road_rate": off_road_rate(records),
+        "lane_departure_rate": lane_departure_rate(records),
         "collisions_per_km": collision_rate_per_km(records, config),
         "mean_speed": mean_speed(records),
         "comfort_violations_per_episode": comfort_violations_per_episode(records),

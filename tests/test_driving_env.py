@@ -471,6 +471,65 @@ def test_leaving_the_road_terminates():
     env.close()
 
 
+def lane_change_left(env, steps: int = 8):
+    """Re-plan toward the centre of the lane left of the start lane for ``steps`` plans or until the episode ends;
+    the (deviation, reward, terminated, info) of each step."""
+    u = env.unwrapped
+    ego = u.vehicle
+    y0 = ego.position[1]
+    plan = constant_velocity(ego.speed)
+    blend = PLAN_TIMES / 4.0
+    out = []
+    for _ in range(steps):
+        offset = 4.0 - (y0 - ego.position[1])
+        plan[:, 1] = offset * (10 * blend**3 - 15 * blend**4 + 6 * blend**5)
+        _, reward, terminated, truncated, info = env.step(plan)
+        out.append((u.deviation(), reward, terminated, info))
+        if terminated or truncated:
+            break
+    return out
+
+
+def test_a_lane_change_is_no_lane_departure_on_the_highway():
+    env = gym.make(env_id("highway"), config={"lane_departure": {"terminate": True}})
+    clear_scene(env)
+    steps = lane_change_left(env)
+    assert len(steps) == 8 and env.unwrapped.vehicle.lane_index[2] == 0  # it changed lanes, and drove on
+    assert not any(terminated or info["lane_departure"] for _, _, terminated, info in steps)
+    # the nearest lane's centreline: the offset grows to at most half a lane, then shrinks in the new lane
+    distances = [distance for (distance, _), *_ in steps]
+    assert 1.0 < max(distances) <= 2.0 + 1e-6 and distances[-1] < 0.5
+    env.close()
+
+
+@pytest.mark.parametrize("limits, departs_by", [({"reference": "route", "max_distance": 2.0}, "distance"),
+                                                ({"max_distance": 100.0, "max_heading": 3.0}, "heading")])
+def test_a_departure_terminates_with_its_penalty_on_the_step_it_crosses_a_limit(limits, departs_by):
+    """Off the route's lane (the route stays in the start lane), or turned more than the heading limit: the step
+    that crosses it ends the episode, with the reward the same step has without the switch, less the penalty."""
+    free, watched = (gym.make(env_id("highway"), config={"lane_departure": {**limits, "terminate": terminate,
+                                                                              "penalty": 0.75}})
+                     for terminate in (False, True))
+    clear_scene(free)
+    clear_scene(watched)
+    without, with_switch = lane_change_left(free), lane_change_left(watched)
+    crossed = len(with_switch) - 1
+    (distance, heading), reward, terminated, info = with_switch[-1]
+    limit = {"distance": (distance, 2.0), "heading": (heading, np.radians(3.0))}[departs_by]
+    assert terminated and bool(info["lane_departure"]) and not info["off_road"] and not info["collision"]
+    assert limit[0] > limit[1] and 0 < crossed < len(without)
+    assert all(not info["lane_departure"] for *_, info in with_switch[:-1])
+    assert reward == pytest.approx(without[crossed][1] - 0.75)
+    assert not without[crossed][2] and not without[crossed][3]["lane_departure"]  # switched off: no departure
+    for env in (free, watched):
+        env.close()
+
+
+def test_an_unknown_lane_departure_reference_is_refused():
+    with pytest.raises(ValueError, match="lane_departure.reference"):
+        gym.make(env_id("merge"), config={"lane_departure": {"reference": "lane"}})
+
+
 # --------------------------------------------------------------- sub-step callbacks
 def test_substep_callbacks_see_every_simulation_step_and_stop_when_removed(highway, monkeypatch):
     u = clear_scene(highway)

@@ -65,6 +65,18 @@ def test_off_road_not_at_fault_and_failed_episodes():
     assert metrics.collision_rate_per_km([record(distance=0.0)]) is None
 
 
+def test_an_episode_a_lane_departure_ended_is_no_success_and_is_counted():
+    departed = record(route_completion=0.4, timed_out=False, lane_departure=True)
+    result = metrics.aggregate([departed, record(route_completion=1.0, completed=True, timed_out=False)])
+    assert result["lane_departure_rate"] == 0.5 and result["off_road_rate"] == 0.0
+    assert result["sr"] == 0.5 and metrics.episode_driving_score(departed) == pytest.approx(0.4)
+    steps = [{name: 0.0 for name in (*metrics.STEP_SCORES, "route_progress", "distance")} | {
+        "route_completed": False, "static_collision": False, "at_fault_collision": False, "collision": False,
+        "off_road": False, "lane_departure": last} for last in (False, True)]
+    assert metrics.episode_record("p", "merge", 0, steps, 1.0, False, [], None).lane_departure
+    assert not metrics.episode_record("p", "merge", 0, steps[:1], 0.5, False, [], None).lane_departure
+
+
 def test_summary_has_rows_per_policy_and_scenario_and_an_overall_row():
     records = [record(policy="a", scenario="merge", route_completion=1.0),
                record(policy="a", scenario="highway", route_completion=0.0),

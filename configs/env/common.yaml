@@ -31,6 +31,12 @@ reward:
   comfort_penalty: 0.2        # progress form: factor (1 - comfort_penalty) when comfort fails
   terminal_penalty: 0.0       # subtracted on an at-fault collision or leaving the road
   comfort_window: 15          # ego states (1.5 s) over which step comfort is judged
+lane_departure:               # an early failure signal for RL (RAD, 2025): end the episode before a drift leaves the road
+  terminate: false            # true: a departure terminates the episode (info lane_departure), less the penalty below
+  reference: route            # route: the route's centreline | lanes: the nearest lane's (where lane changes are driving)
+  max_distance: 2.0           # [m] of the ego's centre from the reference centreline (RAD's 2 m)
+  max_heading: 40.0           # [deg] between the ego's heading and the reference's (RAD's 40 degrees)
+  penalty: 1.0                # subtracted from the reward of the step it ends
 command_lookahead: 40.0       # [m] along the route, for the driving command
 command_turn_threshold: 0.35  # [rad] route heading change that makes the command left/right
 seed_splits:                  # disjoint seed ranges [start, stop)
