@@ -255,6 +255,11 @@ def stop_hung_workers(collector) -> list[str]:
     return out
 
 
+# [s] more for a new collector's first batch with actor.compile: each worker compiles the planning there (measured
+# 140 s cold on two cores, more while they are shared; seconds from inductor's disk cache when it holds the graph)
+COMPILE_ALLOWANCE_S = 600.0
+
+
 class WorkersLost(Exception):
     """A worker died or hung more often than ``collector.restarts`` allow; the message says which and how."""
 
@@ -274,6 +279,7 @@ class Collection:
         self._start()
 
     def _start(self) -> None:
+        self.first_batch = True
         self.collector = make_collector(self.cfg, self.actor)
         self.collector.update_policy_weights_()  # RayCollector sets up its weight sync on the first call
         self.stream = iter(self.collector)
@@ -292,11 +298,15 @@ class Collection:
         lost = dead_workers(self.collector)  # one that died since the last batch, e.g. during the update
         if lost:
             return None, f"the collector lost {', '.join(lost)}"
+        compiling = self.first_batch and self.cfg.actor.compile
+        timeout_s = self.cfg.collector.timeout_s + (COMPILE_ALLOWANCE_S if compiling else 0.0)
         try:
-            with deadline(self.cfg.collector.timeout_s):
+            with deadline(timeout_s):
                 if self.cfg.collector.reset_every_iteration:
                     restart_episodes(self.collector, self.cfg.seed + 1000 * iteration)
-                return next(self.stream), None
+                batch = next(self.stream)
+                self.first_batch = False
+                return batch, None
         except collection_errors(self.cfg) as error:
             lost = lost_worker(error, self.collector)
             if lost is None:
@@ -304,8 +314,11 @@ class Collection:
             return None, f"the collector lost {lost}"
         except CollectionTimeout:
             states = ", ".join(stop_hung_workers(self.collector)) or "no worker process"
-            return None, (f"the collector gathered no batch within collector.timeout_s="
-                          f"{self.cfg.collector.timeout_s:g} s, so a worker stopped answering ({states}; all killed)")
+            limit = f"collector.timeout_s={self.cfg.collector.timeout_s:g} s" + (
+                f" + COMPILE_ALLOWANCE_S={COMPILE_ALLOWANCE_S:g} s (a new collector's first batch with actor.compile)"
+                if compiling else "")
+            return None, (f"the collector gathered no batch within {limit}, so a worker stopped answering ({states}; "
+                          f"all killed)")
 
     def sync(self, trained, iteration: int) -> None:
         """After an update: the weights of ``trained`` (the learner's actor) into the collection actor and on to
@@ -584,7 +597,12 @@ def evaluate_perception(model: nn.Module, frames) -> dict[str, float]:
 
 
 def _val_policy(actor, spec: str) -> ActorPolicy:
-    return ActorPolicy(actor)
+    """The val episodes plan eagerly (a copy of the actor, so the collection's stays as it is): their worker
+    processes are new at every val, and each would compile the planning again (actor.compile: minutes cold) for a
+    dozen episodes, inside the pool's worker timeout."""
+    eager = copy.deepcopy(actor)
+    actor_params(eager).compiled = False
+    return ActorPolicy(eager)
 
 
 def evaluate_closed_loop(cfg: PPOConfig, actor) -> dict:
