@@ -17,7 +17,7 @@ import pytest
 import torch
 from helpers import make_model, plausible_anchors, save_tiny_checkpoint
 
-from policies.veteranad_actor import SCENE_KEY, actor_params, storing_actor
+from policies.veteranad_actor import SCENE_KEY, ActorConfig, actor_params, make_actor, storing_actor
 from rl_veteranad import ppo, ppo_utils
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
@@ -608,3 +608,12 @@ def test_each_worker_runs_its_scenarios_in_envs_per_scenario_envs_side_by_side()
     assert ppo_utils.worker_scenarios(["merge"], 2, 3) == [["merge"] * 3, ["merge"] * 3]
     with pytest.raises(ConfigError, match="collector.envs_per_scenario must be at least 1, got 0"):
         load_config(PPOConfig, "ppo.yaml", overrides=["collector.envs_per_scenario=0"])
+
+
+def test_the_val_episodes_plan_eagerly_and_leave_the_collection_actor_compiled():
+    """A fresh val worker would compile the planning again (minutes cold) inside the pool's timeout."""
+    collecting = make_actor(make_model(), ActorConfig(compile=True))
+    policy = ppo_utils._val_policy(collecting, "ppo")
+    assert actor_params(policy.actor).compiled is False and actor_params(collecting).compiled is True
+    for val, kept in zip(policy.actor.parameters(), collecting.parameters(), strict=True):
+        assert torch.equal(val, kept) and val is not kept  # the same weights, in a copy
