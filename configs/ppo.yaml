@@ -98,6 +98,16 @@ aux:                          # the imitation's perception losses (rl_veteranad/
   frames: 32                  # of each (shuffled) minibatch, the first this many frames: the aux forward and
                               # backward through the perception costs ~4x the PPO loss's per frame
 
+guidance:                     # on-policy expert guidance (DAgger's idea in the PPO update): the training envs label
+                              # every visited state with PDM-Closed's plan from it (env expert_plan_label, one plan a
+                              # step), and the update adds coef x the imitation loss toward it on the batch's states
+  coef: 0.0                   # 0: off (no labels are computed)
+  final_fraction: 1.0         # the weight decays linearly to coef x this over the iterations (DAPG decays its own)
+  mode_weight: 1.0            # cross-entropy of the mode logits toward the mode nearest the expert plan
+  plan_weight: 1.0            # L1 [m, m, rad] of that mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it
+  ppo: true                   # false: no clipped surrogate and no entropy bonus (the critic still learns): DAgger on
+                              # the policy's own states, the baseline that says what the reward adds to the expert
+
 eval:
   every: 8                    # iterations between closed-loop evaluations (and at the last iteration)
   episodes: 3                 # val-seed episodes per scenario, deterministic actor

@@ -22,14 +22,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from policies.checkpoint_policy import CheckpointPolicy, Perception, PlannedModes
 from policies.experts import PDMClosedPolicy
-
-
-def nearest_mode(modes: np.ndarray, plan: np.ndarray) -> int:
-    """The index of the mode (M, T, 3) whose (x, y) waypoints lie nearest ``plan``'s (T, 3), on average."""
-    return int(np.linalg.norm(modes[:, :, :2] - plan[None, :, :2], axis=-1).mean(-1).argmin())
+from policies.veteranad_actor import nearest_modes
 
 
 def refined_toward(mode: np.ndarray, plan: np.ndarray, bounds: np.ndarray) -> np.ndarray:
@@ -73,7 +70,7 @@ class OraclePolicy:
         self.policy.act(observation, env)  # its plan is not driven: the forward pass gives the modes and perception
         modes = self.policy.last_modes.plans
         expert_plan = self.expert.act(observation, env)
-        chosen = nearest_mode(modes, expert_plan)
+        chosen = int(nearest_modes(torch.from_numpy(modes), torch.from_numpy(expert_plan)))
         self.last_modes = PlannedModes(modes, chosen)
         if self.refine_bounds is None:
             return modes[chosen].copy()

@@ -241,10 +241,12 @@ class AnchoredModeRefinement(Distribution):
     def mode(self):
         return self.deterministic_sample
 
-    def mean_plan(self) -> torch.Tensor:
-        """The argmax mode's plan with the mean refinement, P_f[k] + delta_max tanh(mu_k) (..., T, 3), differentiable
-        in P_f and mu (``deterministic_sample`` detaches the refinement): what a BC regularization pulls on."""
-        return self._gather(self.mode_plans + self.delta_max * torch.tanh(self.delta_loc), self.mode_logits.argmax(-1))
+    def mean_plan(self, mode: torch.Tensor | None = None) -> torch.Tensor:
+        """Mode k's plan with the mean refinement, P_f[k] + delta_max tanh(mu_k) (..., T, 3), differentiable in P_f
+        and mu (``deterministic_sample`` detaches the refinement): what a BC regularization (the argmax mode, the
+        default) and the expert guidance (the mode nearest the expert plan) pull on."""
+        mode = self.mode_logits.argmax(-1) if mode is None else mode
+        return self._gather(self.mode_plans + self.delta_max * torch.tanh(self.delta_loc), mode)
 
     @property
     def mean(self):
@@ -268,6 +270,12 @@ class AnchoredModeRefinement(Distribution):
         tanh_mu = torch.tanh(self.delta_loc)
         log_det = (torch.log(self.delta_max) + torch.log1p(-(tanh_mu**2).clamp(max=1 - _EDGE))).sum((-2, -1))
         return self.categorical.entropy() + gaussian + (self.categorical.probs * log_det).sum(-1)
+
+
+def nearest_modes(mode_plans: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
+    """The index (...) of the mode of ``mode_plans`` (..., M, T, 3) whose (x, y) waypoints lie nearest ``plan``'s
+    (..., T, 3), on average: the mode an expert plan labels."""
+    return torch.linalg.vector_norm(mode_plans[..., :2] - plan[..., None, :, :2], dim=-1).mean(-1).argmin(-1)
 
 
 # ------------------------------------------------------------------ modules

@@ -20,7 +20,9 @@ scenario mix samples the packed-action actor; GAE (bootstrapping through ("next"
 truncated episode keeps its V(next)) gives advantages and value targets; ClipPPOLoss with normalized advantages
 runs minibatch epochs with gradient clipping and a linearly decaying learning rate, plus a KL (or BC) term
 toward a frozen copy of the initial actor, plus (``aux.coef`` > 0) the imitation's perception losses on the
-labels the training envs gave with each frame; the first iterations update only the critic.  What the learner
+labels the training envs gave with each frame, plus (``guidance.coef`` > 0, decaying) the imitation loss toward
+PDM-Closed's plan from each visited state (DAgger's labels in the PPO update; ``guidance.ppo=false`` leaves the
+clipped surrogate out, which makes the loop DAgger); the first iterations update only the critic.  What the learner
 runs is ``optim.train``'s: the planning on the scenes the collectors stored (``planning``), or the heads alone on
 the frozen planner's outputs they stored (``heads``: an update of small MLPs, ppo_utils.stored_inputs).  Every
 ``eval.every`` iterations the deterministic actor drives the val seeds of each scenario in ``eval.workers`` processes
@@ -68,11 +70,14 @@ from rl_veteranad.common.files import replacing, write_atomic
 from rl_veteranad.ppo_objective import (
     add_frozen_targets,
     batch_statistics,
+    expert_guidance,
+    guidance_weight,
     make_loss,
     perception_aux_losses,
     regularization,
 )
 from rl_veteranad.ppo_utils import (
+    EXPERT_PLAN_KEY,
     Collection,
     WorkersLost,
     best_scores,
@@ -264,19 +269,26 @@ def main(argv: list[str] | None = None) -> int:
                 flat = batch.reshape(-1).exclude(SCENE_KEY) if critic_only else batch.reshape(-1)
                 size = min(cfg.optim.minibatch_size, flat.numel())
                 regularize = cfg.regularization.kind != "none" and cfg.regularization.coef > 0
+                guide = guidance_weight(cfg.guidance, iteration, cfg.iterations)
                 sums: dict[str, float] = {}
                 count = skipped = 0
                 for _ in range(epochs_at(cfg, iteration)):
                     order = torch.randperm(flat.numel())
                     for start in range(0, flat.numel() - size + 1, size):
                         minibatch = flat[order[start:start + size]]  # indexing by a tensor copies
-                        reg, aux_values = torch.zeros(()), {}
+                        reg, aux_values, guidance_values = torch.zeros(()), {}, {}
                         if critic_only:  # critic warm-up: the value loss alone, without running the actor
                             total = loss_module.loss_critic(minibatch)[0].mean()
                             out = {"loss_critic": total.detach(), "kl_approx": 0.0, "clip_fraction": 0.0}
                         else:
                             out = loss_module(minibatch)
-                            total = out["loss_objective"] + out["loss_entropy"] + out["loss_critic"]
+                            total = out["loss_critic"] + (out["loss_objective"] + out["loss_entropy"]
+                                                          if cfg.guidance.ppo else 0.0)
+                            if guide > 0:  # toward the expert's plans from the batch's own states
+                                guidance = expert_guidance(loss_module.last_dist, minibatch[EXPERT_PLAN_KEY],
+                                                           cfg.guidance)
+                                total = total + guide * guidance["total"]
+                                guidance_values = {f"guidance_{k}": v.detach() for k, v in guidance.items()}
                             if regularize:
                                 reg = regularization(cfg.regularization.kind, loss_module, minibatch)
                                 total = total + cfg.regularization.coef * reg
@@ -288,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
                         total.backward()
                         norms = {f"{name}_grad_norm": torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
                                  for name, params in groups.items()}
-                        values = {k: out[k] for k in UPDATE_KEYS if k in out} | aux_values | {
+                        values = {k: out[k] for k in UPDATE_KEYS if k in out} | aux_values | guidance_values | {
                             f"reg_{cfg.regularization.kind}": reg.detach(), **norms}
                         bad = non_finite.check(values)
                         if bad:  # the step would write NaN / inf into the weights: skip it, the schedule goes on
@@ -314,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
                 stats |= {k: v / max(count, 1) for k, v in sums.items()} | {"lr": scheduler.get_last_lr()[0],
                                                                                "skipped_steps": skipped,
                                                                                "collector_restarts": collection.restarts}
-                stats |= {"frames": frames, "critic_only": float(critic_only),
+                stats |= {"frames": frames, "critic_only": float(critic_only), "guidance_weight": guide,
                           "collect_fps": batch.numel() / collect_s,
                           "fps": batch.numel() / (time.perf_counter() - t0), "update_s": time.perf_counter() - t1,
                           "prepare_s": t1 - t0 - collect_s}

@@ -1,17 +1,19 @@
 """The PPO objective of python -m rl_veteranad.ppo: torchrl's ClipPPOLoss and GAE, the regularization toward the
-frozen initial policy, the auxiliary perception losses, and the statistics of a collected batch."""
+frozen initial policy, the expert guidance on the batch's own states, the auxiliary perception losses, and the
+statistics of a collected batch."""
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from envs.metrics import STEP_SCORES
-from policies.veteranad_actor import PACKED_KEY, observation_keys
+from policies.veteranad_actor import PACKED_KEY, AnchoredModeRefinement, nearest_modes, observation_keys
 from rl_veteranad.model.losses import perception_label_keys, perception_losses, weighted_total
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.run_configs import GuidanceConfig, PPOConfig
 
 
 class RegularizedClipPPOLoss(ClipPPOLoss):
@@ -65,6 +67,25 @@ def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDic
         log_r = minibatch["frozen_log_prob"].reshape(current.shape) - current
         return (log_r.exp() - 1 - log_r).mean()
     return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
+
+
+def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, cfg: GuidanceConfig
+                    ) -> dict[str, torch.Tensor]:
+    """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
+    on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
+    toward the mode nearest each expert plan (``nearest_modes``) and the L1 of that mode's mean refined plan to the
+    expert plan, weighted by guidance.mode_weight and guidance.plan_weight into ``total``.  ``chose_nearest``: how
+    often the argmax mode is already that one (no gradient)."""
+    nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
+    mode_ce = F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten())
+    plan_l1 = (dist.mean_plan(nearest) - expert_plan).abs().mean()
+    return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
+            "chose_nearest": (dist.mode_logits.argmax(-1) == nearest).float().mean()}
+
+
+def guidance_weight(cfg: GuidanceConfig, iteration: int, iterations: int) -> float:
+    """guidance.coef at ``iteration`` of ``iterations``, decayed linearly to coef x guidance.final_fraction."""
+    return cfg.coef * (1.0 - (1.0 - cfg.final_fraction) * iteration / max(iterations - 1, 1))
 
 
 def perception_aux_losses(model, minibatch: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -60,6 +60,7 @@ from rl_veteranad.run_configs import PERCEPTION_MODULES, PPOConfig
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
+EXPERT_PLAN_KEY = "expert_plan"  # the env's label (expert_plan_label): PDM-Closed's plan from the frame's state
 PING_S = 30.0  # [s] a Ray remote collector that does not answer a ping within this is taken to be dead
 
 
@@ -68,15 +69,18 @@ def training_env_overrides(cfg: PPOConfig) -> dict:
     """The training envs' config: the ``env`` overrides, with the privileged state a privileged critic reads and
     the labels the auxiliary perception losses read."""
     needed = {**({"privileged_state": True} if critic_reads_privileged_state(cfg.critic) else {}),
-              **({"compute_labels": True} if cfg.aux.coef > 0 else {})}
+              **({"compute_labels": True} if cfg.aux.coef > 0 else {}),
+              **({"expert_plan_label": True} if cfg.guidance.coef > 0 else {})}
     return merge(cfg.env, needed, strict=False)
 
 
 def training_info_keys(cfg: PPOConfig, actor) -> list[str]:
-    """What the training envs report beside the observation: INFO_KEYS, and with aux.coef > 0 the labels of each
+    """What the training envs report beside the observation: INFO_KEYS, with aux.coef > 0 the labels of each
     frame the auxiliary losses of the actor's planner read (``perception_label_keys``; any policy collects
-    without them, benchmarks/collection_fps.py's constant velocity among them)."""
-    return [*INFO_KEYS, *(perception_label_keys(actor_params(actor).model.cfg) if cfg.aux.coef > 0 else ())]
+    without them, benchmarks/collection_fps.py's constant velocity among them), and with guidance.coef > 0 the
+    expert plan of each frame's state (EXPERT_PLAN_KEY)."""
+    return [*INFO_KEYS, *(perception_label_keys(actor_params(actor).model.cfg) if cfg.aux.coef > 0 else ()),
+            *((EXPERT_PLAN_KEY,) if cfg.guidance.coef > 0 else ())]
 
 
 def check_aux(cfg: PPOConfig, model: nn.Module) -> None:

@@ -217,6 +217,24 @@ class AuxConfig:
 
 
 @dataclass
+class GuidanceConfig:
+    coef: float                    # weight of the imitation loss toward the expert plan of each visited state (0: off)
+    final_fraction: float          # the weight decays linearly to coef * final_fraction over the iterations (DAPG)
+    mode_weight: float             # cross-entropy of the mode logits toward the mode nearest the expert plan
+    plan_weight: float             # L1 [m, m, rad] of that mode's mean refined plan to the expert plan
+    ppo: bool                      # false: no clipped surrogate and no entropy bonus: the loop is DAgger
+
+    def __post_init__(self):
+        _at_least(0, **{"guidance.coef": self.coef, "guidance.mode_weight": self.mode_weight,
+                        "guidance.plan_weight": self.plan_weight})
+        if not 0.0 <= self.final_fraction <= 1.0:
+            raise ConfigError(f"guidance.final_fraction={self.final_fraction} must lie in [0, 1]")
+        if not self.ppo and self.coef == 0:
+            raise ConfigError("guidance.ppo=false leaves out the PPO objective, and guidance.coef=0 the expert's: "
+                              "nothing would train the actor; set guidance.coef > 0 (DAgger), or guidance.ppo=true")
+
+
+@dataclass
 class PPOEvalConfig:
     every: int                     # iterations between val evaluations (and at the last)
     episodes: int                  # val episodes per scenario
@@ -248,6 +266,7 @@ class PPOConfig:
     optim: OptimConfig
     regularization: RegularizationConfig
     aux: AuxConfig
+    guidance: GuidanceConfig
     eval: PPOEvalConfig
 
     def __post_init__(self):
