@@ -1,5 +1,6 @@
 # The rows of the README's results tables (benchmarks/results_table.py).  closed / open: [eval run dir, policy key]
 # of an envs.evaluate run; pretrain / ppo: the training runs behind the row (their cost is read from them).
+# closed_seeds (instead of closed): one [eval run dir, policy key] per training seed; improvement_over: a row name.
 tables:
   - title: "Closed loop (test seeds) and open loop (1461 test frames): baselines, imitation, PPO"
     per_scenario: true

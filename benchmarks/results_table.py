@@ -12,6 +12,17 @@ path), not skipped.  The open-loop columns appear when a row of the table has op
 a table built from a spec sits between ``<!-- results_table SPEC -->`` and ``<!-- /results_table -->``;
 ``--check`` rebuilds every such block from the files and names each that differs (tests/test_results_table.py
 runs it on the README).
+
+A row of several training seeds names one [eval run dir, policy key] per seed under ``closed_seeds`` instead of
+``closed``; every run must have driven the same test episodes.  Its PDMS, C, DS, SR and at-fault cells are the
+mean with its 95 % bootstrap interval, ``mean [low, high]`` (``envs.intervals``: the interval covers which
+training seeds were run and which test episodes were drawn), its other cells the mean over the runs.  A row
+(of one run or several) with ``improvement_over: <name of another row of the table>`` also shows the probability
+that it does better on SR than that row on a test episode, with its interval.  The training cost of a row of
+several seeds is that of the ``pretrain`` / ``ppo`` runs it names, as for any row.  A table with such rows gains a
+"training seeds" column and, with ``improvement_over``, a "P(SR improvement)" column; a table without keeps its
+columns.
+
 Training cost:
   - imitation: the expert's env steps in the demonstrations (train frames, 0.5 s plans) and the wall time of
     collecting them plus training (the pretrain run's metrics.json timings);
@@ -28,6 +39,7 @@ import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import yaml
@@ -36,10 +48,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rl_veteranad.common.tables import pipe_table  # noqa: E402
 
+if TYPE_CHECKING:
+    from envs.intervals import Estimate
+    from envs.metrics import EpisodeRecord
+
 CLOSED = (("pdms", "PDMS"), ("nc", "NC"), ("dac", "DAC"), ("ep", "EP"), ("ttc", "TTC"), ("comfort", "C"),
           ("ds", "DS"), ("sr", "SR"), ("at_fault_collision_rate", "at-fault"))
 OPEN = (("PDMS", "OL PDMS"), ("L2_avg", "OL L2 avg [m]"))
 SCENARIOS = ("highway", "merge", "roundabout", "intersection")
+# the CLOSED columns that a row of several training seeds shows with intervals (envs.intervals.EPISODE_METRICS)
+WITH_INTERVALS = ("pdms", "comfort", "ds", "sr", "at_fault_collision_rate")
+IMPROVEMENT = ("sr", "P(SR improvement)")  # the metric of improvement_over and its column
 
 
 class MissingRun(Exception):
@@ -57,6 +76,58 @@ def aggregates(run: str, policy: str) -> dict:
     if policy not in metrics:
         raise MissingRun(f"{run}: no policy {policy!r} (it has {sorted(metrics)})")
     return metrics[policy]
+
+
+def closed_runs(row: dict) -> list[tuple[str, str]]:
+    """The (eval run dir, policy key) of each training seed of a row: its ``closed_seeds``, or its one ``closed``
+    run."""
+    if ("closed" in row) == ("closed_seeds" in row):
+        raise ValueError("give either closed: [EVAL_DIR, POLICY] or closed_seeds: [[EVAL_DIR, POLICY], ...] (one "
+                         "per training seed)")
+    runs = row["closed_seeds"] if "closed_seeds" in row else [row["closed"]]
+    if not runs or any(len(run) != 2 for run in runs):
+        raise ValueError("closed_seeds lists one [EVAL_DIR, POLICY] per training seed")
+    return [tuple(run) for run in runs]
+
+
+def episodes(run: str, policy: str) -> list[EpisodeRecord]:
+    """The policy's ``envs.metrics.EpisodeRecord``s of an eval run."""
+    from envs.intervals import records_from_json
+
+    records = [episode for episode in read_json(Path(run) / "metrics.json").get("episodes", [])
+               if episode["policy"] == policy]
+    if not records:
+        raise MissingRun(f"{run}: no episodes of policy {policy!r} in metrics.json")
+    return records_from_json(records)
+
+
+def interval_cells(row: dict) -> dict[str, str]:
+    """The WITH_INTERVALS cells of a row of several training seeds: mean [95 % interval over the seeds and the test
+    episodes]."""
+    # envs.intervals brings rliable, arch and statsmodels, seconds to import: only such rows pay for them
+    from envs.intervals import OVERALL, interval_estimates
+
+    overall = interval_estimates([episodes(*run) for run in closed_runs(row)])[OVERALL]
+    return {key: fmt_interval(overall[key].mean, key) for key in WITH_INTERVALS}
+
+
+def improvement_cell(row: dict, rows: list[dict]) -> str:
+    """P(the row does better on SR than its ``improvement_over`` row) [95 % interval], and that row's name."""
+    from envs.intervals import probability_of_improvement
+
+    reference = next((other for other in rows if other["name"] == row["improvement_over"]), None)
+    if reference is None:
+        raise ValueError(f"improvement_over names {row['improvement_over']!r}, which is no row of its table (it "
+                         f"has {[other['name'] for other in rows]})")
+    estimate = probability_of_improvement([episodes(*run) for run in closed_runs(row)],
+                                          [episodes(*run) for run in closed_runs(reference)], IMPROVEMENT[0])
+    return f"{estimate.point:.2f} [{estimate.low:.2f}, {estimate.high:.2f}] over {reference['name']}"
+
+
+def run_mean(closed: list[dict], key: str) -> float | None:
+    """The mean of the runs' values of ``key`` where defined (the value itself for one run)."""
+    values = [scores[key] for scores in closed if scores[key] is not None]
+    return sum(values) / len(values) if values else None
 
 
 def imitation_cost(metrics_path: Path) -> tuple[int, float]:
@@ -113,9 +184,22 @@ def fmt(value, key: str) -> str:
         else f"{value:.2f}"
 
 
-def overall_cells(row: dict, open_loop: bool) -> list[str]:
-    closed = aggregates(*row["closed"])["overall"]
-    cells = [str(closed["episodes"] // len(SCENARIOS)), *(fmt(closed[k], k) for k, _ in CLOSED)]
+def fmt_interval(estimate: Estimate, key: str) -> str:
+    """An envs.intervals.Estimate as ``mean [low, high]``, in fmt's units."""
+    if key == "at_fault_collision_rate":
+        return f"{100 * estimate.point:.1f} % [{100 * estimate.low:.1f}, {100 * estimate.high:.1f}]"
+    return f"{estimate.point:.3f} [{estimate.low:.3f}, {estimate.high:.3f}]"
+
+
+def overall_cells(row: dict, rows: list[dict], open_loop: bool, seeds_column: bool, improvement_column: bool
+                  ) -> list[str]:
+    runs = closed_runs(row)
+    closed = [aggregates(*run)["overall"] for run in runs]
+    with_intervals = interval_cells(row) if "closed_seeds" in row else {}
+    cells = [str(closed[0]["episodes"] // len(SCENARIOS)), *([str(len(runs))] if seeds_column else []),
+             *(with_intervals.get(k) or fmt(run_mean(closed, k), k) for k, _ in CLOSED)]
+    if improvement_column:
+        cells.append(improvement_cell(row, rows) if "improvement_over" in row else "-")
     if open_loop:
         opened = aggregates(*row["open"])["overall"] if "open" in row else {}
         cells += [fmt(opened.get(k), k) for k, _ in OPEN]
@@ -123,27 +207,35 @@ def overall_cells(row: dict, open_loop: bool) -> list[str]:
 
 
 def scenario_cells(row: dict) -> list[str]:
-    closed = aggregates(*row["closed"])
-    return [f"{closed[s]['pdms']:.3f} / {100 * closed[s]['at_fault_collision_rate']:.0f} %" for s in SCENARIOS]
+    """Per scenario, PDMS / at-fault rate (the means over the runs of a row of several training seeds)."""
+    closed = [aggregates(*run) for run in closed_runs(row)]
+    return [f"{run_mean([c[s] for c in closed], 'pdms'):.3f} / "
+            f"{100 * run_mean([c[s] for c in closed], 'at_fault_collision_rate'):.0f} %" for s in SCENARIOS]
 
 
 def table(head: list[str], rows: list[dict], cells: Callable[[dict], list[str]]) -> list[str]:
-    """One line per row: its name and ``cells(row)``, or the run it misses, the other cells left blank."""
+    """One line per row: its name and ``cells(row)``, or the run it misses, the other cells left blank; a
+    ValueError (a row the spec gets wrong, runs that drove different test episodes) names its row."""
     lines = []
     for row in rows:
         try:
             line = cells(row)
         except MissingRun as missing:
             line = [f"missing: {missing}"] + [""] * (len(head) - 2)
+        except ValueError as error:
+            raise ValueError(f"row {row['name']!r}: {error}") from error
         lines.append([row["name"], *line])
     return pipe_table(head, lines)
 
 
 def overall_table(rows: list[dict]) -> list[str]:
     open_loop = any("open" in row for row in rows)
-    head = ["policy", "seeds / scenario", *(label for _, label in CLOSED),
+    seeds_column = any("closed_seeds" in row for row in rows)
+    improvement_column = any("improvement_over" in row for row in rows)
+    head = ["policy", "seeds / scenario", *(["training seeds"] if seeds_column else []),
+            *(label for _, label in CLOSED), *([IMPROVEMENT[1]] if improvement_column else []),
             *(label for _, label in OPEN if open_loop), "env steps trained", "train wall [min]"]
-    return table(head, rows, lambda row: overall_cells(row, open_loop))
+    return table(head, rows, lambda row: overall_cells(row, rows, open_loop, seeds_column, improvement_column))
 
 
 def scenario_table(rows: list[dict]) -> list[str]:
@@ -157,6 +249,9 @@ def render(spec_path: str | Path) -> str:
     lines: list[str] = []
     for table in spec["tables"]:
         lines += [f"**{table['title']}**", "", *overall_table(table["rows"]), ""]
+        if any("closed_seeds" in row for row in table["rows"]):
+            lines += ["Rows over several training seeds: mean [95 % bootstrap interval over the training seeds and "
+                      "the test episodes] (envs.intervals), the other cells the mean over the seeds.", ""]
         if table.get("per_scenario"):
             lines += ["Closed-loop PDMS / at-fault collision rate per scenario:", "",
                       *scenario_table(table["rows"]), ""]
@@ -191,6 +286,15 @@ def main(argv: list[str] | None = None) -> int:
                         "any differs from the README")
     parser.add_argument("--write", metavar="README", help="rebuild the README's results_table blocks in place")
     args = parser.parse_args(argv)
+    try:
+        return build(args)
+    except ValueError as error:  # a row the spec gets wrong, or runs of a row that drove different episodes
+        print(f"results_table: {error}", file=sys.stderr)
+        return 2
+
+
+def build(args: argparse.Namespace) -> int:
+    """main's work: print (and --out) the spec's tables, or --check / --write the README's."""
     readme = args.check or args.write
     if readme:
         text = Path(readme).read_text()
