@@ -1,63 +1,56 @@
-# The rows of the README's results tables (benchmarks/results_table.py).  closed / open: [eval run dir, policy key]
-# of an envs.evaluate run; pretrain / ppo: the training runs behind the row (their cost is read from them).
-# closed_seeds (instead of closed): one [eval run dir, policy key] per training seed; improvement_over: a row name.
+# The README's results table (benchmarks/results_table.py's default spec): the expert, the shipped imitation model
+# and the shipped imitation + PPO checkpoints, every row on the same 50 test seeds per scenario (2000000-2000049)
+# and every file under results/ in the repository.  Rebuilt by
+#   .venv/bin/python benchmarks/results_table.py
+# and checked against the README's copy by tests/test_results_table.py.
+#
+# closed / open: [eval run dir, policy key] of an envs.evaluate run (the key is the --policy name or the
+# --checkpoint path as given to envs.evaluate: runs/cmp_*/best.pt are keys inside
+# results/issue30_heads_vs_planning/test50/metrics.json, the checkpoints themselves are the ppo: files);
+# pretrain / ppo: the training files the cost columns are read from.  closed_seeds (instead of closed): one
+# [eval run dir, policy key] per training seed, with 95 % bootstrap intervals (envs.intervals); a single entry
+# gives the interval over the test episodes alone.  improvement_over: the name of another row.
+#
+# Dropped: the earlier rows of this file (IDM + MOBIL, constant velocity, the 65,536-step imitation + PPO run,
+# PPO from scratch at 65,536 steps, and the 8-epoch ablations, on 20 test seeds per scenario) named runs/ and
+# runs/eval/ directories that were never shipped; their numbers are kept in docs/experiments.md, marked with the
+# revision that recorded them.
 tables:
-  - title: "Closed loop (test seeds) and open loop (1461 test frames): baselines, imitation, PPO"
+  - title: "Closed loop on the test seeds 2000000-2000049 (50 per scenario, 200 episodes a row): the expert, imitation, imitation + PPO"
     per_scenario: true
     rows:
       - name: PDM-Closed-style expert (privileged)
-        closed: [runs/eval/comparison, pdm-closed]
-        open: [runs/eval/comparison_open_loop, pdm-closed]
-      - name: IDM + MOBIL (privileged)
-        closed: [runs/eval/comparison, idm]
-      - name: constant velocity
-        closed: [runs/eval/comparison, constant-velocity]
-        open: [runs/eval/comparison_open_loop, constant-velocity]
-      - name: PPO from scratch, agents MLP (privileged)
-        closed: [runs/eval/scratch_mlp, runs/ppo_mlp/best.pt]
-        open: [runs/eval/scratch_mlp_open_loop, runs/ppo_mlp/best.pt]
-        ppo: runs/ppo_mlp/best.pt
-      - name: PPO from scratch, VeteranAD actor
-        closed: [runs/eval/scratch_veteranad, runs/ppo_scratch/best.pt]
-        open: [runs/eval/scratch_veteranad_open_loop, runs/ppo_scratch/best.pt]
-        ppo: runs/ppo_scratch/best.pt
+        closed: [results/issue15_ppo/test50, pdm-closed]
       - name: VeteranAD imitation
-        closed: [runs/eval/comparison, runs/pretrain/best.pt]
-        open: [runs/eval/comparison_open_loop, runs/pretrain/best.pt]
-        pretrain: runs/pretrain
-      - name: VeteranAD imitation + PPO
-        closed: [runs/eval/comparison, runs/ppo/best.pt]
-        open: [runs/eval/comparison_open_loop, runs/ppo/best.pt]
-        pretrain: runs/pretrain
-        ppo: runs/ppo/best.pt
-  - title: "The paper's ablations, imitation only (8 epochs on the same demonstrations)"
-    per_scenario: true
-    rows:
-      - name: VeteranAD (AR, all parts)
-        closed: [runs/eval/ablations/tiny_closed, runs/pretrain/best.pt]
-        open: [runs/eval/comparison_open_loop, runs/pretrain/best.pt]
-        pretrain: runs/pretrain
-      - name: NAR decoding
-        closed: [runs/eval/ablations/tiny_nar_closed, runs/ablations/tiny_nar/best.pt]
-        open: [runs/eval/ablations/tiny_nar_open, runs/ablations/tiny_nar/best.pt]
-        pretrain: runs/ablations/tiny_nar
-      - name: w/o position-guided perception
-        closed: [runs/eval/ablations/tiny_no_position_guided_perception_closed, runs/ablations/tiny_no_position_guided_perception/best.pt]
-        open: [runs/eval/ablations/tiny_no_position_guided_perception_open, runs/ablations/tiny_no_position_guided_perception/best.pt]
-        pretrain: runs/ablations/tiny_no_position_guided_perception
-      - name: w/o position-guided planning
-        closed: [runs/eval/ablations/tiny_no_position_guided_planning_closed, runs/ablations/tiny_no_position_guided_planning/best.pt]
-        open: [runs/eval/ablations/tiny_no_position_guided_planning_open, runs/ablations/tiny_no_position_guided_planning/best.pt]
-        pretrain: runs/ablations/tiny_no_position_guided_planning
-      - name: w/o image cross-attention
-        closed: [runs/eval/ablations/tiny_no_image_attention_closed, runs/ablations/tiny_no_image_attention/best.pt]
-        open: [runs/eval/ablations/tiny_no_image_attention_open, runs/ablations/tiny_no_image_attention/best.pt]
-        pretrain: runs/ablations/tiny_no_image_attention
-      - name: w/o BEV cross-attention
-        closed: [runs/eval/ablations/tiny_no_bev_attention_closed, runs/ablations/tiny_no_bev_attention/best.pt]
-        open: [runs/eval/ablations/tiny_no_bev_attention_open, runs/ablations/tiny_no_bev_attention/best.pt]
-        pretrain: runs/ablations/tiny_no_bev_attention
-      - name: w/o agent cross-attention
-        closed: [runs/eval/ablations/tiny_no_agent_attention_closed, runs/ablations/tiny_no_agent_attention/best.pt]
-        open: [runs/eval/ablations/tiny_no_agent_attention_open, runs/ablations/tiny_no_agent_attention/best.pt]
-        pretrain: runs/ablations/tiny_no_agent_attention
+        closed_seeds:
+          - [results/issue15_ppo/test50, results/issue14_default_pretrain/imitation.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+      - name: imitation + PPO, configs/ppo.yaml recipe, 24 iterations, seed 0
+        closed: [results/issue15_ppo/test50, results/issue15_ppo/penalty0/best.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue15_ppo/penalty0/best.pt
+      - name: imitation + PPO, configs/ppo.yaml recipe, 24 iterations, seed 1 (last.pt; its val never beat imitation)
+        closed: [results/issue15_ppo/test50_seed1, results/issue15_ppo/penalty0_seed1/last.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue15_ppo/penalty0_seed1/last.pt
+      - name: imitation + PPO, short recipe, 12 iterations, seed 0
+        closed: [results/issue16_short_ppo/test50, results/issue16_short_ppo/seed0/best.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue16_short_ppo/seed0/best.pt
+      - name: imitation + PPO, short recipe, 12 iterations, seed 1
+        closed: [results/issue16_short_ppo/test50, results/issue16_short_ppo/seed1/last.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue16_short_ppo/seed1/last.pt
+      - name: imitation + PPO, short recipe, seeds 0 and 1 pooled
+        closed_seeds:
+          - [results/issue16_short_ppo/test50, results/issue16_short_ppo/seed0/best.pt]
+          - [results/issue16_short_ppo/test50, results/issue16_short_ppo/seed1/last.pt]
+        improvement_over: VeteranAD imitation
+      - name: imitation + PPO, short recipe, seed 0 again, optim.train=planning (the default)
+        closed: [results/issue30_heads_vs_planning/test50, runs/cmp_planning/best.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue30_heads_vs_planning/planning/best.pt
+      - name: imitation + PPO, short recipe, seed 0 again, optim.train=heads
+        closed: [results/issue30_heads_vs_planning/test50, runs/cmp_heads/best.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue30_heads_vs_planning/heads/best.pt

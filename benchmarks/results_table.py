@@ -1,17 +1,18 @@
-"""The README's results tables from the runs on disk: closed- and open-loop scores (envs.evaluate's metrics.json)
-beside what each planner cost to train (env steps and wall time of rl_veteranad.pretrain / rl_veteranad.ppo).
+"""The results tables of the README and docs/ from the runs on disk: closed- and open-loop scores (envs.evaluate's
+metrics.json) beside what each planner cost to train (env steps and wall time of rl_veteranad.pretrain / ppo).
 
     .venv/bin/python benchmarks/results_table.py [benchmarks/results.yaml] [--out runs/results.md]
     .venv/bin/python benchmarks/results_table.py --check README.md    # exit 1 if a README table differs
+    .venv/bin/python benchmarks/results_table.py --check docs/experiments.md    # any Markdown file with such blocks
     .venv/bin/python benchmarks/results_table.py --write README.md    # rebuild the README's tables in place
 
 A spec (benchmarks/results.yaml, results/*/results.yaml) lists the tables and their rows; each row names an
 evaluated policy by the eval run directory and the policy's key in it (``--policy`` name or ``--checkpoint``
 path), and the training run directories behind it.  A row whose runs are missing is printed as missing (with the
-path), not skipped.  The open-loop columns appear when a row of the table has open-loop scores.  In the README,
-a table built from a spec sits between ``<!-- results_table SPEC -->`` and ``<!-- /results_table -->``;
-``--check`` rebuilds every such block from the files and names each that differs (tests/test_results_table.py
-runs it on the README).
+path), not skipped.  The open-loop columns appear when a row of the table has open-loop scores.  In the README
+and in docs/*.md, a table built from a spec sits between ``<!-- results_table SPEC -->`` and
+``<!-- /results_table -->``; ``--check`` rebuilds every such block of one Markdown file from the files and names
+each that differs (tests/test_results_table.py runs it on every Markdown file that holds such blocks).
 
 A row of several training seeds names one [eval run dir, policy key] per seed under ``closed_seeds`` instead of
 ``closed``; every run must have driven the same test episodes.  Its PDMS, C, DS, SR and at-fault cells are the

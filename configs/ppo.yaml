@@ -1,5 +1,11 @@
-# PPO fine-tuning of the pretrained VeteranAD planner in closed loop (DESIGN.md section 7; issue #6).
-# These defaults are the run the README reports: 64 x 1024 = 65,536 env steps (plans at 2 Hz), ~1 h on two CPU cores.
+# PPO fine-tuning of the pretrained VeteranAD planner in closed loop (docs/design.md section 7).
+# The defaults are the general fine-tuning recipe at its full budget: refinement noise sigma 0.3 (pre-tanh), mode
+# temperature 1, KL 0.1 toward the frozen initial actor, the perception frozen and the planning trained, for
+# 64 x 1024 = 65,536 env steps (plans at 2 Hz), about an hour on two CPU cores.  No run shipped uses this budget:
+# the shipped runs of this recipe stopped at iterations=24 (results/issue15_ppo/), and make demo's short recipe is
+# iterations=12 eval.every=4 actor.init_sigma=0.1 actor.temperature=0.5 regularization.coef=0.01
+# (rl_veteranad/demo.py; results/issue16_short_ppo/).  Neither has yet moved the closed loop beyond the spread
+# between training seeds (the README's results table).
 # Every key is typed and checked at start-up (rl_veteranad/run_configs.py: PPOConfig).
 
 actor:                        # packed action (mode k, refinement delta): plan = P_f[k] + delta
@@ -76,7 +82,7 @@ optim:
   critic_warmup_epochs: 10    # passes over the batch in those iterations (the value loss alone costs little)
   frozen: [image_encoder, image_to_bev, agent_decoder, bev_head]  # no gradients (of image_encoder, image_to_bev, bev_head,
                               # agent_decoder, planning): the RL gradient moves the planning only; the perception
-                              # stays as imitation left it, and an update costs 0.65x (README: the PPO update's cost)
+                              # stays as imitation left it, and an update costs 0.65x (docs/experiments.md)
   max_non_finite_steps: 3     # a step with a NaN / inf loss or gradient is skipped (train/skipped_steps); this
                               # many in a row stop the run, last.pt keeping the last finished iteration
   train: planning             # what the RL gradient trains: planning (the planning and the heads; the perception as

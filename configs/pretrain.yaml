@@ -1,4 +1,4 @@
-# python -m rl_veteranad.pretrain: expert demonstrations -> K-means anchors -> imitation (DESIGN.md sections 6, 8).
+# python -m rl_veteranad.pretrain: expert demonstrations -> K-means anchors -> imitation (docs/design.md sections 6, 8).
 
 run_dir: runs/pretrain        # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, anchor plot
 model: tiny                   # configs/model/<name>.yaml (paper: the GPU config)
@@ -8,7 +8,7 @@ data:                         # rl_veteranad/data/: collection into memory-mappe
   expert: pdm-closed          # the demonstrator, a built-in policy
   scenarios: [highway, merge, roundabout, intersection]
   train_seeds: 40             # episodes per scenario, the first seeds of the train split
-  train_seeds_by_scenario: {} # {scenario: episodes} instead of train_seeds (README: "What the closed loop fails on")
+  train_seeds_by_scenario: {} # {scenario: episodes} instead of train_seeds (docs/experiments.md)
   train_plan_noise: 0.0       # [rad] std of a rotation of every executed expert plan in train (DART); 0: none
   val_seeds: 4                # episodes per scenario, the first seeds of the val split
   shard_size: 4               # episodes per shard (one worker task, held in memory: ~135 KB a frame)
@@ -25,7 +25,7 @@ anchors:                      # rl_veteranad/anchors.py: K-means over the train 
 training:                     # the paper: AdamW lr 2e-4, weight decay 1e-4, batch 32, 16 epochs (on GPUs)
   epochs: 6
   batch_size: 16
-  lr: 2.0e-3                  # AdamW, cosine-annealed to 0 over the run after the warmup (README: perception)
+  lr: 2.0e-3                  # AdamW, cosine-annealed to 0 over the run after the warmup (docs/experiments.md)
   warmup_steps: 100           # optimizer steps of linear warmup from 0
   sampling: shuffle           # shuffle | balanced: each scenario drawn equally often, with replacement
   imitation_target: driven    # driven: the future the expert drove | planned: its plan (needed with plan noise)

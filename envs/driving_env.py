@@ -7,7 +7,7 @@ IDM/MOBIL traffic and replaces its actions, observations and rewards.
 One ``step`` = one plan: an (8, 3) ego-frame trajectory (x, y, heading at
 0.5 .. 4.0 s) that the ego tracks at 10 Hz for 0.5 s, after which the executed
 segment is scored with the PDM sub-metrics and the step reward is formed
-(``envs.rewards``, DESIGN.md section 5); the labels come from ``envs.labels``.
+(``envs.rewards``, docs/design.md section 5); the labels come from ``envs.labels``.
 At-fault collisions and leaving the drivable area terminate; the time limit
 and route completion truncate.  With ``lane_departure.terminate`` a departure (the ego's centre too far
 from the route's or its lane's centreline, or its heading too far from theirs) also

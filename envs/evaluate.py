@@ -47,7 +47,7 @@ from envs.rollout import episode_tasks, run_episodes
 from envs.scenarios import SCENARIOS, resolve_env_configs
 from envs.video import write_videos
 from policies import BUILTIN_POLICIES, CHECKPOINT_PREFIX, make_policy, policy_label
-from rl_veteranad.cli import StopRequest, exits_on_failed_write
+from rl_veteranad.cli import StopRequest, exits_on_failed_write, parse_arguments
 from rl_veteranad.common.config import load_config, merge, parse_overrides
 from rl_veteranad.common.files import git_revision, machine_description, run_name, write_atomic
 from rl_veteranad.common.tables import policy_scenario_table
@@ -91,8 +91,8 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
         prog="python -m envs.evaluate",
         description="Closed-loop benchmark: RC, DS, SR, collisions, comfort, per-step PDMS and latency "
                     "of driving policies on held-out seeds.",
-        epilog="Put key=value overrides after a single-valued flag or before --scenarios, "
-               "since --scenarios takes every word that follows it.",
+        epilog="A key.sub=value word is an env-config override wherever it sits on the line (after --scenarios "
+               "too), unless it is the value of the flag before it (--name a=b).",
     )
     parser.add_argument("--policy", action="append", dest="policies", metavar="NAME",
                         help=f"policy to evaluate, one of {sorted(BUILTIN_POLICIES)}, checkpoint:PATH, "
@@ -139,11 +139,17 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
     return parser
 
 
+def requested_env_overrides(args: argparse.Namespace, defaults: EvalConfig) -> dict:
+    """The env overrides of every scenario: configs/eval.yaml's env section, then the command line's; ConfigError
+    for a word that is no key=value."""
+    return merge(defaults.env, parse_overrides(args.overrides), strict=False)
+
+
 def checked_policies_and_envs(args: argparse.Namespace, defaults: EvalConfig) -> tuple[dict, dict, dict[str, dict]]:
     """The policies by spec (a checkpoint is loaded, so validated, here), the env overrides and each scenario's
     resolved env config, every policy checked against every scenario's observation; ValueError on bad input."""
     policies = {spec: make_policy(spec) for spec in args.policies}
-    env_overrides = merge(defaults.env, parse_overrides(args.overrides), strict=False)
+    env_overrides = requested_env_overrides(args, defaults)
     observation_spaces: dict = {}
     env_configs = resolve_env_configs(args.scenarios, env_overrides, observation_spaces)
     check_policies_fit(policies, observation_spaces, env_configs)
@@ -214,7 +220,7 @@ def run_open_loop(args: argparse.Namespace, defaults: EvalConfig, parser: argpar
 def main(argv: list[str] | None = None) -> int:
     defaults = load_config(EvalConfig, "eval.yaml")
     parser = build_parser(defaults)
-    args = parser.parse_intermixed_args(argv)  # intermixed: overrides may sit between flags
+    args = parse_arguments(parser, argv)
     if not args.policies:
         parser.error("give at least one --policy NAME or --checkpoint PATH")
     if args.episodes < 1 or args.workers < 1:

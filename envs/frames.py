@@ -2,7 +2,7 @@
 
 highway-env's world frame is a screen frame: x along the road, y pointing to the
 *right* of travel, headings growing clockwise as seen from above.  Everything the
-planner sees or outputs lives in the ego frame of DESIGN.md section 3 (nuPlan /
+planner sees or outputs lives in the ego frame of docs/design.md section 3 (nuPlan /
 ISO 8855): x forward, y left, heading counter-clockwise.  The simulator, the
 tracker and the PDM scorer stay in the world frame; conversion happens here only.
 """

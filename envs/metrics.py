@@ -1,4 +1,4 @@
-"""Closed-loop driving metrics (Bench2Drive / CARLA-leaderboard style, DESIGN.md section 5).
+"""Closed-loop driving metrics (Bench2Drive / CARLA-leaderboard style, docs/design.md section 5).
 
 An episode is summarized once, from the env's per-step ``info`` scores, into an
 :class:`EpisodeRecord`; every metric below is a function of a list of records,

@@ -1,4 +1,4 @@
-"""Open-loop PDMS of plans on logged frames: the navtest analogue (DESIGN.md section 5, use 1).
+"""Open-loop PDMS of plans on logged frames: the navtest analogue (docs/design.md section 5, use 1).
 
 A demonstration frame (``rl_veteranad.data``, format version 2) logs what
 NAVSIM's non-reactive simulation needs: the ego's world state, the logged

@@ -68,7 +68,7 @@ Adaptations to highway-env:
   (lateral acceleration = speed x yaw rate) with one filter window for all
   signals; NAVSIM smooths its stored accelerations over the whole horizon and
   uses a 5-step window for yaw.
-- No driving-direction compliance and no red lights: DESIGN.md's PDMS is the
+- No driving-direction compliance and no red lights: docs/design.md section 5's PDMS is the
   NAVSIM v1 formula above, and highway-env has no traffic lights.
 """
 

@@ -1,6 +1,6 @@
 """The step reward: the PDM sub-scores of the executed segment of one plan step, and the reward formed from them.
 
-DESIGN.md section 5 (README "Step reward"): the segment is scored with ``envs.pdms`` against the tracked
+docs/design.md section 5 (its "Step reward"): the segment is scored with ``envs.pdms`` against the tracked
 objects' logged states.  EP is normalized by a reference progress (``reward.progress_reference``): the route's
 speed limit driven for the segment's duration, or what the PDM-Closed plan from the segment's start makes.
 ``reward.form`` is ``pdms`` (the segment's PDMS) or ``progress`` (CaRL-style: EP x NC x DAC x TTC and comfort

@@ -12,7 +12,7 @@ ray cast here in pure numpy from the same geometry as the labels
   vehicle hides a far one, a vehicle hides the road behind it);
 * sky where a ray meets neither.
 
-Frames (DESIGN.md section 3/4): the ego frame is x forward, y left, z up from
+Frames (docs/design.md sections 3-4): the ego frame is x forward, y left, z up from
 the ground; a camera frame is OpenCV's, x right, y down, z forward.
 ``camera_to_ego()[c] @ [p_cam, 1] = [p_ego, 1]``.  Pixel convention is
 OpenCV's too: the centre of pixel (row r, column q) is at image coordinates

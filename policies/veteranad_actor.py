@@ -1,4 +1,4 @@
-"""The VeteranAD RL policy (DESIGN.md section 7): one distribution over a packed (mode, refinement) action.
+"""The VeteranAD RL policy (docs/design.md section 7): one distribution over a packed (mode, refinement) action.
 
 The planner is VeteranAD or any other of rl_veteranad/model/planners.py (AgentsMLP on the privileged ``agents``): the
 actor reads the planner's own ``observation_shapes`` keys and its forward's scores, trajectories, features and
@@ -18,7 +18,7 @@ and stores the PACKED sample ``packed_action`` (..., 1 + T*3) = [k, delta.flatte
     log_prob(packed) = log Categorical(k) + sum log N(atanh(delta / delta_max) | mu_k, sigma) - log|d delta / d u|
 
 on the STORED mode k: PPO's re-evaluation never re-samples the mode, so the importance ratio is exactly 1
-before any update (chaining two probabilistic modules re-samples the mode; DESIGN.md measured ratio 0.73).
+before any update (chaining two probabilistic modules re-samples the mode; docs/design.md section 7: ratio 0.73).
 
 torchrl wiring (``make_actor``): a ``ProbabilisticActor`` with out_keys ``["packed_action", "action"]``.  The
 distribution is built with ``with_plan=True``, so its sample / mode / deterministic_sample return the pair
@@ -127,7 +127,7 @@ class ActorConfig:
 @dataclass
 class CriticConfig:
     hidden: int = 64                         # value MLP hidden width
-    inputs: Literal["scene_feature", "privileged", "both"] = "scene_feature"  # CRITIC_INPUTS
+    inputs: Literal["scene_feature", "privileged", "both"] = "privileged"  # CRITIC_INPUTS
 
     def __post_init__(self):
         if self.hidden <= 0:

@@ -8,8 +8,11 @@ import errno
 import functools
 import json
 import math
+import re
+import shutil
 import signal
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -27,21 +30,103 @@ from rl_veteranad.common.files import (WRITE_FAILED, WriteError, git_revision, m
 REFUSED_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
 
 
-def config_parser(prog: str, description: str, default_config: str, examples: str) -> argparse.ArgumentParser:
-    """``--config``, ``--resume`` and trailing ``key.sub=value`` overrides; add command-specific options after."""
+# a word that names a config key and sets it (key.sub=value); a flag (--name=a) starts with '-', a path's '/' stops it
+OVERRIDE = re.compile(r"[A-Za-z_][\w.]*=")
+
+
+def fixed_values(parser: argparse.ArgumentParser, word: str) -> int:
+    """How many of the words after ``word`` ``parser`` takes as its values, where ``word`` is an option (a unique
+    prefix of one included, as argparse reads it) taking a fixed number of them; else 0: a flag, ``--opt=value``, an
+    option taking a variable number of values (``--scenarios``), or no option at all."""
+    if not word.startswith("-") or "=" in word:
+        return 0
+    actions = parser._option_string_actions  # argparse has no public map from an option string to its action
+    if word not in actions and parser.allow_abbrev:
+        matches = [option for option in actions if option.startswith("--") and option.startswith(word)]
+        word = matches[0] if len(matches) == 1 else word  # an ambiguous prefix is argparse's to refuse
+    nargs = actions[word].nargs if word in actions else 0
+    return 1 if nargs is None else nargs if isinstance(nargs, int) else 0
+
+
+def split_overrides(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[list[str], list[str]]:
+    """``argv`` as (the words for ``parser``, the ``key.sub=value`` overrides in their order): a word that looks
+    like an override (OVERRIDE) is one wherever it sits, after an option of many values too (``--scenarios merge
+    duration=20``), unless it is the value of the option before it (``--name a=b``)."""
+    words, overrides, values_owed = [], [], 0
+    for word in argv:
+        if values_owed:
+            words.append(word)
+            values_owed -= 1
+        elif OVERRIDE.match(word):
+            overrides.append(word)
+        else:
+            words.append(word)
+            values_owed = fixed_values(parser, word)
+    return words, overrides
+
+
+def parse_arguments(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser``'s arguments, with ``overrides`` the key.sub=value words of ``argv`` wherever they sat
+    (``split_overrides``).  ``parser``'s positional ``overrides`` (nargs="*") shows them in the usage and takes any
+    other word left over, which the config then refuses as no override."""
+    words, overrides = split_overrides(parser, sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(words)
+    args.overrides = overrides + args.overrides
+    return args
+
+
+def _flow(value: Any) -> str:
+    """``value`` as a key=value override would write it (YAML flow style on one line)."""
+    return yaml.safe_dump(value, default_flow_style=True, width=math.inf).removesuffix("\n...\n").strip()
+
+
+def leaf_lines(data: dict, prefix: str = "") -> list[str]:
+    """``  key.sub = value`` for every leaf of ``data``; an empty mapping is a leaf (an open one: ``env = {}``)."""
+    lines = []
+    for key, value in data.items():
+        if isinstance(value, dict) and value:
+            lines += leaf_lines(value, f"{prefix}{key}.")
+        else:
+            lines.append(f"  {prefix}{key} = {_flow(value)}")
+    return lines
+
+
+def config_defaults(cls: type, config: str) -> str:
+    """Every leaf key of the config file ``config`` typed as ``cls`` with its value (a key the file leaves out at
+    its dataclass default), one ``key.sub = value`` line each; a section, or a run of top-level keys, is a block."""
+    blocks: list[list[str]] = []
+    after_section = True  # the first key, and a top-level key after a section, start a block
+    for key, value in as_plain_data(load_config(cls, config)).items():
+        section = isinstance(value, dict) and bool(value)
+        if section or after_section:
+            blocks.append([])
+        blocks[-1] += leaf_lines({key: value})
+        after_section = section
+    return "\n\n".join("\n".join(block) for block in blocks)
+
+
+def config_parser(prog: str, description: str, default_config: str, cls: type, examples: str
+                  ) -> argparse.ArgumentParser:
+    """``--config``, ``--resume`` and ``key.sub=value`` overrides anywhere on the line (``parse_config``), the
+    config's keys with their defaults in the help; add command-specific options after."""
+    width = shutil.get_terminal_size().columns - 2  # as argparse wraps the options; the key lines stay as they are
+    overrides = textwrap.fill(f"key.sub=value overrides any key of the config file, wherever it sits on the line, e.g. "
+                              f"{examples}; an unknown key is refused.", width)
     parser = argparse.ArgumentParser(
-        prog=prog, description=description,
-        epilog=f"key.sub=value overrides any key of the config file, e.g. {examples}; an unknown key is refused.")
+        prog=prog, description=textwrap.fill(description, width), formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"{overrides}\n\nthe config keys and their defaults (configs/{default_config}):\n"
+               f"{config_defaults(cls, default_config)}")
     parser.add_argument("--config", default=default_config, help="config file under configs/ (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from <run_dir>/last.pt")
-    parser.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    parser.add_argument("overrides", nargs="*", metavar="key.sub=value",
+                        help="a config key's new value, anywhere on the line (the keys below)")
     return parser
 
 
 def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None, cls: type) -> tuple[argparse.Namespace, Any]:
     """The arguments and the typed config (``cls``, rl_veteranad.run_configs); a misspelt, mistyped or out-of-range
     key is one parser error (exit 2) before any work."""
-    args = parser.parse_args(argv)
+    args = parse_arguments(parser, argv)
     try:
         return args, load_config(cls, args.config, overrides=args.overrides)
     except ConfigError as error:

@@ -50,10 +50,11 @@ class Demo:
 
     root: str = "runs/demo"
     evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
-    # the short-run recipe (README "PPO in 12 iterations"): less exploration noise than configs/ppo.yaml's, and a
-    # KL pull scaled to it (the KL of a mean shift grows as 1 / sigma^2), so the first updates already move the
-    # deterministic policy the val and test drive.  No val perception: configs/ppo.yaml's optim.frozen keeps the
-    # perception as imitation left it, so it would measure the same at every val (and the report shows none)
+    # the short-run recipe (docs/experiments.md "PPO in 12 iterations"): less exploration noise than
+    # configs/ppo.yaml's, and a KL pull scaled to it (the KL of a mean shift grows as 1 / sigma^2), so the first
+    # updates already move the deterministic policy the val and test drive.  No val perception: configs/ppo.yaml's
+    # optim.frozen keeps the perception as imitation left it, so it would measure the same at every val (and the
+    # report shows none)
     ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4", "actor.init_sigma=0.1",
                                                     "actor.temperature=0.5", "regularization.coef=0.01",
                                                     "eval.perception_episodes=0"])

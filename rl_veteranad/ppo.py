@@ -1,4 +1,4 @@
-"""python -m rl_veteranad.ppo: PPO fine-tuning of the pretrained VeteranAD planner in closed loop (DESIGN.md 7).
+"""python -m rl_veteranad.ppo: PPO fine-tuning of the pretrained VeteranAD planner in closed loop (docs/design.md 7).
 
     python -m rl_veteranad.ppo --init runs/pretrain/best.pt                 # configs/ppo.yaml, writes runs/ppo/
     python -m rl_veteranad.ppo --init runs/pretrain/best.pt iterations=3 collector.frames_per_batch=256
@@ -27,9 +27,9 @@ runs is ``optim.train``'s: the planning on the scenes the collectors stored (``p
 the frozen planner's outputs they stored (``heads``: an update of small MLPs, ppo_utils.stored_inputs).  Every
 ``eval.every`` iterations the deterministic actor drives the val seeds of each scenario in ``eval.workers`` processes
 (envs.metrics: PDMS, at-fault rate, DS), and VeteranAD's perception is measured on stored expert drives of val
-seeds (BEV IoU, detection, depth), also once before the first update; ``last.pt`` and ``best.pt`` (by val
-closed-loop PDMS; the initial policy is the first candidate, so a run that never beats it on val keeps it) are
-written atomically.  Ctrl-C (or
+seeds (BEV IoU, detection, depth), also once before the first update; ``last.pt`` and ``best.pt`` (by
+``eval.best_by``: the fewest at-fault collisions on val, then the highest PDMS; the initial policy is the first
+candidate, so a run that never beats it on val keeps it) are written atomically.  Ctrl-C (or
 SIGTERM) finishes the current iteration's update, saves ``last.pt`` and exits with 130 (143); a collector worker
 that dies ends the run at the next collection with one message naming it, ``last.pt`` holding the last finished
 iteration (exit 75).  ``--resume`` continues from ``last.pt`` with the same optimizer state, schedule and
@@ -39,6 +39,7 @@ iteration.  Every iteration re-seeds torch and the envs from
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -136,12 +137,17 @@ def plot_learning_curve(history: list[dict], evals: list[dict], path: Path) -> N
     plt.close(fig)
 
 
-@exits_on_failed_write
-def main(argv: list[str] | None = None) -> int:
-    parser = config_parser("python -m rl_veteranad.ppo", __doc__.split("\n")[0], "ppo.yaml",
+def build_parser() -> argparse.ArgumentParser:
+    parser = config_parser("python -m rl_veteranad.ppo", __doc__.split("\n")[0], "ppo.yaml", PPOConfig,
                            "iterations=3 collector.workers=2 regularization.kind=bc loss.clip_epsilon=0.1")
     parser.add_argument("--init", help="the checkpoint to fine-tune (kind pretrain or ppo), e.g. runs/pretrain/best.pt; "
                         "or 'scratch' for a randomly initialized planner (model=...) on the anchors=... file")
+    return parser
+
+
+@exits_on_failed_write
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args, cfg = parse_config(parser, argv, PPOConfig)
     if not args.resume and not args.init:
         parser.error("pass --init <checkpoint> (e.g. runs/pretrain/best.pt), or --resume")

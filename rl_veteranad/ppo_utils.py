@@ -588,7 +588,7 @@ def val_perception_frames(cfg: PPOConfig, run_path: Path, model: nn.Module):
     return frames
 
 
-VAL_PERCEPTION_BAND = "0-40m"  # the README's perception figures
+VAL_PERCEPTION_BAND = "0-40m"  # the band docs/experiments.md reports the perception in
 VAL_PERCEPTION_KEYS = ("iou_vehicle", "iou_drivable", "iou_lane_marking", "detection_precision",
                        "detection_recall", "box_position_error", "depth_abs_rel")
 

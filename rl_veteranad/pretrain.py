@@ -123,7 +123,7 @@ def epoch_order(dataset: DemonstrationDataset, sampling: str, generator: torch.G
 
 @exits_on_failed_write
 def main(argv: list[str] | None = None) -> int:
-    parser = config_parser("python -m rl_veteranad.pretrain", __doc__.split("\n")[0], "pretrain.yaml",
+    parser = config_parser("python -m rl_veteranad.pretrain", __doc__.split("\n")[0], "pretrain.yaml", PretrainConfig,
                            "training.epochs=2 data.train_seeds=8 model=paper")
     args, cfg = parse_config(parser, argv, PretrainConfig)
     train_cfg = cfg.training

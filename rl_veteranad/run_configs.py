@@ -106,7 +106,7 @@ class TrainingConfig:
     threads: int                   # torch CPU threads
     device: str                    # auto | cpu | cuda[:N]
     log_every: int                 # optimizer steps between training-loss log lines
-    warmup_steps: int = 0          # optimizer steps of linear learning-rate warmup from 0 before the cosine
+    warmup_steps: int = 100        # optimizer steps of linear learning-rate warmup from 0 before the cosine
     sampling: Literal["shuffle", "balanced"] = "shuffle"  # balanced: each scenario equally often (pretrain.epoch_order)
     imitation_target: Literal["driven", "planned"] = "driven"  # the frame field imitated: IMITATION_TARGETS
     max_non_finite_steps: int = 3  # optimizer steps in a row with a NaN / inf loss or gradient (each skipped) that

@@ -1,15 +1,25 @@
-"""What the command lines share (rl_veteranad.cli): stopping at a safe point on Ctrl-C or SIGTERM, and a refused
-write as one message and exit code."""
+"""What the command lines share (rl_veteranad.cli): stopping at a safe point on Ctrl-C or SIGTERM, a refused
+write as one message and exit code, key.sub=value overrides anywhere on the line, the config keys with their
+defaults in --help, and the one console script over them all (rl_veteranad.commands)."""
 
 from __future__ import annotations
 
+import argparse
 import errno
+import importlib
 import signal
+import tomllib
+from pathlib import Path
 
 import pytest
 
-from rl_veteranad.cli import StopRequest, exits_on_failed_write
+from rl_veteranad import commands
+from rl_veteranad.cli import StopRequest, exits_on_failed_write, parse_arguments, parse_config, split_overrides
+from rl_veteranad.common.config import load_config, load_yaml
 from rl_veteranad.common.files import WRITE_FAILED, WriteError
+from rl_veteranad.run_configs import EvalConfig, PPOConfig
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
@@ -61,3 +71,98 @@ def test_other_os_errors_are_not_taken_for_a_refused_write():
 
     with pytest.raises(FileNotFoundError):
         main()
+
+
+# ------------------------------------------------------------------ the console script and its commands
+def test_the_console_script_is_the_dispatcher_and_its_help_lists_every_command(capsys):
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    module, name = scripts["veteranad"].split(":")
+    assert getattr(importlib.import_module(module), name) is commands.main
+    with pytest.raises(SystemExit) as exit_:
+        commands.main(["--help"])
+    assert exit_.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    assert list(commands.COMMANDS) == ["pretrain", "ppo", "evaluate", "demo"]
+    for command, (_, summary) in commands.COMMANDS.items():
+        assert f"{command} {summary}" in out
+
+
+@pytest.mark.parametrize("argv, message", [([], "the following arguments are required: command"),
+                                           (["train"], "invalid choice: 'train'")])
+def test_no_command_or_an_unknown_one_is_a_usage_error(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        commands.main(argv)
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def command_help(command: str, capsys) -> str:
+    """``veteranad <command> --help``'s output; it exits 0."""
+    with pytest.raises(SystemExit) as exit_:
+        commands.main([command, "--help"])
+    assert exit_.value.code == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command, config, keys", [
+    ("pretrain", "pretrain.yaml", ["model", "training.warmup_steps", "data.expert", "data.scenarios"]),
+    ("ppo", "ppo.yaml", ["critic.inputs", "iterations", "optim.minibatch_size", "scenarios"]),
+])
+def test_a_config_command_help_lists_its_config_keys_with_the_files_defaults(command, config, keys, capsys):
+    out = command_help(command, capsys)
+    assert out.startswith(f"usage: python -m rl_veteranad.{command} ") and "--resume" in out
+    data = load_yaml(config)
+    for key in keys:
+        value = data
+        for part in key.split("."):
+            value = value[part]
+        shown = f"[{', '.join(value)}]" if isinstance(value, list) else value
+        assert f"\n  {key} = {shown}\n" in out
+
+
+def test_evaluate_and_demo_help_show_their_flags_and_defaults(capsys):
+    out = " ".join(command_help("evaluate", capsys).split())
+    episodes = load_config(EvalConfig, "eval.yaml").episodes
+    assert out.startswith("usage: python -m envs.evaluate ") and f"split (default: {episodes})" in out
+    assert "wherever it sits on the line (after --scenarios too)" in out
+    out = command_help("demo", capsys)
+    assert out.startswith("usage: python -m rl_veteranad.demo ") and "--quick" in out
+
+
+# ------------------------------------------------------------------ key.sub=value anywhere on the line
+def test_an_override_is_one_wherever_it_sits_unless_it_is_a_flags_value():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--name")
+    parser.add_argument("--pair", nargs=2)
+    parser.add_argument("--many", nargs="+")
+    parser.add_argument("--flag", action="store_true")
+    parser.add_argument("overrides", nargs="*")
+    argv = ["a=1", "--many", "x", "b.c=2", "y", "--pair", "p=1", "q=2", "--flag", "d=3", "--name=n=1", "e=4",
+            "--nam", "f=5", "runs/x=1.pt"]
+    words, overrides = split_overrides(parser, argv)
+    assert overrides == ["a=1", "b.c=2", "d=3", "e=4"]
+    args = parse_arguments(parser, argv)
+    assert (args.many, args.pair, args.flag, args.name) == (["x", "y"], ["p=1", "q=2"], True, "f=5")
+    assert args.overrides == ["a=1", "b.c=2", "d=3", "e=4", "runs/x=1.pt"]  # a path is no override: refused later
+
+
+def test_evaluate_takes_an_override_after_scenarios_and_keeps_a_flags_value():
+    from envs.evaluate import build_parser, requested_env_overrides
+
+    defaults = load_config(EvalConfig, "eval.yaml")
+    args = parse_arguments(build_parser(defaults), ["--policy", "idm", "--scenarios", "merge", "highway",
+                                                    "cameras=paper", "--name", "a=b", "duration=20"])
+    assert (args.scenarios, args.name, args.policies) == (["merge", "highway"], "a=b", ["idm"])
+    assert requested_env_overrides(args, defaults) == {**defaults.env, "cameras": "paper", "duration": 20}
+
+
+def test_ppo_applies_overrides_around_its_flags_and_refuses_a_stray_word(capsys):
+    from rl_veteranad.ppo import build_parser
+
+    args, cfg = parse_config(build_parser(), ["iterations=3", "--init", "a=b.pt", "--resume", "optim.lr=1e-3",
+                                              "--config", "ppo.yaml", "critic.inputs=both"], PPOConfig)
+    assert (args.init, args.resume, args.overrides) == ("a=b.pt", True, ["iterations=3", "optim.lr=1e-3",
+                                                                           "critic.inputs=both"])
+    assert (cfg.iterations, cfg.optim.lr, cfg.critic.inputs) == (3, 1e-3, "both")
+    with pytest.raises(SystemExit) as exit_:
+        parse_config(build_parser(), ["--init", "a.pt", "iterations"], PPOConfig)
+    assert exit_.value.code == 2 and "override 'iterations' must look like key.sub=value" in capsys.readouterr().err

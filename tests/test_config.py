@@ -4,13 +4,17 @@ and checked before any work, with one message that names the key and the nearest
 from __future__ import annotations
 
 import dataclasses
+import typing
+from typing import Any
 
 import gymnasium as gym
 import pytest
 
 from envs.scenarios import env_id
-from rl_veteranad.common.config import (ConfigError, as_plain_data, check_choices, load_config, merge, merge_typed,
-                                        parse_overrides)
+from rl_veteranad.common.config import (ConfigError, as_plain_data, check_choices, load_config, load_yaml, merge,
+                                        merge_typed, parse_overrides)
+from rl_veteranad.model.agents_mlp import AgentsMLPConfig
+from rl_veteranad.model.config import VeteranADConfig
 from rl_veteranad.run_configs import EvalConfig, PPOConfig, PretrainConfig
 
 
@@ -20,6 +24,40 @@ def test_every_shipped_file_loads_typed_and_round_trips(cls, name):
     config = load_config(cls, name)
     assert isinstance(config, cls)
     assert load_config(cls, as_plain_data(config)) == config  # what a checkpoint / config.yaml stores reloads
+
+
+def defaulted_fields(cls: type, prefix: str = "") -> dict[str, Any]:
+    """Dotted key -> default of every field of dataclass ``cls`` and of its sections that has one."""
+    hints, defaults = typing.get_type_hints(cls), {}
+    for field in dataclasses.fields(cls):
+        key = f"{prefix}{field.name}"
+        if dataclasses.is_dataclass(hints[field.name]):
+            defaults |= defaulted_fields(hints[field.name], f"{key}.")
+        elif field.default is not dataclasses.MISSING:
+            defaults[key] = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            defaults[key] = field.default_factory()
+    return defaults
+
+
+@pytest.mark.parametrize("cls, name, folder, one_of_them", [
+    (PPOConfig, "ppo.yaml", "", "critic.inputs"),  # ActorConfig and CriticConfig are its actor and critic sections
+    (PretrainConfig, "pretrain.yaml", "", "training.warmup_steps"),
+    (EvalConfig, "eval.yaml", "", "worker_timeout_s"),
+    (VeteranADConfig, "tiny", "model", "lss.pooling"),
+    (AgentsMLPConfig, "agents_mlp", "model", None),  # every field required: nothing to hold equal yet
+])
+def test_the_dataclass_defaults_are_the_shipped_files_values(cls, name, folder, one_of_them):
+    """A default is the recommended value, the one the shipped file sets (a key left out of a user's file takes
+    it); the file names every such key itself, so that a change to either side alone fails here."""
+    defaults, data = defaulted_fields(cls), load_yaml(name, folder)
+    assert one_of_them in defaults if one_of_them else not defaults
+    for key, default in defaults.items():
+        value = data
+        for part in key.split("."):
+            assert part in value, f"{name} leaves out '{key}', whose dataclass default is {default!r}"
+            value = value[part]
+        assert (list(default) if isinstance(default, tuple) else default) == value, key
 
 
 def test_ppo_file_values_and_overrides():

@@ -17,9 +17,11 @@ LAYERS = {
     "envs": 1,                                                        # simulation, scoring, sensors, labels, rollouts
     "rl_veteranad.model": 2,                                          # every network
     "policies": 3,                                                    # anything that drives
-    **dict.fromkeys(("rl_veteranad.pretrain", "rl_veteranad.ppo", "rl_veteranad.ppo_utils", "rl_veteranad.ppo_objective", "rl_veteranad.demo",
-                     "rl_veteranad.data", "rl_veteranad.anchors", "rl_veteranad.open_loop_metrics",
-                     "rl_veteranad.cli", "rl_veteranad.run_configs", "envs.evaluate", "envs.video", "envs.plots", "envs.sensors_preview"), 4),
+    **dict.fromkeys(("rl_veteranad.pretrain", "rl_veteranad.ppo", "rl_veteranad.ppo_utils",
+                     "rl_veteranad.ppo_objective", "rl_veteranad.demo", "rl_veteranad.data", "rl_veteranad.anchors",
+                     "rl_veteranad.open_loop_metrics", "rl_veteranad.cli", "rl_veteranad.commands",
+                     "rl_veteranad.run_configs", "envs.evaluate", "envs.video", "envs.plots",
+                     "envs.sensors_preview"), 4),
 }
 LAYER_NAMES = ("shared helpers", "envs", "rl_veteranad.model", "policies", "applications")
 

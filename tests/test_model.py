@@ -27,7 +27,8 @@ from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, dep
                                        expected_depth, focal_loss, match_agents, mode_ade)
 from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
 from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
-from rl_veteranad.model.planners import check_planner_matches
+from rl_veteranad.model.config import PREDATING_VALUES
+from rl_veteranad.model.planners import check_planner_matches, planner_from_checkpoint
 
 
 # ------------------------------------------------------------------ helpers
@@ -569,12 +570,20 @@ def test_the_heatmap_target_is_one_at_each_agent_centre_cell_and_the_loss_falls_
     assert heatmap_loss(unsure, agents, cfg).item() == pytest.approx(expected, rel=1e-5)
 
 
-def test_a_config_without_query_init_builds_the_learned_queries_of_older_checkpoints():
+def test_a_checkpoint_from_before_the_later_fields_loads_the_model_it_was_built_with():
     cfg = tiny_config()
-    cfg["agents"].pop("query_init", None)
-    cfg["loss"].pop("lambda_heatmap", None)
+    for section, values in PREDATING_VALUES.items():  # the model of a checkpoint written before the fields
+        cfg[section].update(values)
     model = make_model(config=cfg)
     assert model.cfg.agents.query_init == "learned" and "agent_decoder.queries" in model.state_dict()
+    older = {section: {key: value for key, value in values.items() if key not in PREDATING_VALUES.get(section, {})}
+             if isinstance(values, dict) else values for section, values in model.config.items()}
+    checkpoint = {"model_config": older, "anchors": model.anchors, "model_state": model.state_dict()}
+    loaded = planner_from_checkpoint(checkpoint)  # every weight fits (a strict load)
+    assert loaded.config == model.config
+    check_planner_matches(checkpoint, model, "older.pt")
+    # a config file that leaves them out takes today's defaults, tiny.yaml's: the heatmap queries
+    assert load_model_config(older).to_dict() == load_model_config("tiny").to_dict()
     # heatmap queries without the heatmap's loss (or the loss without them) would train nothing: refused
     cfg["loss"]["lambda_heatmap"] = 1.0
     with pytest.raises(ConfigError, match="query_init learned with loss.lambda_heatmap 1.0"):

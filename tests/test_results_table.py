@@ -1,4 +1,4 @@
-"""benchmarks/results_table.py: the README's tables from eval runs and training runs on disk."""
+"""benchmarks/results_table.py: the results tables of the README and docs/ from eval runs and training runs on disk."""
 
 import importlib.util
 import json
@@ -64,10 +64,21 @@ def test_rows_carry_scores_and_training_cost_up_to_the_checkpoint(tmp_path, caps
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_readme_tables_equal_their_rebuild_from_the_shipped_results(monkeypatch, capsys):
+def markdown_with_tables() -> list[Path]:
+    """Every Markdown file of the repository's documentation (README.md, docs/, results/, examples/) that holds a
+    results_table block."""
+    files = [ROOT / "README.md", *(path for folder in ("docs", "results", "examples")
+                                   for path in sorted((ROOT / folder).rglob("*.md")))]
+    return [path for path in files if results_table.BLOCK.search(path.read_text())]
+
+
+def test_the_docs_tables_equal_their_rebuild_from_the_shipped_results(monkeypatch, capsys):
     monkeypatch.chdir(ROOT)  # the specs and the files they name are relative to the repository
-    assert len(results_table.BLOCK.findall((ROOT / "README.md").read_text())) >= 1
-    assert results_table.main(["--check", "README.md"]) == 0, capsys.readouterr().err
+    files = markdown_with_tables()
+    assert ROOT / "README.md" in files and ROOT / "docs" / "experiments.md" in files
+    for path in files:
+        name = str(path.relative_to(ROOT))
+        assert results_table.main(["--check", name]) == 0, f"{name}: {capsys.readouterr().err}"
 
 
 def test_a_readme_table_that_differs_is_named_and_write_rebuilds_it(tmp_path, capsys):

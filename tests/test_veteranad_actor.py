@@ -463,7 +463,12 @@ def test_heads_keep_the_parameter_names_and_order_of_saved_checkpoints():
     assert heads == ["log_std", "refinement.out.weight", "refinement.out.bias", "refinement.net.0.weight",
                      "refinement.net.0.bias", "mode_residual.out.weight", "mode_residual.out.bias",
                      "mode_residual.net.0.weight", "mode_residual.net.0.bias"]
+    # the default critic, the privileged one, is what the shipped ppo checkpoints hold
     assert [name for name in critic.module.state_dict() if not name.startswith("model.")] == [
+        "agent_encoder.0.weight", "agent_encoder.0.bias", "agent_encoder.2.weight", "agent_encoder.2.bias",
+        "net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias", "net.4.weight", "net.4.bias"]
+    scene_critic = make_critic(actor_params(actor).model, CriticConfig(inputs="scene_feature"))
+    assert [name for name in scene_critic.module.state_dict() if not name.startswith("model.")] == [
         "net.0.weight", "net.0.bias", "net.1.weight", "net.1.bias", "net.3.weight", "net.3.bias"]
     assert actor_params(actor).refinement.out.weight.abs().sum() == 0  # mu == 0 at initialization
     assert actor_params(actor).mode_residual.out.weight.abs().sum() == 0  # the planner's own logits

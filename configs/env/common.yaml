@@ -1,4 +1,4 @@
-# Settings shared by every veteranad/* scenario (DESIGN.md sections 3-5).
+# Settings shared by every veteranad/* scenario (docs/design.md sections 3-5).
 # Scenario files (highway.yaml, ...) override these; the command line overrides both.
 simulation_frequency: 10      # [Hz] simulator and tracker rate
 policy_frequency: 2           # [Hz] one plan every 0.5 s

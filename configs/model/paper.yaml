@@ -17,6 +17,7 @@ bev:                          # the env's label grid (configs/env/common.yaml be
   y_max: 32.0
   resolution: 1.0             # [m] F_BEV 128 x 64 cells, the label's own resolution
   label_resolution: 1.0
+  label_upsampling: bilinear  # F_BEV is on the label grid already (bilinear | subcells)
   classes: 4                  # background, drivable, lane marking, vehicle
 lss:
   depth_min: 2.0              # [m] depth bin centres up to the BEV's far edge
@@ -27,7 +28,7 @@ lss:
   z_max: 3.0
   context_channels: 64        # as LSS
   blocks: 2
-  pooling: sample             # as tiny: every BEV cell a camera sees gets features (README: perception)
+  pooling: sample             # as tiny: every BEV cell a camera sees gets features (docs/design_choices.md)
   sample_heights: [0.0, 0.5, 1.0, 1.5]
 agents:
   queries: 16                 # the env's agents_max rows

@@ -15,6 +15,7 @@ bev:                          # the env's label grid (configs/env/common.yaml be
   y_max: 32.0
   resolution: 2.0             # [m] F_BEV 64 x 32 cells
   label_resolution: 1.0       # [m] bev_logits 128 x 64, as bev_semantics
+  label_upsampling: bilinear  # bilinear: one prediction per F_BEV cell, upsampled | subcells: one per label cell
   classes: 4                  # background, drivable, lane marking, vehicle
 lss:                          # lift-splat image-to-BEV
   depth_min: 2.0              # [m] depth bin centres, along the optical axis
@@ -26,7 +27,7 @@ lss:                          # lift-splat image-to-BEV
   context_channels: 32
   blocks: 0                   # residual blocks on F_BEV after the pooling
   pooling: sample             # splat (LSS) | sample: every BEV cell reads the cameras at its column's points,
-  sample_heights: [0.0, 0.5, 1.0, 1.5]  # [m]  weighted by the depth probability there (README: perception)
+  sample_heights: [0.0, 0.5, 1.0, 1.5]  # [m]  weighted by the depth probability there (docs/design_choices.md)
 agents:
   queries: 16                 # as many as the env's agents_max rows
   blocks: 1                   # Transformer blocks over the BEV tokens

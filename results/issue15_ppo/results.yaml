@@ -1,12 +1,12 @@
 # The issue-15 comparison (results/issue15_ppo/README.md), rebuilt from the files here by
 #   .venv/bin/python benchmarks/results_table.py results/issue15_ppo/results.yaml
 tables:
-  - title: "PPO from the issue-14 imitation checkpoint: the reward signal, a second seed, the aux perception losses (test seeds 2000000-2000049, 50 per scenario)"
+  - title: "PPO from the shipped imitation checkpoint, 24 iterations (24,576 env steps): the reward signal, a second seed, the aux perception losses (test seeds 2000000-2000049, 50 per scenario)"
     per_scenario: true
     rows:
       - name: PDM-Closed-style expert (privileged)
         closed: [results/issue15_ppo/test50, pdm-closed]
-      - name: VeteranAD imitation (issue 14)
+      - name: VeteranAD imitation
         closed: [results/issue15_ppo/test50, results/issue14_default_pretrain/imitation.pt]
       - name: imitation + PPO, terminal penalty 0
         closed: [results/issue15_ppo/test50, results/issue15_ppo/penalty0/best.pt]

@@ -6,7 +6,7 @@ tables:
   - title: "The ablations at the default pretraining budget (6 epochs on the same 5,916 demonstration frames; closed loop on test seeds 2000000-2000019, 20 per scenario; open loop on the 1,461 stored test frames)"
     per_scenario: true
     rows:
-      - name: VeteranAD, all parts (the issue-14 default run, training seed 0)
+      - name: VeteranAD, all parts (the default imitation run, training seed 0)
         closed: [results/issue16_ablations/full_seed0/closed_loop, results/issue14_default_pretrain/imitation.pt]
         open: [results/issue16_ablations/full_seed0/open_loop, results/issue14_default_pretrain/imitation.pt]
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json

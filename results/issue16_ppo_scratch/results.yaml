@@ -8,10 +8,10 @@ tables:
     rows:
       - name: PDM-Closed-style expert (privileged)
         closed: [results/issue15_ppo/test50, pdm-closed]
-      - name: VeteranAD imitation (issue 14)
+      - name: VeteranAD imitation
         closed: [results/issue15_ppo/test50, results/issue14_default_pretrain/imitation.pt]
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
-      - name: VeteranAD imitation + PPO (issue 15, terminal penalty 0)
+      - name: VeteranAD imitation + PPO (configs/ppo.yaml, terminal penalty 0)
         closed: [results/issue15_ppo/test50, results/issue15_ppo/penalty0/best.pt]
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue15_ppo/penalty0/best.pt

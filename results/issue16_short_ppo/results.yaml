@@ -2,14 +2,14 @@
 # seeds per scenario; rebuilt from the files here by
 #   .venv/bin/python benchmarks/results_table.py results/issue16_short_ppo/results.yaml
 tables:
-  - title: "PPO in 12 iterations (12,288 env steps) from the issue-14 imitation checkpoint, the short-run recipe (test seeds 2000000-2000049, 50 per scenario)"
+  - title: "PPO in 12 iterations (12,288 env steps) from the shipped imitation checkpoint, the short-run recipe (test seeds 2000000-2000049, 50 per scenario)"
     per_scenario: true
     rows:
       - name: PDM-Closed-style expert (privileged)
         closed: [results/issue15_ppo/test50, pdm-closed]
-      - name: VeteranAD imitation (issue 14)
+      - name: VeteranAD imitation
         closed: [results/issue15_ppo/test50, results/issue14_default_pretrain/imitation.pt]
-      - name: imitation + PPO, configs/ppo.yaml, 24 iterations (issue 15, terminal penalty 0)
+      - name: imitation + PPO, configs/ppo.yaml, 24 iterations (terminal penalty 0)
         closed: [results/issue15_ppo/test50, results/issue15_ppo/penalty0/best.pt]
         ppo: results/issue15_ppo/penalty0/best.pt
       - name: imitation + PPO, short recipe, seed 0 (best.pt, iteration 4)

@@ -7,7 +7,7 @@ tables:
     rows:
       - name: PDM-Closed-style expert (privileged)
         closed: [results/issue15_ppo/test50, pdm-closed]
-      - name: VeteranAD imitation (issue 14)
+      - name: VeteranAD imitation
         closed: [results/issue15_ppo/test50, results/issue14_default_pretrain/imitation.pt]
       - name: imitation + PPO, optim.train=heads (best.pt, iteration 8)
         closed: [results/issue30_heads_vs_planning/test50, runs/cmp_heads/best.pt]

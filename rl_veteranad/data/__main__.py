@@ -7,6 +7,7 @@ import sys
 
 from envs.recording import FUTURE_AGENTS
 from envs.scenarios import SCENARIOS
+from rl_veteranad.cli import parse_arguments
 from rl_veteranad.common.config import load_config, merge, parse_overrides
 from rl_veteranad.data.collection import collect
 from rl_veteranad.run_configs import PretrainConfig
@@ -28,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--future-agents", type=int, default=FUTURE_AGENTS,
                         help="objects per frame whose logged futures are kept, for open-loop scoring")
     parser.add_argument("overrides", nargs="*", metavar="key.sub=value", help="env-config overrides")
-    args = parser.parse_intermixed_args(argv)
+    args = parse_arguments(parser, argv)
     seeds = {"train": (defaults.seeds_per_scenario("train", args.scenarios) if args.train_seeds is None
                        else args.train_seeds), "val": args.val_seeds}
     try:

@@ -5,8 +5,10 @@ of a model and a checkpoint's ``config`` rebuilds it.  The defaults are of
 fields added later (``loss.lambda_depth``, ``loss.classification``,
 ``loss.lambda_heatmap``, ``loss.bev_class_weights``, ``lss.depth_spacing``,
 ``lss.pooling``, ``lss.sample_heights``, ``bev.label_upsampling``,
-``agents.query_init``): each default is what a checkpoint written before the
-field existed was built and trained with.
+``agents.query_init``), at configs/model/tiny.yaml's values, the recommended
+ones; a checkpoint's saved config written before a field existed loads with
+PREDATING_VALUES instead, what it was built and trained with
+(``checkpoint_model_config``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Literal
 
 import torch
 
-from rl_veteranad.common.config import ConfigError, load_config
+from rl_veteranad.common.config import ConfigError, load_config, merge
 
 PLAN_FIELDS = 3  # a plan pose is (x, y, heading) in the ego frame
 EGO_STATUS_FIELDS = 6  # speed, acceleration, yaw rate, command one-hot left / straight / right
@@ -58,7 +60,7 @@ class BEVConfig:
     # how the logits reach the finer label grid: bilinear upsampling of one prediction per F_BEV cell, or one
     # prediction per label cell inside it ("subcells": the head's MLP gives (resolution / label_resolution)^2
     # logits per class, laid out by pixel shuffle), so that a 2 m cell can tell a 1 m lane marking from the road
-    # beside it; the default is what checkpoints written before the choice existed were built with
+    # beside it
     label_upsampling: Literal["bilinear", "subcells"] = "bilinear"
 
 
@@ -74,14 +76,14 @@ class LSSConfig:
     context_channels: int
     blocks: int  # residual blocks on F_BEV after the pooling
     # bin centres evenly spaced in depth, or in log depth (a constant relative step: as fine near as far in
-    # AbsRel); the default is what checkpoints written before the choice existed were built with
-    depth_spacing: Literal["linear", "log"] = "linear"
+    # AbsRel)
+    depth_spacing: Literal["linear", "log"] = "log"
     # how the lifted features (depth distribution x context) reach F_BEV: LSS's splat of every frustum point into
     # the cell it falls in, or the cells' own sample: each cell's column, at sample_heights above the ground,
     # projected into the cameras, the context read there bilinearly and weighted by the depth distribution's
     # probability at that point's depth (LSS evaluated at the cells instead of at the pixels, as FB-BEV's
     # depth-aware backward projection: every cell a camera sees gets features)
-    pooling: Literal["splat", "sample"] = "splat"
+    pooling: Literal["splat", "sample"] = "sample"
     sample_heights: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)  # [m] above the ground, for pooling: sample
 
     def depth_index(self, depth: torch.Tensor) -> torch.Tensor:
@@ -108,9 +110,8 @@ class AgentsConfig:
     queries: int
     blocks: int
     # where the queries start: learned embeddings (DETR), or the F_BEV cells at the highest peaks of an agent-centre
-    # heatmap, each box an offset from its cell (CenterPoint's heatmap, TransFusion's query initialization); the
-    # default is what checkpoints written before the choice existed were built with
-    query_init: Literal["learned", "heatmap_peaks"] = "learned"
+    # heatmap, each box an offset from its cell (CenterPoint's heatmap, TransFusion's query initialization)
+    query_init: Literal["learned", "heatmap_peaks"] = "heatmap_peaks"
 
 
 @dataclass(frozen=True)
@@ -139,18 +140,17 @@ class LossConfig:
     lambda_cls: float
     focal_alpha: float
     focal_gamma: float
-    # LSS's depth distribution against the rendered depth (BEVDepth); 0 switches it off, as in the configs of
-    # checkpoints trained before it existed
-    lambda_depth: float = 0.0
+    # LSS's depth distribution against the rendered depth (BEVDepth); 0 switches it off
+    lambda_depth: float = 1.0
     # L_cls: the paper's sigmoid focal loss on S_f, or a softmax cross-entropy over the M modes (the closest mode
-    # the class); the default is what checkpoints written before the choice existed were trained with
-    classification: Literal["focal", "cross_entropy"] = "focal"
+    # the class)
+    classification: Literal["focal", "cross_entropy"] = "cross_entropy"
     # the agent-centre heatmap of agents.query_init heatmap_peaks: CenterNet's penalty-reduced focal loss against a
     # Gaussian around each agent's centre cell (0 where the queries are learned)
-    lambda_heatmap: float = 0.0
+    lambda_heatmap: float = 1.0
     # L_BEV's cross-entropy weight of each class (bev.classes of them): vehicles are under 1 % of the cells, and
-    # unweighted they are never predicted; empty: all 1, as checkpoints written before the weights existed
-    bev_class_weights: tuple[float, ...] = ()
+    # unweighted they are never predicted; empty: all 1
+    bev_class_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 3.0)
 
 
 @dataclass(frozen=True)
@@ -233,3 +233,18 @@ class VeteranADConfig:
 def load_model_config(config: str | Path | dict | VeteranADConfig) -> VeteranADConfig:
     """A model config from a name under configs/model ("tiny", "paper"), a YAML path, or a plain mapping."""
     return load_config(VeteranADConfig, config, "model")
+
+
+# the fields added after the first checkpoints, at what a checkpoint whose saved config predates each was built and
+# trained with; the dataclass defaults are tiny.yaml's, which such a checkpoint must not take
+PREDATING_VALUES = {
+    "bev": {"label_upsampling": "bilinear"},
+    "lss": {"depth_spacing": "linear", "pooling": "splat", "sample_heights": [0.0, 0.5, 1.0, 1.5]},
+    "agents": {"query_init": "learned"},
+    "loss": {"lambda_depth": 0.0, "classification": "focal", "lambda_heatmap": 0.0, "bev_class_weights": []},
+}
+
+
+def checkpoint_model_config(saved: dict) -> VeteranADConfig:
+    """A checkpoint's saved model config, a field it lacks at its PREDATING_VALUES value: the model it holds."""
+    return load_model_config(merge(PREDATING_VALUES, saved, strict=False))

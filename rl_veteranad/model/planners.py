@@ -45,16 +45,18 @@ def checkpoint_planner(checkpoint: dict) -> str:
 
 
 def planner_from_checkpoint(checkpoint: dict):
-    """The checkpoint's planner: its class, model config, anchors and weights."""
-    model = planner_class(checkpoint_planner(checkpoint)).from_config(checkpoint["model_config"],
-                                                                      checkpoint["anchors"])
+    """The checkpoint's planner: its class, model config (``resolved_config``: a field it lacks at the value it
+    predates, not at today's default), anchors and weights."""
+    cls = planner_class(checkpoint_planner(checkpoint))
+    model = cls.from_config(cls.resolved_config(checkpoint["model_config"]), checkpoint["anchors"])
     model.load_state_dict(checkpoint["model_state"])
     return model
 
 
 def check_planner_matches(checkpoint: dict, model, where: str) -> None:
     """Refuse a checkpoint of another planner, model config or anchors than the run's ``model``; a field the
-    checkpoint's config lacks (it predates the field) counts at its default, as the checkpoint loads."""
+    checkpoint's config lacks (it predates the field) counts at the value it was built with, as the checkpoint
+    loads (``resolved_config``)."""
     saved = checkpoint_planner(checkpoint)
     if saved != model.planner:
         raise CheckpointError(f"{where} holds a {saved!r} planner, but the run's model config builds "

@@ -20,7 +20,8 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from rl_veteranad.model.config import EGO_STATUS_FIELDS, PLAN_FIELDS, VeteranADConfig, load_model_config
+from rl_veteranad.model.config import (EGO_STATUS_FIELDS, PLAN_FIELDS, VeteranADConfig, checkpoint_model_config,
+                                       load_model_config)
 from rl_veteranad.model.encoder import AgentDecoder, ImageEncoder, ImageToBEV
 from rl_veteranad.model.heads import BEVSegmentationHead
 from rl_veteranad.model.geometry import camera_projection
@@ -63,8 +64,9 @@ class VeteranAD(nn.Module):
 
     @staticmethod
     def resolved_config(model_cfg: dict) -> dict:
-        """A checkpoint's plain model config with every field it lacks at its default: the config it loads with."""
-        return load_model_config(model_cfg).to_dict()
+        """A checkpoint's plain model config with every field it lacks at the value it predates (config.py
+        PREDATING_VALUES): the config it loads with."""
+        return checkpoint_model_config(model_cfg).to_dict()
 
     @property
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
@@ -101,9 +103,9 @@ class VeteranAD(nn.Module):
         """The planning compiled by torch.compile (PLANNING_COMPILE), made at the first call in each process and
         compiled again for each new batch size, with the same parameters.  The autoregressive loop's T steps of
         small ops are most of a batch-1 forward, and it is one graph with no break (the input checks are
-        perceive's): measured at batch 1 on one thread, 9.9-13.7 -> 4.9-5.4 ms (README: "PPO at the simulator's
-        speed").  The compilation (minutes cold; inductor's cache on disk serves later processes) is not pickled:
-        a worker process compiles its own."""
+        perceive's): measured at batch 1 on one thread, 9.9-13.7 -> 4.9-5.4 ms (docs/experiments.md: "Heads
+        only against planning trains").  The compilation (minutes cold; inductor's cache on disk serves later
+        processes) is not pickled: a worker process compiles its own."""
         compiled = self.__dict__.get("_compiled_planning")
         if compiled is None:
             compiled = torch.compile(self.planning, **PLANNING_COMPILE)

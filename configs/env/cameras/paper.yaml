@@ -1,4 +1,4 @@
-# The paper's three cameras (front-left, front, front-right) at 768x432 (DESIGN.md section 4).
+# The paper's three cameras (front-left, front, front-right) at 768x432 (docs/design.md section 4).
 # Frames: ego x forward, y left, z up from the ground; camera frame OpenCV (x right, y down, z forward).
 # yaw_deg: about ego z, positive = looking left; pitch_deg: about ego y, positive = tilted down.
 # Mounted on the roof centre, slightly forward of the vehicle centre (highway-env's position), 1.6 m high:
