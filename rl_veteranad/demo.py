@@ -37,7 +37,7 @@ import yaml
 from rl_veteranad.cli import StopRequest, exits_on_failed_write
 from rl_veteranad.common.files import run_name, write_atomic
 from rl_veteranad.common.tables import pipe_table
-from rl_veteranad.ppo_utils import val_rank
+from rl_veteranad.ppo_val import val_rank
 
 IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
 FINE_TUNED = Path("results/issue15_ppo/penalty0/best.pt")

@@ -187,7 +187,7 @@ class OptimConfig:
     max_non_finite_steps: int      # optimizer steps in a row with a NaN / inf loss or gradient (each skipped) that
                                    # stop the run
     train: Literal["planning", "heads"] = "planning"  # what the RL gradient trains: the planning and the heads, or
-                                   # the heads alone on the frozen planner's stored outputs (ppo_utils.stored_inputs)
+                                   # the heads alone on the frozen planner's stored outputs (ppo_policy.stored_inputs)
 
     def __post_init__(self):
         _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
@@ -241,7 +241,7 @@ class PPOEvalConfig:
     workers: int                   # processes the val episodes run in (1: in this process)
     perception_episodes: int       # stored expert drives per scenario (val seeds) the perception is measured on
     env: dict                      # env overrides for evaluation only
-    best_by: Literal["at_fault_then_pdms", "pdms"]  # the val order best.pt keeps (ppo_utils.val_rank)
+    best_by: Literal["at_fault_then_pdms", "pdms"]  # the val order best.pt keeps (ppo_val.val_rank)
 
     def __post_init__(self):
         _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes, "eval.workers": self.workers})

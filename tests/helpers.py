@@ -6,8 +6,10 @@ Everything here is test-only: random weights, hand-made anchors and records, nev
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +81,32 @@ def save_tiny_checkpoint(path, model: VeteranAD | None = None, **config_changes)
     save_checkpoint(path, {"kind": "pretrain", "model_config": config, "model_state": model.state_dict(),
                            "anchors": model.anchors})
     return Path(path)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """This process's torch threads set to ``threads`` in the block, and put back as they were after it."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+# ------------------------------------------------------------------ pictures
+def assert_picture(path, size: tuple[int, int] | None = None, coloured: int = 200) -> None:
+    """``path`` decodes as a PNG, of ``size`` (width, height) pixels when given, with something drawn in colour:
+    at least ``coloured`` pixels whose channels differ by more than 60 (matplotlib's lines, markers and bars; the
+    axes, ticks, text and grid of an empty figure are all grey)."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        assert image.format == "PNG", f"{path} is a {image.format}, not a PNG"
+        assert size is None or image.size == size, f"{path} is {image.size[0]} x {image.size[1]} pixels, not {size}"
+        pixels = np.asarray(image.convert("RGB")).astype(int)
+    drawn = int((pixels.max(-1) - pixels.min(-1) > 60).sum())
+    assert drawn >= coloured, f"{path} has {drawn} coloured pixels: nothing was drawn"
 
 
 # ------------------------------------------------------------------ stored demonstrations

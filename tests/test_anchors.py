@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import assert_picture
 
 from rl_veteranad.anchors import (
     AnchorsError,
@@ -174,7 +175,7 @@ def test_plot_is_written_to_the_run_dir(tmp_path):
     anchors, _ = fit_anchors(plans, num_anchors=4, seed=0, n_init=1)
     out = plot_anchors(anchors, tmp_path / "run", plans=plans)
     assert out == tmp_path / "run" / "anchors.png"
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
+    assert_picture(out)  # a PNG with the anchors drawn in colour over the grey plans
 
 
 def test_build_anchors_from_collected_demonstrations(tmp_path):
@@ -189,7 +190,7 @@ def test_build_anchors_from_collected_demonstrations(tmp_path):
     expected, _ = fit_anchors(dataset.column("future_plan"), 3, 0, 2)
     assert torch.equal(record["anchors"], expected)
     assert torch.equal(load_anchors(anchors_path(data_dir), 3, dataset.env_config_hash)["anchors"], expected)
-    assert (tmp_path / "run" / "anchors.png").exists()
+    assert_picture(tmp_path / "run" / "anchors.png")
     mtime = anchors_path(data_dir).stat().st_mtime_ns
     assert torch.equal(build_anchors(data_dir, config)["anchors"], expected)  # same settings: reused, not refitted
     assert anchors_path(data_dir).stat().st_mtime_ns == mtime

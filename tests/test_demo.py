@@ -15,6 +15,7 @@ import time
 import pytest
 
 from rl_veteranad import demo
+from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.files import REPO_ROOT
 
 SCENES = ("highway", "merge", "roundabout", "intersection")
@@ -194,5 +195,9 @@ def test_a_partial_evaluation_is_not_reused(tmp_path, monkeypatch):
     assert demo.evaluation_stage("evaluate", out, ["--episodes", "5"]) is None and len(calls) == 1
 
 
-def test_the_shipped_checkpoints_the_demo_starts_from_exist():
-    assert (REPO_ROOT / demo.IMITATION).is_file() and (REPO_ROOT / demo.FINE_TUNED).is_file()
+def test_the_shipped_checkpoints_the_demo_starts_from_are_there_and_of_their_kind():
+    """The demo fine-tunes the imitation checkpoint and evaluates both: each must read as a checkpoint of its kind
+    (a missing, truncated or Git LFS pointer file is refused; tests/test_release_checkpoint.py checks their
+    SHA-256)."""
+    assert load_checkpoint(REPO_ROOT / demo.IMITATION, kind="pretrain")["model_state"]
+    assert load_checkpoint(REPO_ROOT / demo.FINE_TUNED, kind="ppo")["actor_state"]

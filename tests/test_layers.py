@@ -17,10 +17,11 @@ LAYERS = {
     "envs": 1,                                                        # simulation, scoring, sensors, labels, rollouts
     "rl_veteranad.model": 2,                                          # every network
     "policies": 3,                                                    # anything that drives
-    **dict.fromkeys(("rl_veteranad.pretrain", "rl_veteranad.ppo", "rl_veteranad.ppo_utils",
-                     "rl_veteranad.ppo_objective", "rl_veteranad.demo", "rl_veteranad.data", "rl_veteranad.anchors",
-                     "rl_veteranad.open_loop_metrics", "rl_veteranad.cli", "rl_veteranad.commands",
-                     "rl_veteranad.run_configs", "envs.evaluate", "envs.video", "envs.plots",
+    **dict.fromkeys(("rl_veteranad.pretrain", "rl_veteranad.ppo", "rl_veteranad.ppo_collectors",
+                     "rl_veteranad.ppo_faults", "rl_veteranad.ppo_objective", "rl_veteranad.ppo_optimizer",
+                     "rl_veteranad.ppo_policy", "rl_veteranad.ppo_val", "rl_veteranad.demo", "rl_veteranad.data",
+                     "rl_veteranad.anchors", "rl_veteranad.open_loop_metrics", "rl_veteranad.cli",
+                     "rl_veteranad.commands", "rl_veteranad.run_configs", "envs.evaluate", "envs.video", "envs.plots",
                      "envs.sensors_preview"), 4),
 }
 LAYER_NAMES = ("shared helpers", "envs", "rl_veteranad.model", "policies", "applications")
@@ -112,13 +113,72 @@ def test_the_network_layer_knows_nothing_of_the_simulator(graph):
         assert not {n for n in names if n.split(".")[0] in ("highway_env", "gymnasium")}, module
 
 
-def test_the_readme_picture_names_every_application_module():
-    """README "What is here" draws the layers; its applications row must list what LAYERS calls an application."""
-    readme = (ROOT / "README.md").read_text()
-    picture = readme[readme.index("applications   "):readme.index("policies/      anything that drives")]
+README_SECTION = "What is here"  # the README section whose fenced block draws the layers
+
+
+def readme_section(text: str, heading: str) -> str:
+    """The body of the README's ``## heading`` section, up to the next heading of its level or above."""
+    match = re.search(rf"^## {re.escape(heading)}[ \t]*\n(.*?)(?=^#{{1,2}} |\Z)", text, re.M | re.S)
+    assert match, f'README.md has no "## {heading}" section, which draws the layers that tests/test_layers.py checks'
+    return match.group(1)
+
+
+def picture_rows(section: str) -> list[tuple[str, str]]:
+    """The rows of the section's first fenced block, the layer picture, top to bottom: (the row's name, such as
+    ``applications`` or ``policies/``, its text with its indented continuation lines); the arrows between rows
+    are left out."""
+    block = re.search(r"^```[^\n]*\n(.*?)^```", section, re.M | re.S)
+    assert block, f'README "{README_SECTION}" has no fenced block: the layer picture is missing'
+    rows: list[tuple[str, str]] = []
+    for line in block.group(1).splitlines():
+        if not line.strip() or set(line.strip()) <= {"^", "|"}:
+            continue
+        if line[0].isspace():
+            assert rows, f"the layer picture starts with an indented line: {line!r}"
+            rows[-1] = (rows[-1][0], f"{rows[-1][1]} {line.strip()}")
+        else:
+            name, _, text = line.partition(" ")
+            rows.append((name, text.strip()))
+    return rows
+
+
+def application_modules(text: str) -> set[str]:
+    """The modules and packages an ``applications`` row names: ``folder/{a,b}.py`` and ``folder/package/``."""
     listed = set()
-    for folder, names in re.findall(r"(\w+)/\{([\w,]+)\}\.py", picture):
-        listed |= {f"{folder}.{name}" for name in names.split(",")}
-    listed |= {path.rstrip("/").replace("/", ".") for path in re.findall(r"(\w+/\w+)/(?=[,\s])", picture)}
+    for folder, names in re.findall(r"([\w/]+)/\{([\w,\s]+)\}\.py", text):  # a list may wrap onto the next line
+        listed |= {f"{folder.replace('/', '.')}.{name.strip()}" for name in names.split(",")}
+    listed |= {path.replace("/", ".") for path in re.findall(r"(?<![\w/{])(\w+/\w+)/(?=[,\s]|$)", text)}
+    return listed
+
+
+def check_the_layer_picture(readme: str) -> None:
+    """README "What is here" draws one row per layer, top (applications) to bottom, each folder row a package of
+    that layer in LAYERS, and its applications row names exactly what LAYERS calls an application."""
+    rows = picture_rows(readme_section(readme, README_SECTION))
+    names = [name for name, _ in rows]
+    assert len(rows) == len(LAYER_NAMES) and names[0] == "applications", (
+        f"the layer picture's rows are {names}; expected applications, then one folder per layer below it")
+    folders = [name.rstrip("/").replace("/", ".") for name in names[1:]]
+    known = [layer(f) if any(f == p or f.startswith(p + ".") for p in LAYERS) else None for f in folders]
+    assert known == list(range(len(LAYER_NAMES) - 2, -1, -1)), (
+        f"the picture's folders {folders} are not LAYERS' layers from the top down")
+    listed = application_modules(rows[0][1])
     applications = {m for m, level in LAYERS.items() if level == 4}
-    assert applications == listed
+    assert listed, "the picture's applications row names no module"
+    assert applications == listed, (f"LAYERS' applications the README picture leaves out: "
+                                    f"{sorted(applications - listed)}; the picture's that LAYERS does not have: "
+                                    f"{sorted(listed - applications)}")
+
+
+def test_the_readme_picture_draws_the_layers_and_names_every_application_module():
+    check_the_layer_picture((ROOT / "README.md").read_text())
+
+
+def test_the_picture_check_fails_where_the_picture_moved_or_lost_a_module():
+    readme = (ROOT / "README.md").read_text()
+    with pytest.raises(AssertionError, match='README.md has no "## What is here" section'):
+        check_the_layer_picture(readme.replace("## What is here", "## Where things are"))
+    with pytest.raises(AssertionError, match="the layer picture is missing"):
+        check_the_layer_picture(readme.replace("```\napplications", "applications"))
+    with pytest.raises(AssertionError, match=r"leaves out: \[[^\]]*'rl_veteranad.pretrain'"):
+        check_the_layer_picture(readme.replace("{pretrain,", "{"))

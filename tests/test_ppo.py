@@ -15,21 +15,16 @@ import sys
 
 import pytest
 import torch
-from helpers import make_model, plausible_anchors, save_tiny_checkpoint
+from helpers import assert_picture, make_model, plausible_anchors, save_tiny_checkpoint, torch_threads
 
-from policies.veteranad_actor import SCENE_KEY, ActorConfig, actor_params, make_actor, storing_actor
-from rl_veteranad import ppo, ppo_utils
+from policies.veteranad_actor import ActorConfig, actor_params, make_actor
+from rl_veteranad import ppo, ppo_collectors, ppo_faults, ppo_val
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
-from rl_veteranad.ppo_utils import (
-    VAL_PERCEPTION_KEYS,
-    collection_actor,
-    evaluate_closed_loop,
-    make_collector,
-    make_policy_from_init,
-    sync_collection_actor,
-    val_rank,
-)
+from rl_veteranad.ppo_collectors import make_collector
+from rl_veteranad.ppo_faults import Collection
+from rl_veteranad.ppo_policy import make_actors, make_policy_from_init, reference_state
+from rl_veteranad.ppo_val import VAL_PERCEPTION_KEYS, evaluate_closed_loop, val_rank
 from rl_veteranad.run_configs import PPOConfig
 
 # 2 scenarios side by side, 8 steps each per iteration, 3 s episodes (6 plans); 5 s val episodes (the val frames
@@ -104,7 +99,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
         assert val[scenario]["episodes"] == 1
         assert 0.0 <= val[scenario]["pdms"] <= 1.0 and 0.0 <= val[scenario]["ds"] <= 1.0
         assert val[scenario]["at_fault_collision_rate"] in (0.0, 1.0)
-    assert (straight / "learning_curve.png").stat().st_size > 1000
+    assert_picture(straight / "learning_curve.png", size=(1530, 315))  # 17 x 3.5 in at 90 dpi, its curves drawn
     scalars = straight / "logs" / "scalars"
     for name in ("train/pdms", "train/nc", "train/kl_approx", "train/clip_fraction", "train/explained_variance",
                  "train/fps", "train/reg_kl", "train/actor_grad_norm", "val/overall/pdms",
@@ -441,8 +436,8 @@ def test_ray_backend_collects_on_a_local_two_cpu_instance_and_a_killed_collector
     import ray
 
     collectors, pids = [], []
-    make, statistics = ppo_utils.make_collector, ppo.batch_statistics
-    monkeypatch.setattr(ppo_utils, "make_collector", lambda *args: collectors.append(make(*args)) or collectors[-1])
+    make, statistics = ppo_faults.make_collector, ppo.batch_statistics
+    monkeypatch.setattr(ppo_faults, "make_collector", lambda *args: collectors.append(make(*args)) or collectors[-1])
 
     def pid_of_the_first_remote_collector() -> int:
         return ray.get(collectors[-1].remote_collectors[0].__ray_call__.remote(lambda self: os.getpid()))
@@ -474,28 +469,36 @@ def collected_log_probs_match_the_learner(batch, actor) -> bool:
     return torch.allclose(flat["sample_log_prob"], recomputed, atol=1e-4, rtol=1e-4)
 
 
-def check_weight_sync(tiny_checkpoint, *backend):
-    """Collect, move the learner's weights as an update does, sync, collect again: the second batch must have been
-    sampled with the moved weights (its stored log-probs are the learner's), the first must not match them.
-    Without the sync call the Ray check fails (measured); the local worker processes pass even without it, since
-    MultiSyncCollector's workers read the learner's parameters from shared memory."""
+def check_weight_sync(tiny_checkpoint, *backend, device: str = "cpu"):
+    """Collect, move the trained actor's weights as an update does, publish them as the loop does after each
+    update (ppo.publish_weights), collect again: the second batch must have been sampled with the moved weights
+    (its stored log-probs are the trained actor's), the first must not match them.  The collection is the loop's
+    own (ppo_faults.Collection over the policy in the roles ppo_policy.make_actors gives it for ``device``).
+
+    What carries the new weights, and so what the check fails without (each measured by leaving it out):
+    ``device="cuda"``, a learner off the CPU, collects with a CPU copy of the trained actor (made on the CPU here,
+    so no GPU is needed): only the publication's copy into it (Actors.sync_collection) takes them to the workers.
+    On Ray, only the collector's update_policy_weights_ (Collection.sync) takes them to the remote collectors.
+    With the learner on the CPU the local worker processes read the trained actor's own parameters from shared
+    memory: they sample with the update even without the publication (and, locally, without the collector's
+    update_policy_weights_), so that case checks the sharing, not the sync."""
     cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TWO_WORKERS, *backend])
-    _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
-    collector = make_collector(cfg, actor)
+    model, trained, critic = make_policy_from_init(cfg, tiny_checkpoint)
+    actors = make_actors(cfg, trained, reference_state("init", model, trained, critic), torch.device(device))
+    assert actors.collection_is_copy == (device != "cpu")
+    collection = Collection(cfg, actors.collector_policy)
     try:
-        collector.update_policy_weights_()
-        stream = iter(collector)
-        before = next(stream)
-        assert collected_log_probs_match_the_learner(before, actor)
+        before = collection.next_batch(0)
+        assert collected_log_probs_match_the_learner(before, trained)
         with torch.no_grad():  # what an optimizer step does to the refinement and its std
-            actor_params(actor).refinement.out.weight.add_(0.05)
-            actor_params(actor).log_std.sub_(0.5)
-        assert not collected_log_probs_match_the_learner(before, actor)
-        collector.update_policy_weights_()
-        after = next(stream)
-        assert collected_log_probs_match_the_learner(after, actor)
+            actor_params(trained).refinement.out.weight.add_(0.05)
+            actor_params(trained).log_std.sub_(0.5)
+        assert not collected_log_probs_match_the_learner(before, trained)
+        ppo.publish_weights(actors, collection, 0)
+        after = collection.next_batch(1)
+        assert collected_log_probs_match_the_learner(after, trained)
     finally:
-        collector.shutdown()
+        collection.shutdown()
 
 
 def without_latency(val: dict) -> dict:
@@ -507,9 +510,7 @@ def test_val_episodes_in_worker_processes_score_as_in_this_process_with_the_weig
     cfg = load_config(PPOConfig, "ppo.yaml", overrides=TINY)  # threads=1, as each worker has
     in_workers = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, workers=2))
     _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):  # the learner's in-process episodes must round as the one-thread workers do
         here = without_latency(evaluate_closed_loop(cfg, actor))
         assert without_latency(evaluate_closed_loop(in_workers, actor)) == here
         assert [here[s]["episodes"] for s in ("merge", "highway", "overall")] == [1, 1, 2]
@@ -517,8 +518,6 @@ def test_val_episodes_in_worker_processes_score_as_in_this_process_with_the_weig
             actor_params(actor).refinement.out.bias.add_(0.5)
         moved = without_latency(evaluate_closed_loop(in_workers, actor))
         assert moved["overall"]["pdms"] != here["overall"]["pdms"]
-    finally:
-        torch.set_num_threads(before)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal of a CUDA device that is not there")
@@ -535,46 +534,50 @@ def test_device_auto_is_cpu_here_and_cuda_without_one_is_refused(tiny_checkpoint
 
 def test_a_learner_off_the_cpu_collects_with_a_cpu_copy_synced_after_each_update(tiny_checkpoint):
     cfg = load_config(PPOConfig, "ppo.yaml", overrides=TINY)
-    _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
-    assert collection_actor(actor, torch.device("cpu")) is actor  # on CPU the workers share the learner's weights
-    copy = collection_actor(actor, torch.device("cuda"))  # a copy, whatever the learner's device
-    assert copy is not actor and all(p.device.type == "cpu" for p in copy.parameters())
+    model, actor, critic = make_policy_from_init(cfg, tiny_checkpoint)
+    weights = reference_state("init", model, actor, critic)
+    on_cpu = make_actors(cfg, actor, weights, torch.device("cpu"))
+    assert on_cpu.collection is actor and not on_cpu.collection_is_copy  # the workers share the trained weights
+    off_cpu = make_actors(cfg, actor, weights, torch.device("cuda"))  # a copy, whatever the learner's device
+    copy = off_cpu.collection
+    assert off_cpu.collection_is_copy and copy is not actor and all(p.device.type == "cpu" for p in copy.parameters())
+    # the collectors of a learner on stored scenes (TINY: the default optim.cache_perception, collector.scenes)
+    # run the copy writing its scenes
+    assert actor_params(off_cpu.collector_policy) is actor_params(copy)
+    published = []
 
-    class Collector:  # what the sync must call after copying
-        synced = 0
-
-        def update_policy_weights_(self):
-            self.synced += 1
+    class Collection:  # what the publication calls after copying: the collector's own sync to its workers
+        def sync(self, iteration):
+            published.append(torch.equal(actor_params(copy).log_std, actor_params(actor).log_std))
 
     with torch.no_grad():
         actor_params(actor).log_std.sub_(0.5)
     assert not torch.equal(actor_params(copy).log_std, actor_params(actor).log_std)
-    collector = Collector()
-    sync_collection_actor(copy, actor, collector)
-    assert collector.synced == 1
+    ppo.publish_weights(off_cpu, Collection(), 0)
+    assert published == [True]  # the collector synced once, the copy already holding the new weights
     assert all(torch.equal(a, b) for a, b in zip(copy.state_dict().values(), actor.state_dict().values()))
-    with torch.no_grad():  # the collectors of a learner on stored scenes run the copy writing its scenes
-        actor_params(actor).log_std.sub_(0.5)
-    sync_collection_actor(storing_actor(copy, SCENE_KEY), actor, collector)
-    assert collector.synced == 2 and torch.equal(actor_params(copy).log_std, actor_params(actor).log_std)
 
 
 def test_the_worker_processes_leave_the_learner_its_threads(tiny_checkpoint):
+    """threads=2 is the learner's: torchrl's MultiSyncCollector sets its caller's torch threads to (threads minus
+    its envs), 1 here, unless told (make_collector's num_threads); the learner's update runs between batches, so
+    it must still have them once a batch is in."""
     cfg = load_config(PPOConfig, "ppo.yaml", overrides=[*TWO_WORKERS, "threads=2"])
     _, actor, _ = make_policy_from_init(cfg, tiny_checkpoint)
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
+    with torch_threads(2):
         collector = make_collector(cfg, actor)
-        assert torch.get_num_threads() == 2  # torchrl's own default left the learner 1 thread (2 minus 4 envs)
-        collector.shutdown()
-    finally:
-        torch.set_num_threads(before)
+        try:
+            assert torch.get_num_threads() == 2  # torchrl's own default left the learner 1 thread (2 minus 2 envs)
+            assert next(iter(collector)).numel() == 16
+            assert torch.get_num_threads() == 2  # where the update runs
+        finally:
+            collector.shutdown()
 
 
 @pytest.mark.slow
-def test_after_an_update_the_local_worker_processes_sample_with_the_learners_weights(tiny_checkpoint):
-    check_weight_sync(tiny_checkpoint)
+@pytest.mark.parametrize("device", ["cpu", "cuda"], ids=["learner_on_the_cpu", "learner_off_the_cpu"])
+def test_after_an_update_the_local_worker_processes_sample_with_the_learners_weights(tiny_checkpoint, device):
+    check_weight_sync(tiny_checkpoint, device=device)
 
 
 @pytest.mark.slow
@@ -601,11 +604,11 @@ def test_best_pt_ranks_fewer_at_fault_collisions_first_then_pdms():
 
 
 def test_each_worker_runs_its_scenarios_in_envs_per_scenario_envs_side_by_side():
-    assert ppo_utils.worker_scenarios(["highway", "merge", "roundabout", "intersection"], 2) == [
+    assert ppo_collectors.worker_scenarios(["highway", "merge", "roundabout", "intersection"], 2) == [
         ["highway", "roundabout"], ["merge", "intersection"]]
-    assert ppo_utils.worker_scenarios(["highway", "merge", "roundabout", "intersection"], 2, 2) == [
+    assert ppo_collectors.worker_scenarios(["highway", "merge", "roundabout", "intersection"], 2, 2) == [
         ["highway", "highway", "roundabout", "roundabout"], ["merge", "merge", "intersection", "intersection"]]
-    assert ppo_utils.worker_scenarios(["merge"], 2, 3) == [["merge"] * 3, ["merge"] * 3]
+    assert ppo_collectors.worker_scenarios(["merge"], 2, 3) == [["merge"] * 3, ["merge"] * 3]
     with pytest.raises(ConfigError, match="collector.envs_per_scenario must be at least 1, got 0"):
         load_config(PPOConfig, "ppo.yaml", overrides=["collector.envs_per_scenario=0"])
 
@@ -613,7 +616,7 @@ def test_each_worker_runs_its_scenarios_in_envs_per_scenario_envs_side_by_side()
 def test_the_val_episodes_plan_eagerly_and_leave_the_collection_actor_compiled():
     """A fresh val worker would compile the planning again (minutes cold) inside the pool's timeout."""
     collecting = make_actor(make_model(), ActorConfig(compile=True))
-    policy = ppo_utils._val_policy(collecting, "ppo")
+    policy = ppo_val._val_policy(collecting, "ppo")
     assert actor_params(policy.actor).compiled is False and actor_params(collecting).compiled is True
     for val, kept in zip(policy.actor.parameters(), collecting.parameters(), strict=True):
         assert torch.equal(val, kept) and val is not kept  # the same weights, in a copy

@@ -20,7 +20,8 @@ from envs.driving_env import PRIVILEGED_STATE_FIELDS
 from policies.veteranad_actor import PACKED_KEY, actor_params, make_actor_critic
 from rl_veteranad.common.config import load_config
 from rl_veteranad.ppo_objective import make_loss
-from rl_veteranad.ppo_utils import collector_policy, freeze, learner_actor, make_optimizer, parameter_groups
+from rl_veteranad.ppo_optimizer import make_optimizer, parameter_groups
+from rl_veteranad.ppo_policy import collector_policy, freeze, learner_actor
 from rl_veteranad.run_configs import PPOConfig
 
 FAVOURED = 3  # the mode the advantages favour

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import SHORT, NanPlan, RaisesAtStepTwo, merge_tasks, record
+from helpers import SHORT, NanPlan, RaisesAtStepTwo, assert_picture, merge_tasks, record
 from PIL import Image
 
 from envs.evaluate import main
@@ -282,7 +282,7 @@ def test_plots_cli_redraws_a_run_and_refuses_a_foreign_file(tmp_path, capsys):
     run.mkdir()
     (run / "metrics.json").write_text(json.dumps({"aggregates": summarize([record()])}))
     plots_main([str(run / "metrics.json")])
-    assert (run / "plots" / "comparison.png").stat().st_size > 0
+    assert_picture(run / "plots" / "comparison.png", size=(1008, 792))  # its bars drawn
     (tmp_path / "other.json").write_text("[1, 2]")
     with pytest.raises(SystemExit) as exit_info:
         plots_main([str(tmp_path / "other.json")])
