@@ -54,3 +54,9 @@ tables:
         closed: [results/issue30_heads_vs_planning/test50, runs/cmp_heads/best.pt]
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue30_heads_vs_planning/heads/best.pt
+      - name: imitation + PPO, optim.train=heads, 245 iterations (250,880 env steps), seed 0 (best.pt by val, iteration 196)
+        closed_seeds:
+          - [results/issue31_ppo250k/test50, results/issue31_ppo250k/heads_s0/best.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_ppo250k/heads_s0/best.pt
