@@ -92,7 +92,7 @@ def step_info(**fields) -> dict:
     """The env's per-step info for a clean 10 m step at 20 m/s, unless ``fields`` say otherwise."""
     info = dict(pdms=1.0, nc=1.0, dac=1.0, ep=1.0, ttc=1.0, comfort=1.0, progress=10.0, route_progress=0.1,
                 speed=20.0, distance=10.0, collision=False, at_fault_collision=False, static_collision=False,
-                off_road=False, route_completed=False)
+                off_road=False, lane_departure=False, route_completed=False)
     return {key: np.asarray(value) for key, value in (info | fields).items()}
 
 

@@ -83,4 +83,5 @@ def test_every_shipped_checkpoint_matches_its_manifest(checkpoint):
 
 
 def test_the_shipped_checkpoints_are_small():
-    assert len(SHIPPED) >= 7 and sum(p.stat().st_size for p in SHIPPED) < 40 * 2**20
+    # the tiny model ships at about 2.1 MB a checkpoint: 22 of them are 44 MB
+    assert len(SHIPPED) >= 7 and sum(p.stat().st_size for p in SHIPPED) < 48 * 2**20
