@@ -9,12 +9,12 @@ One ``step`` = one plan: an (8, 3) ego-frame trajectory (x, y, heading at
 segment is scored with the PDM sub-metrics and the step reward is formed
 (``envs.rewards``, docs/design.md section 5); the labels come from ``envs.labels``.
 At-fault collisions and leaving the drivable area terminate; the time limit
-and route completion truncate.  With ``lane_departure.terminate`` a departure (the ego's centre too far
-from the route's or its lane's centreline, or its heading too far from theirs) also
-terminates, with ``lane_departure.penalty``: RAD's (2025) early
-failure signal, which ends a drift before it reaches the road's edge.  A collision the ego
-is not at fault for also terminates (highway-env disables a crashed vehicle),
-but with NC = 1 and no penalty.
+and route completion truncate.  With ``lane_departure.terminate`` a departure
+(the ego's centre too far from the route's or its lane's centreline, or its
+heading too far from theirs) also terminates, with ``lane_departure.penalty``:
+RAD's (2025) early failure signal, which ends a drift before it reaches the
+road's edge.  A collision the ego is not at fault for also terminates
+(highway-env disables a crashed vehicle), but with NC = 1 and no penalty.
 """
 
 from __future__ import annotations
