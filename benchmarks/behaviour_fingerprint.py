@@ -3,10 +3,10 @@
     python benchmarks/behaviour_fingerprint.py OUT_DIR [--repo PATH] [--no-run]
 
 Runs, in the repository at --repo (default: this one), with fixed seeds:
-1. ``envs.evaluate`` of the three built-in policies on 5 test seeds per scenario (closed loop);
-2. ``envs.evaluate --mode open-loop`` of PDM-Closed and constant velocity on 2 expert episodes per scenario;
-3. a tiny ``rl_veteranad.pretrain`` (2 + 1 expert episodes per scenario, 1 epoch);
-4. a 2-iteration ``rl_veteranad.ppo`` from that checkpoint (one critic-only iteration, one full update).
+1. ``rl_veteranad.eval.evaluate`` of the three built-in policies on 5 test seeds per scenario (closed loop);
+2. ``rl_veteranad.eval.evaluate --mode open-loop`` of PDM-Closed and constant velocity on 2 expert episodes per scenario;
+3. a tiny ``rl_veteranad.train.pretrain`` (2 + 1 expert episodes per scenario, 1 epoch);
+4. a 2-iteration ``rl_veteranad.train.ppo`` from that checkpoint (one critic-only iteration, one full update).
 
 ``OUT_DIR/fingerprint.json`` holds every metric, loss and logged scalar of those runs, and a SHA-256 of every
 checkpoint tensor; wall-clock fields (latency, fps, times, *_s) are left out and OUT_DIR is written as <OUT>
@@ -85,15 +85,15 @@ def main() -> int:
             subprocess.run([sys.executable, *command], cwd=args.repo, env=env, check=True)
 
     builtins = ["--policy", "pdm-closed", "--policy", "idm", "--policy", "constant-velocity"]
-    run("-m", "envs.evaluate", *builtins, "--episodes", "5", "--out", str(out), "--name", "closed_loop")
-    run("-m", "envs.evaluate", "--mode", "open-loop", "--policy", "pdm-closed", "--policy", "constant-velocity",
+    run("-m", "rl_veteranad.eval.evaluate", *builtins, "--episodes", "5", "--out", str(out), "--name", "closed_loop")
+    run("-m", "rl_veteranad.eval.evaluate", "--mode", "open-loop", "--policy", "pdm-closed", "--policy", "constant-velocity",
         "--open-loop-episodes", "2", "--open-loop-data", str(out / "open_loop_data"), "--out", str(out),
         "--name", "open_loop")
     pretrain = out / "pretrain"
-    run("-m", "rl_veteranad.pretrain", f"run_dir={pretrain}", f"data.root={out / 'demos'}", "data.train_seeds=2",
+    run("-m", "rl_veteranad.train.pretrain", f"run_dir={pretrain}", f"data.root={out / 'demos'}", "data.train_seeds=2",
         "data.val_seeds=1", "training.epochs=1")
     ppo = out / "ppo"
-    run("-m", "rl_veteranad.ppo", "--init", str(pretrain / "best.pt"), f"run_dir={ppo}", "iterations=2",
+    run("-m", "rl_veteranad.train.ppo", "--init", str(pretrain / "best.pt"), f"run_dir={ppo}", "iterations=2",
         "collector.frames_per_batch=128", "optim.minibatch_size=64", "optim.critic_warmup_iterations=1",
         "eval.every=2", "eval.episodes=1")
 

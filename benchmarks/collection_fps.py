@@ -1,5 +1,5 @@
 """Collection throughput of the PPO collector: the VeteranAD actor beside the constant-velocity policy, 1 and 2
-workers, on the same envs (configs/ppo.yaml's scenario mix and env overrides, rl_veteranad.ppo_collectors's
+workers, on the same envs (configs/ppo.yaml's scenario mix and env overrides, rl_veteranad.train.ppo_collectors's
 collector; prints figures, asserts nothing).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/collection_fps.py [--checkpoint runs/pretrain/best.pt]
@@ -26,8 +26,8 @@ from rl_veteranad.common.config import load_config  # noqa: E402
 from policies.baselines import PLAN_TIMES  # noqa: E402
 from policies.veteranad_actor import make_actor_critic  # noqa: E402
 from rl_veteranad.model.planners import model_from_checkpoint  # noqa: E402
-from rl_veteranad.ppo_collectors import make_collector  # noqa: E402
-from rl_veteranad.run_configs import PPOConfig  # noqa: E402
+from rl_veteranad.train.ppo_collectors import make_collector  # noqa: E402
+from rl_veteranad.train.config import PPOConfig  # noqa: E402
 
 
 class ConstantVelocityPlan(nn.Module):
@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=2, help="timed batches per row")
     args = parser.parse_args()
     if not Path(args.checkpoint).is_file():
-        parser.error(f"{args.checkpoint} does not exist; make it with python -m rl_veteranad.pretrain or pass "
+        parser.error(f"{args.checkpoint} does not exist; make it with python -m rl_veteranad.train.pretrain or pass "
                      "--checkpoint")
     torch.set_num_threads(1)
     base = load_config(PPOConfig, "ppo.yaml")

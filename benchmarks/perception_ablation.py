@@ -11,7 +11,7 @@ BEV IoU per class, detection precision / recall, depth AbsRel, per distance band
 camera sees) and over the whole grid.  The planner is left out, so a variant is measured in a fraction of a
 pretraining run and without the planning losses' pull on the features.  Arguments ``key=value`` override the
 model config (``configs/model/<--model>.yaml``).  The data are a ``rl_veteranad.data`` dataset with labels
-(``python -m rl_veteranad.pretrain`` collects one into data/demos).
+(``python -m rl_veteranad.train.pretrain`` collects one into data/demos).
 """
 
 from __future__ import annotations
@@ -29,10 +29,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rl_veteranad.common.config import load_config
 from rl_veteranad.data.dataset import load_dataset
+from rl_veteranad.eval.open_loop_metrics import perception_metrics
 from rl_veteranad.model import VeteranAD, VeteranADConfig
 from rl_veteranad.model.losses import perception_losses, weighted_total
-from rl_veteranad.open_loop_metrics import perception_metrics
-from rl_veteranad.pretrain import warmup_cosine
+from rl_veteranad.train.pretrain import warmup_cosine
 
 WARMUP_STEPS = 50
 

@@ -1,4 +1,4 @@
-"""Learning curves of several PPO runs side by side, from their history.json (rl_veteranad.ppo).
+"""Learning curves of several PPO runs side by side, from their history.json (rl_veteranad.train.ppo).
 
     .venv/bin/python benchmarks/ppo_curves.py runs/ppo runs/ppo_scratch runs/ppo_mlp --out docs/ppo_runs.png
 
@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     missing = [run for run in args.runs if not (Path(run) / "history.json").is_file()]
     if missing:
-        parser.error(f"no history.json in {missing}: pass run directories written by rl_veteranad.ppo")
+        parser.error(f"no history.json in {missing}: pass run directories written by rl_veteranad.train.ppo")
 
     import matplotlib
 

@@ -1,5 +1,5 @@
 """End-to-end PPO throughput: env steps per second of collection, of the update and of the whole iteration, from
-a short ``python -m rl_veteranad.ppo`` run (its own per-iteration timings), beside the collection rate of the
+a short ``python -m rl_veteranad.train.ppo`` run (its own per-iteration timings), beside the collection rate of the
 constant-velocity policy on the same collector (this machine's simulator limit); prints figures, asserts nothing.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ppo_throughput.py \
@@ -30,7 +30,7 @@ from tensordict.nn import TensorDictModule  # noqa: E402
 
 from rl_veteranad import ppo  # noqa: E402
 from rl_veteranad.common.config import load_config  # noqa: E402
-from rl_veteranad.run_configs import PPOConfig  # noqa: E402
+from rl_veteranad.train.config import PPOConfig  # noqa: E402
 
 FAST_VALIDATION = ["eval.episodes=1", "eval.workers=1", "eval.env={duration: 2}", "eval.perception_episodes=0"]
 

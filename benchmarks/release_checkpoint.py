@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/release_checkpoint.py runs/ppo/best.pt --out results/NAME/best.pt
     .venv/bin/python benchmarks/release_checkpoint.py results/issue15_ppo/penalty0/best.pt    # in place
 
-The released checkpoint is what ``envs.evaluate --checkpoint`` reads: it loses its optimizer and scheduler
+The released checkpoint is what ``rl_veteranad.eval.evaluate --checkpoint`` reads: it loses its optimizer and scheduler
 state and, a ppo one, the frozen reference policy (``--resume`` needs them, evaluation does not).  Beside it, ``<name>.manifest.json``: the command that trained it and its git revision (the run's
 run.json), its env steps and wall time (a ppo checkpoint's ``frames`` and the run's collect + update seconds up
 to it from history.json; a pretrain run's expert env steps and collection + training seconds from its
@@ -40,7 +40,7 @@ def file_digest(path: Path) -> str:
 
 
 def training_record(kind: str, source: Path, metrics: Path, history: Path) -> dict:
-    """Env steps and wall seconds of the training behind the checkpoint (rl_veteranad.pretrain or .ppo)."""
+    """Env steps and wall seconds of the training behind the checkpoint (rl_veteranad.train.pretrain or .ppo)."""
     if kind == "ppo":
         frames, seconds, run_frames, run_seconds = ppo_cost(source, history)
         return {"env_steps": frames, "wall_s": round(seconds, 1), "run_env_steps": run_frames,

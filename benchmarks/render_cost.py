@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from envs.sensors import load_rig  # noqa: E402
-from envs.sensors_preview import scenario_state  # noqa: E402
+from rl_veteranad.eval.sensors_preview import scenario_state  # noqa: E402
 
 
 def time_render(rig, base, agents, repeats: int) -> np.ndarray:

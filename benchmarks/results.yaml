@@ -4,8 +4,8 @@
 #   .venv/bin/python benchmarks/results_table.py
 # and checked against the README's copy by tests/test_results_table.py.
 #
-# closed / open: [eval run dir, policy key] of an envs.evaluate run (the key is the --policy name or the
-# --checkpoint path as given to envs.evaluate: runs/cmp_*/best.pt are keys inside
+# closed / open: [eval run dir, policy key] of an rl_veteranad.eval.evaluate run (the key is the --policy name or the
+# --checkpoint path as given to rl_veteranad.eval.evaluate: runs/cmp_*/best.pt are keys inside
 # results/issue30_heads_vs_planning/test50/metrics.json, the checkpoints themselves are the ppo: files);
 # pretrain / ppo: the training files the cost columns are read from.  closed_seeds (instead of closed): one
 # [eval run dir, policy key] per training seed, with 95 % bootstrap intervals (envs.intervals); a single entry

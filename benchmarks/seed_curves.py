@@ -1,5 +1,5 @@
 """Learning curves over training seeds: each recipe's val closed-loop scores from its PPO runs' history.json
-(rl_veteranad.ppo), the mean over the runs and a 95 % bootstrap band (envs.intervals), against env steps.
+(rl_veteranad.train.ppo), the mean over the runs and a 95 % bootstrap band (envs.intervals), against env steps.
 
     .venv/bin/python benchmarks/seed_curves.py --group heads runs/heads_s0 runs/heads_s1 runs/heads_s2 \\
         --group planning runs/planning_s0 runs/planning_s1 runs/planning_s2 --out docs/seed_curves.png
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--group {label}: name its run directories after the label")
         missing = [run for run in runs if not (Path(run) / "history.json").is_file()]
         if missing:
-            parser.error(f"no history.json in {missing}: pass run directories written by rl_veteranad.ppo")
+            parser.error(f"no history.json in {missing}: pass run directories written by rl_veteranad.train.ppo")
         groups[label] = [json.loads((Path(run) / "history.json").read_text()) for run in runs]
     try:
         out = plot_seed_curves(groups, args.out, args.metric or DEFAULT_METRICS, args.reps)

@@ -1,4 +1,4 @@
-# python -m envs.evaluate: closed-loop benchmark (docs/design.md section 5, closed-loop metrics).
+# python -m rl_veteranad.eval.evaluate: closed-loop benchmark (docs/design.md section 5, closed-loop metrics).
 # Flags of the same name override these; trailing key=value arguments override `env`.
 episodes: 50                  # per scenario, the first seeds of `split`
 workers: 2                    # episode worker processes; 1 runs in-process

@@ -6,7 +6,7 @@
 # iterations=12 eval.every=4 actor.init_sigma=0.1 actor.temperature=0.5 regularization.coef=0.01
 # (rl_veteranad/demo.py; results/issue16_short_ppo/).  Neither has yet moved the closed loop beyond the spread
 # between training seeds (the README's results table).
-# Every key is typed and checked at start-up (rl_veteranad/run_configs.py: PPOConfig).
+# Every key is typed and checked at start-up (rl_veteranad/train/config.py: PPOConfig).
 
 actor:                        # packed action (mode k, refinement delta): plan = P_f[k] + delta
   temperature: 1.0            # k ~ Categorical(S_f / temperature); -> 0 is the pretrained argmax mode
@@ -24,7 +24,7 @@ critic:                       # ValueOperator (policies/veteranad_actor.py make_
   inputs: privileged          # privileged: the env's true agents, ego status and privileged_state (an asymmetric
                               # critic; the actor stays camera-only) | scene_feature: the actor's own | both
 
-# ---------------------------------------------------------------- the PPO loop (python -m rl_veteranad.ppo)
+# ---------------------------------------------------------------- the PPO loop (python -m rl_veteranad.train.ppo)
 run_dir: runs/ppo             # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, learning curve
 model: tiny                   # configs/model/<name>.yaml; the --init checkpoint must have been trained with it
 anchors: null                 # null: the --init checkpoint's anchors; or a file (data/demos/anchors.pt) they must equal

@@ -1,4 +1,4 @@
-# python -m rl_veteranad.pretrain: expert demonstrations -> K-means anchors -> imitation (docs/design.md sections 6, 8).
+# python -m rl_veteranad.train.pretrain: expert demonstrations -> K-means anchors -> imitation (docs/design.md sections 6, 8).
 
 run_dir: runs/pretrain        # checkpoints (last.pt, best.pt), logs (CSV + TensorBoard), config, anchor plot
 model: tiny                   # configs/model/<name>.yaml (paper: the GPU config)
@@ -17,7 +17,7 @@ data:                         # rl_veteranad/data/: collection into memory-mappe
                               # unfinished shards are collected again (twice at most); a shard takes ~10 s here
   env: {}                     # env-config overrides for collection (e.g. cameras: paper); part of the dataset's identity
 
-anchors:                      # rl_veteranad/anchors.py: K-means over the train frames' future plans
+anchors:                      # rl_veteranad/data/anchors.py: K-means over the train frames' future plans
   num_anchors: 20             # M, the paper's 20 anchored trajectories
   seed: 0                     # KMeans random_state
   n_init: 10                  # KMeans restarts; the best inertia wins

@@ -2,7 +2,7 @@
 "Deep RL at the edge of the statistical precipice"), so that policies trained on a few seeds are compared with
 their spread, not by one number each.
 
-A *run* is one trained checkpoint (one training seed) evaluated by ``envs.evaluate``: its list of
+A *run* is one trained checkpoint (one training seed) evaluated by ``rl_veteranad.eval.evaluate``: its list of
 ``envs.metrics.EpisodeRecord``.  A *task* is one test episode, a (scenario, seed) pair, and every run of every
 compared policy must drive the same tasks (``TaskMismatchError`` otherwise).  A metric's scores form a matrix
 (runs, tasks), one per-episode score per cell.  The tasks are the episodes, not the four scenarios: each test

@@ -238,7 +238,7 @@ class OpenLoopReport:
 def l2_errors(plans_ego: Any, future_plans: Any) -> np.ndarray:
     """(F, 4) displacement [m] between plans and the logged futures at 1, 2, 3, 4 s (ego frame).
 
-    In numpy float64, as the scorer beside it; ``rl_veteranad.open_loop_metrics.l2_at_horizons`` is the torch
+    In numpy float64, as the scorer beside it; ``rl_veteranad.eval.open_loop_metrics.l2_at_horizons`` is the torch
     twin for validation during training (the two norms round differently, so neither can replace the other
     without changing the numbers).
     """

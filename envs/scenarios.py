@@ -28,12 +28,26 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from envs.driving_env import TrajectoryDrivingEnv
-from rl_veteranad.common.config import ConfigError
+from rl_veteranad.common.config import ConfigError, nearest
 
 # the registered scenarios, in registration order (a stored frame records its scenario as an index here)
 SCENARIOS: list[str] = []
 SCENARIO_MODULES = "VETERANAD_SCENARIOS"  # the environment variable naming the modules of a user's scenarios
 OWN_SCENARIO = f"a scenario of your own: envs.scenarios.register_scenario in a module named in {SCENARIO_MODULES}"
+
+
+Scenario = str  # a registered scenario name, as a config field's type (checked by check_scenarios)
+
+
+def check_scenarios(where: str, scenarios: list[str]) -> None:
+    """Refuse a config's scenario list ``where`` unless it names distinct registered scenarios, at least one."""
+    for i, scenario in enumerate(scenarios):
+        if scenario not in SCENARIOS:
+            raise ConfigError(f"{where}[{i}] must be one of {SCENARIOS}, got '{scenario}'{nearest(scenario, SCENARIOS)}"
+                              f" ({OWN_SCENARIO})")
+    if not scenarios or len(set(scenarios)) != len(scenarios):
+        raise ConfigError(f"{where} must be a non-empty list of distinct scenarios from {list(SCENARIOS)}, "
+                          f"got {scenarios}")
 
 
 def env_id(scenario: str) -> str:

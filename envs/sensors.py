@@ -28,7 +28,7 @@ The env (``TrajectoryDrivingEnv``, config key ``cameras``) renders every object
 in perception range, not only the ``agents_max`` rows of the observation, with
 a stable id per vehicle so that each car keeps its colour.
 
-A look at a scenario: ``python -m envs.sensors_preview --scenario highway --seed 0 --out X.png``.
+A look at a scenario: ``python -m rl_veteranad.eval.sensors_preview --scenario highway --seed 0 --out X.png``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """A scenario of your own (README "Your own scenario"): a two-lane road with a 90-degree bend, through the same
 registration as the built-in ones.
 
-    VETERANAD_SCENARIOS=examples.bend_scenario .venv/bin/python -m envs.evaluate --policy pdm-closed \\
+    VETERANAD_SCENARIOS=examples.bend_scenario .venv/bin/python -m rl_veteranad.eval.evaluate --policy pdm-closed \\
         --scenarios bend --episodes 2
 
 The class is all a scenario is: its name, its config file (merged over configs/env/common.yaml), the road, and

@@ -40,7 +40,7 @@ class OraclePolicy:
     ``refine_bounds`` (x [m], y [m], heading [rad]; None: unrefined).  Privileged: ``act`` reads ``env``.
 
     ``reset``, ``check_observation_space``, ``model`` and ``last_perception`` are the wrapped policy's, so
-    envs.evaluate checks and films it as that checkpoint; ``last_modes`` names the mode the oracle chose.
+    rl_veteranad.eval.evaluate checks and films it as that checkpoint; ``last_modes`` names the mode the oracle chose.
     """
 
     def __init__(self, policy: CheckpointPolicy, refine_bounds: Sequence[float] | None = None):

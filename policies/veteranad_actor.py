@@ -135,7 +135,7 @@ class CriticConfig:
 
 
 def load_policy_config(config: Any = None) -> tuple[ActorConfig, CriticConfig]:
-    """The ``actor:`` and ``critic:`` sections of a PPO config: a typed config (rl_veteranad.run_configs), a YAML
+    """The ``actor:`` and ``critic:`` sections of a PPO config: a typed config (rl_veteranad.train.config), a YAML
     path, a plain mapping (a checkpoint's saved config; keys it lacks take the defaults), or None for defaults."""
     if isinstance(getattr(config, "actor", None), ActorConfig):
         return config.actor, config.critic
@@ -573,7 +573,7 @@ def load_heads_state(module: nn.Module, checkpoint: dict, key: str, where: str) 
     head) into the make_actor / make_critic ``module``; the shared planner (``model.*``) is loaded on its own.  An
     actor_state saved before the mode residual existed loads with the residual at zero."""
     if key not in checkpoint:
-        raise CheckpointError(f"{where} lacks {key!r}; it was not written by rl_veteranad.ppo")
+        raise CheckpointError(f"{where} lacks {key!r}; it was not written by rl_veteranad.train.ppo")
     try:
         missing, unexpected = module.load_state_dict(checkpoint[key], strict=False)
     except RuntimeError as error:

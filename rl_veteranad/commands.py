@@ -1,9 +1,9 @@
 """veteranad: the one console script (pyproject.toml [project.scripts]); ``veteranad <command> ARGS`` runs
 ``python -m <that command's module> ARGS``, whose ``--help`` it shows.
 
-    veteranad pretrain training.epochs=2                     # python -m rl_veteranad.pretrain
-    veteranad ppo --init runs/pretrain/best.pt iterations=3  # python -m rl_veteranad.ppo
-    veteranad evaluate --policy pdm-closed --scenarios merge duration=20   # python -m envs.evaluate
+    veteranad pretrain training.epochs=2                     # python -m rl_veteranad.train.pretrain
+    veteranad ppo --init runs/pretrain/best.pt iterations=3  # python -m rl_veteranad.train.ppo
+    veteranad evaluate --policy pdm-closed --scenarios merge duration=20   # python -m rl_veteranad.eval.evaluate
     veteranad demo --quick                                   # python -m rl_veteranad.demo
 """
 
@@ -18,17 +18,17 @@ from collections.abc import Callable
 
 
 def pretrain(argv: list[str]) -> int:
-    from rl_veteranad.pretrain import main
+    from rl_veteranad.train.pretrain import main
     return main(argv)
 
 
 def ppo(argv: list[str]) -> int:
-    from rl_veteranad.ppo import main
+    from rl_veteranad.train.ppo import main
     return main(argv)
 
 
 def evaluate(argv: list[str]) -> int:
-    from envs.evaluate import main
+    from rl_veteranad.eval.evaluate import main
     return main(argv)
 
 

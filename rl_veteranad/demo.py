@@ -6,17 +6,17 @@
 
 The demo (runs/demo/report.md) starts from what the repository ships (README "Shipped checkpoints"):
 
-1. ``python -m envs.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <imitation + PPO>
+1. ``python -m rl_veteranad.eval.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <imitation + PPO>
    --episodes 5 --video 1 --film <imitation> --film <imitation + PPO> --plots``: the expert, the imitation model
    and its PPO fine-tuning on the same test seeds, each checkpoint's first seed filmed;
-2. ``python -m rl_veteranad.ppo --init <imitation> iterations=12 ...`` (``Demo.ppo``, the short-run recipe): a
+2. ``python -m rl_veteranad.train.ppo --init <imitation> iterations=12 ...`` (``Demo.ppo``, the short-run recipe): a
    fine-tuning run of its own from the shipped imitation model, validated on val seeds before its first update
    and every 4 iterations;
-3. ``python -m envs.evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
+3. ``python -m rl_veteranad.eval.evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
 
 The report's first line says whether the demo's own PPO beat the imitation model on val; then the test table,
 the same seed driven by imitation and by imitation + PPO side by side (GIFs), the plots and each stage's wall time.
---reproduce and --quick chain ``rl_veteranad.pretrain`` -> ``rl_veteranad.ppo`` -> ``envs.evaluate`` from nothing.
+--reproduce and --quick chain ``rl_veteranad.train.pretrain`` -> ``rl_veteranad.train.ppo`` -> ``rl_veteranad.eval.evaluate`` from nothing.
 A stage whose outputs exist is reused: a finished run (its ``metrics.json``) is skipped, an interrupted one
 (``last.pt`` only) is resumed with ``--resume``, an evaluation whose ``metrics.json`` exists is kept.
 """
@@ -34,10 +34,10 @@ from pathlib import Path
 
 import yaml
 
-from rl_veteranad.cli import StopRequest, exits_on_failed_write
+from rl_veteranad.common.cli import StopRequest, exits_on_failed_write
 from rl_veteranad.common.files import run_name, write_atomic
 from rl_veteranad.common.tables import pipe_table
-from rl_veteranad.ppo_val import val_rank
+from rl_veteranad.train.ppo_val import val_rank
 
 IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
 FINE_TUNED = Path("results/issue15_ppo/penalty0/best.pt")
@@ -127,12 +127,12 @@ def training_stage(stage: str, module: str, run_dir: Path, arguments: list[str])
 
 
 def evaluation_stage(stage: str, out: Path, arguments: list[str]) -> float | None:
-    """An envs.evaluate run into ``out`` (kept when its metrics.json exists and is not partial, from a stop);
+    """An rl_veteranad.eval.evaluate run into ``out`` (kept when its metrics.json exists and is not partial, from a stop);
     its wall minutes."""
     if (out / "metrics.json").exists() and json.loads((out / "metrics.json").read_text()).get("partial") is None:
         print(f"\n=== {stage}: reusing {out} (delete it to redo)")
         return None
-    return run(stage, ["-m", "envs.evaluate", *arguments, "--out", str(out.parent), "--name", out.name])
+    return run(stage, ["-m", "rl_veteranad.eval.evaluate", *arguments, "--out", str(out.parent), "--name", out.name])
 
 
 def announce(title: str, minutes: dict[str, int]) -> None:
@@ -143,7 +143,7 @@ def announce(title: str, minutes: dict[str, int]) -> None:
 
 # ------------------------------------------------------------------ the report
 def aggregates_of(metrics_dir: Path) -> dict[str, dict]:
-    """An envs.evaluate run's aggregates: {policy: {scenario or "overall": scores}}."""
+    """An rl_veteranad.eval.evaluate run's aggregates: {policy: {scenario or "overall": scores}}."""
     return json.loads((metrics_dir / "metrics.json").read_text())["aggregates"]
 
 
@@ -191,7 +191,7 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
     videos = root / "shipped" / "videos"
     gif_rows = []
     for scenario in scenarios:
-        # envs.video names a film <policy label>_<scenario>_<seed>.gif, the label made safe as a file name
+        # rl_veteranad.eval.video names a film <policy label>_<scenario>_<seed>.gif, the label made safe as a file name
         imitation = sorted(videos.glob(f"{run_name([str(IMITATION)])}_{scenario}_*.gif"))
         fine_tuned = sorted(videos.glob(f"{run_name([str(FINE_TUNED)])}_{scenario}_*.gif"))
         if imitation and fine_tuned:
@@ -225,7 +225,7 @@ def shipped_demo(demo: Demo) -> Path:
             "evaluate the shipped checkpoints", root / "shipped",
             ["--policy", EXPERT, "--checkpoint", str(IMITATION), "--checkpoint", str(FINE_TUNED), *demo.evaluate,
              "--video", "1", "--film", str(IMITATION), "--film", str(FINE_TUNED), "--plots"]),
-        "fine-tune the imitation model": training_stage("fine-tune the imitation model", "rl_veteranad.ppo",
+        "fine-tune the imitation model": training_stage("fine-tune the imitation model", "rl_veteranad.train.ppo",
                                                         root / "ppo", ["--init", str(IMITATION), *demo.ppo]),
         "evaluate the demo's PPO": evaluation_stage("evaluate the demo's PPO", root / "fine_tuned",
                                                     ["--checkpoint", str(root / "ppo" / "best.pt"), *demo.evaluate]),
@@ -237,8 +237,8 @@ def chain_from_nothing(recipe: Recipe) -> Path:
     root = Path(recipe.root)
     announce(f"rl-veteranad pretrain -> PPO -> evaluate under {root}", recipe.minutes)
     pretrained, fine_tuned = root / "pretrain" / "best.pt", root / "ppo" / "best.pt"
-    training_stage("pretrain", "rl_veteranad.pretrain", root / "pretrain", recipe.pretrain)
-    training_stage("ppo", "rl_veteranad.ppo", root / "ppo", ["--init", str(pretrained), *recipe.ppo])
+    training_stage("pretrain", "rl_veteranad.train.pretrain", root / "pretrain", recipe.pretrain)
+    training_stage("ppo", "rl_veteranad.train.ppo", root / "ppo", ["--init", str(pretrained), *recipe.ppo])
     policies = [arg for name in recipe.builtin_policies for arg in ("--policy", name)]
     evaluation_stage("evaluate", root / "evaluate", [*policies, "--checkpoint", str(pretrained), "--checkpoint",
                                                      str(fine_tuned), *recipe.evaluate, "--plots"])
@@ -247,7 +247,7 @@ def chain_from_nothing(recipe: Recipe) -> Path:
 
 @exits_on_failed_write
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m rl_veteranad.demo", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="veteranad demo", description=__doc__.split("\n")[0])
     chain = parser.add_mutually_exclusive_group()
     chain.add_argument("--reproduce", action="store_true", help="the full chain from nothing (default budgets)")
     chain.add_argument("--quick", action="store_true", help="the chain from nothing at a toy budget")

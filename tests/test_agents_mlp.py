@@ -17,7 +17,7 @@ from rl_veteranad.model.agents_mlp import AgentsMLP
 from policies.checkpoint_policy import CheckpointPolicy, ObservationMismatchError
 from rl_veteranad.model.planners import build_planner, model_from_checkpoint
 from policies.veteranad_actor import LOG_PROB_KEY, PACKED_KEY, make_actor
-from rl_veteranad import ppo
+from rl_veteranad.train import ppo
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import VeteranAD

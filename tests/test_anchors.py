@@ -1,4 +1,4 @@
-"""K-means anchors (rl_veteranad.anchors): reproducible, the right shape and headings, exact save/load,
+"""K-means anchors (rl_veteranad.data.anchors): reproducible, the right shape and headings, exact save/load,
 clear errors for missing or bad files, a plot, and the end-to-end fit on collected demonstrations."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 import torch
 from helpers import assert_picture
 
-from rl_veteranad.anchors import (
+from rl_veteranad.data.anchors import (
     AnchorsError,
     anchors_path,
     build_anchors,

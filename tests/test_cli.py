@@ -1,4 +1,4 @@
-"""What the command lines share (rl_veteranad.cli): stopping at a safe point on Ctrl-C or SIGTERM, a refused
+"""What the command lines share (rl_veteranad.common.cli): stopping at a safe point on Ctrl-C or SIGTERM, a refused
 write as one message and exit code, key.sub=value overrides anywhere on the line, the config keys with their
 defaults in --help, and the one console script over them all (rl_veteranad.commands)."""
 
@@ -14,10 +14,11 @@ from pathlib import Path
 import pytest
 
 from rl_veteranad import commands
-from rl_veteranad.cli import StopRequest, exits_on_failed_write, parse_arguments, parse_config, split_overrides
+from rl_veteranad.common.cli import StopRequest, exits_on_failed_write, parse_arguments, parse_config, split_overrides
 from rl_veteranad.common.config import load_config, load_yaml
 from rl_veteranad.common.files import WRITE_FAILED, WriteError
-from rl_veteranad.run_configs import EvalConfig, PPOConfig
+from rl_veteranad.eval.config import EvalConfig
+from rl_veteranad.train.config import PPOConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -109,7 +110,7 @@ def command_help(command: str, capsys) -> str:
 ])
 def test_a_config_command_help_lists_its_config_keys_with_the_files_defaults(command, config, keys, capsys):
     out = command_help(command, capsys)
-    assert out.startswith(f"usage: python -m rl_veteranad.{command} ") and "--resume" in out
+    assert out.startswith(f"usage: veteranad {command} ") and "--resume" in out
     data = load_yaml(config)
     for key in keys:
         value = data
@@ -122,10 +123,10 @@ def test_a_config_command_help_lists_its_config_keys_with_the_files_defaults(com
 def test_evaluate_and_demo_help_show_their_flags_and_defaults(capsys):
     out = " ".join(command_help("evaluate", capsys).split())
     episodes = load_config(EvalConfig, "eval.yaml").episodes
-    assert out.startswith("usage: python -m envs.evaluate ") and f"split (default: {episodes})" in out
+    assert out.startswith("usage: veteranad evaluate ") and f"split (default: {episodes})" in out
     assert "wherever it sits on the line (after --scenarios too)" in out
     out = command_help("demo", capsys)
-    assert out.startswith("usage: python -m rl_veteranad.demo ") and "--quick" in out
+    assert out.startswith("usage: veteranad demo ") and "--quick" in out
 
 
 # ------------------------------------------------------------------ key.sub=value anywhere on the line
@@ -146,7 +147,7 @@ def test_an_override_is_one_wherever_it_sits_unless_it_is_a_flags_value():
 
 
 def test_evaluate_takes_an_override_after_scenarios_and_keeps_a_flags_value():
-    from envs.evaluate import build_parser, requested_env_overrides
+    from rl_veteranad.eval.evaluate import build_parser, requested_env_overrides
 
     defaults = load_config(EvalConfig, "eval.yaml")
     args = parse_arguments(build_parser(defaults), ["--policy", "idm", "--scenarios", "merge", "highway",
@@ -156,7 +157,7 @@ def test_evaluate_takes_an_override_after_scenarios_and_keeps_a_flags_value():
 
 
 def test_ppo_applies_overrides_around_its_flags_and_refuses_a_stray_word(capsys):
-    from rl_veteranad.ppo import build_parser
+    from rl_veteranad.train.ppo import build_parser
 
     args, cfg = parse_config(build_parser(), ["iterations=3", "--init", "a=b.pt", "--resume", "optim.lr=1e-3",
                                               "--config", "ppo.yaml", "critic.inputs=both"], PPOConfig)

@@ -1,4 +1,4 @@
-"""The one config system (rl_veteranad.common.config, rl_veteranad.run_configs): every file and override is typed
+"""The one config system (rl_veteranad.common.config, rl_veteranad.train.config): every file and override is typed
 and checked before any work, with one message that names the key and the nearest known one."""
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from rl_veteranad.common.config import (ConfigError, as_plain_data, check_choice
                                         merge_typed, parse_overrides)
 from rl_veteranad.model.agents_mlp import AgentsMLPConfig
 from rl_veteranad.model.config import VeteranADConfig
-from rl_veteranad.run_configs import EvalConfig, PPOConfig, PretrainConfig
+from rl_veteranad.eval.config import EvalConfig
+from rl_veteranad.train.config import PPOConfig, PretrainConfig
 
 
 @pytest.mark.parametrize("cls, name", [(PPOConfig, "ppo.yaml"), (PretrainConfig, "pretrain.yaml"),

@@ -9,13 +9,13 @@ import gymnasium as gym
 import pytest
 
 import examples.bend_scenario  # noqa: F401  (registers "bend" in this process)
-from envs import evaluate
 from envs.driving_env import TrajectoryDrivingEnv
 from envs.scenarios import SCENARIO_MODULES, SCENARIOS, env_id, import_scenario_modules, register_scenario
 from policies import make_policy
-from rl_veteranad import ppo, pretrain
 from rl_veteranad.common.config import ConfigError, load_config
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.eval import evaluate
+from rl_veteranad.train import ppo, pretrain
+from rl_veteranad.train.config import PPOConfig
 
 
 def test_the_bend_is_a_scenario_like_the_built_in_ones():

@@ -40,14 +40,14 @@ def recorded(tmp_path, monkeypatch):
 
     def fake_run(stage, command):
         calls.append((stage, command))
-        if command[1] == "envs.evaluate":
+        if command[1] == "rl_veteranad.eval.evaluate":
             out = root / command[command.index("--name") + 1]
             (out / "videos").mkdir(parents=True)
             policies = {"pdm-closed": aggregates(0.82, 0.0)} if "--policy" in command else {}
             for i, arg in enumerate(command):
                 if arg == "--checkpoint":
                     policies[command[i + 1]] = aggregates(0.69 + 0.01 * len(policies), 0.05)
-                    for scene in SCENES:  # envs.video's names: the policy label, the scenario, the seed
+                    for scene in SCENES:  # rl_veteranad.eval.video's names: the policy label, the scenario, the seed
                         label = command[i + 1].replace("/", "_")
                         (out / "videos" / f"{label}_{scene}_2000000.gif").write_bytes(b"GIF89a")
             (out / "metrics.json").write_text(json.dumps({"aggregates": policies}))
@@ -74,7 +74,7 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     assert checkpoints == [str(demo.IMITATION), str(demo.FINE_TUNED)] and "--video" in shipped
     # the report shows the two checkpoints' films side by side: the expert is not filmed
     assert [shipped[i + 1] for i, arg in enumerate(shipped) if arg == "--film"] == checkpoints
-    assert ppo[:4] == ["-m", "rl_veteranad.ppo", "--init", str(demo.IMITATION)] and "iterations=12" in ppo
+    assert ppo[:4] == ["-m", "rl_veteranad.train.ppo", "--init", str(demo.IMITATION)] and "iterations=12" in ppo
     assert ppo[-1] == f"run_dir={root / 'ppo'}"
     assert own[own.index("--checkpoint") + 1] == str(root / "ppo" / "best.pt")
     report = (root / "report.md").read_text().splitlines()
@@ -115,7 +115,7 @@ def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):
     (root / "ppo" / "metrics.json").unlink()  # PPO interrupted: last.pt without metrics.json
     demo.main([])
     assert [stage for stage, _ in calls] == ["fine-tune the imitation model"]
-    assert calls[0][1][:3] == ["-m", "rl_veteranad.ppo", "--resume"]
+    assert calls[0][1][:3] == ["-m", "rl_veteranad.train.ppo", "--resume"]
     assert "reused" in (root / "report.md").read_text()
 
 
@@ -134,8 +134,8 @@ def test_reproduce_chains_the_three_commands_from_nothing(tmp_path, monkeypatch)
     monkeypatch.setattr(demo, "run", fake_run)
     assert demo.main(["--reproduce"]) == 0
     pretrain, ppo, evaluate = (command for _, command in calls)
-    assert pretrain == ["-m", "rl_veteranad.pretrain", f"run_dir={root / 'pretrain'}"]
-    assert ppo == ["-m", "rl_veteranad.ppo", "--init", str(root / "pretrain" / "best.pt"), f"run_dir={root / 'ppo'}"]
+    assert pretrain == ["-m", "rl_veteranad.train.pretrain", f"run_dir={root / 'pretrain'}"]
+    assert ppo == ["-m", "rl_veteranad.train.ppo", "--init", str(root / "pretrain" / "best.pt"), f"run_dir={root / 'ppo'}"]
     checkpoints = [evaluate[i + 1] for i, arg in enumerate(evaluate) if arg == "--checkpoint"]
     assert checkpoints == [str(root / "pretrain" / "best.pt"), str(root / "ppo" / "best.pt")]
 
@@ -152,15 +152,15 @@ def test_a_failing_stage_stops_the_demo_with_the_way_on(monkeypatch):
 
     monkeypatch.setattr(demo.subprocess, "Popen", Exits3)
     with pytest.raises(SystemExit, match="pretrain stage failed \\(exit 3\\).*finished stages are reused"):
-        demo.run("pretrain", ["-m", "rl_veteranad.pretrain"])
-    assert started == [[sys.executable, "-m", "rl_veteranad.pretrain"]]  # this interpreter: the venv's
+        demo.run("pretrain", ["-m", "rl_veteranad.train.pretrain"])
+    assert started == [[sys.executable, "-m", "rl_veteranad.train.pretrain"]]  # this interpreter: the venv's
 
 
 def test_a_sigterm_to_the_demo_goes_on_to_its_stage_which_stops_at_its_safe_point(tmp_path, capsys):
     ready, saved = tmp_path / "ready", tmp_path / "saved"
     stage = textwrap.dedent(f"""
         import pathlib, sys, time
-        from rl_veteranad.cli import StopRequest
+        from rl_veteranad.common.cli import StopRequest
         with StopRequest() as stop:
             pathlib.Path({str(ready)!r}).touch()
             while not stop.requested:

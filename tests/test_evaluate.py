@@ -18,7 +18,7 @@ from helpers import SHORT, NanPlan, RaisesAtStepTwo, SigtermInSecondEpisode, mer
 
 from envs.driving_env import ROUTE_END_TOLERANCE
 from envs import metrics
-from envs.evaluate import main
+from rl_veteranad.eval.evaluate import main
 from envs.rollout import run_episodes
 from policies import make_policy
 from envs.metrics import episode_record, summarize

@@ -1,4 +1,4 @@
-"""python -m envs.evaluate --mode open-loop: the stored test set, its reuse and refusal, the report, determinism.
+"""python -m rl_veteranad.eval.evaluate --mode open-loop: the stored test set, its reuse and refusal, the report, determinism.
 
 The stored set is tiny: PDM-Closed's 10 s drives of the first test seed of the roundabout and the
 intersection, without cameras (constant velocity and the expert's logged plan need none).
@@ -9,12 +9,11 @@ from __future__ import annotations
 import csv
 import json
 
-import numpy as np
 import pytest
 
-from envs.evaluate import main
 from envs.open_loop import score_dataset
-from rl_veteranad.open_loop_metrics import open_loop_test_set
+from rl_veteranad.eval.evaluate import main
+from rl_veteranad.eval.open_loop_metrics import open_loop_test_set
 
 SCENARIOS = ["roundabout", "intersection"]
 OVERRIDES = ["duration=10", "cameras=null"]

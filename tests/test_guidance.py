@@ -12,10 +12,10 @@ from helpers import plausible_anchors
 from test_ppo import TINY
 
 from policies.veteranad_actor import AnchoredModeRefinement, nearest_modes
-from rl_veteranad import ppo
 from rl_veteranad.common.config import ConfigError, load_config
-from rl_veteranad.ppo_objective import expert_guidance, guidance_weight
-from rl_veteranad.run_configs import GuidanceConfig, PPOConfig
+from rl_veteranad.train import ppo
+from rl_veteranad.train.config import GuidanceConfig, PPOConfig
+from rl_veteranad.train.ppo_objective import expert_guidance, guidance_weight
 
 DELTA_MAX = torch.tensor([1.0, 0.5, 0.05])
 

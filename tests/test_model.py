@@ -25,7 +25,7 @@ from rl_veteranad.model.heads import MLP
 from rl_veteranad.model.losses import (agent_loss, closest_mode, depth_loss, depth_targets, displacement,
                                        heatmap_loss, heatmap_targets,
                                        expected_depth, focal_loss, match_agents, mode_ade)
-from rl_veteranad.open_loop_metrics import OpenLoopAccumulator
+from rl_veteranad.eval.open_loop_metrics import OpenLoopAccumulator
 from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
 from rl_veteranad.model.config import PREDATING_VALUES
 from rl_veteranad.model.planners import check_planner_matches, planner_from_checkpoint

@@ -1,4 +1,4 @@
-"""Validation metrics of rl_veteranad.open_loop_metrics on constructed cases: detections per distance band (a miss,
+"""Validation metrics of rl_veteranad.eval.open_loop_metrics on constructed cases: detections per distance band (a miss,
 a false positive, a far car), BEV IoU per band and the depth AbsRel."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rl_veteranad.model.config import load_model_config
-from rl_veteranad.open_loop_metrics import OpenLoopAccumulator, bev_cell_centres, seen_by_cameras
+from rl_veteranad.eval.open_loop_metrics import OpenLoopAccumulator, bev_cell_centres, seen_by_cameras
 from helpers import RIG
 
 CFG = load_model_config("tiny")

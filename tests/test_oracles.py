@@ -12,12 +12,12 @@ import json
 import numpy as np
 import pytest
 
-from envs.evaluate import main
 from policies import make_policy, policy_label
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.experts import PDMClosedPolicy
 from policies.registry import ORACLE_FORMS, OracleSpec, parse_oracle_spec
-from rl_veteranad.open_loop_metrics import check_open_loop_policy
+from rl_veteranad.eval.evaluate import main
+from rl_veteranad.eval.open_loop_metrics import check_open_loop_policy
 
 PRETRAIN_DELTA_MAX = [1.0, 0.5, 0.05]  # policies.veteranad_actor.ActorConfig's default, a pretrain checkpoint's
 

@@ -18,7 +18,7 @@ from helpers import FAULT_SIGNAL, FAULT_TARGET, KILL_MARK, SHORT, build_faults_o
 
 from envs.rollout import run_episodes
 from policies import make_policy
-from rl_veteranad.cli import StopRequest
+from rl_veteranad.common.cli import StopRequest
 from rl_veteranad.common.pools import MAIN_POLL_S, WorkerLost, has_ended, map_in_workers
 
 

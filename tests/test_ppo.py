@@ -1,4 +1,4 @@
-"""python -m rl_veteranad.ppo end to end on the real envs, from a tiny random "pretrain" checkpoint (never
+"""python -m rl_veteranad.train.ppo end to end on the real envs, from a tiny random "pretrain" checkpoint (never
 runs/pretrain/best.pt): train, interrupt, resume, refuse mismatched checkpoints and an absent ray."""
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ import torch
 from helpers import assert_picture, make_model, plausible_anchors, save_tiny_checkpoint, torch_threads
 
 from policies.veteranad_actor import ActorConfig, actor_params, make_actor
-from rl_veteranad import ppo, ppo_collectors, ppo_faults, ppo_val
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
-from rl_veteranad.ppo_collectors import make_collector
-from rl_veteranad.ppo_faults import Collection
-from rl_veteranad.ppo_policy import make_actors, make_policy_from_init, reference_state
-from rl_veteranad.ppo_val import VAL_PERCEPTION_KEYS, evaluate_closed_loop, val_rank
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.train import ppo, ppo_collectors, ppo_faults, ppo_val
+from rl_veteranad.train.config import PPOConfig
+from rl_veteranad.train.ppo_collectors import make_collector
+from rl_veteranad.train.ppo_faults import Collection
+from rl_veteranad.train.ppo_policy import make_actors, make_policy_from_init, reference_state
+from rl_veteranad.train.ppo_val import VAL_PERCEPTION_KEYS, evaluate_closed_loop, val_rank
 
 # 2 scenarios side by side, 8 steps each per iteration, 3 s episodes (6 plans); 5 s val episodes (the val frames
 # the perception is measured on need a logged 4 s future).  One collector in this process: starting the worker
@@ -113,7 +113,7 @@ def test_short_run_writes_checkpoints_logs_curve_and_val_numbers(straight, tiny_
     # critic warm-up: the actor is still, so nothing is clipped and nothing drifts from the frozen policy
     assert history[0]["clip_fraction"] == history[0]["kl_approx"] == history[0]["reg_kl"] == 0.0
     run_info = json.loads((straight / "run.json").read_text())
-    assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and run_info["git_revision"]
+    assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.train.ppo"] and run_info["git_revision"]
     assert run_info["machine"]["cpus"] >= 1 and run_info["machine"]["torch"] == torch.__version__
 
 
@@ -266,7 +266,7 @@ def test_a_killed_worker_past_the_restarts_ends_the_run_naming_it_and_resume_fin
     err = capsys.readouterr().err
     assert re.search(rf"error: the collector lost worker \d \(pid {killed[0]}\) ended by SIGKILL in iteration 2, "
                      rf"after 0 new collectors \(collector.restarts=0\); {tmp_path / 'last.pt'} holds iteration 1; "
-                     rf"continue with: python -m rl_veteranad.ppo --resume", err), err
+                     rf"continue with: python -m rl_veteranad.train.ppo --resume", err), err
     monkeypatch.undo()
     assert ppo.main(["--resume", f"run_dir={tmp_path}", *no_restart]) == 0
     resumed = load_checkpoint(tmp_path / "last.pt")

@@ -1,4 +1,4 @@
-"""PPO moves the policy the way its advantages say (rl_veteranad/ppo_objective.py, policies/veteranad_actor.py).
+"""PPO moves the policy the way its advantages say (rl_veteranad/train/ppo_objective.py, policies/veteranad_actor.py).
 
 On a fixed batch sampled from a tiny random VeteranAD actor, the advantages favour one mode and, within it, one
 direction of the refinement (forward).  A few updates of the project's own loss and optimizer (ClipPPOLoss, Adam over
@@ -19,10 +19,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from envs.driving_env import PRIVILEGED_STATE_FIELDS
 from policies.veteranad_actor import PACKED_KEY, actor_params, make_actor_critic
 from rl_veteranad.common.config import load_config
-from rl_veteranad.ppo_objective import make_loss
-from rl_veteranad.ppo_optimizer import make_optimizer, parameter_groups
-from rl_veteranad.ppo_policy import collector_policy, freeze, learner_actor
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.train.config import PPOConfig
+from rl_veteranad.train.ppo_objective import make_loss
+from rl_veteranad.train.ppo_optimizer import make_optimizer, parameter_groups
+from rl_veteranad.train.ppo_policy import collector_policy, freeze, learner_actor
 
 FAVOURED = 3  # the mode the advantages favour
 UPDATES = 10

@@ -1,4 +1,4 @@
-"""python -m rl_veteranad.pretrain end to end on a tiny dataset: train, interrupt, resume, refuse bad checkpoints,
+"""python -m rl_veteranad.train.pretrain end to end on a tiny dataset: train, interrupt, resume, refuse bad checkpoints,
 skip non-finite steps, stop cleanly on a refused write."""
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_veteranad import pretrain
+from rl_veteranad.train import pretrain
 from rl_veteranad.data import collection
-from rl_veteranad.cli import NON_FINITE
+from rl_veteranad.common.cli import NON_FINITE
 from rl_veteranad.common.checkpoint import CheckpointError, check_matches, load_checkpoint, save_checkpoint
 from rl_veteranad.common.files import WriteError
 
@@ -78,7 +78,7 @@ def test_tiny_pretrain_writes_checkpoints_logs_and_metrics(two_epochs_run):
     assert (two_epochs_run / "anchors.png").stat().st_size > 0
     assert list((two_epochs_run / "logs").rglob("*.csv")) and list((two_epochs_run / "tensorboard").rglob("*"))
     run_info = json.loads((two_epochs_run / "run.json").read_text())
-    assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.pretrain"] and run_info["git_revision"]
+    assert run_info["command"][:3] == ["python", "-m", "rl_veteranad.train.pretrain"] and run_info["git_revision"]
 
 
 @pytest.mark.slow

@@ -23,7 +23,7 @@ MANIFEST_KEYS = {"checkpoint", "kind", "planner", "command", "git_revision", "en
 
 
 def ppo_run(run_dir: Path) -> Path:
-    """A PPO run directory as rl_veteranad.ppo leaves it: best.pt at 2048 frames, run.json, history.json."""
+    """A PPO run directory as rl_veteranad.train.ppo leaves it: best.pt at 2048 frames, run.json, history.json."""
     run_dir.mkdir()
     model = make_model()
     save_checkpoint(run_dir / "best.pt", {
@@ -32,7 +32,7 @@ def ppo_run(run_dir: Path) -> Path:
         "optimizer_state": {"state": {}, "param_groups": []}, "scheduler_state": {"last_epoch": 4},
         "reference": {"init": "x.pt"}})
     (run_dir / "run.json").write_text(json.dumps({
-        "command": ["python", "-m", "rl_veteranad.ppo", "--init", "x.pt"], "git_revision": "abc123",
+        "command": ["python", "-m", "rl_veteranad.train.ppo", "--init", "x.pt"], "git_revision": "abc123",
         "machine": {"cpus": 2, "torch": torch.__version__}, "init": "x.pt"}))
     # 1024 frames at 10 fps, 1024 at 20 fps: 153.6 s up to the checkpoint; the third iteration comes after it
     history = [{"frames": 1024, "fps": 10.0}, {"frames": 2048, "fps": 20.0}, {"frames": 3072, "fps": 1.0}]
@@ -52,7 +52,7 @@ def test_a_released_ppo_checkpoint_drops_the_training_state_and_says_where_it_ca
     assert released["frames"] == 2048 and torch.equal(released["actor_state"]["log_std"], torch.zeros(3))
     manifest = json.loads((tmp_path / "shipped" / "best.manifest.json").read_text())
     assert MANIFEST_KEYS <= set(manifest)
-    assert manifest["command"][:3] == ["python", "-m", "rl_veteranad.ppo"] and manifest["git_revision"] == "abc123"
+    assert manifest["command"][:3] == ["python", "-m", "rl_veteranad.train.ppo"] and manifest["git_revision"] == "abc123"
     assert (manifest["env_steps"], manifest["wall_s"], manifest["run_env_steps"]) == (2048, 153.6, 3072)
     assert manifest["machine"] == {"cpus": 2, "torch": torch.__version__} and manifest["init"] == "x.pt"
     assert manifest["bytes"] == out.stat().st_size
@@ -77,7 +77,7 @@ def test_every_shipped_checkpoint_matches_its_manifest(checkpoint):
     assert MANIFEST_KEYS <= set(manifest) and manifest["checkpoint"] == checkpoint.name
     assert manifest["bytes"] == checkpoint.stat().st_size
     assert manifest["sha256"] == release_checkpoint.file_digest(checkpoint)
-    loaded = load_checkpoint(checkpoint, kind=manifest["kind"])  # weights only, as envs.evaluate reads it
+    loaded = load_checkpoint(checkpoint, kind=manifest["kind"])  # weights only, as rl_veteranad.eval.evaluate reads it
     assert not {"optimizer_state", "scheduler_state", "reference"} & set(loaded)
     assert manifest["env_steps"] > 0 and manifest["wall_s"] > 0
 

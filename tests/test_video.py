@@ -1,4 +1,4 @@
-"""Pictures of a closed-loop evaluation: episode GIFs (envs.video) and bar charts (envs.plots).
+"""Pictures of a closed-loop evaluation: episode GIFs (rl_veteranad.eval.video) and bar charts (rl_veteranad.eval.plots).
 
 Real episodes are merge with ``duration=3`` (6 plans, 7 frames), as in tests/test_evaluate.py.
 """
@@ -14,13 +14,13 @@ import torch
 from helpers import SHORT, NanPlan, RaisesAtStepTwo, assert_picture, merge_tasks, record
 from PIL import Image
 
-from envs.evaluate import main
+from rl_veteranad.eval.evaluate import main
 from envs.labels import BEV_CLASSES
 from envs.rollout import run_episodes
 from envs.scenarios import resolve_env_configs
 from policies import make_policy
 from envs.metrics import summarize
-from envs.video import (
+from rl_veteranad.eval.video import (
     BEV_VEHICLE_RGBA,
     CHOSEN_COLOUR,
     DETECTION_COLOUR,
@@ -259,7 +259,7 @@ def test_checkpoint_video_draws_its_modes(tiny_checkpoint, tmp_path):
 # ------------------------------------------------------------------ plots
 @pytest.mark.slow
 def test_plots_write_readable_charts_with_undefined_metrics_marked(tmp_path):
-    from envs.plots import write_plots
+    from rl_veteranad.eval.plots import write_plots
 
     summary = summarize([record(policy="a", scenario="merge"), record(policy="a", scenario="highway", pdms=None),
                          record(policy="b", scenario="merge", route_completion=0.9, ep=0.5),
@@ -276,7 +276,7 @@ def test_plots_write_readable_charts_with_undefined_metrics_marked(tmp_path):
 
 
 def test_plots_cli_redraws_a_run_and_refuses_a_foreign_file(tmp_path, capsys):
-    from envs.plots import main as plots_main
+    from rl_veteranad.eval.plots import main as plots_main
 
     run = tmp_path / "run"
     run.mkdir()
@@ -287,7 +287,7 @@ def test_plots_cli_redraws_a_run_and_refuses_a_foreign_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         plots_main([str(tmp_path / "other.json")])
     assert exit_info.value.code == 2
-    assert "is not the metrics.json of an envs.evaluate run" in capsys.readouterr().err
+    assert "is not the metrics.json of an rl_veteranad.eval.evaluate run" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------- CLI

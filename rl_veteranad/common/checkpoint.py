@@ -45,7 +45,7 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist; pass the path of a .pt file written by "
-                              "rl_veteranad.pretrain or rl_veteranad.ppo (e.g. runs/pretrain/best.pt)")
+                              "rl_veteranad.train.pretrain or rl_veteranad.train.ppo (e.g. runs/pretrain/best.pt)")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as error:

@@ -43,6 +43,13 @@ def nearest(key: str, known) -> str:
     return f" (did you mean '{close[0]}'?)" if close else ""
 
 
+def at_least(minimum: float, **values: float) -> None:
+    """Refuse any of ``values`` (named by their config keys) below ``minimum``."""
+    for name, value in values.items():
+        if value < minimum:
+            raise ConfigError(f"{name} must be at least {minimum:g}, got {value}")
+
+
 def unknown_key(path: str, key: str, known) -> ConfigError:
     """The error for a key ``path`` that the config does not have, naming the nearest known key."""
     return ConfigError(f"unknown config key '{path}'{nearest(key, known)}; known keys here: {sorted(known)}")

@@ -7,14 +7,14 @@ import sys
 
 from envs.recording import FUTURE_AGENTS
 from envs.scenarios import SCENARIOS
-from rl_veteranad.cli import parse_arguments
-from rl_veteranad.common.config import load_config, merge, parse_overrides
+from rl_veteranad.common.cli import parse_arguments
+from rl_veteranad.common.config import load_config, load_yaml, merge, parse_overrides
 from rl_veteranad.data.collection import collect
-from rl_veteranad.run_configs import PretrainConfig
+from rl_veteranad.data.config import DataConfig
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = load_config(PretrainConfig, "pretrain.yaml").data
+    defaults = load_config(DataConfig, load_yaml("pretrain.yaml")["data"])
     parser = argparse.ArgumentParser(prog="python -m rl_veteranad.data",
                                      description="Collect expert demonstrations (resumable) into a dataset directory.")
     parser.add_argument("--data", default=defaults.root, help="dataset directory (default: %(default)s)")

@@ -21,11 +21,11 @@ from envs.tracker import PLAN_DT
 from policies import make_policy
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.common.pools import TIMEOUT_S, map_in_workers
+from rl_veteranad.data.config import DataConfig
 from rl_veteranad.data.identity import check_env_configs, code_hash
 from rl_veteranad.data.layout import FORMAT_VERSION, MANIFEST, SHARDS, TMP_SUFFIX, DatasetError, shard_name
 from rl_veteranad.data.manifest import collection_lock, new_manifest, read_manifest, write_manifest
 from rl_veteranad.data.shards import verify_shard, write_shard
-from rl_veteranad.run_configs import DataConfig
 
 DEFAULT_EXPERT = "pdm-closed"
 

@@ -47,7 +47,7 @@ def read_manifest(data_dir: str | Path) -> dict:
     path = Path(data_dir) / MANIFEST
     if not path.exists():
         raise DatasetError(f"no demonstrations at {data_dir} ({MANIFEST} is missing): collect them first "
-                           f"(python -m rl_veteranad.data --data {data_dir}, or python -m rl_veteranad.pretrain)")
+                           f"(python -m rl_veteranad.data --data {data_dir}, or python -m rl_veteranad.train.pretrain)")
     try:
         manifest = json.loads(path.read_text())
         if not isinstance(manifest, dict):

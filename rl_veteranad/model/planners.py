@@ -2,7 +2,7 @@
 
 A model config names its planner with the key ``planner`` (configs/model/agents_mlp.yaml); a config without it
 is VeteranAD's (configs/model/tiny.yaml, paper.yaml).  A checkpoint records its planner under the top-level
-key ``planner``; one without it (written before AgentsMLP existed, or by rl_veteranad.pretrain) holds VeteranAD.
+key ``planner``; one without it (written before AgentsMLP existed, or by rl_veteranad.train.pretrain) holds VeteranAD.
 
 Every planner has ``planner`` (its name), ``config`` (plain data), ``cfg.channels`` (C of its features),
 ``anchors`` (M, T, 3), ``observation_shapes`` (observation key -> shape of one observation), a forward

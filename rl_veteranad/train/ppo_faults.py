@@ -1,6 +1,6 @@
-"""The collection of python -m rl_veteranad.ppo with the faults of its workers handled (docs/operations.md).
+"""The collection of python -m rl_veteranad.train.ppo with the faults of its workers handled (docs/operations.md).
 
-``Collection`` is the collector (rl_veteranad/ppo_collectors.py ``make_collector``) and its stream of batches: a
+``Collection`` is the collector (rl_veteranad/train/ppo_collectors.py ``make_collector``) and its stream of batches: a
 worker process that died, a Ray remote collector that no longer answers, or a batch not gathered within
 ``collector.timeout_s`` (a worker stopped answering; a new collector's first batch with ``actor.compile`` gets
 COMPILE_ALLOWANCE_S more) is said on stderr and answered by a new collector, up to ``collector.restarts`` times
@@ -18,8 +18,8 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from rl_veteranad.common.pools import how_it_ended, process_state
-from rl_veteranad.ppo_collectors import make_collector, reseed, restart_episodes
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.train.config import PPOConfig
+from rl_veteranad.train.ppo_collectors import make_collector, reseed, restart_episodes
 
 PING_S = 30.0  # [s] a Ray remote collector that does not answer a ping within this is taken to be dead
 # [s] more for a new collector's first batch with actor.compile: each worker compiles the planning there (measured

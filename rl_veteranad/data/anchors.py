@@ -37,7 +37,7 @@ from rl_veteranad.model.veteranad import ModelInputError, check_anchors
 FORMAT_VERSION = 1
 ANCHORS_FILE = "anchors.pt"
 CLUSTERING = "xy+circular-mean-heading"
-FIX = "fit them again (python -m rl_veteranad.pretrain fits them after collecting the demonstrations)"
+FIX = "fit them again (python -m rl_veteranad.train.pretrain fits them after collecting the demonstrations)"
 
 
 class AnchorsError(ValueError):

@@ -23,8 +23,14 @@ from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
 from rl_veteranad.common.config import ConfigError, as_plain_data, load_config
-from rl_veteranad.common.files import (WRITE_FAILED, WriteError, git_revision, machine_description, write_atomic,
-                                       write_failure)
+from rl_veteranad.common.files import (
+    WRITE_FAILED,
+    WriteError,
+    git_revision,
+    machine_description,
+    write_atomic,
+    write_failure,
+)
 
 # what a refused write raises from a library's own files (the loggers'), which do not go through common.files
 REFUSED_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
@@ -124,7 +130,7 @@ def config_parser(prog: str, description: str, default_config: str, cls: type, e
 
 
 def parse_config(parser: argparse.ArgumentParser, argv: list[str] | None, cls: type) -> tuple[argparse.Namespace, Any]:
-    """The arguments and the typed config (``cls``, rl_veteranad.run_configs); a misspelt, mistyped or out-of-range
+    """The arguments and the typed config (``cls``, rl_veteranad.train.config); a misspelt, mistyped or out-of-range
     key is one parser error (exit 2) before any work."""
     args = parse_arguments(parser, argv)
     try:

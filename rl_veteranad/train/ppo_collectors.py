@@ -1,9 +1,9 @@
-"""The training envs and the torchrl collector over them, for python -m rl_veteranad.ppo (docs/design.md 7).
+"""The training envs and the torchrl collector over them, for python -m rl_veteranad.train.ppo (docs/design.md 7).
 
 The env config of training and of the val episodes (the ``env`` overrides, with what the critic, the aux losses
 and the expert guidance need the training envs to give), each worker's envs, the collector (in-process,
 MultiSyncCollector over worker processes, or torchrl's RayCollector), and the run's seeding rule (``reseed``).
-What happens when a worker dies or hangs is rl_veteranad/ppo_faults.py's.
+What happens when a worker dies or hangs is rl_veteranad/train/ppo_faults.py's.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from policies.veteranad_actor import actor_params, critic_reads_privileged_state
 from rl_veteranad.common.config import ConfigError, merge
 from rl_veteranad.common.pools import adopt_environment, single_threaded, use_the_forkserver
 from rl_veteranad.model.losses import perception_label_keys
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.train.config import PPOConfig
 
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]

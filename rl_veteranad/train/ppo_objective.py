@@ -1,4 +1,4 @@
-"""The PPO objective of python -m rl_veteranad.ppo: torchrl's ClipPPOLoss and GAE, the regularization toward the
+"""The PPO objective of python -m rl_veteranad.train.ppo: torchrl's ClipPPOLoss and GAE, the regularization toward the
 frozen initial policy, the expert guidance on the batch's own states, the auxiliary perception losses, and the
 statistics of a collected batch."""
 
@@ -13,7 +13,7 @@ from torchrl.objectives.value import GAE
 from envs.metrics import STEP_SCORES
 from policies.veteranad_actor import PACKED_KEY, AnchoredModeRefinement, nearest_modes, observation_keys
 from rl_veteranad.model.losses import perception_label_keys, perception_losses, weighted_total
-from rl_veteranad.run_configs import GuidanceConfig, PPOConfig
+from rl_veteranad.train.config import GuidanceConfig, PPOConfig
 
 
 class RegularizedClipPPOLoss(ClipPPOLoss):

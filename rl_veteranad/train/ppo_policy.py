@@ -1,4 +1,4 @@
-"""The policy of python -m rl_veteranad.ppo and the roles it plays (docs/design.md 7).
+"""The policy of python -m rl_veteranad.train.ppo and the roles it plays (docs/design.md 7).
 
 Made from the --init checkpoint, from scratch, or from last.pt (``make_policy_*``: the planner, the actor and the
 critic), saved as a ppo checkpoint (``ppo_checkpoint``), and held by the loop in the roles of ``Actors``: the
@@ -27,16 +27,16 @@ from policies.veteranad_actor import (
     stored_input_actor,
     storing_actor,
 )
-from rl_veteranad.anchors import AnchorsError, read_anchors
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data
+from rl_veteranad.data.anchors import AnchorsError, read_anchors
 from rl_veteranad.model.planners import build_planner, check_planner_matches, planner_from_checkpoint
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.train.config import PPOConfig
 
 
 # ------------------------------------------------------------------ the policy, made and saved
 def load_anchors_file(path: str | Path) -> torch.Tensor:
-    """The run's ``anchors`` file (``rl_veteranad.anchors.read_anchors``: an anchors record, a checkpoint or a
+    """The run's ``anchors`` file (``rl_veteranad.data.anchors.read_anchors``: an anchors record, a checkpoint or a
     bare tensor); one it cannot use is a CheckpointError, which the PPO command reports like a bad --init."""
     try:
         return read_anchors(path)
@@ -66,7 +66,7 @@ def make_policy_from_scratch(cfg: PPOConfig):
     thing it takes from the demonstrations."""
     if cfg.anchors is None:
         raise CheckpointError("--init scratch needs the anchors to plan around: pass anchors=data/demos/anchors.pt "
-                              "(K-means over the demonstrations, written by rl_veteranad.pretrain)")
+                              "(K-means over the demonstrations, written by rl_veteranad.train.pretrain)")
     model = build_planner(cfg.model, load_anchors_file(cfg.anchors))
     actor, critic = make_actor_critic(model, cfg)
     return model, actor, critic
@@ -94,7 +94,7 @@ def reference_state(init: str, model: nn.Module, actor, critic) -> dict:
 
 def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, reference: dict, iteration: int,
                    frames: int, best: dict | None, val: dict | None = None) -> dict:
-    """Everything ``--resume`` needs, and the policy for ``envs.evaluate --checkpoint``; ``actor``: the trained
+    """Everything ``--resume`` needs, and the policy for ``rl_veteranad.eval.evaluate --checkpoint``; ``actor``: the trained
     actor; ``best``: what best.pt holds of its val (``ppo_val.best_scores``; None before the first val)."""
     return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
             "model_state": {k: v.cpu() for k, v in model.state_dict().items()},

@@ -1,4 +1,5 @@
-"""The typed sections of the command lines' configs: configs/pretrain.yaml, configs/ppo.yaml, configs/eval.yaml.
+"""The training commands' configs, typed: configs/pretrain.yaml (its ``data`` section is
+``rl_veteranad.data.config.DataConfig``) and configs/ppo.yaml; configs/eval.yaml is ``rl_veteranad.eval.config``.
 
 Each file is loaded by ``rl_veteranad.common.config.load_config`` into the dataclass below, with the command
 line's ``key.sub=value`` overrides, at start-up: a misspelt key (named with its nearest known key), a value of the
@@ -10,27 +11,21 @@ checks them against its own config (``envs.scenarios.resolve_env_configs``), als
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
-from envs.scenarios import OWN_SCENARIO, SCENARIOS
+from envs.scenarios import Scenario, check_scenarios
 from policies.veteranad_actor import ActorConfig, CriticConfig
-from rl_veteranad.common.config import ConfigError, nearest
+from rl_veteranad.common.config import ConfigError, at_least
 from rl_veteranad.common.pools import TIMEOUT_S
+from rl_veteranad.data.config import DataConfig
 
 # training.imitation_target -> the frame field the planning losses imitate (envs/recording.py)
 IMITATION_TARGETS = {"driven": "future_plan", "planned": "expert_plan"}
 
-Scenario = str  # a registered scenario (envs.scenarios.SCENARIOS: the built-in ones and a user's), checked below
 PERCEPTION_PARTS = ("image_encoder", "image_to_bev", "agent_decoder")  # what VeteranAD's planning reads
 PERCEPTION_MODULES = (*PERCEPTION_PARTS, "bev_head")  # the whole of its perception
 FrozenPart = Literal["image_encoder", "image_to_bev", "bev_head", "agent_decoder", "planning"]  # VeteranAD's children
-
-
-def _at_least(minimum: float, **values: float) -> None:
-    for name, value in values.items():
-        if value < minimum:
-            raise ConfigError(f"{name} must be at least {minimum:g}, got {value}")
 
 
 def _check_device(key: str, device: str) -> None:
@@ -38,53 +33,7 @@ def _check_device(key: str, device: str) -> None:
         raise ConfigError(f"{key} must be auto, cpu or cuda[:N], got {device!r}")
 
 
-def _some_scenarios(where: str, scenarios: list[str]) -> None:
-    for i, scenario in enumerate(scenarios):
-        if scenario not in SCENARIOS:
-            raise ConfigError(f"{where}[{i}] must be one of {SCENARIOS}, got '{scenario}'{nearest(scenario, SCENARIOS)}"
-                              f" ({OWN_SCENARIO})")
-    if not scenarios or len(set(scenarios)) != len(scenarios):
-        raise ConfigError(f"{where} must be a non-empty list of distinct scenarios from {list(SCENARIOS)}, "
-                          f"got {scenarios}")
-
-
 # ------------------------------------------------------------------ configs/pretrain.yaml
-@dataclass
-class DataConfig:
-    root: str                      # dataset directory
-    expert: str                    # the demonstrator, a built-in policy
-    scenarios: list[Scenario]
-    train_seeds: int               # episodes per scenario
-    val_seeds: int
-    shard_size: int                # episodes per shard
-    workers: int                   # collection processes; 1 runs in-process
-    env: dict                      # env-config overrides for collection, part of the dataset's identity
-    train_seeds_by_scenario: dict = field(default_factory=dict)  # {scenario: episodes} instead of train_seeds
-    train_plan_noise: float = 0.0  # [rad] std of the rotation of each executed expert plan in the train split
-    worker_timeout_s: float = TIMEOUT_S  # [s] without a finished shard, a collection worker is taken to have hung
-
-    def __post_init__(self):
-        _some_scenarios("data.scenarios", self.scenarios)
-        _at_least(1, **{"data.worker_timeout_s": self.worker_timeout_s})
-        _at_least(0, **{"data.train_seeds": self.train_seeds, "data.val_seeds": self.val_seeds,
-                        "data.train_plan_noise": self.train_plan_noise})
-        _at_least(1, **{"data.shard_size": self.shard_size, "data.workers": self.workers})
-        for scenario, count in self.train_seeds_by_scenario.items():
-            if scenario not in self.scenarios:
-                raise ConfigError(f"data.train_seeds_by_scenario names {scenario!r}, which is not in data.scenarios "
-                                  f"{self.scenarios}")
-            if not isinstance(count, int) or count < 0:
-                raise ConfigError(f"data.train_seeds_by_scenario.{scenario} must be a whole number of episodes >= 0, "
-                                  f"got {count!r}")
-
-    def seeds_per_scenario(self, split: str, scenarios: list[str] | None = None) -> dict[str, int]:
-        """Episodes to collect for ``split`` of each of ``scenarios`` (default: ``data.scenarios``)."""
-        scenarios = self.scenarios if scenarios is None else scenarios
-        if split == "val":
-            return dict.fromkeys(scenarios, self.val_seeds)
-        return {s: self.train_seeds_by_scenario.get(s, self.train_seeds) for s in scenarios}
-
-
 @dataclass
 class AnchorsConfig:
     num_anchors: int               # M
@@ -92,7 +41,7 @@ class AnchorsConfig:
     n_init: int                    # KMeans restarts
 
     def __post_init__(self):
-        _at_least(1, **{"anchors.num_anchors": self.num_anchors, "anchors.n_init": self.n_init})
+        at_least(1, **{"anchors.num_anchors": self.num_anchors, "anchors.n_init": self.n_init})
 
 
 @dataclass
@@ -113,10 +62,10 @@ class TrainingConfig:
                                    # stop the run
 
     def __post_init__(self):
-        _at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
+        at_least(1, **{"training.epochs": self.epochs, "training.batch_size": self.batch_size,
                         "training.threads": self.threads, "training.log_every": self.log_every,
                         "training.max_non_finite_steps": self.max_non_finite_steps})
-        _at_least(0, **{"training.warmup_steps": self.warmup_steps})
+        at_least(0, **{"training.warmup_steps": self.warmup_steps})
         _check_device("training.device", self.device)
 
 
@@ -156,9 +105,9 @@ class CollectorConfig:
     envs_per_scenario: int = 1     # envs of each scenario side by side in its worker, planned for in one batch
 
     def __post_init__(self):
-        _at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch,
+        at_least(1, **{"collector.workers": self.workers, "collector.frames_per_batch": self.frames_per_batch,
                         "collector.timeout_s": self.timeout_s, "collector.envs_per_scenario": self.envs_per_scenario})
-        _at_least(0, **{"collector.restarts": self.restarts})
+        at_least(0, **{"collector.restarts": self.restarts})
 
 
 @dataclass
@@ -190,10 +139,10 @@ class OptimConfig:
                                    # the heads alone on the frozen planner's stored outputs (ppo_policy.stored_inputs)
 
     def __post_init__(self):
-        _at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
+        at_least(1, **{"optim.epochs": self.epochs, "optim.minibatch_size": self.minibatch_size,
                         "optim.critic_warmup_epochs": self.critic_warmup_epochs,
                         "optim.max_non_finite_steps": self.max_non_finite_steps})
-        _at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
+        at_least(0, **{"optim.critic_warmup_iterations": self.critic_warmup_iterations})
 
     def learning_perception(self) -> list[str]:
         """The parts of VeteranAD's perception (its planning reads them, or the BEV head) that are not frozen."""
@@ -212,8 +161,8 @@ class AuxConfig:
     frames: int                    # of each minibatch, the frames the aux losses read
 
     def __post_init__(self):
-        _at_least(0, **{"aux.coef": self.coef})
-        _at_least(1, **{"aux.frames": self.frames})
+        at_least(0, **{"aux.coef": self.coef})
+        at_least(1, **{"aux.frames": self.frames})
 
 
 @dataclass
@@ -225,7 +174,7 @@ class GuidanceConfig:
     ppo: bool                      # false: no clipped surrogate and no entropy bonus: the loop is DAgger
 
     def __post_init__(self):
-        _at_least(0, **{"guidance.coef": self.coef, "guidance.mode_weight": self.mode_weight,
+        at_least(0, **{"guidance.coef": self.coef, "guidance.mode_weight": self.mode_weight,
                         "guidance.plan_weight": self.plan_weight})
         if not 0.0 <= self.final_fraction <= 1.0:
             raise ConfigError(f"guidance.final_fraction={self.final_fraction} must lie in [0, 1]")
@@ -244,8 +193,8 @@ class PPOEvalConfig:
     best_by: Literal["at_fault_then_pdms", "pdms"]  # the val order best.pt keeps (ppo_val.val_rank)
 
     def __post_init__(self):
-        _at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes, "eval.workers": self.workers})
-        _at_least(0, **{"eval.perception_episodes": self.perception_episodes})
+        at_least(1, **{"eval.every": self.every, "eval.episodes": self.episodes, "eval.workers": self.workers})
+        at_least(0, **{"eval.perception_episodes": self.perception_episodes})
 
 
 @dataclass
@@ -270,8 +219,8 @@ class PPOConfig:
     eval: PPOEvalConfig
 
     def __post_init__(self):
-        _some_scenarios("scenarios", self.scenarios)
-        _at_least(1, iterations=self.iterations, threads=self.threads)
+        check_scenarios("scenarios", self.scenarios)
+        at_least(1, iterations=self.iterations, threads=self.threads)
         _check_device("device", self.device)
         learning = self.optim.learning_perception()
         if self.optim.train == "heads" and self.aux.coef > 0:
@@ -287,26 +236,3 @@ class PPOConfig:
                               f"gradient does not reach it and nothing would train {untrained}: add them to "
                               f"optim.frozen, set aux.coef > 0 (the perception then learns from the auxiliary "
                               f"losses alone), or set optim.cache_perception=false")
-
-
-# ------------------------------------------------------------------ configs/eval.yaml
-@dataclass
-class OpenLoopSetConfig:
-    data: str                      # where the stored frames are
-    episodes: int                  # expert episodes per scenario
-
-
-@dataclass
-class EvalConfig:
-    episodes: int                  # per scenario, the first seeds of split
-    workers: int
-    scenarios: list[Scenario]
-    split: str
-    out: str
-    env: dict
-    mode: Literal["closed-loop", "open-loop"]
-    open_loop: OpenLoopSetConfig
-    worker_timeout_s: float = TIMEOUT_S  # [s] without a finished episode, a worker is taken to have hung
-
-    def __post_init__(self):
-        _some_scenarios("scenarios", self.scenarios)

@@ -1,6 +1,6 @@
-"""python -m envs.sensors_preview: the camera rig rendered on a scenario state, with its BEV label, as one PNG.
+"""python -m rl_veteranad.eval.sensors_preview: the camera rig rendered on a scenario state, with its BEV label, as one PNG.
 
-    python -m envs.sensors_preview --scenario highway --seed 0 --rig paper --out X.png
+    python -m rl_veteranad.eval.sensors_preview --scenario highway --seed 0 --rig paper --out X.png
 
 What the README's "What the planner sees" pictures (docs/sensors_*.png) are made with; ``--marks`` crosses the
 projected centres of the vehicles' boxes, a calibration check by eye.
@@ -20,7 +20,6 @@ import numpy as np  # noqa: E402
 from envs.pdm_closed import PDMClosedPlanner  # noqa: E402
 from envs.scenarios import env_id  # noqa: E402
 from envs.sensors import MARKING, ROAD, load_rig  # noqa: E402
-
 
 BEV_COLOURS = np.array([[40, 40, 40], ROAD, MARKING, [220, 40, 40]], dtype=np.uint8)
 

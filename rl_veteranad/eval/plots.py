@@ -1,4 +1,4 @@
-"""Bar charts of a closed-loop evaluation (``python -m envs.evaluate --plots``), from its summary
+"""Bar charts of a closed-loop evaluation (``python -m rl_veteranad.eval.evaluate --plots``), from its summary
 ``{policy: {scenario: metrics, ..., "overall": metrics}}`` (``envs.metrics.summarize``).
 
 - ``plots/comparison.png``: PDMS, DS, SR and the at-fault collision rate, per scenario and overall, a bar per
@@ -8,7 +8,7 @@
 A metric that is undefined (every episode failed before its first step) is marked "n/a" instead of a bar.
 The plots of a finished run can be redrawn from its metrics.json:
 
-    python -m envs.plots runs/eval/<name>/metrics.json
+    python -m rl_veteranad.eval.plots runs/eval/<name>/metrics.json
 """
 
 from __future__ import annotations
@@ -106,18 +106,18 @@ def write_plots(summary: dict, run_dir: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m envs.plots",
-                                     description="Redraw the --plots charts of a finished envs.evaluate run.")
+    parser = argparse.ArgumentParser(prog="python -m rl_veteranad.eval.plots",
+                                     description="Redraw the --plots charts of a finished rl_veteranad.eval.evaluate run.")
     parser.add_argument("metrics", type=Path, help="the run's metrics.json")
     parser.add_argument("--out", type=Path, help="directory that gets plots/ (default: the run directory)")
     args = parser.parse_args(argv)
     try:
         summary = json.loads(args.metrics.read_text())["aggregates"]
     except (OSError, ValueError, KeyError, TypeError) as error:
-        parser.error(f"{args.metrics} is not the metrics.json of an envs.evaluate run ({type(error).__name__}: "
+        parser.error(f"{args.metrics} is not the metrics.json of an rl_veteranad.eval.evaluate run ({type(error).__name__}: "
                      f"{error})")
     if not isinstance(summary, dict) or not summary:
-        parser.error(f"{args.metrics} has no aggregates to plot; it is not a finished envs.evaluate run")
+        parser.error(f"{args.metrics} has no aggregates to plot; it is not a finished rl_veteranad.eval.evaluate run")
     for path in write_plots(summary, args.out or args.metrics.parent):
         print(f"wrote {path}")
 

@@ -1,4 +1,4 @@
-"""The optimizer of python -m rl_veteranad.ppo and its schedule (docs/design.md 7): the trainable parameters by
+"""The optimizer of python -m rl_veteranad.train.ppo and its schedule (docs/design.md 7): the trainable parameters by
 group (the actor, the perception, the critic), each with its own learning rate and gradient clip, Adam over them
 with a linearly decaying (or constant) learning rate, and the passes over each batch (the critic warm-up's or
 PPO's)."""
@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from policies.veteranad_actor import actor_params
-from rl_veteranad.run_configs import PERCEPTION_MODULES, PPOConfig
+from rl_veteranad.train.config import PERCEPTION_MODULES, PPOConfig
 
 
 def trainable_parameters(*modules: nn.Module) -> list[nn.Parameter]:

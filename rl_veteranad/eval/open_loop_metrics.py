@@ -16,7 +16,7 @@ can be accumulated batch by batch (``OpenLoopAccumulator``):
   the ego or beside the rig's field of view cannot be asked of a camera-only model; the whole-grid figures count
   it); depth cells, which a camera sees by definition, by their true depth.
 
-The open-loop benchmark (``python -m envs.evaluate --mode open-loop``, the navtest analogue) lives here too:
+The open-loop benchmark (``python -m rl_veteranad.eval.evaluate --mode open-loop``, the navtest analogue) lives here too:
 ``open_loop_test_set`` makes (once) and reopens the stored expert drives of the test seeds, a
 ``rl_veteranad.data`` dataset like the demonstrations; ``frame_plans`` turns a policy into one plan per stored
 frame; ``open_loop_benchmark`` scores them with ``envs.open_loop.score_dataset``.
@@ -35,15 +35,19 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from envs.labels import BEV_CLASSES
-from envs.open_loop import L2_HORIZONS  # pose index at 0.5 s spacing
-from envs.open_loop import OpenLoopReport, env_configs_of, score_dataset
+from envs.open_loop import (
+    L2_HORIZONS,  # pose index at 0.5 s spacing
+    OpenLoopReport,
+    env_configs_of,
+    score_dataset,
+)
 from envs.scenarios import SCENARIOS, scenario_seeds
 from rl_veteranad.common.pools import TIMEOUT_S
 from rl_veteranad.data import DatasetError, collect, load_dataset
 from rl_veteranad.model.config import VeteranADConfig
+from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
 from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.losses import depth_targets, displacement, expected_depth, mode_ade
-from rl_veteranad.model.geometry import camera_projection, cell_centres, project_to_cameras
 from rl_veteranad.model.veteranad import VeteranAD
 
 DETECTION_RADIUS = 2.0  # [m]
@@ -273,7 +277,7 @@ def open_loop_test_set(data_dir: str | Path, env_overrides: dict, scenarios: Seq
         collect(data_dir, overrides, scenarios, episodes, split, workers, shard_size=1, expert=TEST_SET_EXPERT,
                 progress=progress, worker_timeout_s=worker_timeout_s)
     except DatasetError as error:
-        raise DatasetError(f"the stored open-loop set does not fit this run: {error}. For envs.evaluate that "
+        raise DatasetError(f"the stored open-loop set does not fit this run: {error}. For rl_veteranad.eval.evaluate that "
                            f"means: pass --open-loop-data NEW_DIR, or the env overrides and --scenarios it was "
                            f"made with, or delete {data_dir} to make it again") from error
     dataset = load_dataset(data_dir, split, scenarios)

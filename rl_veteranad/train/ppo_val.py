@@ -1,4 +1,4 @@
-"""The val of python -m rl_veteranad.ppo (docs/design.md 7): the deterministic actor on the val seeds of each
+"""The val of python -m rl_veteranad.train.ppo (docs/design.md 7): the deterministic actor on the val seeds of each
 scenario in ``eval.workers`` processes (envs.metrics: PDMS, at-fault rate, DS), VeteranAD's perception on stored
 expert drives of val seeds (BEV IoU, detection, depth), and the order in which vals rank for best.pt
 (``eval.best_by``)."""
@@ -18,9 +18,9 @@ from policies.checkpoint_policy import ActorPolicy
 from policies.veteranad_actor import actor_params
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.data import DatasetError
-from rl_veteranad.open_loop_metrics import open_loop_test_set, perception_metrics
-from rl_veteranad.ppo_collectors import eval_env_overrides
-from rl_veteranad.run_configs import PPOConfig
+from rl_veteranad.eval.open_loop_metrics import open_loop_test_set, perception_metrics
+from rl_veteranad.train.config import PPOConfig
+from rl_veteranad.train.ppo_collectors import eval_env_overrides
 
 BEST_KEYS = ("pdms", "at_fault_collision_rate")  # of the overall val scores, what ranks a val (val_rank)
 
@@ -60,7 +60,7 @@ VAL_PERCEPTION_KEYS = ("iou_vehicle", "iou_drivable", "iou_lane_marking", "detec
 
 
 def evaluate_perception(model: nn.Module, frames) -> dict[str, float]:
-    """VeteranAD's perception metrics (rl_veteranad.open_loop_metrics) on the val frames, within 40 m of the ego
+    """VeteranAD's perception metrics (rl_veteranad.eval.open_loop_metrics) on the val frames, within 40 m of the ego
     and where a camera sees."""
     band = perception_metrics(model, frames)[VAL_PERCEPTION_BAND]
     return {k: band[k] for k in VAL_PERCEPTION_KEYS if k in band}
