@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rl_veteranad.common.config import load_config  # noqa: E402
 from policies.baselines import PLAN_TIMES  # noqa: E402
-from policies.veteranad_actor import make_actor_critic  # noqa: E402
+from policies.veteranad_actor.critic import make_actor_critic  # noqa: E402
 from rl_veteranad.model.planners import model_from_checkpoint  # noqa: E402
 from rl_veteranad.train.ppo_collectors import make_collector  # noqa: E402
 from rl_veteranad.train.config import PPOConfig  # noqa: E402

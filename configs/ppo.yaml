@@ -19,7 +19,7 @@ actor:                        # packed action (mode k, refinement delta): plan =
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager
 
-critic:                       # ValueOperator (policies/veteranad_actor.py make_critic)
+critic:                       # ValueOperator (policies/veteranad_actor/ make_critic)
   hidden: 64                  # value MLP hidden width
   inputs: privileged          # privileged: the env's true agents, ego status and privileged_state (an asymmetric
                               # critic; the actor stays camera-only) | scene_feature: the actor's own | both

@@ -3,7 +3,7 @@
 ``CheckpointPolicy(path)`` reads a "pretrain" or "ppo" checkpoint (rl_veteranad.common.checkpoint, weights only),
 rebuilds its planner (rl_veteranad/model/planners.py: VeteranAD, or AgentsMLP for a checkpoint whose ``planner``
 says so) from the checkpoint's own model config and anchors, and wraps it in the PPO actor
-(policies.veteranad_actor.make_actor).  It drives deterministically: the argmax mode with the mean refinement,
+(policies.veteranad_actor.actor.make_actor).  It drives deterministically: the argmax mode with the mean refinement,
 
     plan = P_f[k] + delta_max * tanh(mu_k),    k = argmax S_f.
 
@@ -37,16 +37,10 @@ from envs.labels import BEV_CLASSES
 from rl_veteranad.model.config import BEVConfig
 from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.planners import checkpoint_planner, planner_from_checkpoint
-from policies.veteranad_actor import (
-    ACTION_KEY,
-    PACKED_KEY,
-    ActorConfig,
-    actor_params,
-    load_heads_state,
-    load_policy_config,
-    make_actor,
-    observation_keys,
-)
+from policies.veteranad_actor.actor import actor_params, make_actor, observation_keys
+from policies.veteranad_actor.checkpoint_state import load_heads_state
+from policies.veteranad_actor.config import ActorConfig, load_policy_config
+from policies.veteranad_actor.keys import ACTION_KEY, PACKED_KEY
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 
 CHECKPOINT_KINDS = ("pretrain", "ppo")

@@ -26,7 +26,7 @@ import torch
 
 from policies.checkpoint_policy import CheckpointPolicy, Perception, PlannedModes
 from policies.experts import PDMClosedPolicy
-from policies.veteranad_actor import nearest_modes
+from policies.veteranad_actor.distribution import nearest_modes
 
 
 def refined_toward(mode: np.ndarray, plan: np.ndarray, bounds: np.ndarray) -> np.ndarray:

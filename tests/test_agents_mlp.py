@@ -16,7 +16,8 @@ from envs.scenarios import env_id
 from rl_veteranad.model.agents_mlp import AgentsMLP
 from policies.checkpoint_policy import CheckpointPolicy, ObservationMismatchError
 from rl_veteranad.model.planners import build_planner, model_from_checkpoint
-from policies.veteranad_actor import LOG_PROB_KEY, PACKED_KEY, make_actor
+from policies.veteranad_actor.actor import make_actor
+from policies.veteranad_actor.keys import LOG_PROB_KEY, PACKED_KEY
 from rl_veteranad.train import ppo
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError

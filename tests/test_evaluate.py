@@ -296,7 +296,8 @@ def test_no_policy_at_all_is_a_usage_error(tmp_path, capsys):
 def test_ppo_checkpoint_restores_the_refinement_head(tiny_checkpoint, merge_env, tmp_path):
     import torch
 
-    from policies.veteranad_actor import ActorConfig, actor_params, make_actor
+    from policies.veteranad_actor.actor import actor_params, make_actor
+    from policies.veteranad_actor.config import ActorConfig
     from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
     from rl_veteranad.model import VeteranAD
 

@@ -11,7 +11,7 @@ import torch
 from helpers import plausible_anchors
 from test_ppo import TINY
 
-from policies.veteranad_actor import AnchoredModeRefinement, nearest_modes
+from policies.veteranad_actor.distribution import AnchoredModeRefinement, nearest_modes
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.train import ppo
 from rl_veteranad.train.config import GuidanceConfig, PPOConfig

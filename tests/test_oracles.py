@@ -19,7 +19,7 @@ from policies.registry import ORACLE_FORMS, OracleSpec, parse_oracle_spec
 from rl_veteranad.eval.evaluate import main
 from rl_veteranad.eval.open_loop_metrics import check_open_loop_policy
 
-PRETRAIN_DELTA_MAX = [1.0, 0.5, 0.05]  # policies.veteranad_actor.ActorConfig's default, a pretrain checkpoint's
+PRETRAIN_DELTA_MAX = [1.0, 0.5, 0.05]  # policies.veteranad_actor.config.ActorConfig's default, a pretrain checkpoint's
 
 
 # ------------------------------------------------------------ specs and labels
@@ -69,7 +69,8 @@ def test_an_oracle_needs_the_live_simulator_so_open_loop_refuses_it():
 
 
 def test_refinement_bounds_default_to_the_checkpoints_actor_delta_max(tiny_checkpoint, tmp_path):
-    from policies.veteranad_actor import actor_params, heads_state
+    from policies.veteranad_actor.actor import actor_params
+    from policies.veteranad_actor.checkpoint_state import heads_state
     from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
 
     assert make_policy(f"oracle-mode:{tiny_checkpoint}").refine_bounds is None

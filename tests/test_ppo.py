@@ -17,7 +17,8 @@ import pytest
 import torch
 from helpers import assert_picture, make_model, plausible_anchors, save_tiny_checkpoint, torch_threads
 
-from policies.veteranad_actor import ActorConfig, actor_params, make_actor
+from policies.veteranad_actor.actor import actor_params, make_actor
+from policies.veteranad_actor.config import ActorConfig
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.train import ppo, ppo_collectors, ppo_faults, ppo_val

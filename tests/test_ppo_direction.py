@@ -1,4 +1,4 @@
-"""PPO moves the policy the way its advantages say (rl_veteranad/train/ppo_objective.py, policies/veteranad_actor.py).
+"""PPO moves the policy the way its advantages say (rl_veteranad/train/ppo_objective.py, policies/veteranad_actor/).
 
 On a fixed batch sampled from a tiny random VeteranAD actor, the advantages favour one mode and, within it, one
 direction of the refinement (forward).  A few updates of the project's own loss and optimizer (ClipPPOLoss, Adam over
@@ -17,7 +17,9 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from envs.driving_env import PRIVILEGED_STATE_FIELDS
-from policies.veteranad_actor import PACKED_KEY, actor_params, make_actor_critic
+from policies.veteranad_actor.actor import actor_params
+from policies.veteranad_actor.critic import make_actor_critic
+from policies.veteranad_actor.keys import PACKED_KEY
 from rl_veteranad.common.config import load_config
 from rl_veteranad.train.config import PPOConfig
 from rl_veteranad.train.ppo_objective import make_loss

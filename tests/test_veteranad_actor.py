@@ -1,4 +1,4 @@
-"""The VeteranAD PPO actor/critic (policies/veteranad_actor.py): one packed distribution, ratio 1 at the first step.
+"""The VeteranAD PPO actor/critic (policies/veteranad_actor/): one packed distribution, ratio 1 at the first step.
 
 A tiny model with random weights and test-only anchors (never runs/pretrain/best.pt); the PPO batch is collected
 from the real merge env.
@@ -23,30 +23,13 @@ from torchrl.objectives.value import GAE
 
 import envs  # noqa: F401
 from envs.torchrl_env import make_torchrl_env
-from policies.veteranad_actor import (
-    ACTION_KEY,
-    LOG_PROB_KEY,
-    PACKED_KEY,
-    PLAN_KEY,
-    PLAN_STORED,
-    ActionError,
-    ActorConfig,
-    AnchoredModeRefinement,
-    actor_params,
-    add_next_scene_features,
-    load_policy_config,
-    make_actor,
-    make_actor_critic,
-    SCENE_KEY,
-    CriticConfig,
-    add_scenes,
-    heads_state,
-    load_heads_state,
-    make_critic,
-    run_planner,
-    stored_input_actor,
-    storing_actor,
-)
+from policies.veteranad_actor.actor import actor_params, make_actor, run_planner
+from policies.veteranad_actor.checkpoint_state import heads_state, load_heads_state
+from policies.veteranad_actor.config import ActorConfig, load_policy_config, CriticConfig
+from policies.veteranad_actor.critic import add_next_scene_features, make_actor_critic, make_critic
+from policies.veteranad_actor.distribution import ActionError, AnchoredModeRefinement
+from policies.veteranad_actor.keys import ACTION_KEY, LOG_PROB_KEY, PACKED_KEY, PLAN_KEY, PLAN_STORED, SCENE_KEY
+from policies.veteranad_actor.stored_inputs import add_scenes, stored_input_actor, storing_actor
 from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.perception import SCENE_STORED

@@ -34,7 +34,7 @@ from rl_veteranad.eval.video import (
 )
 from policies import registry
 from policies.checkpoint_policy import ActorPolicy, Perception
-from policies.veteranad_actor import make_actor
+from policies.veteranad_actor.actor import make_actor
 from rl_veteranad.model.config import BEVConfig
 
 CAMERAS = (3, 72, 128)  # the default rig, configs/env/cameras/tiny.yaml

@@ -7,7 +7,7 @@
     scores_m      = Linear(features_m)                                 (B, M)
     trajectories  = the anchors (B, M, T, 3)
 
-It returns the subset of VeteranAD's forward contract the PPO actor (policies/veteranad_actor.py) reads, so the
+It returns the subset of VeteranAD's forward contract the PPO actor (policies/veteranad_actor/) reads, so the
 same distribution runs on it: mode k over the M anchors, and the actor's refinement head on ``features`` gives
 the learned delta (the trajectories themselves are the fixed anchors).  It reads no camera: in an env that
 renders them the images are simply not among its ``observation_shapes``.

@@ -6,7 +6,7 @@ key ``planner``; one without it (written before AgentsMLP existed, or by rl_vete
 
 Every planner has ``planner`` (its name), ``config`` (plain data), ``cfg.channels`` (C of its features),
 ``anchors`` (M, T, 3), ``observation_shapes`` (observation key -> shape of one observation), a forward
-returning ``scores``, ``trajectories``, ``features`` and ``scene_feature`` (policies/veteranad_actor.py), and
+returning ``scores``, ``trajectories``, ``features`` and ``scene_feature`` (policies/veteranad_actor/), and
 ``perception_keys``, the further outputs of that forward that show what it perceived (VeteranAD's agent_boxes
 and bev_logits; none for AgentsMLP).
 """

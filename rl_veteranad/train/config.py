@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from envs.scenarios import Scenario, check_scenarios
-from policies.veteranad_actor import ActorConfig, CriticConfig
+from policies.veteranad_actor.config import ActorConfig, CriticConfig
 from rl_veteranad.common.config import ConfigError, at_least
 from rl_veteranad.common.pools import TIMEOUT_S
 from rl_veteranad.data.config import DataConfig

@@ -59,13 +59,10 @@ from torch import nn
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
-from policies.veteranad_actor import (
-    SCENE_KEY,
-    actor_params,
-    add_next_scene_features,
-    add_scenes,
-    critic_reads_scene_feature,
-)
+from policies.veteranad_actor.actor import actor_params
+from policies.veteranad_actor.critic import add_next_scene_features, critic_reads_scene_feature
+from policies.veteranad_actor.keys import SCENE_KEY
+from policies.veteranad_actor.stored_inputs import add_scenes
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rl_veteranad.common.cli import (
     NON_FINITE,

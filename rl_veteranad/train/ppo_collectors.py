@@ -20,7 +20,8 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from envs.metrics import STEP_SCORES
 from envs.scenarios import resolve_env_configs
 from envs.torchrl_env import make_torchrl_env
-from policies.veteranad_actor import actor_params, critic_reads_privileged_state
+from policies.veteranad_actor.actor import actor_params
+from policies.veteranad_actor.critic import critic_reads_privileged_state
 from rl_veteranad.common.config import ConfigError, merge
 from rl_veteranad.common.pools import adopt_environment, single_threaded, use_the_forkserver
 from rl_veteranad.model.losses import perception_label_keys

@@ -11,7 +11,9 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from envs.metrics import STEP_SCORES
-from policies.veteranad_actor import PACKED_KEY, AnchoredModeRefinement, nearest_modes, observation_keys
+from policies.veteranad_actor.actor import observation_keys
+from policies.veteranad_actor.distribution import AnchoredModeRefinement, nearest_modes
+from policies.veteranad_actor.keys import PACKED_KEY
 from rl_veteranad.model.losses import perception_label_keys, perception_losses, weighted_total
 from rl_veteranad.train.config import GuidanceConfig, PPOConfig
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from policies.veteranad_actor import actor_params
+from policies.veteranad_actor.actor import actor_params
 from rl_veteranad.train.config import PERCEPTION_MODULES, PPOConfig
 
 

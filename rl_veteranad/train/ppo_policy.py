@@ -17,16 +17,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from policies.veteranad_actor import (
-    PLAN_KEY,
-    SCENE_KEY,
-    actor_params,
-    load_policy_state,
-    make_actor_critic,
-    policy_state,
-    stored_input_actor,
-    storing_actor,
-)
+from policies.veteranad_actor.actor import actor_params
+from policies.veteranad_actor.checkpoint_state import load_policy_state, policy_state
+from policies.veteranad_actor.critic import make_actor_critic
+from policies.veteranad_actor.keys import PLAN_KEY, SCENE_KEY
+from policies.veteranad_actor.stored_inputs import stored_input_actor, storing_actor
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data
 from rl_veteranad.data.anchors import AnchorsError, read_anchors

@@ -15,7 +15,7 @@ from envs.metrics import aggregate, mean_step_score
 from envs.rollout import EpisodeTask, run_episodes
 from envs.scenarios import resolve_env_configs, scenario_seeds
 from policies.checkpoint_policy import ActorPolicy
-from policies.veteranad_actor import actor_params
+from policies.veteranad_actor.actor import actor_params
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.data import DatasetError
 from rl_veteranad.eval.open_loop_metrics import open_loop_test_set, perception_metrics

@@ -1,0 +1,126 @@
+"""The actor: the heads on a planner's outputs (ActorParams) and its torchrl ProbabilisticActor."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict.nn import InteractionType, TensorDictModule
+from torch import nn
+from torchrl.modules import ProbabilisticActor
+
+from policies.veteranad_actor.config import ActorConfig
+from policies.veteranad_actor.distribution import AnchoredModeRefinement
+from policies.veteranad_actor.keys import (
+    ACTION_KEY,
+    DIST_KEYS,
+    FEATURE_KEY,
+    LOG_PROB_KEY,
+    PACKED_KEY,
+)
+from rl_veteranad.model.heads import MLP
+
+
+class ResidualHead(nn.Module):
+    """Q_traj (..., M, C) -> (..., M, *shape); the last layer is zero, so the output is 0 at initialization: the
+    refinement mu (shape (T, 3), pre-tanh) and the residual on the mode logits (shape ())."""
+
+    def __init__(self, channels: int, hidden: int, shape: tuple[int, ...]):
+        super().__init__()
+        self.shape = shape
+        net = MLP(channels, *([hidden] if hidden else []), math.prod(shape), activation=nn.GELU)
+        # out is registered before net, so the parameters come in the order of saved optimizer states
+        self.out = net[-1]
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.net = net
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features).view(*features.shape[:-1], *self.shape)
+
+def observation_keys(model: nn.Module) -> list[str]:
+    """The observation keys a planner reads (rl_veteranad/model/planners.py), in its forward's argument order."""
+    return list(model.observation_shapes)
+
+def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool = False,
+                compiled: bool = False) -> dict[str, torch.Tensor]:
+    """A planner on its observations (``observation_keys(model)`` order) with any leading batch shape (none,
+    (B,), (B, T), ...); ``with_scene`` (VeteranAD): also the tensors of the Scene it perceived (SCENE_STORED), by
+    their names; ``compiled`` (VeteranAD): its planning compiled (``VeteranAD.compiled_planning``)."""
+    shapes = model.observation_shapes
+    first = observations[0]
+    lead = first.shape[:first.ndim - len(next(iter(shapes.values())))]
+    batch = {k: x.reshape((-1,) + x.shape[x.ndim - len(shape):]) for (k, shape), x in zip(shapes.items(), observations)}
+    if with_scene or compiled and hasattr(model, "perceive"):
+        scene, perception = model.perceive(batch)
+        out = {**perception, **model.plan(scene, batch["ego_status"], compiled)}
+        out |= scene.stored() if with_scene else {}
+    else:
+        out = model(batch)
+    return {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
+
+class ActorParams(nn.Module):
+    """Observations -> the distribution params: mode logits S_f / temperature + the mode residual, P_f, mu, sigma;
+    then the scene feature and the planner's outputs named in ``perception_keys`` (``make_actor(keep_perception=
+    True)``).  What the heads read of the planner is PLAN_STORED, so they also run on stored planner outputs."""
+
+    def __init__(self, model: nn.Module, config: ActorConfig, perception_keys: tuple[str, ...] = ()):
+        super().__init__()
+        self.model = model
+        self.perception_keys = perception_keys
+        self.temperature = config.temperature
+        self.compiled = config.compile
+        steps = model.anchors.shape[-2]
+        self.refinement = ResidualHead(model.cfg.channels, config.refinement_hidden, (steps, 3))
+        self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
+        # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
+        self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
+
+    def forward(self, *observations):
+        return self.distribution_params(run_planner(self.model, *observations, compiled=self.compiled))
+
+    def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """The planner's outputs (PLAN_STORED at least) -> DIST_KEYS, the scene feature and the perception_keys
+        outputs."""
+        scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
+        logits = out["scores"] / self.temperature + self.mode_residual(out["features"])
+        return (logits, out["trajectories"], self.refinement(out["features"]), scale,
+                out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
+
+def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_perception: bool = False
+               ) -> ProbabilisticActor:
+    """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
+    plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
+    the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement.
+
+    ``keep_perception`` also writes the planner's ``perception_keys`` outputs (VeteranAD's agent_boxes and
+    bev_logits) from the same forward, for a driving policy's pictures; PPO leaves them out, since they would
+    fill every collected frame."""
+    config = config or ActorConfig()
+    perception_keys = tuple(model.perception_keys) if keep_perception else ()
+    return probabilistic_actor(ActorParams(model, config, perception_keys), observation_keys(model), perception_keys,
+                               {"delta_max": torch.tensor(config.delta_max), "with_plan": True})
+
+def probabilistic_actor(params: nn.Module, in_keys: list, written: tuple, distribution_kwargs: dict
+                        ) -> ProbabilisticActor:
+    """The ProbabilisticActor over ``params`` (a module writing DIST_KEYS, the scene feature and the ``written``
+    keys: perception outputs, a scene) and the AnchoredModeRefinement of ``distribution_kwargs`` (delta_max,
+    with_plan)."""
+    module = TensorDictModule(params, in_keys=in_keys, out_keys=[*DIST_KEYS, FEATURE_KEY, *written])
+    return ProbabilisticActor(
+        module,
+        in_keys=list(DIST_KEYS),
+        out_keys=[PACKED_KEY, ACTION_KEY],
+        distribution_class=AnchoredModeRefinement,
+        distribution_kwargs=distribution_kwargs,
+        return_log_prob=True,
+        log_prob_keys=[LOG_PROB_KEY],
+        default_interaction_type=InteractionType.DETERMINISTIC,
+    )
+
+def actor_params(actor: ProbabilisticActor) -> ActorParams:
+    """The ActorParams module inside a make_actor actor, or inside the wrappers of policies.veteranad_actor.
+    stored_inputs (storing_actor, stored_input_actor), which hold it as ``params``: the heads, log_std, the
+    planner."""
+    module = actor.module[0].module
+    return module if isinstance(module, ActorParams) else module.params

@@ -1,0 +1,50 @@
+"""The ``actor:`` and ``critic:`` sections of configs/ppo.yaml, typed."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from rl_veteranad.common.config import ConfigError, from_dict, load_yaml
+
+
+@dataclass
+class ActorConfig:
+    temperature: float = 1.0                 # mode logits are S_f / temperature
+    init_sigma: float = 0.3                  # initial std of u (pre-tanh, in units of delta_max)
+    delta_max: float | list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] on x, y, heading
+    refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
+    mode_residual_hidden: int = 64           # hidden width of the residual on the mode logits (0: one linear layer)
+    compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
+
+    def __post_init__(self):
+        if not self.temperature > 0:
+            raise ConfigError(f"actor.temperature must be > 0, got {self.temperature}")
+        if not self.init_sigma > 0:
+            raise ConfigError(f"actor.init_sigma must be > 0, got {self.init_sigma}")
+        if isinstance(self.delta_max, (int, float)):
+            self.delta_max = [float(self.delta_max)] * 3
+        if len(self.delta_max) != 3 or not all(d > 0 for d in self.delta_max):
+            raise ConfigError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
+        for name in ("refinement_hidden", "mode_residual_hidden"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
+
+@dataclass
+class CriticConfig:
+    hidden: int = 64                         # value MLP hidden width
+    inputs: Literal["scene_feature", "privileged", "both"] = "privileged"  # CRITIC_INPUTS
+
+    def __post_init__(self):
+        if self.hidden <= 0:
+            raise ConfigError(f"critic.hidden must be > 0, got {self.hidden}")
+
+def load_policy_config(config: Any = None) -> tuple[ActorConfig, CriticConfig]:
+    """The ``actor:`` and ``critic:`` sections of a PPO config: a typed config (rl_veteranad.train.config), a YAML
+    path, a plain mapping (a checkpoint's saved config; keys it lacks take the defaults), or None for defaults."""
+    if isinstance(getattr(config, "actor", None), ActorConfig):
+        return config.actor, config.critic
+    data = load_yaml(Path(config)) if isinstance(config, (str, Path)) else (config or {})
+    return tuple(from_dict(cls, {**asdict(cls()), **(data.get(name) or {})}, name)
+                 for name, cls in (("actor", ActorConfig), ("critic", CriticConfig)))

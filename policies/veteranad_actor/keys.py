@@ -1,0 +1,32 @@
+"""The TensorDict keys the actor, the critic and the PPO loop share."""
+
+from __future__ import annotations
+
+from rl_veteranad.model.perception import SCENE_STORED
+
+PACKED_KEY = "packed_action"
+
+ACTION_KEY = "action"
+
+LOG_PROB_KEY = "sample_log_prob"
+
+VALUE_KEY = "state_value"
+
+DIST_KEYS = ("mode_logits", "mode_plans", "delta_loc", "delta_scale")
+
+FEATURE_KEY = "scene_feature"  # written by the actor beside DIST_KEYS, read by the critic
+
+SCENE_KEY = "scene"  # a batch's stored perception (add_scenes, storing_actor), read by stored_input_actor
+
+PLAN_KEY = "planner"  # a batch's stored planner outputs (storing_actor), read by stored_input_actor
+
+PLAN_STORED = ("trajectories", "scores", "features", "scene_feature")  # P_f, S_f, Q_traj and the scene feature:
+
+STORED_INPUTS = {SCENE_KEY: SCENE_STORED, PLAN_KEY: PLAN_STORED}
+
+MODE_RESIDUAL = "mode_residual"  # ActorParams' residual on the mode logits, absent from checkpoints before it
+
+PRIVILEGED_KEYS = ("agents", "ego_status", "privileged_state")  # the env's true state, for the critic only
+
+CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS,
+                 "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}
