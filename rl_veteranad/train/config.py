@@ -5,7 +5,7 @@ Each file is loaded by ``rl_veteranad.common.config.load_config`` into the datac
 line's ``key.sub=value`` overrides, at start-up: a misspelt key (named with its nearest known key), a value of the
 wrong type or outside its range, or an unknown choice fails before any work, with one message.  The model
 config (configs/model/*.yaml) is typed the same way by ``rl_veteranad.model.config``, the actor and critic
-sections by ``policies.veteranad_actor``.  ``env`` sections are open mappings of env-config overrides: the env
+sections by ``policies.veteranad_actor.config``.  ``env`` sections are open mappings of env-config overrides: the env
 checks them against its own config (``envs.scenarios.resolve_env_configs``), also at start-up.
 """
 
