@@ -4,7 +4,7 @@
 
 Runs, in the repository at --repo (default: this one), with fixed seeds:
 1. ``rl_veteranad.eval.evaluate`` of the three built-in policies on 5 test seeds per scenario (closed loop);
-2. ``rl_veteranad.eval.evaluate --mode open-loop`` of PDM-Closed and constant velocity on 2 expert episodes per scenario;
+2. ``veteranad evaluate --mode open-loop`` of PDM-Closed and constant velocity on 2 expert episodes per scenario;
 3. a tiny ``rl_veteranad.train.pretrain`` (2 + 1 expert episodes per scenario, 1 epoch);
 4. a 2-iteration ``rl_veteranad.train.ppo`` from that checkpoint (one critic-only iteration, one full update).
 
@@ -86,8 +86,8 @@ def main() -> int:
 
     builtins = ["--policy", "pdm-closed", "--policy", "idm", "--policy", "constant-velocity"]
     run("-m", "rl_veteranad.eval.evaluate", *builtins, "--episodes", "5", "--out", str(out), "--name", "closed_loop")
-    run("-m", "rl_veteranad.eval.evaluate", "--mode", "open-loop", "--policy", "pdm-closed", "--policy", "constant-velocity",
-        "--open-loop-episodes", "2", "--open-loop-data", str(out / "open_loop_data"), "--out", str(out),
+    run("-m", "rl_veteranad.eval.evaluate", "--mode", "open-loop", "--policy", "pdm-closed", "--policy",
+        "constant-velocity", "--open-loop-episodes", "2", "--open-loop-data", str(out / "open_loop_data"), "--out", str(out),
         "--name", "open_loop")
     pretrain = out / "pretrain"
     run("-m", "rl_veteranad.train.pretrain", f"run_dir={pretrain}", f"data.root={out / 'demos'}", "data.train_seeds=2",

@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/release_checkpoint.py runs/ppo/best.pt --out results/NAME/best.pt
     .venv/bin/python benchmarks/release_checkpoint.py results/issue15_ppo/penalty0/best.pt    # in place
 
-The released checkpoint is what ``rl_veteranad.eval.evaluate --checkpoint`` reads: it loses its optimizer and scheduler
-state and, a ppo one, the frozen reference policy (``--resume`` needs them, evaluation does not).  Beside it, ``<name>.manifest.json``: the command that trained it and its git revision (the run's
+The released checkpoint is what ``veteranad evaluate --checkpoint`` reads: it loses its optimizer and scheduler state
+and, a ppo one, the frozen reference policy (``--resume`` needs them, evaluation does not).  Beside it,
+``<name>.manifest.json``: the command that trained it and its git revision (the run's
 run.json), its env steps and wall time (a ppo checkpoint's ``frames`` and the run's collect + update seconds up
 to it from history.json; a pretrain run's expert env steps and collection + training seconds from its
 metrics.json), the machine the run recorded (or ``--machine``), and the file's size and SHA-256

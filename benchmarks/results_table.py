@@ -1,4 +1,4 @@
-"""The results tables of the README and docs/ from the runs on disk: closed- and open-loop scores (rl_veteranad.eval.evaluate's
+"""The results tables of the README and docs/ from the runs on disk: closed- and open-loop scores (veteranad evaluate's
 metrics.json) beside what each planner cost to train (env steps and wall time of rl_veteranad.train.pretrain / ppo).
 
     .venv/bin/python benchmarks/results_table.py [benchmarks/results.yaml] [--out runs/results.md]

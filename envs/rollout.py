@@ -1,6 +1,6 @@
 """Closed-loop episodes: a policy drives one (scenario, seed), summarized as an ``envs.metrics.EpisodeRecord``.
 
-The benchmark (``rl_veteranad.eval.evaluate``), its videos and PPO's val evaluation all drive episodes here.  Which object a
+The benchmark (``veteranad evaluate``), its videos and PPO's val evaluation all drive episodes here.  Which object a
 policy spec names is the caller's business: the runner takes a ``build_policy(spec)`` factory, so this layer
 knows nothing of the networks or the policies above it.  A policy that raises, or returns a plan the env rejects
 (``InvalidPlanError``), fails that episode only: the failure is recorded and the caller goes on.

@@ -11,7 +11,7 @@ A pretrain checkpoint has no refinement head: the actor's is zero-initialized, s
 A ppo checkpoint also restores the actor's refinement head and log_std (``actor_state``) with the actor config
 it was trained with (the ``actor`` section of its saved ``config``); ``actor_config`` is the one the policy drives with.
 
-After each ``act``, ``last_modes`` holds what the plan was chosen from (for rl_veteranad.eval.video's pictures): the M modes
+After each ``act``, ``last_modes`` holds what the plan was chosen from (for the episode videos' pictures): the M modes
 P_f (M, T, 3) and the index of the chosen one; ``last_perception`` what a VeteranAD planner perceived in the same
 forward pass: its detected agent boxes (validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle,
 on its model config's ``bev`` grid (None for AgentsMLP, which perceives nothing).  Both are None before the first
@@ -69,7 +69,7 @@ class RigMismatchError(ObservationMismatchError):
 
 
 class ActorPolicy:
-    """A make_actor actor as an rl_veteranad.eval.evaluate policy: the argmax mode with the mean refinement, one frame at a
+    """A make_actor actor as a veteranad evaluate policy: the argmax mode with the mean refinement, one frame at a
     time; ``last_modes`` after each ``act``, and ``last_perception`` if the actor keeps the planner's perception."""
 
     def __init__(self, actor):

@@ -12,11 +12,11 @@ The demo (runs/demo/report.md) starts from what the repository ships (README "Sh
 2. ``python -m rl_veteranad.train.ppo --init <imitation> iterations=12 ...`` (``Demo.ppo``, the short-run recipe): a
    fine-tuning run of its own from the shipped imitation model, validated on val seeds before its first update
    and every 4 iterations;
-3. ``python -m rl_veteranad.eval.evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
+3. ``veteranad evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
 
 The report's first line says whether the demo's own PPO beat the imitation model on val; then the test table,
 the same seed driven by imitation and by imitation + PPO side by side (GIFs), the plots and each stage's wall time.
---reproduce and --quick chain ``rl_veteranad.train.pretrain`` -> ``rl_veteranad.train.ppo`` -> ``rl_veteranad.eval.evaluate`` from nothing.
+--reproduce and --quick chain ``veteranad pretrain`` -> ``ppo`` -> ``evaluate`` from nothing.
 A stage whose outputs exist is reused: a finished run (its ``metrics.json``) is skipped, an interrupted one
 (``last.pt`` only) is resumed with ``--resume``, an evaluation whose ``metrics.json`` exists is kept.
 """
@@ -127,8 +127,8 @@ def training_stage(stage: str, module: str, run_dir: Path, arguments: list[str])
 
 
 def evaluation_stage(stage: str, out: Path, arguments: list[str]) -> float | None:
-    """An rl_veteranad.eval.evaluate run into ``out`` (kept when its metrics.json exists and is not partial, from a stop);
-    its wall minutes."""
+    """A veteranad evaluate run into ``out`` (kept when its metrics.json exists and is not partial, from a stop); its
+    wall minutes."""
     if (out / "metrics.json").exists() and json.loads((out / "metrics.json").read_text()).get("partial") is None:
         print(f"\n=== {stage}: reusing {out} (delete it to redo)")
         return None

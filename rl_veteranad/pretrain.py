@@ -1,4 +1,5 @@
-"""``python -m rl_veteranad.pretrain``: an alias of ``veteranad pretrain``, whose code is ``rl_veteranad/train/pretrain.py``."""
+"""``python -m rl_veteranad.pretrain``: an alias of ``veteranad pretrain``, whose code is
+``rl_veteranad/train/pretrain.py``."""
 
 from rl_veteranad.train.pretrain import main
 

@@ -135,7 +135,8 @@ def test_reproduce_chains_the_three_commands_from_nothing(tmp_path, monkeypatch)
     assert demo.main(["--reproduce"]) == 0
     pretrain, ppo, evaluate = (command for _, command in calls)
     assert pretrain == ["-m", "rl_veteranad.train.pretrain", f"run_dir={root / 'pretrain'}"]
-    assert ppo == ["-m", "rl_veteranad.train.ppo", "--init", str(root / "pretrain" / "best.pt"), f"run_dir={root / 'ppo'}"]
+    assert ppo == ["-m", "rl_veteranad.train.ppo", "--init", str(root / "pretrain" / "best.pt"),
+                   f"run_dir={root / 'ppo'}"]
     checkpoints = [evaluate[i + 1] for i, arg in enumerate(evaluate) if arg == "--checkpoint"]
     assert checkpoints == [str(root / "pretrain" / "best.pt"), str(root / "ppo" / "best.pt")]
 

@@ -1,4 +1,4 @@
-"""python -m rl_veteranad.eval.evaluate --mode open-loop: the stored test set, its reuse and refusal, the report, determinism.
+"""veteranad evaluate --mode open-loop: the stored test set, its reuse and refusal, the report, determinism.
 
 The stored set is tiny: PDM-Closed's 10 s drives of the first test seed of the roundabout and the
 intersection, without cameras (constant velocity and the expert's logged plan need none).

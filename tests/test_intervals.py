@@ -139,7 +139,7 @@ def test_runs_that_drove_different_episodes_are_refused():
 
 
 def write_eval(directory: Path, runs: dict[str, list]) -> None:
-    """An rl_veteranad.eval.evaluate run directory: metrics.json with the aggregates and episodes of ``{policy: records}``."""
+    """A veteranad evaluate run directory: metrics.json with the aggregates and episodes of ``{policy: records}``."""
     records = [dataclasses.replace(r, policy=policy) for policy, records in runs.items() for r in records]
     directory.mkdir()
     (directory / "metrics.json").write_text(json.dumps(

@@ -232,6 +232,7 @@ def test_the_picture_check_fails_where_the_picture_moved_or_lost_a_module():
     with pytest.raises(AssertionError, match=r"leaves out: \[[^\]]*'rl_veteranad.pretrain'"):
         check_the_layer_picture(readme.replace("{pretrain,", "{"))
     with pytest.raises(AssertionError, match=r"not applications: \['rl_veteranad.eval.nowhere'\]"):
-        check_the_layer_picture(readme.replace("rl_veteranad/eval/ ", "rl_veteranad/eval/ rl_veteranad/eval/nowhere.py "))
+        extra = readme.replace("rl_veteranad/eval/ ", "rl_veteranad/eval/ rl_veteranad/eval/nowhere.py ")
+        check_the_layer_picture(extra)
     with pytest.raises(AssertionError, match="expected the layer folders from the top"):
         check_the_layer_picture(readme.replace("\npolicies/ ", "\npolicy/ "))

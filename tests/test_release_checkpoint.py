@@ -52,7 +52,8 @@ def test_a_released_ppo_checkpoint_drops_the_training_state_and_says_where_it_ca
     assert released["frames"] == 2048 and torch.equal(released["actor_state"]["log_std"], torch.zeros(3))
     manifest = json.loads((tmp_path / "shipped" / "best.manifest.json").read_text())
     assert MANIFEST_KEYS <= set(manifest)
-    assert manifest["command"][:3] == ["python", "-m", "rl_veteranad.train.ppo"] and manifest["git_revision"] == "abc123"
+    assert manifest["command"][:3] == ["python", "-m", "rl_veteranad.train.ppo"]
+    assert manifest["git_revision"] == "abc123"
     assert (manifest["env_steps"], manifest["wall_s"], manifest["run_env_steps"]) == (2048, 153.6, 3072)
     assert manifest["machine"] == {"cpus": 2, "torch": torch.__version__} and manifest["init"] == "x.pt"
     assert manifest["bytes"] == out.stat().st_size

@@ -429,7 +429,7 @@ def test_heads_state_loads_back_and_a_mismatched_one_is_refused_naming_the_key()
     state = {k: v.clone() + 1 for k, v in params.state_dict().items() if not k.startswith("model.")}
     load_heads_state(params, {"actor_state": state}, "actor_state", "ckpt.pt")
     assert torch.equal(params.log_std, state["log_std"])
-    with pytest.raises(CheckpointError, match=r"ckpt.pt lacks 'critic_state'; it was not written by rl_veteranad.train.ppo"):
+    with pytest.raises(CheckpointError, match=r"ckpt.pt lacks 'critic_state'; it was not written by rl_veteranad"):
         load_heads_state(critic.module, {"actor_state": state}, "critic_state", "ckpt.pt")
     with pytest.raises(CheckpointError, match=r"ckpt.pt: its actor_state does not fit the actor/critic \(missing "
                                               r"\['log_std'\], unexpected \['bogus'\]\)"):

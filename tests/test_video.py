@@ -1,4 +1,5 @@
-"""Pictures of a closed-loop evaluation: episode GIFs (rl_veteranad.eval.video) and bar charts (rl_veteranad.eval.plots).
+"""Pictures of a closed-loop evaluation: episode GIFs (rl_veteranad/eval/video.py) and bar charts
+(rl_veteranad/eval/plots.py).
 
 Real episodes are merge with ``duration=3`` (6 plans, 7 frames), as in tests/test_evaluate.py.
 """

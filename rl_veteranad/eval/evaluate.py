@@ -130,7 +130,7 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
                         help="with --video: film only this policy, named as the table names it (a built-in name "
                              "or a checkpoint's path); repeatable (default: every policy)")
     parser.add_argument("--plots", action="store_true",
-                        help="also draw the comparison and sub-score bar charts into <run>/plots/ (rl_veteranad.eval.plots)")
+                        help="also draw the comparison and sub-score bar charts into <run>/plots/ (eval/plots.py)")
     parser.add_argument("--mode", choices=("closed-loop", "open-loop"), default=defaults.mode,
                         help="closed-loop: drive the episodes; open-loop: score one plan per stored frame of "
                              "PDM-Closed's drives on the split's seeds, non-reactively (NAVSIM's way): NC, DAC, "

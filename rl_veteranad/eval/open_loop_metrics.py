@@ -16,7 +16,7 @@ can be accumulated batch by batch (``OpenLoopAccumulator``):
   the ego or beside the rig's field of view cannot be asked of a camera-only model; the whole-grid figures count
   it); depth cells, which a camera sees by definition, by their true depth.
 
-The open-loop benchmark (``python -m rl_veteranad.eval.evaluate --mode open-loop``, the navtest analogue) lives here too:
+The open-loop benchmark (``veteranad evaluate --mode open-loop``, the navtest analogue) lives here too:
 ``open_loop_test_set`` makes (once) and reopens the stored expert drives of the test seeds, a
 ``rl_veteranad.data`` dataset like the demonstrations; ``frame_plans`` turns a policy into one plan per stored
 frame; ``open_loop_benchmark`` scores them with ``envs.open_loop.score_dataset``.
@@ -277,7 +277,7 @@ def open_loop_test_set(data_dir: str | Path, env_overrides: dict, scenarios: Seq
         collect(data_dir, overrides, scenarios, episodes, split, workers, shard_size=1, expert=TEST_SET_EXPERT,
                 progress=progress, worker_timeout_s=worker_timeout_s)
     except DatasetError as error:
-        raise DatasetError(f"the stored open-loop set does not fit this run: {error}. For rl_veteranad.eval.evaluate that "
+        raise DatasetError(f"the stored open-loop set does not fit this run: {error}. For veteranad evaluate that "
                            f"means: pass --open-loop-data NEW_DIR, or the env overrides and --scenarios it was "
                            f"made with, or delete {data_dir} to make it again") from error
     dataset = load_dataset(data_dir, split, scenarios)

@@ -107,14 +107,14 @@ def write_plots(summary: dict, run_dir: Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m rl_veteranad.eval.plots",
-                                     description="Redraw the --plots charts of a finished rl_veteranad.eval.evaluate run.")
+                                     description="Redraw the --plots charts of a finished veteranad evaluate run.")
     parser.add_argument("metrics", type=Path, help="the run's metrics.json")
     parser.add_argument("--out", type=Path, help="directory that gets plots/ (default: the run directory)")
     args = parser.parse_args(argv)
     try:
         summary = json.loads(args.metrics.read_text())["aggregates"]
     except (OSError, ValueError, KeyError, TypeError) as error:
-        parser.error(f"{args.metrics} is not the metrics.json of an rl_veteranad.eval.evaluate run ({type(error).__name__}: "
+        parser.error(f"{args.metrics} is not the metrics.json of a veteranad evaluate run ({type(error).__name__}: "
                      f"{error})")
     if not isinstance(summary, dict) or not summary:
         parser.error(f"{args.metrics} has no aggregates to plot; it is not a finished rl_veteranad.eval.evaluate run")

@@ -1,4 +1,5 @@
-"""python -m rl_veteranad.eval.sensors_preview: the camera rig rendered on a scenario state, with its BEV label, as one PNG.
+"""python -m rl_veteranad.eval.sensors_preview: the camera rig rendered on a scenario state, with its BEV label, as
+one PNG.
 
     python -m rl_veteranad.eval.sensors_preview --scenario highway --seed 0 --rig paper --out X.png
 

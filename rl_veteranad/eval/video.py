@@ -1,4 +1,4 @@
-"""Episode videos for ``python -m rl_veteranad.eval.evaluate --video N``: GIFs of the first N seeds per policy and scenario.
+"""Episode videos for ``veteranad evaluate --video N``: GIFs of the first N seeds per policy and scenario.
 
 Each frame is one state the policy planned from: a top view in the ego frame (forward up, left to the left,
 the region of the BEV label) with the road sampled from the env's ``RoadMap`` rasters, the other vehicles as

@@ -1,4 +1,4 @@
-"""python -m rl_veteranad.train.ppo: PPO fine-tuning of the pretrained VeteranAD planner in closed loop (docs/design.md 7).
+"""veteranad ppo: PPO fine-tuning of the pretrained VeteranAD planner in closed loop (docs/design.md 7).
 
     python -m rl_veteranad.train.ppo --init runs/pretrain/best.pt                 # configs/ppo.yaml, writes runs/ppo/
     python -m rl_veteranad.train.ppo --init runs/pretrain/best.pt iterations=3 collector.frames_per_batch=256

@@ -89,7 +89,7 @@ def reference_state(init: str, model: nn.Module, actor, critic) -> dict:
 
 def ppo_checkpoint(cfg: PPOConfig, model, actor, critic, optimizer, scheduler, reference: dict, iteration: int,
                    frames: int, best: dict | None, val: dict | None = None) -> dict:
-    """Everything ``--resume`` needs, and the policy for ``rl_veteranad.eval.evaluate --checkpoint``; ``actor``: the trained
+    """Everything ``--resume`` needs, and the policy for ``veteranad evaluate --checkpoint``; ``actor``: the trained
     actor; ``best``: what best.pt holds of its val (``ppo_val.best_scores``; None before the first val)."""
     return {"kind": "ppo", "planner": model.planner, "model_config": model.config,
             "model_state": {k: v.cpu() for k, v in model.state_dict().items()},
