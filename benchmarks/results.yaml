@@ -60,3 +60,7 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_ppo250k/heads_s0/best.pt
+      - name: imitation + PPO, optim.train=heads, reward.form=progress, 245 iterations (250,880 env steps), seed 0 (best.pt, iteration 245)
+        closed_seeds:
+          - [results/issue31_progress_reward/test50, results/issue31_progress_reward/heads_s0/best.pt]
+        improvement_over: VeteranAD imitation
