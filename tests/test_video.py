@@ -288,7 +288,7 @@ def test_plots_cli_redraws_a_run_and_refuses_a_foreign_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         plots_main([str(tmp_path / "other.json")])
     assert exit_info.value.code == 2
-    assert "is not the metrics.json of an rl_veteranad.eval.evaluate run" in capsys.readouterr().err
+    assert "is not the metrics.json of a veteranad evaluate run" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------- CLI
