@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import json
 import signal
 import tomllib
 from pathlib import Path
@@ -14,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from rl_veteranad import commands
-from rl_veteranad.common.cli import StopRequest, exits_on_failed_write, parse_arguments, parse_config, split_overrides
+from rl_veteranad.common.cli import (RunDirectory, StopRequest, exits_on_failed_write, parse_arguments, parse_config,
+                                     split_overrides)
 from rl_veteranad.common.config import load_config, load_yaml
 from rl_veteranad.common.files import WRITE_FAILED, WriteError
 from rl_veteranad.eval.config import EvalConfig
@@ -167,3 +169,30 @@ def test_ppo_applies_overrides_around_its_flags_and_refuses_a_stray_word(capsys)
     with pytest.raises(SystemExit) as exit_:
         parse_config(build_parser(), ["--init", "a.pt", "iterations"], PPOConfig)
     assert exit_.value.code == 2 and "override 'iterations' must look like key.sub=value" in capsys.readouterr().err
+
+
+def test_a_resume_goes_on_with_the_config_its_run_started_with(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="veteranad ppo")
+    config = {"iterations": 4, "optim": {"lr": 1e-4, "epochs": 2}, "threads": 2, "run_dir": str(tmp_path)}
+    first = RunDirectory(tmp_path, False, parser, config)
+    first.start(config, "rl_veteranad.train.ppo", ["iterations=4"], init="a.pt")
+    (tmp_path / "last.pt").write_bytes(b"a run")
+    saved = (tmp_path / "config.yaml").read_text()
+
+    with pytest.raises(SystemExit) as exit_:  # another recipe: refused, the run directory untouched
+        RunDirectory(tmp_path, True, parser, {**config, "optim": {"lr": 3e-4, "epochs": 2}}, ("iterations",))
+    assert exit_.value.code == 2
+    assert (f"--resume with another config than the run in {tmp_path} started with (optim.lr: 0.0001 -> 0.0003): "
+            f"pass the overrides of its command (run.json), or --config {tmp_path / 'config.yaml'}"
+            ) in capsys.readouterr().err
+    assert (tmp_path / "config.yaml").read_text() == saved
+
+    # the length of the run and the machine may change, and where the run directory now is
+    longer = {**config, "iterations": 8, "threads": 1, "run_dir": str(tmp_path / "moved")}
+    resumed = RunDirectory(tmp_path, True, parser, longer, ("iterations", "threads"))
+    resumed.start(longer, "rl_veteranad.train.ppo", ["--resume", "iterations=8"], init="ignored.pt")
+    info = json.loads((tmp_path / "run.json").read_text())
+    assert info["command"] == ["python", "-m", "rl_veteranad.train.ppo", "iterations=4"] and info["init"] == "a.pt"
+    assert [r["command"][3:] for r in info["resumed"]] == [["--resume", "iterations=8"]]
+    assert (tmp_path / "config.yaml").read_text() == saved
+

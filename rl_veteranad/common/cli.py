@@ -22,7 +22,7 @@ import yaml
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from rl_veteranad.common.config import ConfigError, as_plain_data, load_config
+from rl_veteranad.common.config import ConfigError, as_plain_data, differences, load_config
 from rl_veteranad.common.files import (
     WRITE_FAILED,
     WriteError,
@@ -151,22 +151,43 @@ def resolve_device(name: str, key: str, parser: argparse.ArgumentParser) -> torc
 
 class RunDirectory:
     """A training run's directory: ``last.pt`` / ``best.pt``, ``config.yaml``, ``run.json`` (command, git revision,
-    provenance), CSV and TensorBoard logs.  A directory that holds a run is refused unless resuming."""
+    provenance), CSV and TensorBoard logs.  A directory that holds a run is refused unless resuming, and a resume
+    whose config differs from the run's ``config.yaml`` outside ``may_change`` (keys, or key prefixes, that do not
+    change the recipe: threads, timeouts, the length of the run; and ``run_dir``, for a moved run) is refused before
+    anything is written: a run goes on with the config it started with."""
 
-    def __init__(self, path: str | Path, resume: bool, parser: argparse.ArgumentParser):
+    def __init__(self, path: str | Path, resume: bool, parser: argparse.ArgumentParser, config: Any,
+                 may_change: tuple[str, ...] = ()):
         self.path = Path(path)
         self.last, self.best = self.path / "last.pt", self.path / "best.pt"
+        self.resume = resume
         if not resume and self.last.exists():
             parser.error(f"{self.path} already holds a run (last.pt); pass --resume to continue it, or run_dir=... "
                          "for a new one")
+        saved = self.path / "config.yaml"
+        if resume and saved.exists():
+            changed = [f"{key}: {old!r} -> {new!r}"
+                       for key, old, new in differences(yaml.safe_load(saved.read_text()), as_plain_data(config))
+                       if not any(key == k or key.startswith(k + ".") for k in ("run_dir", *may_change))]
+            if changed:
+                parser.error(f"--resume with another config than the run in {self.path} started with "
+                             f"({'; '.join(changed[:6])}{'; ...' if len(changed) > 6 else ''}): pass the overrides "
+                             f"of its command (run.json), or --config {saved}")
         self.loggers: list = []
 
     def start(self, config, module: str, argv: list[str] | None, **provenance) -> None:
-        """Write the resolved config and the provenance, open the loggers."""
-        write_atomic(self.path / "config.yaml", yaml.safe_dump(as_plain_data(config), sort_keys=False))
-        write_atomic(self.path / "run.json", json.dumps(
-            {"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
-             "git_revision": git_revision(), "machine": machine_description(), **provenance}, indent=2, default=str))
+        """Write the resolved config and the provenance, open the loggers.  A resumed run keeps the config and the
+        provenance it started with; its command joins ``resumed`` in run.json."""
+        command = {"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
+                   "git_revision": git_revision(), "machine": machine_description()}
+        record = self.path / "run.json"
+        if self.resume and record.exists():
+            info = json.loads(record.read_text())
+            info["resumed"] = [*info.get("resumed", []), command]
+        else:
+            write_atomic(self.path / "config.yaml", yaml.safe_dump(as_plain_data(config), sort_keys=False))
+            info = {**command, **provenance}
+        write_atomic(record, json.dumps(info, indent=2, default=str))
         self.loggers = [CSVLogger("logs", log_dir=str(self.path)), TensorboardLogger("tensorboard",
                                                                                       log_dir=str(self.path))]
 

@@ -113,6 +113,10 @@ WORKER_LOST = 75  # EX_TEMPFAIL: workers died or hung more often than collector.
 #                   finished iteration
 EVAL_KEYS = ("pdms", "at_fault_collision_rate", "ds", "rc", "nc", "dac", "ep", "ttc", "comfort")
 UPDATE_KEYS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
+# what a --resume may set otherwise than the run started with: how long it runs and how the machine runs it, not the
+# recipe (the rest of the config must equal the run's config.yaml)
+RESUME_MAY_CHANGE = ("iterations", "threads", "device", "collector.timeout_s", "collector.restarts", "collector.ray",
+                     "eval.workers")
 HISTORY = "history.json"  # beside last.pt: every iteration's train statistics and every val
 
 
@@ -197,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, cfg = parse_config(parser, argv, PPOConfig)
     check_arguments(parser, args, cfg)
-    run = RunDirectory(cfg.run_dir, args.resume, parser)
+    run = RunDirectory(cfg.run_dir, args.resume, parser, cfg, RESUME_MAY_CHANGE)
     device = resolve_device(cfg.device, "device", parser)
     torch.set_num_threads(cfg.threads)
     reseed(cfg.seed)

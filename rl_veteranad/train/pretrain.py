@@ -59,6 +59,10 @@ from rl_veteranad.model.losses import veteranad_loss
 from rl_veteranad.model.planners import check_planner_matches
 from rl_veteranad.train.config import IMITATION_TARGETS, PretrainConfig
 
+# what a --resume may set otherwise than the run started with (the rest must equal the run's config.yaml)
+RESUME_MAY_CHANGE = ("training.epochs", "training.threads", "training.device", "training.log_every", "data.workers",
+                     "data.worker_timeout_s")
+
 
 def model_inputs(model: VeteranAD, batch) -> dict[str, torch.Tensor]:
     return {k: batch[k] for k in model.observation_shapes}
@@ -128,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                            "training.epochs=2 data.train_seeds=8 model=paper")
     args, cfg = parse_config(parser, argv, PretrainConfig)
     train_cfg = cfg.training
-    run = RunDirectory(cfg.run_dir, args.resume, parser)
+    run = RunDirectory(cfg.run_dir, args.resume, parser, cfg, RESUME_MAY_CHANGE)
     device = resolve_device(train_cfg.device, "training.device", parser)
     torch.manual_seed(train_cfg.seed)
     torch.set_num_threads(train_cfg.threads)
