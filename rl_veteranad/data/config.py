@@ -4,7 +4,6 @@ rl_veteranad.data`` and ``veteranad pretrain``).  Loaded by ``rl_veteranad.commo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 from envs.scenarios import Scenario, check_scenarios
 from rl_veteranad.common.config import ConfigError, at_least

@@ -3,15 +3,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 from envs.scenarios import Scenario, check_scenarios
-from rl_veteranad.common.config import ConfigError, at_least
 from rl_veteranad.common.pools import TIMEOUT_S
 
 
-# ------------------------------------------------------------------ configs/eval.yaml
 @dataclass
 class OpenLoopSetConfig:
     data: str                      # where the stored frames are
