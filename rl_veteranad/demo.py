@@ -14,7 +14,8 @@ The demo (runs/demo/report.md) starts from what the repository ships (README "Sh
    and every 4 iterations;
 3. ``veteranad evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
 
-The report's first line says whether the demo's own PPO beat the imitation model on val; then the test table,
+The report's first line says whether the demo's own PPO beat the imitation model on the test seeds, with 95 %
+intervals; its second, on val; then the test table,
 the same seed driven by imitation and by imitation + PPO side by side (GIFs), the plots and each stage's wall time.
 --reproduce and --quick chain ``veteranad pretrain`` -> ``ppo`` -> ``evaluate`` from nothing.
 A stage whose outputs exist is reused: a finished run (its ``metrics.json``) is skipped, an interrupted one
@@ -34,6 +35,8 @@ from pathlib import Path
 
 import yaml
 
+from envs.intervals import OVERALL, Estimate, interval_estimates, probability_of_improvement, records_from_json
+from envs.metrics import EpisodeRecord
 from rl_veteranad.common.cli import StopRequest, exits_on_failed_write
 from rl_veteranad.common.files import run_name, write_atomic
 from rl_veteranad.common.tables import pipe_table
@@ -147,8 +150,35 @@ def aggregates_of(metrics_dir: Path) -> dict[str, dict]:
     return json.loads((metrics_dir / "metrics.json").read_text())["aggregates"]
 
 
+def episodes_of(metrics_dir: Path, policy: str | None = None) -> list[EpisodeRecord]:
+    """An evaluate run's episodes of ``policy`` (None: its only policy)."""
+    episodes = json.loads((metrics_dir / "metrics.json").read_text())["episodes"]
+    policy = policy or episodes[0]["policy"]
+    return records_from_json([episode for episode in episodes if episode["policy"] == policy])
+
+
+def interval(estimate: Estimate, digits: int) -> str:
+    return f"{estimate.point:.{digits}f} [{estimate.low:.{digits}f}, {estimate.high:.{digits}f}]"
+
+
+def verdict_on_test_seeds(imitation: list[EpisodeRecord], fine_tuned: list[EpisodeRecord], steps: int) -> str:
+    """The report's first line: the demo's PPO against imitation on the same test episodes, SR and DS with their
+    95 % intervals over those episodes (one training seed each: envs.intervals) and P(SR improvement).  It says
+    "beat" only where both of its intervals lie above imitation's, "worse" only where both lie below."""
+    own, base = (interval_estimates([records])[OVERALL] for records in (fine_tuned, imitation))
+    improvement = probability_of_improvement([fine_tuned], [imitation], "sr")
+    above = all(own[key].mean.low > base[key].mean.high for key in ("sr", "ds"))
+    below = all(own[key].mean.high < base[key].mean.low for key in ("sr", "ds"))
+    verdict = ("beat the imitation model" if above else "did worse than the imitation model" if below else
+               "is within the spread of the imitation model")
+    return (f"On {len(fine_tuned)} test episodes, PPO at the demo's budget ({steps:,} env steps) {verdict}: SR "
+            f"{interval(own['sr'].mean, 2)} against {interval(base['sr'].mean, 2)}, DS {interval(own['ds'].mean, 3)} "
+            f"against {interval(base['ds'].mean, 3)} (95 % intervals over the test episodes), P(SR improvement) "
+            f"{interval(improvement, 2)}.")
+
+
 def val_verdict(history: dict, steps: int, best_by: str) -> str:
-    """The report's first line: did the run's PPO beat its initial (imitation) policy on val closed-loop PDMS
+    """The report's second line: did the run's PPO beat its initial (imitation) policy on val closed-loop PDMS
     and at-fault collisions?  Its fine-tuned candidate is the later val ranked first in the run's
     ``eval.best_by`` order, the one its best.pt holds unless the initial policy ranks above it."""
     initial, *later = history["val"]
@@ -197,7 +227,9 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
         if imitation and fine_tuned:
             gif_rows.append([scenario, f"![]({imitation[0].relative_to(root)})",
                              f"![]({fine_tuned[0].relative_to(root)})"])
-    lines = [val_verdict(history, steps, best_by), "", "# rl-veteranad demo", "",
+    test = verdict_on_test_seeds(episodes_of(root / "shipped", str(IMITATION)), episodes_of(root / "fine_tuned"), steps)
+    lines = [test,
+             val_verdict(history, steps, best_by), "", "# rl-veteranad demo", "",
              f"## Test seeds ({episodes // len(scenarios)} per scenario, the same for every policy)", "",
              *score_table(rows, scenarios), "",
              "## The same seed, imitation (left) and imitation + PPO (right)", "",

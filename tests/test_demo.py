@@ -27,6 +27,15 @@ def aggregates(pdms: float, at_fault: float) -> dict:
     return {"overall": scores, **{s: {**scores, "episodes": 5} for s in SCENES}}
 
 
+def episode(policy: str, scene: str, seed: int, completed: bool) -> dict:
+    """A metrics.json episode that succeeded (route completed, no infraction) or stopped at a third of its route."""
+    return {"policy": policy, "scenario": scene, "seed": seed, "steps": 40, "duration": 20.0,
+            "route_completion": 1.0 if completed else 1 / 3, "completed": completed, "distance": 300.0,
+            "at_fault_vehicle_collisions": 0, "static_collisions": 0, "collisions_not_at_fault": 0, "off_road": False,
+            "timed_out": not completed, "mean_speed": 15.0, "comfort_violations": 0, "pdms": 0.7, "nc": 1.0,
+            "dac": 1.0, "ep": 0.5, "ttc": 1.0, "comfort": 1.0, "planning_latency_ms": 10.0}
+
+
 def val_entry(iteration: int, pdms: float, at_fault: float) -> dict:
     return {"iteration": iteration, "frames": 1024 * iteration, "pdms": pdms, "at_fault_collision_rate": at_fault}
 
@@ -37,6 +46,9 @@ def recorded(tmp_path, monkeypatch):
     monkeypatch.setattr(demo, "DEMO", dataclasses.replace(demo.DEMO, root=str(root)))
     calls = []
     val = [val_entry(0, 0.70, 0.05), val_entry(4, 0.72, 0.05), val_entry(8, 0.71, 0.0)]
+    # the test seeds each checkpoint completes (5 per scenario), by its policy label's end: the demo's PPO completes
+    # every episode, imitation and the shipped PPO the first of each scenario only
+    completes = {"best.pt": range(5), "imitation.pt": range(1)}
 
     def fake_run(stage, command):
         calls.append((stage, command))
@@ -44,13 +56,17 @@ def recorded(tmp_path, monkeypatch):
             out = root / command[command.index("--name") + 1]
             (out / "videos").mkdir(parents=True)
             policies = {"pdm-closed": aggregates(0.82, 0.0)} if "--policy" in command else {}
+            episodes = []
             for i, arg in enumerate(command):
                 if arg == "--checkpoint":
                     policies[command[i + 1]] = aggregates(0.69 + 0.01 * len(policies), 0.05)
+                    done = next((seeds for end, seeds in completes.items() if command[i + 1].endswith(end)), range(1))
+                    episodes += [episode(command[i + 1], scene, 2000000 + k, k in done) for scene in SCENES
+                                 for k in range(5)]
                     for scene in SCENES:  # rl_veteranad.eval.video's names: the policy label, the scenario, the seed
                         label = command[i + 1].replace("/", "_")
                         (out / "videos" / f"{label}_{scene}_2000000.gif").write_bytes(b"GIF89a")
-            (out / "metrics.json").write_text(json.dumps({"aggregates": policies}))
+            (out / "metrics.json").write_text(json.dumps({"aggregates": policies, "episodes": episodes}))
         else:
             run_dir = root / "ppo"
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -61,11 +77,11 @@ def recorded(tmp_path, monkeypatch):
         return 1.0
 
     monkeypatch.setattr(demo, "run", fake_run)
-    return root, calls, val
+    return root, calls, val, completes
 
 
 def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recorded, capsys):
-    root, calls, _ = recorded
+    root, calls, *_ = recorded
     assert demo.main([]) == 0
     assert [stage for stage, _ in calls] == ["evaluate the shipped checkpoints", "fine-tune the imitation model",
                                              "evaluate the demo's PPO"]
@@ -78,9 +94,15 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     assert ppo[-1] == f"run_dir={root / 'ppo'}"
     assert own[own.index("--checkpoint") + 1] == str(root / "ppo" / "best.pt")
     report = (root / "report.md").read_text().splitlines()
-    # iteration 8 ranks first (fewest at-fault collisions, then PDMS) and beats the initial policy on both: a win,
-    # said first; iteration 4's higher PDMS came with the initial policy's collisions
-    assert report[0] == ("PPO at the demo's budget (12,288 env steps) beat the imitation model on val: val "
+    # every test episode a success against one in five: both intervals lie above imitation's, and every episode
+    # of the demo's PPO does at least as well (P = 1 - 0.5 x the 4 of 20 tied)
+    assert report[0] == ("On 20 test episodes, PPO at the demo's budget (12,288 env steps) beat the imitation model: "
+                         "SR 1.00 [1.00, 1.00] against 0.20 [0.05, 0.40], DS 1.000 [1.000, 1.000] against 0.467 "
+                         "[0.367, 0.600] (95 % intervals over the test episodes), P(SR improvement) 0.90 [0.80, "
+                         "0.97].")
+    # then val: iteration 8 ranks first (fewest at-fault collisions, then PDMS) and beats the initial policy on
+    # both; iteration 4's higher PDMS came with the initial policy's collisions
+    assert report[1] == ("PPO at the demo's budget (12,288 env steps) beat the imitation model on val: val "
                          "closed-loop PDMS 0.700 -> 0.710 (iteration 8), at-fault 5% -> 0%.")
     assert any(line.startswith("| PDM-Closed-style expert (privileged) | 0.820 |") for line in report)
     assert any(line.startswith("| imitation + PPO, this demo (12,288 steps") for line in report)
@@ -91,23 +113,28 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
 
 
 def test_a_demo_whose_ppo_did_not_beat_imitation_says_so_first(recorded):
-    root, calls, val = recorded
+    root, calls, val, completes = recorded
+    completes["best.pt"] = range(1)  # the demo's PPO completes the same test episodes as imitation
     val[1:] = [val_entry(4, 0.69, 0.0), val_entry(8, 0.72, 0.10)]  # fewer collisions at a lower PDMS, and the reverse
     demo.main([])
-    first = (root / "report.md").read_text().splitlines()[0]
+    test, first = (root / "report.md").read_text().splitlines()[:2]
+    assert test == ("On 20 test episodes, PPO at the demo's budget (12,288 env steps) is within the spread of the "
+                    "imitation model: SR 0.20 [0.05, 0.40] against 0.20 [0.05, 0.40], DS 0.467 [0.367, 0.600] against "
+                    "0.467 [0.367, 0.600] (95 % intervals over the test episodes), P(SR improvement) 0.50 [0.50, "
+                    "0.50].")
     assert first == ("PPO at the demo's budget (12,288 env steps) did NOT beat the imitation model on val (val "
                      "closed-loop PDMS 0.700 -> 0.690 (iteration 4), at-fault 5% -> 0%), so its best.pt is a "
                      "fine-tuned policy.")
     val[1:] = [val_entry(4, 0.69, 0.10), val_entry(8, 0.72, 0.10)]  # every later val collided more
     (root / "ppo" / "history.json").write_text(json.dumps({"train": [{"frames": 12288}], "val": val}))
     demo.main([])  # the stages reused, the report written again
-    first = (root / "report.md").read_text().splitlines()[0]
+    first = (root / "report.md").read_text().splitlines()[1]
     assert first.endswith("(val closed-loop PDMS 0.700 -> 0.720 (iteration 8), at-fault 5% -> 10%), so its best.pt "
                           "is the imitation policy.")
 
 
 def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):
-    root, calls, _ = recorded
+    root, calls, *_ = recorded
     demo.main([])
     calls.clear()
     demo.main([])  # everything exists
