@@ -113,6 +113,14 @@ guidance:                     # on-policy expert guidance (DAgger's idea in the 
   plan_weight: 1.0            # L1 [m, m, rad] of that mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it
   ppo: true                   # false: no clipped surrogate and no entropy bonus (the critic still learns): DAgger on
                               # the policy's own states, the baseline that says what the reward adds to the expert
+  aggregate_frames: 0         # 0: the imitation loss joins each PPO minibatch, on that batch's states only.  > 0:
+                              # DAgger's aggregate (rl_veteranad/train/ppo_dagger.py): every iteration's labelled
+                              # frames are kept (<run_dir>/dagger/, the newest this many), and after each PPO update
+                              # the heads are fitted toward the expert on all of them (optim.train=heads only)
+  fit_steps: 64               # Adam steps on the aggregate after each update (a fresh Adam every iteration)
+  fit_minibatch_size: 256     # frames drawn from the aggregate per step
+  fit_lr: 1.0e-3              # the fit's step size, times the guidance weight (coef, decaying to final_fraction)
+  fit_max_grad_norm: 1.0      # clips the fit's gradient (the PPO update's max_grad_norm is its own)
 
 eval:
   every: 8                    # iterations between closed-loop evaluations (and at the last iteration)

@@ -1,20 +1,26 @@
 """On-policy expert guidance in the PPO update (guidance.*): the loss toward the expert plans of the batch's own
-states, its schedule and config checks, and a heads-only run that carries the labels and learns from them."""
+states, its schedule and config checks, a heads-only run that carries the labels and learns from them, and
+DAgger's aggregate of labelled states (guidance.aggregate_frames: ppo_dagger) that the heads are fitted on."""
 
 from __future__ import annotations
 
 import json
 import re
+import signal
 
 import pytest
 import torch
 from helpers import plausible_anchors
-from test_ppo import TINY
+from tensordict import TensorDict
+from test_ppo import TINY, assert_same_policy
 
 from policies.veteranad_actor.distribution import AnchoredModeRefinement, nearest_modes
+from policies.veteranad_actor.keys import PLAN_KEY, PLAN_STORED
+from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.train import ppo
 from rl_veteranad.train.config import GuidanceConfig, PPOConfig
+from rl_veteranad.train.ppo_dagger import LabelledStates
 from rl_veteranad.train.ppo_objective import expert_guidance, guidance_weight
 
 DELTA_MAX = torch.tensor([1.0, 0.5, 0.05])
@@ -22,7 +28,8 @@ DELTA_MAX = torch.tensor([1.0, 0.5, 0.05])
 
 def guidance_config(**fields) -> GuidanceConfig:
     return GuidanceConfig(**({"coef": 1.0, "final_fraction": 1.0, "mode_weight": 1.0, "plan_weight": 1.0,
-                              "ppo": True} | fields))
+                              "ppo": True, "aggregate_frames": 0, "fit_steps": 1, "fit_minibatch_size": 1,
+                              "fit_lr": 1e-3, "fit_max_grad_norm": 1.0} | fields))
 
 
 def distribution(mode_logits, delta_loc, mode_plans) -> AnchoredModeRefinement:
@@ -91,6 +98,12 @@ def test_the_guidance_weight_decays_linearly_to_its_final_fraction():
                              "nothing would train the actor; set guidance.coef > 0 (DAgger), or guidance.ppo=true"),
     (["guidance.coef=1", "guidance.final_fraction=1.5"], "guidance.final_fraction=1.5 must lie in [0, 1]"),
     (["guidance.coef=-1"], "guidance.coef must be at least 0, got -1"),
+    (["guidance.aggregate_frames=1000", "optim.train=heads"], "guidance.aggregate_frames=1000 keeps the "
+     "expert-labelled states, but guidance.coef=0 computes no labels: set guidance.coef > 0"),
+    (["guidance.aggregate_frames=1000", "guidance.coef=1"], "guidance.aggregate_frames=1000 keeps each labelled "
+     "frame's stored planner outputs (7 KB of the tiny model's), which only optim.train=heads stores"),
+    (["guidance.fit_lr=0"], "guidance.fit_lr must be > 0, got 0"),
+    (["guidance.fit_steps=0"], "guidance.fit_steps must be at least 1, got 0"),
 ])
 def test_a_guidance_config_that_cannot_train_is_refused(overrides, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
@@ -118,3 +131,75 @@ def test_dagger_on_the_heads_reads_the_expert_plans_the_rollouts_carry(tiny_chec
     assert "guidance_plan_l1" not in history[0]  # the critic warm-up runs no actor
     assert history[1]["guidance_plan_l1"] > 0 and history[1]["guidance_mode_ce"] > 0
     assert "loss_objective" in history[1]  # computed for the log, left out of the update (guidance.ppo=false)
+
+
+def labelled_frames(first: float, frames: int = 4) -> TensorDict:
+    """A batch of (2 envs, frames / 2 steps) whose every tensor holds its frame's number, from ``first`` on."""
+    number = first + torch.arange(frames, dtype=torch.float32).reshape(2, frames // 2)
+    shapes = {"trajectories": (20, 8, 3), "scores": (20,), "features": (20, 16), "scene_feature": (16,)}
+    stored = {name: number[..., *(None,) * len(shapes[name])].expand(2, frames // 2, *shapes[name]).clone()
+              for name in PLAN_STORED}
+    return TensorDict({PLAN_KEY: stored, "expert_plan": number[..., None, None].expand(2, frames // 2, 8, 3).clone(),
+                       "other": torch.zeros(2, frames // 2)}, batch_size=[2, frames // 2])
+
+
+def test_the_aggregate_keeps_the_newest_iterations_on_disk_and_reopens_as_the_run_left_it(tmp_path):
+    states = LabelledStates(tmp_path, capacity=8)
+    for iteration in range(3):
+        states.add(iteration, labelled_frames(first=10 * iteration))
+    # 12 frames in three iterations of 4: the oldest iteration is dropped, from memory and from disk
+    assert len(states) == 8 and sorted(states.parts) == [1, 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["iteration_00001.pt", "iteration_00002.pt"]
+    assert "other" not in states.parts[1].keys()  # only what the heads read, and the label
+    drawn = states.sample(64, torch.Generator().manual_seed(0))
+    numbers = drawn["expert_plan"][:, 0, 0]
+    assert set(numbers.tolist()) == {10.0, 11.0, 12.0, 13.0, 20.0, 21.0, 22.0, 23.0}  # every frame, none of the first
+    for name in PLAN_STORED:  # each drawn frame's stored outputs stay with its own label
+        assert torch.equal(drawn[PLAN_KEY, name].flatten(1).amin(1), numbers)
+    assert torch.equal(states.sample(64, torch.Generator().manual_seed(0))["expert_plan"], drawn["expert_plan"])
+
+    # a run that finished 2 iterations: iteration 2's file is of an unfinished one, to be collected again
+    reopened = LabelledStates.open(tmp_path, capacity=8, start_iteration=2)
+    assert sorted(reopened.parts) == [1] and torch.equal(reopened.parts[1]["expert_plan"],
+                                                          states.parts[1]["expert_plan"])
+    assert len(LabelledStates.open(tmp_path, capacity=8, start_iteration=3)) == 8
+    one = LabelledStates.open(tmp_path, capacity=2, start_iteration=3)  # a smaller aggregate keeps the newest whole
+    assert sorted(one.parts) == [2] and not (tmp_path / "iteration_00001.pt").exists()
+
+
+DAGGER = [*TINY, "iterations=3", "eval.perception_episodes=0", "optim.train=heads", "guidance.coef=1",
+          "guidance.ppo=false", "guidance.aggregate_frames=40", "guidance.fit_steps=10", "guidance.fit_minibatch_size=8",
+          "guidance.fit_lr=1e-2"]
+
+
+@pytest.mark.slow
+def test_dagger_fits_the_heads_on_every_labelled_state_so_far_and_resumes_as_the_uninterrupted_run(
+        tiny_checkpoint, tmp_path, monkeypatch):
+    straight = tmp_path / "straight"
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={straight}", *DAGGER]) == 0
+    history = json.loads((straight / "history.json").read_text())["train"]
+    # 16 frames an iteration, at most 40 kept: the third iteration's batch drops the first's
+    assert [h["dagger_frames"] for h in history] == [16, 32, 32]
+    assert sorted(p.name for p in (straight / "dagger").iterdir()) == ["iteration_00001.pt", "iteration_00002.pt"]
+    assert all(h["dagger_skipped_steps"] == 0 and h["dagger_lr"] == pytest.approx(1e-2) for h in history)
+    assert history[2]["dagger_plan_l1"] < history[0]["dagger_plan_l1"]  # the heads learn the expert's correction
+    assert all("guidance_plan_l1" not in h for h in history)  # the guidance is the fit's, not the minibatches'
+    start, end = load_checkpoint(tiny_checkpoint), load_checkpoint(straight / "last.pt")
+    assert all(torch.equal(end["model_state"][name], value) for name, value in start["model_state"].items())
+    moved = [name for name, value in end["actor_state"].items() if not torch.equal(value, end["reference"][
+        "actor_state"][name])]
+    # the planner frozen; the fit moves both heads (log_std: the KL regularization's, which the fit leaves alone)
+    assert {name.split(".")[0] for name in moved} == {"refinement", "mode_residual", "log_std"}, moved
+
+    statistics = ppo.batch_statistics
+
+    def interrupting_statistics(*args, **kwargs):
+        signal.raise_signal(signal.SIGTERM)  # stops the run once its first iteration is done
+        return statistics(*args, **kwargs)
+
+    cut = tmp_path / "cut"
+    monkeypatch.setattr(ppo, "batch_statistics", interrupting_statistics)
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={cut}", *DAGGER]) == 143
+    monkeypatch.setattr(ppo, "batch_statistics", statistics)
+    assert ppo.main(["--resume", f"run_dir={cut}", *DAGGER]) == 0
+    assert_same_policy(load_checkpoint(cut / "last.pt"), end)

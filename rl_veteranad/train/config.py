@@ -172,10 +172,24 @@ class GuidanceConfig:
     mode_weight: float             # cross-entropy of the mode logits toward the mode nearest the expert plan
     plan_weight: float             # L1 [m, m, rad] of that mode's mean refined plan to the expert plan
     ppo: bool                      # false: no clipped surrogate and no entropy bonus: the loop is DAgger
+    aggregate_frames: int          # 0: the loss joins each PPO minibatch; > 0: DAgger's aggregate of this many
+                                   # newest labelled frames, fitted after each update (ppo_dagger)
+    fit_steps: int                 # Adam steps on the aggregate after each update
+    fit_minibatch_size: int        # frames drawn from the aggregate per step
+    fit_lr: float                  # the fit's Adam step size, times the guidance weight (coef, decaying)
+    fit_max_grad_norm: float       # clips the fit's gradient
 
     def __post_init__(self):
         at_least(0, **{"guidance.coef": self.coef, "guidance.mode_weight": self.mode_weight,
-                        "guidance.plan_weight": self.plan_weight})
+                        "guidance.plan_weight": self.plan_weight, "guidance.aggregate_frames": self.aggregate_frames})
+        at_least(1, **{"guidance.fit_steps": self.fit_steps, "guidance.fit_minibatch_size": self.fit_minibatch_size})
+        for name, value in {"guidance.fit_lr": self.fit_lr, "guidance.fit_max_grad_norm": self.fit_max_grad_norm}.items():
+            if value <= 0:
+                raise ConfigError(f"{name} must be > 0, got {value}")
+        if self.aggregate_frames > 0 and self.coef == 0:
+            raise ConfigError(f"guidance.aggregate_frames={self.aggregate_frames} keeps the expert-labelled states, "
+                              "but guidance.coef=0 computes no labels: set guidance.coef > 0 (1: the fit at "
+                              "guidance.fit_lr), or guidance.aggregate_frames=0")
         if not 0.0 <= self.final_fraction <= 1.0:
             raise ConfigError(f"guidance.final_fraction={self.final_fraction} must lie in [0, 1]")
         if not self.ppo and self.coef == 0:
@@ -230,6 +244,11 @@ class PPOConfig:
             raise ConfigError("aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes "
                               "all of it: take parts out of optim.frozen (e.g. optim.frozen=[image_encoder]), or "
                               "set aux.coef=0")
+        if self.guidance.aggregate_frames > 0 and self.optim.train != "heads":
+            raise ConfigError(f"guidance.aggregate_frames={self.guidance.aggregate_frames} keeps each labelled "
+                              "frame's stored planner outputs (7 KB of the tiny model's), which only "
+                              "optim.train=heads stores; a frame's scene is 640 KB: set optim.train=heads, or "
+                              "guidance.aggregate_frames=0 (the guidance in the PPO minibatches)")
         untrained = [part for part in learning if part in PERCEPTION_PARTS]
         if self.optim.train == "planning" and self.optim.cache_perception and untrained and self.aux.coef == 0:
             raise ConfigError(f"optim.cache_perception reuses each frame's perception over the update, so the RL "

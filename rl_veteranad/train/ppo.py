@@ -21,7 +21,8 @@ ppo_policy.py (the policy from --init, scratch or last.pt, and its roles: the tr
 on the stored inputs, the frozen reference, the collection actor), ppo_collectors.py (the training envs, the
 collector, the seeding rule), ppo_faults.py (the collection with dead or hung workers handled), ppo_objective.py
 (ClipPPOLoss, GAE, the regularization, the expert guidance, the aux losses), ppo_optimizer.py (the parameter
-groups, Adam and its schedule) and ppo_val.py (the val and its ranking).
+groups, Adam and its schedule), ppo_dagger.py (DAgger's aggregate of labelled states and the fit on it) and
+ppo_val.py (the val and its ranking).
 
 A torchrl collector over the scenario mix samples the packed-action actor; GAE (bootstrapping through
 ("next", "terminated") only, so a truncated episode keeps its V(next)) gives advantages and value targets;
@@ -29,7 +30,8 @@ ClipPPOLoss with normalized advantages runs minibatch epochs with gradient clipp
 learning rate, plus a KL (or BC) term toward a frozen copy of the initial actor, plus (``aux.coef`` > 0) the
 imitation's perception losses on the labels the training envs gave with each frame, plus (``guidance.coef`` > 0,
 decaying) the imitation loss toward PDM-Closed's plan from each visited state (DAgger's labels in the PPO update;
-``guidance.ppo=false`` leaves the clipped surrogate out, which makes the loop DAgger); the first iterations update
+``guidance.ppo=false`` leaves the clipped surrogate out, which makes the loop DAgger; ``guidance.aggregate_frames``
+> 0 fits it after each update on every labelled state so far instead, ppo_dagger.py); the first iterations update
 only the critic.  What the learner runs is ``optim.train``'s: the planning on the scenes the collectors stored
 (``planning``), or the heads alone on the frozen planner's outputs they stored (``heads``: an update of small MLPs,
 ppo_policy.stored_inputs).  Every ``eval.every`` iterations the deterministic actor drives the val seeds of each
@@ -78,6 +80,7 @@ from rl_veteranad.common.config import ConfigError
 from rl_veteranad.common.files import replacing, write_atomic
 from rl_veteranad.train.config import PPOConfig
 from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY, check_env_overrides, check_ray_installed, reseed
+from rl_veteranad.train.ppo_dagger import AGGREGATE_DIR, LabelledStates, fit_heads
 from rl_veteranad.train.ppo_faults import Collection, WorkersLost
 from rl_veteranad.train.ppo_objective import (
     RegularizedClipPPOLoss,
@@ -218,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     collection = Collection(cfg, learner.actors.collector_policy)
     run.start(cfg, "rl_veteranad.train.ppo", argv, init=reference_weights["init"])
     state = loop_state(run, resumed)
+    aggregate = (LabelledStates.open(run.path / AGGREGATE_DIR, cfg.guidance.aggregate_frames, state.iteration)
+                 if cfg.guidance.aggregate_frames > 0 else None)
     try:
         perception_frames = val_perception_frames(cfg, run.path, model)
     except ConfigError as error:
@@ -247,6 +252,10 @@ def main(argv: list[str] | None = None) -> int:
                 stats = batch_statistics(batch)
                 watch.mark("updating")
                 stats |= update(cfg, learner, batch, state.iteration, critic_only)
+                if aggregate is not None:  # DAgger: the heads fitted toward the expert on every state so far
+                    aggregate.add(state.iteration, batch)
+                    stats |= fit_heads(cfg, learner.actors.learner, learner.groups["actor"], aggregate,
+                                       state.iteration, device)
                 publish_weights(learner.actors, collection, state.iteration)
                 log_iteration(cfg, run, state, bar, batch.numel(), stats | {"collector_restarts": collection.restarts},
                               watch)
@@ -414,14 +423,15 @@ def objective(cfg: PPOConfig, learner: Learner, minibatch, guide: float) -> tupl
 
         loss_critic + loss_objective (the clipped surrogate) + loss_entropy     ClipPPOLoss; guidance.ppo=false
                                                                                  keeps the critic's alone
-        + guide x expert guidance                      guidance.coef > 0, decaying (guidance_weight)
+        + guide x expert guidance                      guidance.coef > 0, decaying (guidance_weight), unless
+                                                       DAgger's aggregate fits it apart (ppo_dagger)
         + regularization.coef x regularization         toward the frozen reference: kl or bc
         + aux.coef x perception aux losses             aux.coef > 0, on the first aux.frames of the minibatch
     """
     ppo = learner.loss(minibatch)  # keeps the distribution and log-probs that the terms after it read
     total = ppo["loss_critic"] + (ppo["loss_objective"] + ppo["loss_entropy"] if cfg.guidance.ppo else 0.0)
     guidance, reg, aux = {}, torch.zeros(()), {}
-    if guide > 0:  # toward the expert's plans from the batch's own states
+    if guide > 0 and cfg.guidance.aggregate_frames == 0:  # toward the expert's plans from the batch's own states
         guidance = expert_guidance(learner.loss.last_dist, minibatch[EXPERT_PLAN_KEY], cfg.guidance)
         total = total + guide * guidance["total"]
     if cfg.regularization.kind != "none" and cfg.regularization.coef > 0:
