@@ -38,6 +38,7 @@ class LabelledStates:
     def __init__(self, directory: Path, capacity: int):
         self.directory, self.capacity = Path(directory), capacity
         self.parts: dict[int, TensorDict] = {}
+        self._joined: TensorDict | None = None  # the parts as one, made at the first draw after a change
 
     @classmethod
     def open(cls, directory: Path, capacity: int, start_iteration: int) -> LabelledStates:
@@ -63,6 +64,7 @@ class LabelledStates:
         with replacing(self.directory / f"iteration_{iteration:05d}.pt") as temporary:
             torch.save(part.to_dict(), temporary)
         self.parts[iteration] = part
+        self._joined = None
         self._drop_oldest()
 
     def _drop_oldest(self) -> None:
@@ -72,9 +74,11 @@ class LabelledStates:
             (self.directory / f"iteration_{oldest:05d}.pt").unlink(missing_ok=True)
 
     def sample(self, size: int, generator: torch.Generator) -> TensorDict:
-        """``size`` frames drawn uniformly with replacement from the whole aggregate."""
-        every = torch.cat(list(self.parts.values())) if len(self.parts) > 1 else next(iter(self.parts.values()))
-        return every[torch.randint(len(every), (size,), generator=generator)]
+        """``size`` frames drawn uniformly with replacement from the whole aggregate.  The parts are joined once
+        per change, not per draw: at 100k frames (700 MB) a join per draw would copy more than the fit computes."""
+        if self._joined is None:
+            self._joined = torch.cat([self.parts[iteration] for iteration in sorted(self.parts)])
+        return self._joined[torch.randint(len(self._joined), (size,), generator=generator)]
 
 
 def fit_heads(cfg: PPOConfig, learner_actor, parameters: list[torch.nn.Parameter], states: LabelledStates,
