@@ -168,8 +168,8 @@ def test_the_aggregate_keeps_the_newest_iterations_on_disk_and_reopens_as_the_ru
 
 
 DAGGER = [*TINY, "iterations=3", "eval.perception_episodes=0", "optim.train=heads", "guidance.coef=1",
-          "guidance.ppo=false", "guidance.aggregate_frames=40", "guidance.fit_steps=10", "guidance.fit_minibatch_size=8",
-          "guidance.fit_lr=1e-2"]
+          "guidance.ppo=false", "guidance.aggregate_frames=40", "guidance.fit_steps=10",
+          "guidance.fit_minibatch_size=8", "guidance.fit_lr=1e-2"]
 
 
 @pytest.mark.slow

@@ -183,7 +183,8 @@ class GuidanceConfig:
         at_least(0, **{"guidance.coef": self.coef, "guidance.mode_weight": self.mode_weight,
                         "guidance.plan_weight": self.plan_weight, "guidance.aggregate_frames": self.aggregate_frames})
         at_least(1, **{"guidance.fit_steps": self.fit_steps, "guidance.fit_minibatch_size": self.fit_minibatch_size})
-        for name, value in {"guidance.fit_lr": self.fit_lr, "guidance.fit_max_grad_norm": self.fit_max_grad_norm}.items():
+        positive = {"guidance.fit_lr": self.fit_lr, "guidance.fit_max_grad_norm": self.fit_max_grad_norm}
+        for name, value in positive.items():
             if value <= 0:
                 raise ConfigError(f"{name} must be > 0, got {value}")
         if self.aggregate_frames > 0 and self.coef == 0:
