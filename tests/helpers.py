@@ -9,6 +9,8 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,6 +23,7 @@ from envs.scenarios import resolve_env_configs
 from envs.sensors import load_rig
 from policies import make_policy
 from rl_veteranad.common.checkpoint import save_checkpoint
+from rl_veteranad.common.files import REPO_ROOT
 from rl_veteranad.common.config import load_yaml
 from rl_veteranad.model import VeteranAD
 
@@ -81,6 +84,30 @@ def save_tiny_checkpoint(path, model: VeteranAD | None = None, **config_changes)
     save_checkpoint(path, {"kind": "pretrain", "model_config": config, "model_state": model.state_dict(),
                            "anchors": model.anchors})
     return Path(path)
+
+
+HOLD_DIRECTORY = """
+import sys, time
+from pathlib import Path
+from rl_veteranad.common.files import hold_for_this_process
+print(hold_for_this_process(Path(sys.argv[1])), flush=True)
+time.sleep(120)
+"""
+
+
+@contextlib.contextmanager
+def held_by_another_process(directory: Path) -> Iterator[None]:
+    """While inside, a second Python process holds ``directory``'s lock (common.files.hold_for_this_process), as a
+    running training run or collection would; it is killed on the way out, which drops the lock."""
+    other = subprocess.Popen([sys.executable, "-c", HOLD_DIRECTORY, str(directory)], cwd=REPO_ROOT,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert other.stdout.readline().strip() == "True"
+        yield
+    finally:
+        other.kill()
+        other.wait()
+        other.stdout.close()
 
 
 @contextlib.contextmanager

@@ -13,6 +13,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from helpers import held_by_another_process
 
 from rl_veteranad import commands
 from rl_veteranad.common.cli import (RunDirectory, StopRequest, exits_on_failed_write, parse_arguments, parse_config,
@@ -169,6 +170,21 @@ def test_ppo_applies_overrides_around_its_flags_and_refuses_a_stray_word(capsys)
     with pytest.raises(SystemExit) as exit_:
         parse_config(build_parser(), ["--init", "a.pt", "iterations"], PPOConfig)
     assert exit_.value.code == 2 and "override 'iterations' must look like key.sub=value" in capsys.readouterr().err
+
+
+def test_one_process_at_a_time_writes_a_run_directory(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="veteranad ppo")
+    config = {"iterations": 4, "run_dir": str(tmp_path)}
+    with held_by_another_process(tmp_path):  # a --resume started beside a running run: refused, nothing written
+        with pytest.raises(SystemExit) as exit_:
+            RunDirectory(tmp_path, True, parser, config)
+        assert exit_.value.code == 2
+        assert (f"{tmp_path} is being written by another running process: wait for it to stop (Ctrl-C saves "
+                "last.pt), or pass run_dir=... for a new run") in capsys.readouterr().err
+        assert list(tmp_path.iterdir()) == []
+    run = RunDirectory(tmp_path, True, parser, config)
+    run.start(config, "rl_veteranad.train.ppo", ["--resume"], init="a.pt")
+    assert RunDirectory(tmp_path, True, parser, config).path == tmp_path  # this process again: it holds the lock
 
 
 def test_a_resume_goes_on_with_the_config_its_run_started_with(tmp_path, capsys):

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from helpers import all_frames
+from helpers import all_frames, held_by_another_process
 from highway_env.road.road import Road
 
 import envs  # noqa: F401  (registers the scenarios)
@@ -517,3 +517,13 @@ def test_a_rotated_plan_turns_every_pose_about_the_ego():
     turned = recording.perturbed(plan, np.pi / 2)
     np.testing.assert_allclose(turned, [[0.0, 10.0, np.pi / 2], [-1.0, 20.0, 0.1 + np.pi / 2]], atol=1e-5)
     assert turned.dtype == np.float32
+
+
+def test_a_second_collection_into_a_dataset_being_collected_is_refused(tmp_path):
+    with held_by_another_process(tmp_path):
+        with pytest.raises(DatasetError, match=f"another collection is writing to {tmp_path}; wait for it or use "
+                                               "another --data dir"):
+            collect(tmp_path, scenarios=["merge"], seeds_per_scenario=1, progress=False)
+        assert list(tmp_path.iterdir()) == []  # no manifest, no shard
+    summary = collect(tmp_path, {"duration": 2}, scenarios=["merge"], seeds_per_scenario=1, progress=False)
+    assert summary.episodes_collected == 1

@@ -27,6 +27,7 @@ from rl_veteranad.common.files import (
     WRITE_FAILED,
     WriteError,
     git_revision,
+    hold_for_this_process,
     machine_description,
     write_atomic,
     write_failure,
@@ -154,13 +155,18 @@ class RunDirectory:
     provenance), CSV and TensorBoard logs.  A directory that holds a run is refused unless resuming, and a resume
     whose config differs from the run's ``config.yaml`` outside ``may_change`` (keys, or key prefixes, that do not
     change the recipe: threads, timeouts, the length of the run; and ``run_dir``, for a moved run) is refused before
-    anything is written: a run goes on with the config it started with."""
+    anything is written: a run goes on with the config it started with.  One process at a time writes a run
+    directory: it holds the directory's lock (``hold_for_this_process``) from ``claim`` (an existing directory: at
+    once) until it exits, and a second command on it, a ``--resume`` started while the run still goes, is
+    refused."""
 
     def __init__(self, path: str | Path, resume: bool, parser: argparse.ArgumentParser, config: Any,
                  may_change: tuple[str, ...] = ()):
         self.path = Path(path)
         self.last, self.best = self.path / "last.pt", self.path / "best.pt"
-        self.resume = resume
+        self.resume, self.parser = resume, parser
+        if self.path.is_dir():
+            self.claim()
         if not resume and self.last.exists():
             parser.error(f"{self.path} already holds a run (last.pt); pass --resume to continue it, or run_dir=... "
                          "for a new one")
@@ -175,9 +181,17 @@ class RunDirectory:
                              f"of its command (run.json), or --config {saved}")
         self.loggers: list = []
 
+    def claim(self) -> None:
+        """Make the directory if need be and hold its lock; refused (usage error) while another process holds it."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        if not hold_for_this_process(self.path):
+            self.parser.error(f"{self.path} is being written by another running process: wait for it to stop "
+                              "(Ctrl-C saves last.pt), or pass run_dir=... for a new run")
+
     def start(self, config, module: str, argv: list[str] | None, **provenance) -> None:
-        """Write the resolved config and the provenance, open the loggers.  A resumed run keeps the config and the
-        provenance it started with; its command joins ``resumed`` in run.json."""
+        """Claim the directory, write the resolved config and the provenance, open the loggers.  A resumed run keeps
+        the config and the provenance it started with; its command joins ``resumed`` in run.json."""
+        self.claim()
         command = {"command": ["python", "-m", module, *(sys.argv[1:] if argv is None else argv)],
                    "git_revision": git_revision(), "machine": machine_description()}
         record = self.path / "run.json"

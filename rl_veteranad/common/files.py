@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
 import platform
 import re
@@ -91,6 +92,35 @@ def replacing(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(temporary, ignore_errors=True)
         else:
             temporary.unlink(missing_ok=True)
+
+
+_held: dict[Path, int] = {}  # this process's locks on run directories, held until it exits
+
+
+def try_lock(directory: Path) -> int | None:
+    """An exclusive flock on ``directory`` itself (its file descriptor: no lock file is left in it), held while
+    the returned descriptor stays open; None when another descriptor, in this process or another, holds it.  The
+    kernel releases it when the process ends, however it ends, so a killed run leaves no stale lock."""
+    descriptor = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(descriptor)
+        return None
+    return descriptor
+
+
+def hold_for_this_process(directory: Path) -> bool:
+    """Lock the existing ``directory`` (``try_lock``) until this process exits; True if this process holds it (now
+    or already: a command run twice in one process, as the tests do, takes it once); False if another process
+    does."""
+    key = directory.resolve()
+    if key not in _held:
+        descriptor = try_lock(directory)
+        if descriptor is None:
+            return False
+        _held[key] = descriptor
+    return True
 
 
 def write_atomic(path: str | Path, text: str) -> None:

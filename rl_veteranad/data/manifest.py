@@ -4,15 +4,15 @@ that lets one collection at a time write a dataset directory."""
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
+import os
 import time
 from pathlib import Path
 
 from envs.recording import FUTURE_AGENTS, FUTURE_HORIZON, ROUTE_AHEAD, ROUTE_BEHIND, ROUTE_POINTS, ROUTE_SPACING
 from envs.tracker import PLAN_DT, PLAN_STEPS
 from rl_veteranad.common.config import ConfigError
-from rl_veteranad.common.files import write_atomic
+from rl_veteranad.common.files import try_lock, write_atomic
 from rl_veteranad.data.identity import code_hash, config_hash, resolved_env_config, rig_config_hash
 from rl_veteranad.data.layout import FORMAT_CHANGES, FORMAT_VERSION, MANIFEST, DatasetError
 
@@ -76,13 +76,10 @@ def write_manifest(data_dir: Path, manifest: dict) -> None:
 def collection_lock(data_dir: Path):
     """One collection at a time per dataset directory."""
     data_dir.mkdir(parents=True, exist_ok=True)
-    with open(data_dir / ".lock", "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as error:
-            raise DatasetError(f"another collection is writing to {data_dir}; wait for it or use another --data dir"
-                               ) from error
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    descriptor = try_lock(data_dir)
+    if descriptor is None:
+        raise DatasetError(f"another collection is writing to {data_dir}; wait for it or use another --data dir")
+    try:
+        yield
+    finally:
+        os.close(descriptor)

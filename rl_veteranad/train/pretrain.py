@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- stage 2: anchors
     t0 = time.perf_counter()
-    run.path.mkdir(parents=True, exist_ok=True)
+    run.claim()
     anchors = build_anchors(cfg.data.root, as_plain_data(cfg.anchors), run.path)["anchors"]
     timings["anchors_s"] = time.perf_counter() - t0
 
