@@ -84,5 +84,8 @@ def test_every_shipped_checkpoint_matches_its_manifest(checkpoint):
 
 
 def test_the_shipped_checkpoints_are_small():
-    # the tiny model ships at about 2.1 MB a checkpoint: 22 of them are 44 MB
-    assert len(SHIPPED) >= 7 and sum(p.stat().st_size for p in SHIPPED) < 48 * 2**20
+    # the tiny model ships at about 2.1 MB a checkpoint (26 of them are 53 MB); one with its training state (the
+    # optimizer's moments, the reference policy) is twice that or more, and a paper-config model hundreds of MB
+    sizes = {str(p.relative_to(ROOT)): p.stat().st_size for p in SHIPPED}
+    assert len(sizes) >= 7 and {name: size for name, size in sizes.items() if size > 2.5 * 2**20} == {}
+    assert sum(sizes.values()) < 64 * 2**20
