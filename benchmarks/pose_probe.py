@@ -6,14 +6,13 @@
 The refinement that closed loop needs corrects the ego's lateral offset and heading error to its route
 (the oracle diagnostic of docs/experiments.md).  A planner can learn that correction only from features that
 carry those errors.  This drives ``--episodes`` val-seed episodes per scenario with the checkpoint (argmax mode,
-mean refinement), records at every step the route-relative pose the simulator knows (the env's privileged_state:
-the lateral offset and heading error at the ego's route position, the route's heading 20 m ahead) and
+mean refinement), records at every step the pose errors the simulator knows (``pose_errors``: the signed lateral
+offset and heading error to the nearest lane, the route's heading 20 m ahead) and
 what the planner computed (the scene feature, and F_BEV's cells around the ego), then fits a ridge regression
 (scikit-learn's RidgeCV, its strength chosen by cross-validation over whole episodes) from each feature set to
 each pose error on the episodes of the first 75 % of the seeds (at least one held out) and prints R^2 and the
 RMSE on the rest, beside the error's own spread, scenario by scenario.  R^2 near 0 or below: a linear read-out
-of the features does not find it.  On the highway the route is one lane of several, so there the offset also
-counts the lanes the policy changed to.
+of the features does not find it.
 """
 
 from __future__ import annotations
@@ -32,17 +31,29 @@ from sklearn.metrics import r2_score
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.driving_env import PRIVILEGED_STATE_FIELDS  # noqa: E402
 from envs.rollout import EpisodeRunner, EpisodeTask  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
 from policies.veteranad_actor.actor import run_planner  # noqa: E402
 
-# what is probed: name -> index in the privileged_state vector, and its unit
-TARGETS = {name: (list(PRIVILEGED_STATE_FIELDS).index(field), unit) for name, field, unit in (
-    ("lateral offset", "route_y_0m", "m"), ("heading error", "route_heading_0m", "rad"),
-    ("route heading 20 m ahead", "route_heading_20m", "rad"))}
+# what is probed (pose_errors' order): name -> its unit
+TARGETS = {"lateral offset": "m", "heading error": "rad", "route heading 20 m ahead": "rad"}
 BEV_BEHIND, BEV_AHEAD, BEV_SIDE = 4.0, 16.0, 8.0  # [m] the F_BEV cells kept around the ego
+
+
+def pose_errors(env) -> np.ndarray:
+    """The ego's signed lateral offset [m] and heading error [rad] to its nearest lane (highway-env's
+    ``vehicle.lane``, which follows a lane change), and the route's heading 20 m ahead of the ego's route position,
+    relative to the ego's heading [rad]."""
+    ego = env.vehicle
+    longitudinal, lateral = ego.lane.local_coordinates(ego.position)
+    _, ahead = env.route.pose_at(np.array([env.route_s + 20.0]))
+    return np.array([lateral, wrapped(ego.heading - ego.lane.heading_at(longitudinal)),
+                     wrapped(float(ahead[0]) - ego.heading)])
+
+
+def wrapped(angle: float) -> float:
+    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 class RecordingPolicy(CheckpointPolicy):
@@ -63,7 +74,7 @@ class RecordingPolicy(CheckpointPolicy):
         self.rows.append({"scene_feature": out["scene_feature"][0].numpy(),
                           "F_BEV around the ego": out["F_BEV"][0][:, self.bev_window[0], self.bev_window[1]]
                           .flatten().numpy(),
-                          "pose": np.asarray(observation["privileged_state"], dtype=np.float64)})
+                          "pose": pose_errors(env)})
         return super().act(observation, env)
 
 
@@ -71,10 +82,9 @@ def drive(checkpoint: str, scenarios: list[str], episodes: int
           ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """The recorded steps (feature set -> (N, D), "pose" -> (N, P)), each step's seed index within its scenario
     and its episode (unique over the scenarios)."""
-    overrides = {"privileged_state": True}
-    configs = resolve_env_configs(scenarios, overrides)
+    configs = resolve_env_configs(scenarios, {})
     policy = RecordingPolicy(checkpoint)
-    runner = EpisodeRunner(overrides, lambda spec: policy)
+    runner = EpisodeRunner({}, lambda spec: policy)
     index_of, episode_of = [], []
     for number, scenario in enumerate(scenarios):
         for index, seed in enumerate(scenario_seeds(configs[scenario], "val", episodes)):
@@ -95,8 +105,9 @@ def main() -> None:
     parser.add_argument("--steps", type=Path, help="an .npz of the recorded steps: read if it exists (no driving), "
                         "else written after the drive")
     args = parser.parse_args()
-    if args.episodes < 2:
-        parser.error(f"--episodes {args.episodes}: the probe holds out whole episodes, so it needs at least 2")
+    if args.episodes < 3:
+        parser.error(f"--episodes {args.episodes}: the probe holds out whole episodes and chooses the ridge's "
+                     "strength by cross-validation over at least two more, so it needs at least 3")
     torch.set_num_threads(1)
     # F_BEV's 5,120 columns outnumber the steps: the weakest ridges are ill-conditioned, and cross-validation
     # rejects them; the solver's warning for each would drown the table
@@ -120,7 +131,7 @@ def main() -> None:
         # the ridge's strength by cross-validation over whole episodes: a step's neighbours are nearly the same
         # frame, so leave-one-step-out (RidgeCV's default) would choose too little of it
         folds = list(GroupKFold(n_splits=min(3, len(set(episode[fit])))).split(episode[fit], groups=episode[fit]))
-        for target, (column, unit) in TARGETS.items():
+        for column, (target, unit) in enumerate(TARGETS.items()):
             y = recorded["pose"][:, column]
             for features in ("scene_feature", "F_BEV around the ego"):
                 x = recorded[features]
