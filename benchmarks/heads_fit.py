@@ -32,17 +32,9 @@ from policies.veteranad_actor.stored_inputs import stored_input_actor  # noqa: E
 from rl_veteranad.common.config import load_config  # noqa: E402
 from rl_veteranad.train.config import PPOConfig  # noqa: E402
 from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY  # noqa: E402
+from rl_veteranad.train.ppo_dagger import LabelledStates  # noqa: E402
 from rl_veteranad.train.ppo_objective import expert_guidance  # noqa: E402
 from rl_veteranad.train.ppo_policy import freeze, make_policy_from_init  # noqa: E402
-
-
-def read_aggregate(directory: Path) -> list[TensorDict]:
-    """Each iteration's labelled frames, in iteration order."""
-    parts = []
-    for path in sorted(directory.glob("iteration_*.pt")):
-        stored = torch.load(path, map_location="cpu", weights_only=True)
-        parts.append(TensorDict(stored, batch_size=[len(stored[EXPERT_PLAN_KEY])]))
-    return parts
 
 
 @torch.no_grad()
@@ -71,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minibatch", type=int, default=256)
     parser.add_argument("overrides", nargs="*", help="configs/ppo.yaml overrides for the actor (delta_max, ...)")
     args = parser.parse_intermixed_args(argv)
-    parts = read_aggregate(args.aggregate)
+    # every iteration file, as a resumed run reopens them (no capacity, no unfinished iteration to leave out)
+    aggregate = LabelledStates.open(args.aggregate, capacity=sys.maxsize, start_iteration=sys.maxsize)
+    parts = [aggregate.parts[iteration] for iteration in sorted(aggregate.parts)]
     if len(parts) < 2:
         parser.error(f"{args.aggregate} holds {len(parts)} iteration files; the fit needs 2 or more, some to hold "
                      "out: pass the dagger/ folder of a run with guidance.aggregate_frames > 0")

@@ -31,6 +31,7 @@ from sklearn.metrics import r2_score
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from envs.frames import wrap_angle  # noqa: E402
 from envs.rollout import EpisodeRunner, EpisodeTask  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
@@ -48,12 +49,8 @@ def pose_errors(env) -> np.ndarray:
     ego = env.vehicle
     longitudinal, lateral = ego.lane.local_coordinates(ego.position)
     _, ahead = env.route.pose_at(np.array([env.route_s + 20.0]))
-    return np.array([lateral, wrapped(ego.heading - ego.lane.heading_at(longitudinal)),
-                     wrapped(float(ahead[0]) - ego.heading)])
-
-
-def wrapped(angle: float) -> float:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
+    return np.array([lateral, wrap_angle(ego.heading - ego.lane.heading_at(longitudinal)),
+                     wrap_angle(float(ahead[0]) - ego.heading)])
 
 
 class RecordingPolicy(CheckpointPolicy):
