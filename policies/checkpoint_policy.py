@@ -11,8 +11,8 @@ A pretrain checkpoint has no refinement head: the actor's is zero-initialized, s
 A ppo checkpoint also restores the actor's refinement head and log_std (``actor_state``) with the actor config
 it was trained with (the ``actor`` section of its saved ``config``); ``actor_config`` is the one the policy drives with.
 
-After each ``act``, ``last_modes`` holds what the plan was chosen from (for the episode videos' pictures): the M modes
-P_f (M, T, 3) and the index of the chosen one; ``last_perception`` what a VeteranAD planner perceived in the same
+After each ``act``, ``last_modes`` holds what the plan was chosen from (for the episode videos' pictures and the
+oracles): the M modes P_f (M, T, 3), the index of the chosen one and every mode's mean refined plan; ``last_perception`` what a VeteranAD planner perceived in the same
 forward pass: its detected agent boxes (validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle,
 on its model config's ``bev`` grid (None for AgentsMLP, which perceives nothing).  Both are None before the first
 ``act`` of an episode.
@@ -50,6 +50,7 @@ VEHICLE_CLASS = BEV_CLASSES.index("vehicle")  # the channel of bev_logits
 class PlannedModes(NamedTuple):
     plans: np.ndarray  # (M, T, 3) float32 ego-frame P_f, before the refinement
     chosen: int  # the mode the executed plan refines
+    refined: np.ndarray  # (M, T, 3) float32 each mode with the actor's mean refinement, P_f + delta_max tanh(mu)
 
 
 class Perception(NamedTuple):
@@ -92,7 +93,10 @@ class ActorPolicy:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             out = self.actor(batch)
         # the actor's own outputs, not a second forward: the modes are exactly those the plan came from
-        self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]))
+        every_mode = torch.arange(out["mode_logits"].shape[-1])[None]
+        refined = self.actor.get_dist(out).mean_plan(every_mode)[0]
+        self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]),
+                                       refined.numpy().astype(np.float32))
         if self.perception_grid is not None:
             boxes = out["agent_boxes"][0].numpy().astype(np.float32)
             self.last_perception = Perception(boxes[boxes[:, 7] > DETECTION_THRESHOLD],

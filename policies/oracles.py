@@ -7,6 +7,10 @@ so that each closed-loop gap is one part's:
 
 - ``oracle-mode``: the mode nearest the expert plan (mean Euclidean distance of the (x, y) waypoints), unrefined:
   a perfect scorer on these modes.  Its gain over the checkpoint is what the scorer loses;
+- ``oracle-choice``: that mode with the checkpoint's own learned refinement (the actor's mean, P_f + delta_max
+  tanh(mu)): a perfect scorer on the fine-tuned planner.  Its gain over the checkpoint is what the scorer loses
+  there, its gap to oracle-refine what the learned refinement lacks; expert guidance trains exactly this mode's
+  refinement (rl_veteranad.train.ppo_objective.expert_guidance);
 - ``oracle-refine``: that mode moved toward the expert plan, each waypoint coordinate (x [m], y [m], heading [rad])
   by at most ``bounds`` (expert - mode clipped to [-bounds, bounds]): a perfect refinement of that reach.  Its gain
   over oracle-mode is what a refinement bounded so could add; what it still lacks against PDM-Closed is the
@@ -14,7 +18,7 @@ so that each closed-loop gap is one part's:
 
 Oracles read the simulator through ``env`` (the unwrapped TrajectoryDrivingEnv), so they drive closed loop only,
 never on stored frames, and their planning latency includes the expert's.  Their specs (``oracle-mode:<path>``,
-``oracle-refine[@DX,DY,DHEADING]:<path>``) are parsed in policies.registry.
+``oracle-choice:<path>``, ``oracle-refine[@DX,DY,DHEADING]:<path>``) are parsed in policies.registry.
 """
 
 from __future__ import annotations
@@ -35,17 +39,25 @@ def refined_toward(mode: np.ndarray, plan: np.ndarray, bounds: np.ndarray) -> np
     return np.clip(plan, mode - bounds, mode + bounds).astype(np.float32)
 
 
+LEARNED_REFINEMENT = "learned"  # OraclePolicy's refine_bounds for the checkpoint's own refinement
+
+
 class OraclePolicy:
     """A checkpoint policy that drives its mode nearest the PDM-Closed plan, refined toward that plan within
-    ``refine_bounds`` (x [m], y [m], heading [rad]; None: unrefined).  Privileged: ``act`` reads ``env``.
+    ``refine_bounds`` (x [m], y [m], heading [rad]; None: unrefined; LEARNED_REFINEMENT: the checkpoint's own mean
+    refinement of that mode).  Privileged: ``act`` reads ``env``.
 
     ``reset``, ``check_observation_space``, ``model`` and ``last_perception`` are the wrapped policy's, so
     rl_veteranad.eval.evaluate checks and films it as that checkpoint; ``last_modes`` names the mode the oracle chose.
     """
 
-    def __init__(self, policy: CheckpointPolicy, refine_bounds: Sequence[float] | None = None):
+    def __init__(self, policy: CheckpointPolicy, refine_bounds: Sequence[float] | str | None = None):
+        if isinstance(refine_bounds, str) and refine_bounds != LEARNED_REFINEMENT:
+            raise ValueError(f"refine_bounds '{refine_bounds}': pass (x, y, heading) bounds, None (unrefined) or "
+                             f"'{LEARNED_REFINEMENT}' (the checkpoint's own refinement)")
         self.policy = policy
-        self.refine_bounds = None if refine_bounds is None else np.asarray(refine_bounds, dtype=np.float32)
+        self.refine_bounds = (refine_bounds if refine_bounds is None or isinstance(refine_bounds, str)
+                              else np.asarray(refine_bounds, dtype=np.float32))
         self.expert = PDMClosedPolicy()
         self.last_modes: PlannedModes | None = None
 
@@ -68,10 +80,12 @@ class OraclePolicy:
 
     def act(self, observation: dict, env) -> np.ndarray:
         self.policy.act(observation, env)  # its plan is not driven: the forward pass gives the modes and perception
-        modes = self.policy.last_modes.plans
+        modes = self.policy.last_modes
         expert_plan = self.expert.act(observation, env)
-        chosen = int(nearest_modes(torch.from_numpy(modes), torch.from_numpy(expert_plan)))
-        self.last_modes = PlannedModes(modes, chosen)
+        chosen = int(nearest_modes(torch.from_numpy(modes.plans), torch.from_numpy(expert_plan)))
+        self.last_modes = modes._replace(chosen=chosen)
         if self.refine_bounds is None:
-            return modes[chosen].copy()
-        return refined_toward(modes[chosen], expert_plan, self.refine_bounds)
+            return modes.plans[chosen].copy()
+        if isinstance(self.refine_bounds, str):
+            return modes.refined[chosen].copy()
+        return refined_toward(modes.plans[chosen], expert_plan, self.refine_bounds)

@@ -1,5 +1,6 @@
 """Policies by spec, for the command lines: a built-in name, ``checkpoint:<path>`` of a trained planner, or an
-oracle on a checkpoint's modes (policies.oracles): ``oracle-mode:<path>``, ``oracle-refine[@DX,DY,DHEADING]:<path>``.
+oracle on a checkpoint's modes (policies.oracles): ``oracle-mode:<path>``, ``oracle-choice:<path>``,
+``oracle-refine[@DX,DY,DHEADING]:<path>``.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from typing import NamedTuple
 from policies.baselines import ConstantVelocityPolicy
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.experts import IDMPolicy, PDMClosedPolicy
-from policies.oracles import OraclePolicy
+from policies.oracles import LEARNED_REFINEMENT, OraclePolicy
 
 BUILTIN_POLICIES = {
     ConstantVelocityPolicy.name: ConstantVelocityPolicy,
@@ -20,8 +21,10 @@ BUILTIN_POLICIES = {
 }
 CHECKPOINT_PREFIX = "checkpoint:"
 ORACLE_PREFIX = "oracle"
-ORACLE_VARIANTS = ("oracle-mode", "oracle-refine")
-ORACLE_FORMS = ("oracle-mode:<checkpoint path>, oracle-refine:<checkpoint path> (within the checkpoint's actor "
+ORACLE_VARIANTS = ("oracle-mode", "oracle-choice", "oracle-refine")
+UNBOUNDED_ORACLES = {"oracle-mode": "it does not refine", "oracle-choice": "it refines as the checkpoint learned"}
+ORACLE_FORMS = ("oracle-mode:<checkpoint path>, oracle-choice:<checkpoint path> (the nearest mode with the "
+                "checkpoint's own refinement), oracle-refine:<checkpoint path> (within the checkpoint's actor "
                 "delta_max) or oracle-refine@DX,DY,DHEADING:<checkpoint path> (within DX m, DY m, DHEADING rad, "
                 "e.g. oracle-refine@2,2,0.2:runs/pretrain/best.pt)")
 # '@' and ',' are no glob characters (brackets are: zsh refuses an unmatched one), and a path may hold '@' or ':'
@@ -48,8 +51,8 @@ def parse_oracle_spec(spec: str) -> OracleSpec:
         raise bad("it names no checkpoint")
     if bounds is None:
         return OracleSpec(variant, None, path)
-    if variant == "oracle-mode":
-        raise bad("oracle-mode takes no bounds, since it does not refine")
+    if variant in UNBOUNDED_ORACLES:
+        raise bad(f"{variant} takes no bounds, since {UNBOUNDED_ORACLES[variant]}")
     try:
         values = tuple(float(value) for value in bounds.split(","))
     except ValueError:
@@ -78,6 +81,8 @@ def make_policy(spec: str):
         policy = CheckpointPolicy(oracle.path)
         if oracle.variant == "oracle-mode":
             return OraclePolicy(policy)
+        if oracle.variant == "oracle-choice":
+            return OraclePolicy(policy, LEARNED_REFINEMENT)
         return OraclePolicy(policy, policy.actor_config.delta_max if oracle.bounds is None else oracle.bounds)
     if spec not in BUILTIN_POLICIES:
         raise ValueError(f"unknown policy '{spec}'; built-in policies are {sorted(BUILTIN_POLICIES)}, the others "

@@ -11,11 +11,16 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from policies import make_policy, policy_label
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.experts import PDMClosedPolicy
+from policies.oracles import LEARNED_REFINEMENT, OraclePolicy
 from policies.registry import ORACLE_FORMS, OracleSpec, parse_oracle_spec
+from policies.veteranad_actor.actor import actor_params
+from policies.veteranad_actor.checkpoint_state import heads_state
+from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
 from rl_veteranad.eval.evaluate import main
 from rl_veteranad.eval.open_loop_metrics import check_open_loop_policy
 
@@ -25,6 +30,7 @@ PRETRAIN_DELTA_MAX = [1.0, 0.5, 0.05]  # policies.veteranad_actor.config.ActorCo
 # ------------------------------------------------------------ specs and labels
 @pytest.mark.parametrize(("spec", "parts"), [
     ("oracle-mode:runs/a.pt", OracleSpec("oracle-mode", None, "runs/a.pt")),
+    ("oracle-choice:runs/a.pt", OracleSpec("oracle-choice", None, "runs/a.pt")),
     ("oracle-refine:runs/a.pt", OracleSpec("oracle-refine", None, "runs/a.pt")),
     ("oracle-refine@2,2,0.2:runs/a.pt", OracleSpec("oracle-refine", (2.0, 2.0, 0.2), "runs/a.pt")),
     ("oracle-refine@0,1e6,0.5:x@y:z.pt", OracleSpec("oracle-refine", (0.0, 1e6, 0.5), "x@y:z.pt")),
@@ -34,10 +40,12 @@ def test_oracle_specs_parse_into_variant_bounds_and_path(spec, parts):
 
 
 @pytest.mark.parametrize(("spec", "problem"), [
-    ("oracle-best:a.pt", "unknown oracle 'oracle-best' (the oracles are ['oracle-mode', 'oracle-refine'])"),
+    ("oracle-best:a.pt", "unknown oracle 'oracle-best' (the oracles are ['oracle-mode', 'oracle-choice', "
+                         "'oracle-refine'])"),
     ("oracle-mode", "it names no checkpoint"),
     ("oracle-refine@1,1,1:", "it names no checkpoint"),
     ("oracle-mode@1,1,1:a.pt", "oracle-mode takes no bounds, since it does not refine"),
+    ("oracle-choice@1,1,1:a.pt", "oracle-choice takes no bounds, since it refines as the checkpoint learned"),
     ("oracle-refine@1,2:a.pt", "the bounds '1,2' are not three comma-separated numbers (x, y, heading)"),
     ("oracle-refine@1,x,2:a.pt", "the bounds '1,x,2' are not three comma-separated numbers (x, y, heading)"),
     ("oracle-refine@:a.pt", "the bounds '' are not three comma-separated numbers (x, y, heading)"),
@@ -58,7 +66,7 @@ def test_an_unknown_policy_names_the_oracle_forms_too():
 
 
 def test_each_variant_and_bounds_has_its_own_label_apart_from_the_plain_checkpoint():
-    specs = ["checkpoint:runs/a.pt", "oracle-mode:runs/a.pt", "oracle-refine:runs/a.pt",
+    specs = ["checkpoint:runs/a.pt", "oracle-mode:runs/a.pt", "oracle-choice:runs/a.pt", "oracle-refine:runs/a.pt",
              "oracle-refine@2,2,0.2:runs/a.pt", "oracle-refine@1,1,0.1:runs/a.pt"]
     assert [policy_label(spec) for spec in specs] == ["runs/a.pt", *specs[1:]]
 
@@ -68,21 +76,27 @@ def test_an_oracle_needs_the_live_simulator_so_open_loop_refuses_it():
         check_open_loop_policy("oracle-mode:runs/a.pt")
 
 
-def test_refinement_bounds_default_to_the_checkpoints_actor_delta_max(tiny_checkpoint, tmp_path):
-    from policies.veteranad_actor.actor import actor_params
-    from policies.veteranad_actor.checkpoint_state import heads_state
-    from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
+def ppo_checkpoint(tiny_checkpoint, path, delta_max, refinement_seed: int | None = None):
+    """The tiny checkpoint saved as a "ppo" one with actor delta_max ``delta_max``; with ``refinement_seed``, its
+    refinement head's last layer random (nonzero) instead of zero."""
+    params = actor_params(CheckpointPolicy(tiny_checkpoint).actor)
+    if refinement_seed is not None:
+        torch.manual_seed(refinement_seed)
+        torch.nn.init.normal_(params.refinement.out.weight, std=0.5)
+    save_checkpoint(path, {**load_checkpoint(tiny_checkpoint), "kind": "ppo", "actor_state": heads_state(params),
+                           "critic_state": {}, "config": {"actor": {"delta_max": delta_max}}})
+    return path
 
+
+def test_refinement_bounds_default_to_the_checkpoints_actor_delta_max(tiny_checkpoint, tmp_path):
     assert make_policy(f"oracle-mode:{tiny_checkpoint}").refine_bounds is None
+    assert make_policy(f"oracle-choice:{tiny_checkpoint}").refine_bounds == LEARNED_REFINEMENT
     np.testing.assert_array_equal(make_policy(f"oracle-refine:{tiny_checkpoint}").refine_bounds,
                                   np.float32(PRETRAIN_DELTA_MAX))
     np.testing.assert_array_equal(make_policy(f"oracle-refine@2,2,0.2:{tiny_checkpoint}").refine_bounds,
                                   np.float32([2, 2, 0.2]))
     # a ppo checkpoint's bounds are those of the actor config it was trained with
-    actor_state = heads_state(actor_params(CheckpointPolicy(tiny_checkpoint).actor))
-    path = tmp_path / "ppo.pt"
-    save_checkpoint(path, {**load_checkpoint(tiny_checkpoint), "kind": "ppo", "actor_state": actor_state,
-                           "critic_state": {}, "config": {"actor": {"delta_max": [0.8, 0.4, 0.04]}}})
+    path = ppo_checkpoint(tiny_checkpoint, tmp_path / "ppo.pt", [0.8, 0.4, 0.04])
     np.testing.assert_array_equal(make_policy(f"oracle-refine:{path}").refine_bounds, np.float32([0.8, 0.4, 0.04]))
 
 
@@ -128,6 +142,40 @@ def test_oracle_plans_are_the_mode_nearest_the_expert_and_its_bounded_refinement
                                rtol=1e-5)
 
     np.testing.assert_array_equal(plan_of(f"oracle-refine@1e6,1e6,1e6:{tiny_checkpoint}"), expert)
+    # a pretrain checkpoint's refinement is zero: its own refinement of the nearest mode is that mode
+    np.testing.assert_array_equal(plan_of(f"oracle-choice:{tiny_checkpoint}"), modes[nearest])
+
+
+def test_oracle_choice_drives_the_nearest_mode_with_the_checkpoints_own_refinement(tiny_checkpoint, merge_env,
+                                                                                   tmp_path):
+    env, observation = merge_env
+    state = env.unwrapped
+    delta_max = np.float32([2.0, 1.0, 0.1])
+    path = ppo_checkpoint(tiny_checkpoint, tmp_path / "refining.pt", delta_max.tolist(), refinement_seed=0)
+    checkpoint = CheckpointPolicy(path)
+    checkpoint.reset(state)
+    own_plan = checkpoint.act(observation, state)
+    modes = checkpoint.last_modes
+    # every mode's mean refinement, within delta_max of it; the driven plan is the chosen mode's
+    delta = modes.refined - modes.plans
+    assert modes.refined.shape == modes.plans.shape and np.abs(delta).max() > 0.1 * delta_max.max()
+    assert np.all(np.abs(delta) <= delta_max * (1 + 1e-6))
+    np.testing.assert_allclose(own_plan, modes.refined[modes.chosen], atol=1e-5)
+
+    expert = PDMClosedPolicy().act(observation, state)
+    nearest = int(np.argmin(np.linalg.norm(modes.plans[..., :2] - expert[:, :2], axis=-1).mean(-1)))
+    oracle = make_policy(f"oracle-choice:{path}")
+    oracle.reset(state)
+    plan = oracle.act(observation, state)
+    assert oracle.last_modes.chosen == nearest
+    np.testing.assert_allclose(plan, modes.refined[nearest], atol=1e-5)
+    assert np.abs(plan - modes.plans[nearest]).max() > 0.05  # the refinement is driven, not the bare mode
+
+
+def test_an_oracle_refuses_a_refinement_it_does_not_know(tiny_checkpoint):
+    with pytest.raises(ValueError, match=r"refine_bounds 'mine': pass \(x, y, heading\) bounds, None \(unrefined\) "
+                                         r"or 'learned' \(the checkpoint's own refinement\)"):
+        OraclePolicy(CheckpointPolicy(tiny_checkpoint), "mine")
 
 
 # ------------------------------------------------------------ the benchmark
