@@ -1,4 +1,5 @@
-"""Does the frozen perception see where the ego is on its road?  A linear probe of the planner's features.
+"""Does the frozen perception see where the ego is on its road, and do the plans correct it?  A linear probe of
+the planner's features, and of its plans' response to the pose.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/pose_probe.py results/issue14_default_pretrain/imitation.pt \
         --episodes 8
@@ -13,6 +14,14 @@ what the planner computed (the scene feature, and F_BEV's cells around the ego),
 each pose error on the episodes of the first 75 % of the seeds (at least one held out) and prints R^2 and the
 RMSE on the rest, beside the error's own spread, scenario by scenario.  R^2 near 0 or below: a linear read-out
 of the features does not find it.
+
+The second table asks whether the plans correct the pose.  At every step it also records PDM-Closed's plan from
+the state (the expert the guidance imitates), the driven plan, and the mode nearest the expert plan, bare (P_f)
+and with the checkpoint's own mean refinement (what expert guidance trains, policies.oracles' oracle-choice).
+For each, a least-squares fit of the plan's lateral position y [m] at 1, 2 and 4 s on the lateral offset and the
+heading error gives its gains: how far the plan moves across per metre of offset and per radian of heading error.
+The expert's gains are the correction closed loop needs; a refinement that learned it moves the nearest mode's
+gains from P_f's toward the expert's.  Beside them, the mean |y - the expert's y| at each horizon.
 """
 
 from __future__ import annotations
@@ -35,11 +44,18 @@ from envs.frames import wrap_angle  # noqa: E402
 from envs.rollout import EpisodeRunner, EpisodeTask  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
+from policies.experts import PDMClosedPolicy  # noqa: E402
 from policies.veteranad_actor.actor import run_planner  # noqa: E402
+from policies.veteranad_actor.distribution import nearest_modes  # noqa: E402
 
 # what is probed (pose_errors' order): name -> its unit
 TARGETS = {"lateral offset": "m", "heading error": "rad", "route heading 20 m ahead": "rad"}
 BEV_BEHIND, BEV_AHEAD, BEV_SIDE = 4.0, 16.0, 8.0  # [m] the F_BEV cells kept around the ego
+# the recorded plans (T, 3): name -> what it is; and the waypoints whose lateral position is fitted
+PLANS = {"expert plan": "PDM-Closed's plan from the state", "driven plan": "the checkpoint's (argmax, refined)",
+         "nearest mode P_f": "the mode nearest the expert plan, bare",
+         "nearest mode refined": "that mode with the checkpoint's mean refinement"}
+HORIZON_WAYPOINTS = {"1 s": 1, "2 s": 3, "4 s": 7}  # at policy_frequency 2 Hz, waypoint i is at 0.5 (i + 1) s
 
 
 def pose_errors(env) -> np.ndarray:
@@ -54,7 +70,8 @@ def pose_errors(env) -> np.ndarray:
 
 
 class RecordingPolicy(CheckpointPolicy):
-    """The checkpoint's deterministic policy, also keeping each step's features and the simulator's pose errors."""
+    """The checkpoint's deterministic policy, also keeping each step's features, the simulator's pose errors and
+    the plans of PLANS."""
 
     def __init__(self, path: str):
         super().__init__(path)
@@ -62,17 +79,27 @@ class RecordingPolicy(CheckpointPolicy):
         column = lambda metres, low: int(round((metres - low) / bev.resolution))  # noqa: E731
         self.bev_window = (slice(column(-BEV_BEHIND, bev.x_min), column(BEV_AHEAD, bev.x_min)),
                            slice(column(-BEV_SIDE, bev.y_min), column(BEV_SIDE, bev.y_min)))
+        self.expert = PDMClosedPolicy()
         self.rows: list[dict[str, np.ndarray]] = []
+
+    def reset(self, env) -> None:
+        super().reset(env)
+        self.expert.reset(env)
 
     @torch.no_grad()
     def act(self, observation: dict, env=None) -> np.ndarray:
         out = run_planner(self.model, *(torch.as_tensor(np.asarray(observation[k]))[None] for k in self.keys),
                           with_scene=True)
+        expert_plan = self.expert.act(observation, env)
+        driven = super().act(observation, env)
+        modes = self.last_modes
+        nearest = int(nearest_modes(torch.from_numpy(modes.plans), torch.from_numpy(expert_plan)))
+        plans = dict(zip(PLANS, (expert_plan, driven, modes.plans[nearest], modes.refined[nearest])))
         self.rows.append({"scene_feature": out["scene_feature"][0].numpy(),
                           "F_BEV around the ego": out["F_BEV"][0][:, self.bev_window[0], self.bev_window[1]]
                           .flatten().numpy(),
-                          "pose": pose_errors(env)})
-        return super().act(observation, env)
+                          "pose": pose_errors(env), **plans})
+        return driven
 
 
 def drive(checkpoint: str, scenarios: list[str], episodes: int
@@ -138,6 +165,23 @@ def main() -> None:
                 rmse = float(np.sqrt(np.mean((predicted - y[test]) ** 2)))
                 print(f"| {scenario} | {target} | {y[fit | test].std():.3f} {unit} | {features} | "
                       f"{r2_score(y[test], predicted):.2f} | {rmse:.3f} {unit} | {fit.sum()} / {test.sum()} |")
+    print_plan_response(recorded, episode // args.episodes, args.scenarios)
+
+
+def print_plan_response(recorded: dict[str, np.ndarray], scenario_of: np.ndarray, scenarios: list[str]) -> None:
+    """The table of the plans' lateral gains on the pose errors (the module's docstring), over all steps."""
+    print("\n| scenario | plan | horizon | y per m of lateral offset | y per rad of heading error | "
+          "mean abs y - expert's [m] |\n|---|---|---|---:|---:|---:|")
+    for number, scenario in enumerate(scenarios):
+        steps = scenario_of == number
+        pose = recorded["pose"][steps][:, :2]
+        design = np.column_stack([pose, np.ones(len(pose))])
+        for plan in PLANS:
+            for horizon, waypoint in HORIZON_WAYPOINTS.items():
+                lateral = recorded[plan][steps][:, waypoint, 1]
+                (offset_gain, heading_gain, _), *_ = np.linalg.lstsq(design, lateral, rcond=None)
+                gap = np.abs(lateral - recorded["expert plan"][steps][:, waypoint, 1]).mean()
+                print(f"| {scenario} | {plan} | {horizon} | {offset_gain:+.2f} | {heading_gain:+.1f} | {gap:.2f} |")
 
 if __name__ == "__main__":
     main()
