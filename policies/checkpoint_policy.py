@@ -94,7 +94,7 @@ class ActorPolicy:
             out = self.actor(batch)
         # the actor's own outputs, not a second forward: the modes are exactly those the plan came from
         every_mode = torch.arange(out["mode_logits"].shape[-1])[None]
-        refined = self.actor.get_dist(out).mean_plan(every_mode)[0]
+        refined = self.actor.build_dist_from_params(out).mean_plan(every_mode)[0]
         self.last_modes = PlannedModes(out["mode_plans"][0].numpy().astype(np.float32), int(out[PACKED_KEY][0, 0]),
                                        refined.numpy().astype(np.float32))
         if self.perception_grid is not None:
