@@ -21,7 +21,9 @@ and with the checkpoint's own mean refinement (what expert guidance trains, poli
 For each, a least-squares fit of the plan's lateral position y [m] at 1, 2 and 4 s on the lateral offset and the
 heading error gives its gains: how far the plan moves across per metre of offset and per radian of heading error.
 The expert's gains are the correction closed loop needs; a refinement that learned it moves the nearest mode's
-gains from P_f's toward the expert's.  Beside them, the mean |y - the expert's y| at each horizon.
+gains from P_f's toward the expert's.  Beside them, the mean |y - the expert's y| at each horizon, and the same
+for the anchor nearest the expert plan (a vocabulary of M fixed plans with a perfect scorer): what the planning's
+offsets add over its anchors is the gap between that row and the nearest mode's.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ TARGETS = {"lateral offset": "m", "heading error": "rad", "route heading 20 m ah
 BEV_BEHIND, BEV_AHEAD, BEV_SIDE = 4.0, 16.0, 8.0  # [m] the F_BEV cells kept around the ego
 # the recorded plans (T, 3): name -> what it is; and the waypoints whose lateral position is fitted
 PLANS = {"expert plan": "PDM-Closed's plan from the state", "driven plan": "the checkpoint's (argmax, refined)",
+         "nearest anchor": "the anchor nearest the expert plan, what the planning starts that mode from",
          "nearest mode P_f": "the mode nearest the expert plan, bare",
          "nearest mode refined": "that mode with the checkpoint's mean refinement"}
 HORIZON_WAYPOINTS = {"1 s": 1, "2 s": 3, "4 s": 7}  # at policy_frequency 2 Hz, waypoint i is at 0.5 (i + 1) s
@@ -94,7 +97,8 @@ class RecordingPolicy(CheckpointPolicy):
         driven = super().act(observation, env)
         modes = self.last_modes
         nearest = int(nearest_modes(torch.from_numpy(modes.plans), torch.from_numpy(expert_plan)))
-        plans = dict(zip(PLANS, (expert_plan, driven, modes.plans[nearest], modes.refined[nearest])))
+        anchor = self.model.anchors[nearest_modes(self.model.anchors, torch.from_numpy(expert_plan))].numpy()
+        plans = dict(zip(PLANS, (expert_plan, driven, anchor, modes.plans[nearest], modes.refined[nearest])))
         self.rows.append({"scene_feature": out["scene_feature"][0].numpy(),
                           "F_BEV around the ego": out["F_BEV"][0][:, self.bev_window[0], self.bev_window[1]]
                           .flatten().numpy(),
