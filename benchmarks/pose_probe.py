@@ -47,12 +47,11 @@ from envs.rollout import EpisodeRunner, EpisodeTask  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
 from policies.experts import PDMClosedPolicy  # noqa: E402
-from policies.veteranad_actor.actor import run_planner  # noqa: E402
+from policies.veteranad_actor.actor import ego_window, run_planner  # noqa: E402
 from policies.veteranad_actor.distribution import nearest_modes  # noqa: E402
 
 # what is probed (pose_errors' order): name -> its unit
 TARGETS = {"lateral offset": "m", "heading error": "rad", "route heading 20 m ahead": "rad"}
-BEV_BEHIND, BEV_AHEAD, BEV_SIDE = 4.0, 16.0, 8.0  # [m] the F_BEV cells kept around the ego
 # the recorded plans (T, 3): name -> what it is; and the waypoints whose lateral position is fitted
 PLANS = {"expert plan": "PDM-Closed's plan from the state", "driven plan": "the checkpoint's (argmax, refined)",
          "nearest anchor": "the anchor nearest the expert plan, what the planning starts that mode from",
@@ -78,10 +77,7 @@ class RecordingPolicy(CheckpointPolicy):
 
     def __init__(self, path: str):
         super().__init__(path)
-        bev = self.model.cfg.bev
-        column = lambda metres, low: int(round((metres - low) / bev.resolution))  # noqa: E731
-        self.bev_window = (slice(column(-BEV_BEHIND, bev.x_min), column(BEV_AHEAD, bev.x_min)),
-                           slice(column(-BEV_SIDE, bev.y_min), column(BEV_SIDE, bev.y_min)))
+        self.bev_window = ego_window(self.model.cfg.bev)  # the cells actor.refinement_bev reads
         self.expert = PDMClosedPolicy()
         self.rows: list[dict[str, np.ndarray]] = []
 

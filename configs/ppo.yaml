@@ -15,6 +15,9 @@ actor:                        # packed action (mode k, refinement delta): plan =
   refinement_hidden: 64       # refinement head MLP width on Q_traj (0: one linear layer); its output layer starts at 0
   mode_residual_hidden: 64    # the residual added to each mode's logit, an MLP on its Q_traj (0: one linear layer);
                               # its output layer starts at 0, so the initial policy is the planner's
+  refinement_bev: 0           # 0: the refinement reads each mode's Q_traj alone.  > 0: also F_BEV's cells around the
+                              # ego (4 m behind, 16 m ahead, 8 m to each side: actor.EGO_WINDOW), embedded to this
+                              # width, beside every mode's Q_traj (optim.train=planning only)
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

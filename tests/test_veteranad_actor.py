@@ -23,7 +23,7 @@ from torchrl.objectives.value import GAE
 
 import envs  # noqa: F401
 from envs.torchrl_env import make_torchrl_env
-from policies.veteranad_actor.actor import actor_params, make_actor, run_planner
+from policies.veteranad_actor.actor import actor_params, ego_window, make_actor, run_planner
 from policies.veteranad_actor.checkpoint_state import heads_state, load_heads_state
 from policies.veteranad_actor.config import ActorConfig, load_policy_config, CriticConfig
 from policies.veteranad_actor.critic import add_next_scene_features, make_actor_critic, make_critic
@@ -324,6 +324,90 @@ def test_the_heads_on_the_planner_outputs_a_collector_writes_are_the_policy_on_t
     with torch.no_grad():
         params.mode_residual.out.weight.zero_()
         params.refinement.out.weight.zero_()
+
+
+# ------------------------------------------------------------------ a refinement that reads F_BEV
+def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_planners_policy():
+    model = make_model()
+    plain, bev = make_actor(model), make_actor(model, ActorConfig(refinement_bev=8))
+    params = actor_params(bev)
+    assert params.reads_bev and not actor_params(plain).reads_bev
+    rows, columns = ego_window(model.cfg.bev)  # 4 m behind to 16 m ahead, 8 m to either side, at 2 m cells
+    bev_grid = model.cfg.bev
+    assert (rows.stop - rows.start, columns.stop - columns.start) == (10, 8)
+    assert rows.start * bev_grid.resolution + bev_grid.x_min == -4.0 and columns.start * bev_grid.resolution + bev_grid.y_min == -8.0
+    obs = make_obs(2)
+    with torch.no_grad():  # zero at initialization: the same policy as without it
+        assert torch.equal(bev.get_dist(obs.clone()).delta_loc, plain.get_dist(obs.clone()).delta_loc)
+        params.refinement.out.weight.normal_(std=0.5)
+        out = run_planner(model, *(obs[k] for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")),
+                          with_scene=True)
+        refinement = params.distribution_params(out)[2]
+        inside, outside = out["F_BEV"].clone(), out["F_BEV"].clone()
+        inside[..., rows.start + 2, columns.start + 3] += 1.0
+        outside[..., rows.stop, :] += 1.0  # the row just ahead of the window, and everything beside it
+        outside[..., :, columns.stop:] += 1.0
+        moved = params.distribution_params(out | {"F_BEV": inside})[2]
+        unmoved = params.distribution_params(out | {"F_BEV": outside})[2]
+        # every mode reads the same window: each one's refinement moves
+        assert ((moved - refinement).abs().amax(dim=(-2, -1)) > 1e-3).all()
+        assert torch.equal(unmoved, refinement)
+        # the actor's own forward perceives and reads the same
+        torch.testing.assert_close(bev.get_dist(obs.clone()).delta_loc, refinement, atol=1e-5, rtol=1e-5)
+
+
+def test_a_bev_refinement_on_stored_scenes_is_the_policy_on_the_cameras_and_has_no_stored_plan_path(ppo_setup):
+    model, _, _, batch = ppo_setup
+    actor = make_actor(model, ActorConfig(refinement_bev=8))
+    with torch.no_grad():
+        actor_params(actor).refinement.out.weight.normal_(std=0.5)
+    stored = batch.clone()
+    add_scenes(stored, actor)
+    learner = stored_input_actor(actor, SCENE_KEY)
+    with torch.no_grad():
+        on_cameras = actor.get_dist(batch.clone())
+        on_scenes = learner.get_dist(stored.exclude("images", "camera_intrinsics", "camera_to_ego").clone())
+    assert on_cameras.delta_loc.abs().amax() > 0.1
+    torch.testing.assert_close(on_scenes.delta_loc, on_cameras.delta_loc, atol=1e-5, rtol=1e-5)
+    # the collector that stores scenes writes what the learner reads, with the refinement's own samples
+    collected = collect_eight_merge_frames(storing_actor(actor, SCENE_KEY))
+    with torch.no_grad():
+        replayed = learner.get_dist(collected.exclude("images").clone())
+    torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
+                               rtol=1e-4)
+    with pytest.raises(ValueError, match=r"the actor's refinement reads F_BEV \(actor.refinement_bev > 0\), which "
+                                         r"the stored planner outputs do not hold"):
+        stored_input_actor(actor, PLAN_KEY)
+
+
+def test_a_bev_refinement_checkpoint_drives_as_the_actor_it_saved(tmp_path, tiny_checkpoint):
+    from policies.checkpoint_policy import CheckpointPolicy
+    from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
+
+    actor = make_actor(make_model(), ActorConfig(refinement_bev=8))
+    with torch.no_grad():
+        actor_params(actor).refinement.out.weight.normal_(std=0.5)
+    path = tmp_path / "bev.pt"
+    save_checkpoint(path, {**load_checkpoint(tiny_checkpoint), "kind": "ppo", "critic_state": {},
+                           "actor_state": heads_state(actor_params(actor)),
+                           "config": {"actor": {"refinement_bev": 8}}})
+    policy = CheckpointPolicy(path)
+    assert policy.actor_config.refinement_bev == 8 and actor_params(policy.actor).reads_bev
+    obs = make_obs(1)
+    plan = policy.act({k: obs[k][0].numpy() for k in policy.keys})
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        expected = actor(obs.clone())[ACTION_KEY][0]
+    torch.testing.assert_close(torch.from_numpy(plan), expected, atol=1e-5, rtol=1e-5)
+    assert (torch.from_numpy(policy.last_modes.refined) - torch.from_numpy(policy.last_modes.plans)).abs().amax() > 0.01
+
+
+def test_a_planner_without_f_bev_refuses_a_bev_refinement():
+    from rl_veteranad.model.planners import build_planner
+
+    model = build_planner("agents_mlp", plausible_anchors())
+    with pytest.raises(ValueError, match=r"actor.refinement_bev=8 reads F_BEV, which this planner \(AgentsMLP\) "
+                                         r"does not make: set actor.refinement_bev=0"):
+        make_actor(model, ActorConfig(refinement_bev=8))
 
 
 @pytest.mark.slow

@@ -38,6 +38,35 @@ class ResidualHead(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features).view(*features.shape[:-1], *self.shape)
 
+# [m] F_BEV's cells the refinement reads with actor.refinement_bev: behind the ego, ahead of it, to either side.
+# Where a lane lies relative to the ego, and so how far a plan must bend back to it: the pose probe
+# (benchmarks/pose_probe.py) reads the lateral offset to the lane from these cells, not from Q_traj.
+EGO_WINDOW = {"behind": 4.0, "ahead": 16.0, "side": 8.0}
+
+
+def ego_window(bev) -> tuple[slice, slice]:
+    """The (x, y) index slices of EGO_WINDOW on the F_BEV grid of the model config's ``bev`` (x_min, y_min,
+    resolution), the ego at the frame's origin."""
+    cell = lambda metres, low: int(round((metres - low) / bev.resolution))  # noqa: E731
+    return (slice(cell(-EGO_WINDOW["behind"], bev.x_min), cell(EGO_WINDOW["ahead"], bev.x_min)),
+            slice(cell(-EGO_WINDOW["side"], bev.y_min), cell(EGO_WINDOW["side"], bev.y_min)))
+
+
+class EgoBEV(nn.Module):
+    """F_BEV (..., C, X, Y) -> its EGO_WINDOW cells, flattened and embedded (..., width): what the refinement reads
+    of where the ego is on its road, beside each mode's Q_traj."""
+
+    def __init__(self, model_cfg, width: int):
+        super().__init__()
+        self.rows, self.columns = ego_window(model_cfg.bev)
+        cells = (self.rows.stop - self.rows.start) * (self.columns.stop - self.columns.start)
+        self.embed = nn.Sequential(nn.LayerNorm(model_cfg.channels * cells), nn.Linear(model_cfg.channels * cells, width),
+                                   nn.GELU())
+
+    def forward(self, F_BEV: torch.Tensor) -> torch.Tensor:
+        return self.embed(F_BEV[..., self.rows, self.columns].flatten(-3))
+
+
 def observation_keys(model: nn.Module) -> list[str]:
     """The observation keys a planner reads (rl_veteranad/model/planners.py), in its forward's argument order."""
     return list(model.observation_shapes)
@@ -71,20 +100,36 @@ class ActorParams(nn.Module):
         self.temperature = config.temperature
         self.compiled = config.compile
         steps = model.anchors.shape[-2]
-        self.refinement = ResidualHead(model.cfg.channels, config.refinement_hidden, (steps, 3))
+        if config.refinement_bev and not hasattr(model.cfg, "bev"):
+            raise ValueError(f"actor.refinement_bev={config.refinement_bev} reads F_BEV, which this planner "
+                             f"({type(model).__name__}) does not make: set actor.refinement_bev=0")
+        self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev, config.refinement_hidden,
+                                       (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
         # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
         self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
+        self.ego_bev = EgoBEV(model.cfg, config.refinement_bev) if config.refinement_bev else None
+
+    @property
+    def reads_bev(self) -> bool:
+        """Whether distribution_params reads the planner's F_BEV beside PLAN_STORED (actor.refinement_bev)."""
+        return self.ego_bev is not None
 
     def forward(self, *observations):
-        return self.distribution_params(run_planner(self.model, *observations, compiled=self.compiled))
+        return self.distribution_params(run_planner(self.model, *observations, with_scene=self.reads_bev,
+                                                    compiled=self.compiled))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        """The planner's outputs (PLAN_STORED at least) -> DIST_KEYS, the scene feature and the perception_keys
-        outputs."""
+        """The planner's outputs (PLAN_STORED at least, and F_BEV if ``reads_bev``) -> DIST_KEYS, the scene
+        feature and the perception_keys outputs."""
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         logits = out["scores"] / self.temperature + self.mode_residual(out["features"])
-        return (logits, out["trajectories"], self.refinement(out["features"]), scale,
+        refinement_input = out["features"]
+        if self.reads_bev:  # the same window beside every mode's query
+            ego = self.ego_bev(out["F_BEV"])
+            refinement_input = torch.cat([refinement_input, ego[..., None, :].expand(
+                refinement_input.shape[:-1] + ego.shape[-1:])], dim=-1)
+        return (logits, out["trajectories"], self.refinement(refinement_input), scale,
                 out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 
 def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_perception: bool = False

@@ -16,6 +16,8 @@ class ActorConfig:
     delta_max: float | list[float] = field(default_factory=lambda: [1.0, 0.5, 0.05])  # [m, m, rad] on x, y, heading
     refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
     mode_residual_hidden: int = 64           # hidden width of the residual on the mode logits (0: one linear layer)
+    refinement_bev: int = 0                  # 0: the refinement reads Q_traj alone; > 0: also F_BEV's cells around
+                                             # the ego (actor.EGO_WINDOW), embedded to this width
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
@@ -27,7 +29,7 @@ class ActorConfig:
             self.delta_max = [float(self.delta_max)] * 3
         if len(self.delta_max) != 3 or not all(d > 0 for d in self.delta_max):
             raise ConfigError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
-        for name in ("refinement_hidden", "mode_residual_hidden"):
+        for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from policies.veteranad_actor.actor import ActorParams, actor_params, observation_keys, probabilistic_actor, run_planner
-from policies.veteranad_actor.keys import PLAN_STORED, SCENE_KEY, STORED_INPUTS
+from policies.veteranad_actor.keys import PLAN_KEY, PLAN_STORED, SCENE_KEY, STORED_INPUTS
 from rl_veteranad.model.perception import SCENE_STORED, Scene
 
 
@@ -27,7 +27,7 @@ class StoredScenePlanning(nn.Module):
         tensors = {name: x.reshape((-1,) + x.shape[len(lead):]) for name, x in zip(SCENE_STORED, stored)}
         cams = model.cfg.cameras
         scene = Scene.from_stored(tensors, (cams.height, cams.width))
-        out = model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1]))
+        out = model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1])) | {"F_BEV": scene.F_BEV}
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
 
 class StoredPlanHeads(nn.Module):
@@ -51,7 +51,7 @@ class StoringParams(nn.Module):
         self.params, self.key = params, key
 
     def forward(self, *observations):
-        out = run_planner(self.params.model, *observations, with_scene=self.key == SCENE_KEY,
+        out = run_planner(self.params.model, *observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev,
                           compiled=self.params.compiled)
         return (*self.params.distribution_params(out), *(out[name].detach() for name in STORED_INPUTS[self.key]))
 
@@ -81,6 +81,9 @@ def stored_input_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActo
     """The same policy (the same parameters) reading the stored inputs under ``key`` instead of the cameras: the
     planning on stored scenes (SCENE_KEY, with ego_status), or the heads on stored planner outputs (PLAN_KEY)."""
     params = actor_params(actor)
+    if key == PLAN_KEY and params.reads_bev:
+        raise ValueError("the actor's refinement reads F_BEV (actor.refinement_bev > 0), which the stored planner "
+                         "outputs do not hold: read stored scenes (SCENE_KEY) instead")
     stored = [(key, name) for name in STORED_INPUTS[key]]
     if key == SCENE_KEY:
         module, in_keys = StoredScenePlanning(params), ["ego_status", *stored]
