@@ -138,6 +138,10 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=LinAlgWarning)
     if args.steps is not None and args.steps.exists():
         stored = dict(np.load(args.steps))
+        missing = sorted({"index", "episode", "pose", *PLANS} - set(stored))
+        if missing:
+            parser.error(f"--steps {args.steps} lacks {missing} (recorded by an older pose_probe.py): delete it, "
+                         "and the drive records it again")
         index, episode = stored.pop("index"), stored.pop("episode")
         recorded = stored
     else:
