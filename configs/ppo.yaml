@@ -113,7 +113,10 @@ guidance:                     # on-policy expert guidance (DAgger's idea in the 
   coef: 0.0                   # 0: off (no labels are computed)
   final_fraction: 1.0         # the weight decays linearly to coef x this over the iterations (DAPG decays its own)
   mode_weight: 1.0            # cross-entropy of the mode logits toward the mode nearest the expert plan
-  plan_weight: 1.0            # L1 [m, m, rad] of that mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it
+  plan_weight: 1.0            # L1 [m, m, rad] of a mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it
+  refined_mode: nearest       # the mode that L1 pulls: nearest (the one nearest the expert plan, the imitation's
+                              # winner-takes-all) | driven (the argmax mode: the plan the policy executes, refined
+                              # toward the expert within delta_max)
   ppo: true                   # false: no clipped surrogate and no entropy bonus (the critic still learns): DAgger on
                               # the policy's own states, the baseline that says what the reward adds to the expert
   aggregate_frames: 0         # 0: the imitation loss joins each PPO minibatch, on that batch's states only.  > 0:

@@ -28,7 +28,7 @@ DELTA_MAX = torch.tensor([1.0, 0.5, 0.05])
 
 def guidance_config(**fields) -> GuidanceConfig:
     return GuidanceConfig(**({"coef": 1.0, "final_fraction": 1.0, "mode_weight": 1.0, "plan_weight": 1.0,
-                              "ppo": True, "aggregate_frames": 0, "fit_steps": 1, "fit_minibatch_size": 1,
+                              "refined_mode": "nearest", "ppo": True, "aggregate_frames": 0, "fit_steps": 1, "fit_minibatch_size": 1,
                               "fit_lr": 1e-3, "fit_max_grad_norm": 1.0} | fields))
 
 
@@ -57,6 +57,20 @@ def test_the_guidance_loss_is_the_nearest_modes_cross_entropy_and_refined_l1():
     assert out["mode_ce"] == pytest.approx(float(ce)) and out["plan_l1"] == pytest.approx(float(l1))
     assert out["total"] == pytest.approx(2.0 * float(ce) + 0.5 * float(l1))
     assert out["chose_nearest"] == pytest.approx(float((logits.argmax(-1) == 3).float().mean()))
+
+
+def test_the_driven_mode_variant_refines_the_argmax_mode_toward_the_expert_and_keeps_the_nearest_modes_ce():
+    plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
+    logits, loc = torch.randn(4, plans.shape[1]), 0.3 * torch.randn(plans.shape)
+    logits[:, 5] += 10.0  # the policy drives mode 5; the expert plan lies near mode 3
+    expert = plans[:, 3] + torch.tensor([0.4, 0.2, 0.01])
+    nearest = expert_guidance(distribution(logits, loc, plans), expert, guidance_config())
+    driven = expert_guidance(distribution(logits, loc, plans), expert, guidance_config(refined_mode="driven"))
+    assert driven["mode_ce"] == nearest["mode_ce"]  # the cross-entropy still names the nearest mode
+    l1 = (plans[:, 5] + DELTA_MAX * torch.tanh(loc[:, 5]) - expert).abs().mean()
+    assert driven["plan_l1"] == pytest.approx(float(l1)) and driven["plan_l1"] > nearest["plan_l1"]
+    with pytest.raises(ConfigError, match=r"guidance.refined_mode"):
+        load_config(PPOConfig, "ppo.yaml", overrides=["guidance.refined_mode=best"])
 
 
 @pytest.mark.parametrize("mode_weight, plan_weight", [(1.0, 1.0), (0.0, 1.0), (1.0, 0.0)])

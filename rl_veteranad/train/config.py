@@ -170,7 +170,9 @@ class GuidanceConfig:
     coef: float                    # weight of the imitation loss toward the expert plan of each visited state (0: off)
     final_fraction: float          # the weight decays linearly to coef * final_fraction over the iterations (DAPG)
     mode_weight: float             # cross-entropy of the mode logits toward the mode nearest the expert plan
-    plan_weight: float             # L1 [m, m, rad] of that mode's mean refined plan to the expert plan
+    plan_weight: float             # L1 [m, m, rad] of a mode's mean refined plan to the expert plan
+    refined_mode: Literal["nearest", "driven"]  # which mode's plan that L1 pulls: the one nearest the expert plan
+                                   # (the imitation's winner-takes-all) | the argmax mode, the one the policy drives
     ppo: bool                      # false: no clipped surrogate and no entropy bonus: the loop is DAgger
     aggregate_frames: int          # 0: the loss joins each PPO minibatch; > 0: DAgger's aggregate of this many
                                    # newest labelled frames, fitted after each update (ppo_dagger)

@@ -75,12 +75,14 @@ def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, cfg
                     ) -> dict[str, torch.Tensor]:
     """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
     on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
-    toward the mode nearest each expert plan (``nearest_modes``) and the L1 of that mode's mean refined plan to the
-    expert plan, weighted by guidance.mode_weight and guidance.plan_weight into ``total``.  ``chose_nearest``: how
-    often the argmax mode is already that one (no gradient)."""
+    toward the mode nearest each expert plan (``nearest_modes``) and the L1 of a mode's mean refined plan to the
+    expert plan (guidance.refined_mode: that nearest mode, or the argmax mode the policy drives), weighted by
+    guidance.mode_weight and guidance.plan_weight into ``total``.  ``chose_nearest``: how often the argmax mode is
+    already the nearest one (no gradient)."""
     nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
     mode_ce = F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten())
-    plan_l1 = (dist.mean_plan(nearest) - expert_plan).abs().mean()
+    refined = nearest if cfg.refined_mode == "nearest" else dist.mode_logits.detach().argmax(-1)
+    plan_l1 = (dist.mean_plan(refined) - expert_plan).abs().mean()
     return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
             "chose_nearest": (dist.mode_logits.argmax(-1) == nearest).float().mean()}
 
