@@ -13,7 +13,9 @@ what the planner computed (the scene feature, and F_BEV's cells around the ego),
 (scikit-learn's RidgeCV, its strength chosen by cross-validation over whole episodes) from each feature set to
 each pose error on the episodes of the first 75 % of the seeds (at least one held out) and prints R^2 and the
 RMSE on the rest, beside the error's own spread, scenario by scenario.  R^2 near 0 or below: a linear read-out
-of the features does not find it.
+of the features does not find it.  The same fit is made to the lateral correction the driven plan needs (the
+expert plan's y minus the driven plan's, at 1, 2 and 4 s): what a refinement of the driven mode
+(``guidance.refined_mode: driven``) would have to read.
 
 The second table asks whether the plans correct the pose.  At every step it also records PDM-Closed's plan from
 the state (the expert the guidance imitates), the driven plan, and the mode nearest the expert plan, bare (P_f)
@@ -151,7 +153,7 @@ def main() -> None:
     held_out = index >= min(max(round(0.75 * args.episodes), 1), args.episodes - 1)
     print(f"{args.checkpoint}: {len(episode)} steps of {args.episodes} val episodes per scenario; each scenario "
           f"fitted on its first {args.episodes - len(set(index[held_out]))} seeds' episodes, scored on the rest")
-    print("\n| scenario | pose error | its std | feature set | held-out R^2 | held-out RMSE | steps fitted / held out |"
+    print("\n| scenario | target | its std | feature set | held-out R^2 | held-out RMSE | steps fitted / held out |"
           "\n|---|---|---:|---|---:|---:|---:|")
     for number, scenario in enumerate(args.scenarios):
         fit = (episode // args.episodes == number) & ~held_out
@@ -159,8 +161,7 @@ def main() -> None:
         # the ridge's strength by cross-validation over whole episodes: a step's neighbours are nearly the same
         # frame, so leave-one-step-out (RidgeCV's default) would choose too little of it
         folds = list(GroupKFold(n_splits=min(3, len(set(episode[fit])))).split(episode[fit], groups=episode[fit]))
-        for column, (target, unit) in enumerate(TARGETS.items()):
-            y = recorded["pose"][:, column]
+        for target, (y, unit) in probe_targets(recorded).items():
             for features in ("scene_feature", "F_BEV around the ego"):
                 x = recorded[features]
                 mean = x[fit].mean(0)
@@ -170,6 +171,17 @@ def main() -> None:
                 print(f"| {scenario} | {target} | {y[fit | test].std():.3f} {unit} | {features} | "
                       f"{r2_score(y[test], predicted):.2f} | {rmse:.3f} {unit} | {fit.sum()} / {test.sum()} |")
     print_plan_response(recorded, episode // args.episodes, args.scenarios)
+
+
+def probe_targets(recorded: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, str]]:
+    """What the ridge is fitted to, each with its unit: the pose errors (TARGETS), and the lateral correction the
+    driven plan needs (the expert's y minus the driven plan's) at each HORIZON_WAYPOINTS horizon, what a
+    refinement of the driven mode would have to read from the features."""
+    targets = {name: (recorded["pose"][:, column], unit) for column, (name, unit) in enumerate(TARGETS.items())}
+    for horizon, waypoint in HORIZON_WAYPOINTS.items():
+        correction = recorded["expert plan"][:, waypoint, 1] - recorded["driven plan"][:, waypoint, 1]
+        targets[f"expert y - driven y at {horizon}"] = (correction, "m")
+    return targets
 
 
 def print_plan_response(recorded: dict[str, np.ndarray], scenario_of: np.ndarray, scenarios: list[str]) -> None:
