@@ -26,6 +26,11 @@ The expert's gains are the correction closed loop needs; a refinement that learn
 gains from P_f's toward the expert's.  Beside them, the mean |y - the expert's y| at each horizon, and the same
 for the anchor nearest the expert plan (a vocabulary of M fixed plans with a perfect scorer): what the planning's
 offsets add over its anchors is the gap between that row and the nearest mode's.
+
+The last table is the offline yardstick of ``actor.refinement_bev``: the actor's own window embedding (EgoBEV,
+width 64) and an MLP, fitted by Adam (lr 1e-3, minibatches of 128, L1) to the lateral correction the driven plan
+needs at every waypoint on the fitted episodes, scored by held-out R^2 after 160 steps (one iteration of the PPO
+loop's 16 minibatch steps x 10) and after WINDOW_FIT_STEPS.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.linalg import LinAlgWarning
+from torch import nn
 from sklearn.linear_model import RidgeCV
 from sklearn.model_selection import GroupKFold
 from sklearn.metrics import r2_score
@@ -49,7 +55,8 @@ from envs.rollout import EpisodeRunner, EpisodeTask  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
 from policies.experts import PDMClosedPolicy  # noqa: E402
-from policies.veteranad_actor.actor import ego_window, run_planner  # noqa: E402
+from policies.veteranad_actor.actor import EgoBEV, ego_window, run_planner  # noqa: E402
+from rl_veteranad.model.heads import MLP  # noqa: E402
 from policies.veteranad_actor.distribution import nearest_modes  # noqa: E402
 
 # what is probed (pose_errors' order): name -> its unit
@@ -171,6 +178,8 @@ def main() -> None:
                 print(f"| {scenario} | {target} | {y[fit | test].std():.3f} {unit} | {features} | "
                       f"{r2_score(y[test], predicted):.2f} | {rmse:.3f} {unit} | {fit.sum()} / {test.sum()} |")
     print_plan_response(recorded, episode // args.episodes, args.scenarios)
+    print_window_network_fit(recorded, episode // args.episodes, held_out, args.scenarios,
+                             CheckpointPolicy(args.checkpoint).model.cfg)
 
 
 def probe_targets(recorded: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, str]]:
@@ -182,6 +191,37 @@ def probe_targets(recorded: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray
         correction = recorded["expert plan"][:, waypoint, 1] - recorded["driven plan"][:, waypoint, 1]
         targets[f"expert y - driven y at {horizon}"] = (correction, "m")
     return targets
+
+
+WINDOW_FIT_STEPS = 2000
+
+
+def print_window_network_fit(recorded: dict[str, np.ndarray], scenario_of: np.ndarray, held_out: np.ndarray,
+                             scenarios: list[str], model_cfg) -> None:
+    """The table of the window network's held-out R^2 on the driven plan's lateral correction (the docstring)."""
+    torch.manual_seed(0)
+    window = torch.as_tensor(recorded["F_BEV around the ego"]).float()
+    correction = torch.as_tensor(recorded["expert plan"][..., 1] - recorded["driven plan"][..., 1]).float()
+    network = nn.Sequential(EgoBEV(model_cfg, 64).embed, MLP(64, 64, correction.shape[-1], activation=nn.GELU))
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+    fit = np.flatnonzero(~held_out)
+    scores = {}
+    for step in range(1, WINDOW_FIT_STEPS + 1):
+        rows = torch.as_tensor(np.random.default_rng(step).choice(fit, 128))
+        loss = (network(window[rows]) - correction[rows]).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if step in (160, WINDOW_FIT_STEPS):
+            with torch.no_grad():
+                scores[step] = network(window).numpy()
+    print(f"\n| scenario | horizon | held-out R^2 of the window network after 160 / {WINDOW_FIT_STEPS} steps |"
+          "\n|---|---|---:|")
+    for number, scenario in enumerate(scenarios):
+        test = (scenario_of == number) & held_out
+        for horizon, waypoint in HORIZON_WAYPOINTS.items():
+            r2 = [r2_score(correction[test, waypoint].numpy(), scores[step][test, waypoint]) for step in sorted(scores)]
+            print(f"| {scenario} | {horizon} | {r2[0]:.2f} / {r2[1]:.2f} |")
 
 
 def print_plan_response(recorded: dict[str, np.ndarray], scenario_of: np.ndarray, scenarios: list[str]) -> None:
