@@ -47,15 +47,16 @@ def first_frames(scenarios: list[str], seeds: int) -> list[tuple[str, dict]]:
     return frames
 
 
-def with_ego_status(observation: dict, change) -> dict:
+def with_ego_status(observation: dict, *, add: tuple[int, float] | None = None, command: int | None = None) -> dict:
+    """``observation`` with its ego status changed: ``add`` (field, amount) added to one field, or the one-hot
+    ``command`` set."""
     status = np.array(observation["ego_status"], dtype=np.float32)
-    change(status)
+    if add is not None:
+        status[add[0]] += add[1]
+    if command is not None:
+        status[COMMANDS] = 0.0
+        status[command] = 1.0
     return {**observation, "ego_status": status}
-
-
-def turn_left(status: np.ndarray) -> None:
-    status[COMMANDS] = 0.0
-    status[COMMAND_LEFT] = 1.0
 
 
 @torch.no_grad()
@@ -78,10 +79,10 @@ def main() -> None:
     others = [frames[(i + args.seeds) % len(frames)][1] for i in range(len(frames))]
     changes = {
         "scene of another scenario": lambda i, o: {**others[i], "ego_status": o["ego_status"]},
-        "speed + 2 m/s": lambda i, o: with_ego_status(o, lambda s: s.__setitem__(SPEED, s[SPEED] + 2.0)),
-        "yaw rate + 0.05 rad/s": lambda i, o: with_ego_status(o, lambda s: s.__setitem__(YAW_RATE, s[YAW_RATE] + 0.05)),
-        "yaw rate - 0.05 rad/s": lambda i, o: with_ego_status(o, lambda s: s.__setitem__(YAW_RATE, s[YAW_RATE] - 0.05)),
-        "command: left": lambda i, o: with_ego_status(o, turn_left),
+        "speed + 2 m/s": lambda i, o: with_ego_status(o, add=(SPEED, 2.0)),
+        "yaw rate + 0.05 rad/s": lambda i, o: with_ego_status(o, add=(YAW_RATE, 0.05)),
+        "yaw rate - 0.05 rad/s": lambda i, o: with_ego_status(o, add=(YAW_RATE, -0.05)),
+        "command: left": lambda i, o: with_ego_status(o, command=COMMAND_LEFT),
     }
     print(f"{len(frames)} frames ({args.seeds} val seeds' first frames of {', '.join(args.scenarios)}); mean |change "
           "of P_f| over all modes and frames [m]\n")

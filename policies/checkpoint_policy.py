@@ -12,8 +12,8 @@ A ppo checkpoint also restores the actor's refinement head and log_std (``actor_
 it was trained with (the ``actor`` section of its saved ``config``); ``actor_config`` is the one the policy drives with.
 
 After each ``act``, ``last_modes`` holds what the plan was chosen from (for the episode videos' pictures and the
-oracles): the M modes P_f (M, T, 3), the index of the chosen one and every mode's mean refined plan; ``last_perception`` what a VeteranAD planner perceived in the same
-forward pass: its detected agent boxes (validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle,
+oracles): the M modes P_f (M, T, 3), the index of the chosen one and every mode's mean refined plan;
+``last_perception`` what a VeteranAD planner perceived in the same forward pass: its detected agent boxes (validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle,
 on its model config's ``bev`` grid (None for AgentsMLP, which perceives nothing).  Both are None before the first
 ``act`` of an episode.
 

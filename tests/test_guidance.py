@@ -28,8 +28,8 @@ DELTA_MAX = torch.tensor([1.0, 0.5, 0.05])
 
 def guidance_config(**fields) -> GuidanceConfig:
     return GuidanceConfig(**({"coef": 1.0, "final_fraction": 1.0, "mode_weight": 1.0, "plan_weight": 1.0,
-                              "refined_mode": "nearest", "ppo": True, "aggregate_frames": 0, "fit_steps": 1, "fit_minibatch_size": 1,
-                              "fit_lr": 1e-3, "fit_max_grad_norm": 1.0} | fields))
+                              "refined_mode": "nearest", "ppo": True, "aggregate_frames": 0, "fit_steps": 1,
+                              "fit_minibatch_size": 1, "fit_lr": 1e-3, "fit_max_grad_norm": 1.0} | fields))
 
 
 def distribution(mode_logits, delta_loc, mode_plans) -> AnchoredModeRefinement:

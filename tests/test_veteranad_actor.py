@@ -335,7 +335,8 @@ def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_
     rows, columns = ego_window(model.cfg.bev)  # 4 m behind to 16 m ahead, 8 m to either side, at 2 m cells
     bev_grid = model.cfg.bev
     assert (rows.stop - rows.start, columns.stop - columns.start) == (10, 8)
-    assert rows.start * bev_grid.resolution + bev_grid.x_min == -4.0 and columns.start * bev_grid.resolution + bev_grid.y_min == -8.0
+    assert rows.start * bev_grid.resolution + bev_grid.x_min == -4.0
+    assert columns.start * bev_grid.resolution + bev_grid.y_min == -8.0
     obs = make_obs(2)
     with torch.no_grad():  # zero at initialization: the same policy as without it
         assert torch.equal(bev.get_dist(obs.clone()).delta_loc, plain.get_dist(obs.clone()).delta_loc)

@@ -60,8 +60,8 @@ class EgoBEV(nn.Module):
         super().__init__()
         self.rows, self.columns = ego_window(model_cfg.bev)
         cells = (self.rows.stop - self.rows.start) * (self.columns.stop - self.columns.start)
-        self.embed = nn.Sequential(nn.LayerNorm(model_cfg.channels * cells), nn.Linear(model_cfg.channels * cells, width),
-                                   nn.GELU())
+        inputs = model_cfg.channels * cells
+        self.embed = nn.Sequential(nn.LayerNorm(inputs), nn.Linear(inputs, width), nn.GELU())
 
     def forward(self, F_BEV: torch.Tensor) -> torch.Tensor:
         return self.embed(F_BEV[..., self.rows, self.columns].flatten(-3))
