@@ -17,7 +17,8 @@ actor:                        # packed action (mode k, refinement delta): plan =
                               # its output layer starts at 0, so the initial policy is the planner's
   refinement_bev: 0           # 0: the refinement reads each mode's Q_traj alone.  > 0: also F_BEV's cells around the
                               # ego (4 m behind, 16 m ahead, 8 m to each side: actor.EGO_WINDOW), embedded to this
-                              # width, beside every mode's Q_traj (optim.train=planning only)
+                              # width, beside every mode's Q_traj (with optim.train=heads the collectors store the
+                              # window, 20 KB a frame, beside the planner's outputs)
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager
@@ -91,7 +92,8 @@ optim:
   train: planning             # what the RL gradient trains: planning (the planning and the heads; the perception as
                               # optim.frozen says) | heads (the planner frozen whole: the refinement head, the mode
                               # residual, log_std and the critic learn on the planner outputs the collectors store
-                              # with each frame, 7 KB; an update is small MLPs only)
+                              # with each frame, 7 KB, 27 KB with actor.refinement_bev's window; an update is small
+                              # MLPs only)
   cache_perception: true      # the perception runs once per frame and batch, not in every pass and for the KL
                               # targets: the RL gradient stops at the scene it perceived, so what of image_encoder,
                               # image_to_bev, agent_decoder is not frozen learns from the aux losses alone

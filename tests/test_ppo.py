@@ -21,6 +21,7 @@ from policies.checkpoint_policy import CheckpointPolicy
 from policies.veteranad_actor.actor import actor_params, make_actor
 from policies.veteranad_actor.checkpoint_state import heads_state
 from policies.veteranad_actor.config import ActorConfig
+from policies.veteranad_actor.keys import EGO_WINDOW_KEY, PLAN_KEY
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.train import ppo, ppo_collectors, ppo_faults, ppo_val
@@ -145,11 +146,6 @@ def test_a_heads_only_run_moves_the_heads_and_leaves_the_planner_as_it_was(tiny_
     assert refused.value.code == 2 and not (tmp_path / "aux").exists()
     assert "optim.train=heads freezes the whole planner, its perception included, so the aux losses would train " \
            "nothing: set aux.coef=0, or optim.train=planning" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as refused:  # nor a refinement that reads F_BEV, which heads-only runs do not keep
-        ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path / 'bev'}", *heads, "actor.refinement_bev=8"])
-    assert refused.value.code == 2 and not (tmp_path / "bev").exists()
-    assert "actor.refinement_bev=8 reads F_BEV around the ego, but optim.train=heads keeps only the planner's " \
-           "outputs of each frame: set optim.train=planning, or actor.refinement_bev=0" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -375,10 +371,12 @@ def test_resuming_a_last_pt_from_before_eval_best_by_is_refused(straight, tmp_pa
 
 
 @pytest.mark.slow
-def test_a_refinement_that_reads_f_bev_trains_on_the_stored_scenes_and_drives_from_its_checkpoint(tiny_checkpoint,
-                                                                                                   tmp_path):
+@pytest.mark.parametrize("train", [["optim.train=planning"],  # on the stored scenes
+                                   ["optim.train=heads", "guidance.aggregate_frames=64", "guidance.fit_steps=4"]])
+def test_a_refinement_that_reads_f_bev_trains_on_what_is_stored_and_drives_from_its_checkpoint(tiny_checkpoint,
+                                                                                                tmp_path, train):
     extra = ["iterations=1", "optim.critic_warmup_iterations=0", "actor.refinement_bev=8", "guidance.coef=1"]
-    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra]) == 0
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra, *train]) == 0
     last = load_checkpoint(tmp_path / "last.pt")
     assert last["config"]["actor"]["refinement_bev"] == 8
     ego_bev = {k: v for k, v in last["actor_state"].items() if k.startswith("ego_bev.")}
@@ -389,6 +387,9 @@ def test_a_refinement_that_reads_f_bev_trains_on_the_stored_scenes_and_drives_fr
     assert not torch.equal(ego_bev["ego_bev.embed.1.weight"], fresh["ego_bev.embed.1.weight"])
     assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
     assert CheckpointPolicy(tmp_path / "last.pt").actor_config.refinement_bev == 8
+    if "optim.train=heads" in train:  # DAgger's aggregate keeps the window the refinement read with each frame
+        stored = torch.load(tmp_path / "dagger" / "iteration_00000.pt", weights_only=True)
+        assert stored[PLAN_KEY][EGO_WINDOW_KEY].shape == (16, 64, 10, 8)
 
 
 def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):

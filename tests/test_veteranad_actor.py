@@ -28,7 +28,15 @@ from policies.veteranad_actor.checkpoint_state import heads_state, load_heads_st
 from policies.veteranad_actor.config import ActorConfig, load_policy_config, CriticConfig
 from policies.veteranad_actor.critic import add_next_scene_features, make_actor_critic, make_critic
 from policies.veteranad_actor.distribution import ActionError, AnchoredModeRefinement
-from policies.veteranad_actor.keys import ACTION_KEY, LOG_PROB_KEY, PACKED_KEY, PLAN_KEY, PLAN_STORED, SCENE_KEY
+from policies.veteranad_actor.keys import (
+    ACTION_KEY,
+    EGO_WINDOW_KEY,
+    LOG_PROB_KEY,
+    PACKED_KEY,
+    PLAN_KEY,
+    PLAN_STORED,
+    SCENE_KEY,
+)
 from policies.veteranad_actor.stored_inputs import add_scenes, stored_input_actor, storing_actor
 from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.model import VeteranAD
@@ -343,13 +351,13 @@ def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_
         params.refinement.out.weight.normal_(std=0.5)
         out = run_planner(model, *(obs[k] for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")),
                           with_scene=True)
-        refinement = params.distribution_params(out)[2]
+        refinement = params.distribution_params(params.with_ego_window(out))[2]
         inside, outside = out["F_BEV"].clone(), out["F_BEV"].clone()
         inside[..., rows.start + 2, columns.start + 3] += 1.0
         outside[..., rows.stop, :] += 1.0  # the row just ahead of the window, and everything beside it
         outside[..., :, columns.stop:] += 1.0
-        moved = params.distribution_params(out | {"F_BEV": inside})[2]
-        unmoved = params.distribution_params(out | {"F_BEV": outside})[2]
+        moved = params.distribution_params(params.with_ego_window(out | {"F_BEV": inside}))[2]
+        unmoved = params.distribution_params(params.with_ego_window(out | {"F_BEV": outside}))[2]
         # every mode reads the same window: each one's refinement moves
         assert ((moved - refinement).abs().amax(dim=(-2, -1)) > 1e-3).all()
         assert torch.equal(unmoved, refinement)
@@ -357,7 +365,7 @@ def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_
         torch.testing.assert_close(bev.get_dist(obs.clone()).delta_loc, refinement, atol=1e-5, rtol=1e-5)
 
 
-def test_a_bev_refinement_on_stored_scenes_is_the_policy_on_the_cameras_and_has_no_stored_plan_path(ppo_setup):
+def test_a_bev_refinement_on_stored_scenes_or_stored_planner_outputs_is_the_policy_on_the_cameras(ppo_setup):
     model, _, _, batch = ppo_setup
     actor = make_actor(model, ActorConfig(refinement_bev=8))
     with torch.no_grad():
@@ -376,9 +384,16 @@ def test_a_bev_refinement_on_stored_scenes_is_the_policy_on_the_cameras_and_has_
         replayed = learner.get_dist(collected.exclude("images").clone())
     torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
                                rtol=1e-4)
-    with pytest.raises(ValueError, match=r"the actor's refinement reads F_BEV \(actor.refinement_bev > 0\), which "
-                                         r"the stored planner outputs do not hold"):
-        stored_input_actor(actor, PLAN_KEY)
+    # the heads-only collector stores F_BEV's window around the ego beside the planner's outputs, and the heads
+    # on them replay the same policy
+    collected = collect_eight_merge_frames(storing_actor(actor, PLAN_KEY))
+    rows, columns = ego_window(model.cfg.bev)
+    assert collected[PLAN_KEY, EGO_WINDOW_KEY].shape[-3:] == (model.cfg.channels, rows.stop - rows.start,
+                                                             columns.stop - columns.start)
+    with torch.no_grad():
+        replayed = stored_input_actor(actor, PLAN_KEY).get_dist(collected.select(PLAN_KEY).clone())
+    torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
+                               rtol=1e-4)
 
 
 def test_a_bev_refinement_checkpoint_drives_as_the_actor_it_saved(tmp_path, tiny_checkpoint):

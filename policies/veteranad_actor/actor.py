@@ -14,9 +14,11 @@ from policies.veteranad_actor.distribution import AnchoredModeRefinement
 from policies.veteranad_actor.keys import (
     ACTION_KEY,
     DIST_KEYS,
+    EGO_WINDOW_KEY,
     FEATURE_KEY,
     LOG_PROB_KEY,
     PACKED_KEY,
+    PLAN_STORED,
 )
 from rl_veteranad.model.heads import MLP
 
@@ -53,8 +55,8 @@ def ego_window(bev) -> tuple[slice, slice]:
 
 
 class EgoBEV(nn.Module):
-    """F_BEV (..., C, X, Y) -> its EGO_WINDOW cells, flattened and embedded (..., width): what the refinement reads
-    of where the ego is on its road, beside each mode's Q_traj."""
+    """F_BEV's EGO_WINDOW cells (``window``: (..., C, X, Y) -> (..., C, x, y)), flattened and embedded
+    (..., width): what the refinement reads of where the ego is on its road, beside each mode's Q_traj."""
 
     def __init__(self, model_cfg, width: int):
         super().__init__()
@@ -63,8 +65,11 @@ class EgoBEV(nn.Module):
         inputs = model_cfg.channels * cells
         self.embed = nn.Sequential(nn.LayerNorm(inputs), nn.Linear(inputs, width), nn.GELU())
 
-    def forward(self, F_BEV: torch.Tensor) -> torch.Tensor:
-        return self.embed(F_BEV[..., self.rows, self.columns].flatten(-3))
+    def window(self, F_BEV: torch.Tensor) -> torch.Tensor:
+        return F_BEV[..., self.rows, self.columns]
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        return self.embed(window.flatten(-3))
 
 
 def observation_keys(model: nn.Module) -> list[str]:
@@ -91,7 +96,7 @@ def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool 
 class ActorParams(nn.Module):
     """Observations -> the distribution params: mode logits S_f / temperature + the mode residual, P_f, mu, sigma;
     then the scene feature and the planner's outputs named in ``perception_keys`` (``make_actor(keep_perception=
-    True)``).  What the heads read of the planner is PLAN_STORED, so they also run on stored planner outputs."""
+    True)``).  What the heads read of the planner is ``plan_stored``, so they also run on stored planner outputs."""
 
     def __init__(self, model: nn.Module, config: ActorConfig, perception_keys: tuple[str, ...] = ()):
         super().__init__()
@@ -115,18 +120,28 @@ class ActorParams(nn.Module):
         """Whether distribution_params reads the planner's F_BEV beside PLAN_STORED (actor.refinement_bev)."""
         return self.ego_bev is not None
 
+    @property
+    def plan_stored(self) -> tuple[str, ...]:
+        """The planner outputs distribution_params reads, as stored planner outputs hold them (PLAN_KEY):
+        PLAN_STORED, and F_BEV's window around the ego (EGO_WINDOW_KEY) if ``reads_bev``."""
+        return PLAN_STORED + ((EGO_WINDOW_KEY,) if self.reads_bev else ())
+
+    def with_ego_window(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A planner's outputs with F_BEV's window around the ego (EGO_WINDOW_KEY) beside them if ``reads_bev``."""
+        return out | {EGO_WINDOW_KEY: self.ego_bev.window(out["F_BEV"])} if self.reads_bev else out
+
     def forward(self, *observations):
-        return self.distribution_params(run_planner(self.model, *observations, with_scene=self.reads_bev,
-                                                    compiled=self.compiled))
+        return self.distribution_params(self.with_ego_window(run_planner(
+            self.model, *observations, with_scene=self.reads_bev, compiled=self.compiled)))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        """The planner's outputs (PLAN_STORED at least, and F_BEV if ``reads_bev``) -> DIST_KEYS, the scene
-        feature and the perception_keys outputs."""
+        """The planner's outputs (``plan_stored`` at least) -> DIST_KEYS, the scene feature and the
+        perception_keys outputs."""
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         logits = out["scores"] / self.temperature + self.mode_residual(out["features"])
         refinement_input = out["features"]
         if self.reads_bev:  # the same window beside every mode's query
-            ego = self.ego_bev(out["F_BEV"])
+            ego = self.ego_bev(out[EGO_WINDOW_KEY])
             refinement_input = torch.cat([refinement_input, ego[..., None, :].expand(
                 refinement_input.shape[:-1] + ego.shape[-1:])], dim=-1)
         return (logits, out["trajectories"], self.refinement(refinement_input), scale,

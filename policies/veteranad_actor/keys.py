@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from rl_veteranad.model.perception import SCENE_STORED
-
 PACKED_KEY = "packed_action"
 
 ACTION_KEY = "action"
@@ -20,9 +18,10 @@ SCENE_KEY = "scene"  # a batch's stored perception (add_scenes, storing_actor), 
 
 PLAN_KEY = "planner"  # a batch's stored planner outputs (storing_actor), read by stored_input_actor
 
-PLAN_STORED = ("trajectories", "scores", "features", "scene_feature")  # P_f, S_f, Q_traj and the scene feature:
+PLAN_STORED = ("trajectories", "scores", "features", "scene_feature")  # P_f, S_f, Q_traj and the scene feature
 
-STORED_INPUTS = {SCENE_KEY: SCENE_STORED, PLAN_KEY: PLAN_STORED}
+EGO_WINDOW_KEY = "ego_window"  # F_BEV's cells around the ego (actor.EGO_WINDOW), what a refinement with
+# actor.refinement_bev reads: stored beside PLAN_STORED for it (20 KB a frame of the tiny model's)
 
 MODE_RESIDUAL = "mode_residual"  # ActorParams' residual on the mode logits, absent from checkpoints before it
 

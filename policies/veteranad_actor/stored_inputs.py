@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from policies.veteranad_actor.actor import ActorParams, actor_params, observation_keys, probabilistic_actor, run_planner
-from policies.veteranad_actor.keys import PLAN_KEY, PLAN_STORED, SCENE_KEY, STORED_INPUTS
+from policies.veteranad_actor.keys import SCENE_KEY
 from rl_veteranad.model.perception import SCENE_STORED, Scene
 
 
@@ -27,7 +27,8 @@ class StoredScenePlanning(nn.Module):
         tensors = {name: x.reshape((-1,) + x.shape[len(lead):]) for name, x in zip(SCENE_STORED, stored)}
         cams = model.cfg.cameras
         scene = Scene.from_stored(tensors, (cams.height, cams.width))
-        out = model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1])) | {"F_BEV": scene.F_BEV}
+        out = self.params.with_ego_window(model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1]))
+                                          | {"F_BEV": scene.F_BEV})
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
 
 class StoredPlanHeads(nn.Module):
@@ -39,10 +40,10 @@ class StoredPlanHeads(nn.Module):
         self.params = params
 
     def forward(self, *stored: torch.Tensor):
-        return self.params.distribution_params(dict(zip(PLAN_STORED, stored)))
+        return self.params.distribution_params(dict(zip(self.params.plan_stored, stored)))
 
 class StoringParams(nn.Module):
-    """ActorParams that also write what a learner on stored inputs reads (STORED_INPUTS[key]: the Scene the
+    """ActorParams that also write what a learner on stored inputs reads (``stored_names``: the Scene the
     perception saw, or the planner's outputs), for a collector whose learner reads them: the learner then runs no
     frame through what is frozen again.  The same parameters; what is stored is what the action was sampled from."""
 
@@ -51,16 +52,25 @@ class StoringParams(nn.Module):
         self.params, self.key = params, key
 
     def forward(self, *observations):
-        out = run_planner(self.params.model, *observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev,
-                          compiled=self.params.compiled)
-        return (*self.params.distribution_params(out), *(out[name].detach() for name in STORED_INPUTS[self.key]))
+        out = self.params.with_ego_window(run_planner(
+            self.params.model, *observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev,
+            compiled=self.params.compiled))
+        return (*self.params.distribution_params(out),
+                *(out[name].detach() for name in stored_names(self.params, self.key)))
+
+
+def stored_names(params: ActorParams, key: str) -> tuple[str, ...]:
+    """What is stored under ``key``: the Scene's tensors (SCENE_KEY), or the planner outputs the heads read
+    (PLAN_KEY: ``ActorParams.plan_stored``, with F_BEV's window around the ego for a refinement that reads it)."""
+    return SCENE_STORED if key == SCENE_KEY else params.plan_stored
 
 def storing_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActor:
     """The same policy (the same parameters, inputs and samples) writing each frame's stored inputs under ``key``
-    (SCENE_KEY: as ``add_scenes`` would, 640 KB a frame of the tiny model; PLAN_KEY: 7 KB)."""
+    (SCENE_KEY: as ``add_scenes`` would, 640 KB a frame of the tiny model; PLAN_KEY: 7 KB, 27 KB with F_BEV's
+    window)."""
     params = actor_params(actor)
     return probabilistic_actor(StoringParams(params, key), observation_keys(params.model),
-                               (*params.perception_keys, *((key, name) for name in STORED_INPUTS[key])),
+                               (*params.perception_keys, *((key, name) for name in stored_names(params, key))),
                                actor.module[-1].distribution_kwargs)
 
 @torch.no_grad()
@@ -81,10 +91,7 @@ def stored_input_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActo
     """The same policy (the same parameters) reading the stored inputs under ``key`` instead of the cameras: the
     planning on stored scenes (SCENE_KEY, with ego_status), or the heads on stored planner outputs (PLAN_KEY)."""
     params = actor_params(actor)
-    if key == PLAN_KEY and params.reads_bev:
-        raise ValueError("the actor's refinement reads F_BEV (actor.refinement_bev > 0), which the stored planner "
-                         "outputs do not hold: read stored scenes (SCENE_KEY) instead")
-    stored = [(key, name) for name in STORED_INPUTS[key]]
+    stored = [(key, name) for name in stored_names(params, key)]
     if key == SCENE_KEY:
         module, in_keys = StoredScenePlanning(params), ["ego_status", *stored]
     else:

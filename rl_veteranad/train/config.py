@@ -247,10 +247,6 @@ class PPOConfig:
             raise ConfigError("aux.coef > 0 trains the perception on the rollouts' labels, but optim.frozen freezes "
                               "all of it: take parts out of optim.frozen (e.g. optim.frozen=[image_encoder]), or "
                               "set aux.coef=0")
-        if self.actor.refinement_bev > 0 and self.optim.train == "heads":
-            raise ConfigError(f"actor.refinement_bev={self.actor.refinement_bev} reads F_BEV around the ego, but "
-                              "optim.train=heads keeps only the planner's outputs of each frame: set "
-                              "optim.train=planning, or actor.refinement_bev=0")
         if self.guidance.aggregate_frames > 0 and self.optim.train != "heads":
             raise ConfigError(f"guidance.aggregate_frames={self.guidance.aggregate_frames} keeps each labelled "
                               "frame's stored planner outputs (7 KB of the tiny model's), which only "

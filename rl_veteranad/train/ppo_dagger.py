@@ -3,8 +3,8 @@
 DAgger (Ross, Gordon and Bagnell 2011) trains the policy on every state it has visited so far, each labelled by
 the expert, not on the latest batch alone.  Here the training envs label each visited state with PDM-Closed's plan
 from it (EXPERT_PLAN_KEY); ``LabelledStates`` keeps every iteration's frames (what the heads read: the frozen
-planner's stored outputs, with that label), the newest ``guidance.aggregate_frames`` of them, one file per
-iteration under ``<run_dir>/dagger/`` so that ``--resume`` finds the aggregate the run had; and after each PPO
+planner's stored outputs, F_BEV's window around the ego among them for a refinement that reads it, with that
+label), the newest ``guidance.aggregate_frames`` of them, one file per iteration under ``<run_dir>/dagger/`` so that ``--resume`` finds the aggregate the run had; and after each PPO
 update ``fit_heads`` takes ``guidance.fit_steps`` Adam steps of the expert-guidance loss
 (``ppo_objective.expert_guidance``: the nearest mode's cross-entropy and the L1 of its refined plan) on
 minibatches drawn from the whole aggregate.  The fit's Adam is fresh every iteration (DAgger refits on the
@@ -20,14 +20,13 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from policies.veteranad_actor.keys import PLAN_KEY, PLAN_STORED
+from policies.veteranad_actor.keys import PLAN_KEY
 from rl_veteranad.common.files import replacing
 from rl_veteranad.train.config import PPOConfig
 from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY
 from rl_veteranad.train.ppo_objective import expert_guidance, guidance_weight
 
 AGGREGATE_DIR = "dagger"  # under the run directory: iteration_NNNNN.pt, one iteration's labelled frames each
-LABELLED_KEYS = (*((PLAN_KEY, name) for name in PLAN_STORED), EXPERT_PLAN_KEY)
 _FILE = re.compile(r"iteration_(\d+)\.pt")
 
 
@@ -60,7 +59,7 @@ class LabelledStates:
 
     def add(self, iteration: int, batch: TensorDictBase) -> None:
         """A collected batch's frames with their labels, written to disk (atomically) and kept."""
-        part = batch.reshape(-1).select(*LABELLED_KEYS).detach().cpu().clone()
+        part = batch.reshape(-1).select(PLAN_KEY, EXPERT_PLAN_KEY).detach().cpu().clone()
         with replacing(self.directory / f"iteration_{iteration:05d}.pt") as temporary:
             torch.save(part.to_dict(), temporary)
         self.parts[iteration] = part
