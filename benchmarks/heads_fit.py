@@ -31,7 +31,7 @@ from policies.veteranad_actor.keys import PLAN_KEY  # noqa: E402
 from policies.veteranad_actor.stored_inputs import stored_input_actor  # noqa: E402
 from rl_veteranad.common.config import load_config  # noqa: E402
 from rl_veteranad.train.config import PPOConfig  # noqa: E402
-from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY  # noqa: E402
+from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY  # noqa: E402
 from rl_veteranad.train.ppo_dagger import LabelledStates  # noqa: E402
 from rl_veteranad.train.ppo_objective import expert_guidance  # noqa: E402
 from rl_veteranad.train.ppo_policy import freeze, make_policy_from_init  # noqa: E402
@@ -47,7 +47,7 @@ def scores(heads, cfg: PPOConfig, frames: TensorDict) -> dict[str, float]:
         index = nearest_modes(dist.mode_plans, expert)[:, None, None, None].expand(-1, 1, *expert.shape[-2:])
         nearest = dist.mode_plans.gather(-3, index).squeeze(-3)
         reachable = nearest + (expert - nearest).clamp(-dist.delta_max, dist.delta_max)
-        terms = expert_guidance(dist, expert, cfg.guidance) | {
+        terms = expert_guidance(dist, expert, chunk[EXPERT_PLAN_VALID_KEY], cfg.guidance) | {
             "unrefined_l1": (nearest - expert).abs().mean(), "floor_l1": (reachable - expert).abs().mean()}
         for name, value in terms.items():
             sums[name] = sums.get(name, 0.0) + float(value) * len(chunk) / len(frames)
@@ -75,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     freeze(cfg, model)
     heads = stored_input_actor(actor, PLAN_KEY)
     split = max(1, int(0.8 * len(parts)))
-    fit, held_out = torch.cat(parts[:split]), torch.cat(parts[split:])
+    # the frames whose label is a plan the env would take, as the loop's fit counts them (the bounds too)
+    fit, held_out = (frames[frames[EXPERT_PLAN_VALID_KEY]] for frames in (torch.cat(parts[:split]),
+                                                                        torch.cat(parts[split:])))
     print(f"{len(parts)} iterations: fit on {len(fit)} frames, held out {len(held_out)}")
     parameters = [p for p in heads.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(parameters, lr=args.lr, eps=1e-5)
@@ -90,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         if step == args.steps:
             break
         minibatch = fit[torch.randint(len(fit), (args.minibatch,), generator=generator)]
-        loss = expert_guidance(heads.get_dist(minibatch), minibatch[EXPERT_PLAN_KEY], cfg.guidance)["total"]
+        loss = expert_guidance(heads.get_dist(minibatch), minibatch[EXPERT_PLAN_KEY], minibatch[EXPERT_PLAN_VALID_KEY],
+                               cfg.guidance)["total"]
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(parameters, 1.0)

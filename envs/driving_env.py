@@ -322,6 +322,18 @@ class TrajectoryDrivingEnv(AbstractEnv):
         if not np.all(np.isfinite(plan)):
             bad = sorted({int(i) for i in np.argwhere(~np.isfinite(plan))[:, 0]})
             raise InvalidPlanError(f"the plan has non-finite values at poses {bad}; the policy produced NaN/inf")
+        problems = self.plan_problems(plan)
+        if not problems:
+            return plan
+        if self.config["plan"]["invalid"] != "clip":
+            raise InvalidPlanError(
+                "physically absurd plan: " + "; ".join(problems) + " (set plan.invalid=clip to clip such plans instead)"
+            )
+        return self._clip_plan(plan)
+
+    def plan_problems(self, plan: np.ndarray) -> list[str]:
+        """What makes a finite (8, 3) plan physically absurd by the ``plan`` limits (empty: none): too fast between
+        poses, too far across, reversing too far."""
         limits = self.config["plan"]
         knots = np.concatenate([np.zeros((1, 2)), plan[:, :2]])
         speed = np.linalg.norm(np.diff(knots, axis=0), axis=1) / PLAN_DT
@@ -332,13 +344,7 @@ class TrajectoryDrivingEnv(AbstractEnv):
             problems.append(f"|y| {np.abs(plan[:, 1]).max():.1f} m exceeds plan.max_lateral={limits['max_lateral']}")
         if plan[:, 0].min() < -limits["max_backward"]:
             problems.append(f"x {plan[:, 0].min():.1f} m reverses beyond plan.max_backward={limits['max_backward']}")
-        if not problems:
-            return plan
-        if limits["invalid"] != "clip":
-            raise InvalidPlanError(
-                "physically absurd plan: " + "; ".join(problems) + " (set plan.invalid=clip to clip such plans instead)"
-            )
-        return self._clip_plan(plan)
+        return problems
 
     def _clip_plan(self, plan: np.ndarray) -> np.ndarray:
         limits = self.config["plan"]
@@ -483,7 +489,12 @@ class TrajectoryDrivingEnv(AbstractEnv):
         return labels.label_shapes(self.config, None if self.rig is None else self.rig.image_shape)
 
     def _labels(self) -> dict:
-        out = {"expert_plan": self._reference_plan.plan} if self.config["expert_plan_label"] else {}
+        out = {}
+        if self.config["expert_plan_label"]:
+            # off its route (a wrong exit taken), PDM-Closed's plan from the ego can leap back tens of metres:
+            # not a plan from this state, and the env would refuse it as one
+            plan = self._reference_plan.plan
+            out = {"expert_plan": plan, "expert_plan_valid": np.asarray(not self.plan_problems(plan))}
         if not self.config["compute_labels"]:
             return out
         agent_boxes = self.agent_rows(np.inf, labels.bev_region(self.config["bev"]))

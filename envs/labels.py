@@ -84,7 +84,8 @@ def label_shapes(config: dict, image_shape: tuple[int, int, int, int] | None = N
                  ) -> dict[str, tuple[tuple[int, ...], type]]:
     """Shape and dtype of each label an env with this config puts in ``info`` (empty when labels are off);
     ``image_shape`` (N_cam, 3, H, W): the camera rig's, for the ``depth`` label (None: no cameras, no depth)."""
-    shapes = {"expert_plan": ((PLAN_STEPS, 3), np.float32)} if config["expert_plan_label"] else {}
+    shapes = ({"expert_plan": ((PLAN_STEPS, 3), np.float32), "expert_plan_valid": ((), np.bool_)}
+              if config["expert_plan_label"] else {})
     if not config["compute_labels"]:
         return shapes
     bev = config["bev"]

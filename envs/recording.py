@@ -187,7 +187,7 @@ def run_expert_episode(env: gym.Env, policy, scenario: str, seed: int, future_ag
 
 def _drive(env, base, log: TrafficLog, observation, info, policy, scenario: str, seed: int, future_agents: int,
            execute) -> tuple[dict[str, np.ndarray], dict]:
-    label_keys = [k for k in base.label_shapes() if k != "expert_plan"]
+    label_keys = [k for k in base.label_shapes() if k not in ("expert_plan", "expert_plan_valid")]
     policy.reset(base)
     observations, labels, plans = [observation], [{k: info[k] for k in label_keys}], []
     poses, times = [_pose(base)], [base.time]

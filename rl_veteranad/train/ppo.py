@@ -79,7 +79,7 @@ from rl_veteranad.common.cli import (
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.common.files import replacing, write_atomic
 from rl_veteranad.train.config import PPOConfig
-from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY, check_env_overrides, check_ray_installed, reseed
+from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY, check_env_overrides, check_ray_installed, reseed
 from rl_veteranad.train.ppo_dagger import AGGREGATE_DIR, LabelledStates, fit_heads
 from rl_veteranad.train.ppo_faults import Collection, WorkersLost
 from rl_veteranad.train.ppo_objective import (
@@ -221,11 +221,11 @@ def main(argv: list[str] | None = None) -> int:
     collection = Collection(cfg, learner.actors.collector_policy)
     run.start(cfg, "rl_veteranad.train.ppo", argv, init=reference_weights["init"])
     state = loop_state(run, resumed)
-    aggregate = (LabelledStates.open(run.path / AGGREGATE_DIR, cfg.guidance.aggregate_frames, state.iteration)
-                 if cfg.guidance.aggregate_frames > 0 else None)
     try:
+        aggregate = (LabelledStates.open(run.path / AGGREGATE_DIR, cfg.guidance.aggregate_frames, state.iteration)
+                     if cfg.guidance.aggregate_frames > 0 else None)
         perception_frames = val_perception_frames(cfg, run.path, model)
-    except ConfigError as error:
+    except (CheckpointError, ConfigError) as error:
         collection.shutdown()
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -432,7 +432,8 @@ def objective(cfg: PPOConfig, learner: Learner, minibatch, guide: float) -> tupl
     total = ppo["loss_critic"] + (ppo["loss_objective"] + ppo["loss_entropy"] if cfg.guidance.ppo else 0.0)
     guidance, reg, aux = {}, torch.zeros(()), {}
     if guide > 0 and cfg.guidance.aggregate_frames == 0:  # toward the expert's plans from the batch's own states
-        guidance = expert_guidance(learner.loss.last_dist, minibatch[EXPERT_PLAN_KEY], cfg.guidance)
+        guidance = expert_guidance(learner.loss.last_dist, minibatch[EXPERT_PLAN_KEY],
+                                   minibatch[EXPERT_PLAN_VALID_KEY], cfg.guidance)
         total = total + guide * guidance["total"]
     if cfg.regularization.kind != "none" and cfg.regularization.coef > 0:
         reg = regularization(cfg.regularization.kind, learner.loss, minibatch)

@@ -30,6 +30,7 @@ from rl_veteranad.train.config import PPOConfig
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
 EXPERT_PLAN_KEY = "expert_plan"  # the env's label (expert_plan_label): PDM-Closed's plan from the frame's state
+EXPERT_PLAN_VALID_KEY = "expert_plan_valid"  # the env's: whether that plan is one it would take (DrivingEnv.plan_problems)
 ENV_SEED_STRIDE = 1000  # iteration i's envs start their episodes from seed + ENV_SEED_STRIDE * i (reseed)
 
 
@@ -62,9 +63,9 @@ def training_info_keys(cfg: PPOConfig, actor) -> list[str]:
     """What the training envs report beside the observation: INFO_KEYS, with aux.coef > 0 the labels of each
     frame the auxiliary losses of the actor's planner read (``perception_label_keys``; any policy collects
     without them, benchmarks/collection_fps.py's constant velocity among them), and with guidance.coef > 0 the
-    expert plan of each frame's state (EXPERT_PLAN_KEY)."""
+    expert plan of each frame's state and whether it is a plan at all (EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY)."""
     return [*INFO_KEYS, *(perception_label_keys(actor_params(actor).model.cfg) if cfg.aux.coef > 0 else ()),
-            *((EXPERT_PLAN_KEY,) if cfg.guidance.coef > 0 else ())]
+            *((EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY) if cfg.guidance.coef > 0 else ())]
 
 
 def eval_env_overrides(cfg: PPOConfig) -> dict:

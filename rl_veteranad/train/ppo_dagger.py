@@ -21,11 +21,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from policies.veteranad_actor.keys import PLAN_KEY
+from rl_veteranad.common.checkpoint import CheckpointError
 from rl_veteranad.common.files import replacing
 from rl_veteranad.train.config import PPOConfig
-from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY
+from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY
 from rl_veteranad.train.ppo_objective import expert_guidance, guidance_weight
 
+LABELLED = (PLAN_KEY, EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY)  # what a frame of the aggregate keeps
 AGGREGATE_DIR = "dagger"  # under the run directory: iteration_NNNNN.pt, one iteration's labelled frames each
 _FILE = re.compile(r"iteration_(\d+)\.pt")
 
@@ -50,6 +52,9 @@ class LabelledStates:
         for iteration, path in found:
             if iteration < start_iteration:
                 stored = torch.load(path, map_location="cpu", weights_only=True)
+                if missing := [key for key in LABELLED if key not in stored]:
+                    raise CheckpointError(f"{path} lacks {missing} (written before the label's validity was kept): "
+                                     "start the run afresh in a new run_dir")
                 states.parts[iteration] = TensorDict(stored, batch_size=[len(stored[EXPERT_PLAN_KEY])])
         states._drop_oldest()
         return states
@@ -59,7 +64,7 @@ class LabelledStates:
 
     def add(self, iteration: int, batch: TensorDictBase) -> None:
         """A collected batch's frames with their labels, written to disk (atomically) and kept."""
-        part = batch.reshape(-1).select(PLAN_KEY, EXPERT_PLAN_KEY).detach().cpu().clone()
+        part = batch.reshape(-1).select(*LABELLED).detach().cpu().clone()
         with replacing(self.directory / f"iteration_{iteration:05d}.pt") as temporary:
             torch.save(part.to_dict(), temporary)
         self.parts[iteration] = part
@@ -93,7 +98,8 @@ def fit_heads(cfg: PPOConfig, learner_actor, parameters: list[torch.nn.Parameter
     landed = skipped = 0
     for _ in range(gcfg.fit_steps):
         minibatch = states.sample(gcfg.fit_minibatch_size, generator).to(device)
-        terms = expert_guidance(learner_actor.get_dist(minibatch), minibatch[EXPERT_PLAN_KEY], gcfg)
+        terms = expert_guidance(learner_actor.get_dist(minibatch), minibatch[EXPERT_PLAN_KEY],
+                                minibatch[EXPERT_PLAN_VALID_KEY], gcfg)
         optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
         norm = torch.nn.utils.clip_grad_norm_(parameters, gcfg.fit_max_grad_norm)

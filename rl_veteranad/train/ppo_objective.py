@@ -71,20 +71,25 @@ def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDic
     return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
 
 
-def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, cfg: GuidanceConfig
-                    ) -> dict[str, torch.Tensor]:
+def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, valid: torch.Tensor,
+                    cfg: GuidanceConfig) -> dict[str, torch.Tensor]:
     """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
     on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
     toward the mode nearest each expert plan (``nearest_modes``) and the L1 of a mode's mean refined plan to the
     expert plan (guidance.refined_mode: that nearest mode, or the argmax mode the policy drives), weighted by
-    guidance.mode_weight and guidance.plan_weight into ``total``.  ``chose_nearest``: how often the argmax mode is
-    already the nearest one (no gradient)."""
+    guidance.mode_weight and guidance.plan_weight into ``total``; each the mean over the frames whose label is
+    ``valid`` (EXPERT_PLAN_VALID_KEY: a plan the env would take), zero where none is.  ``chose_nearest``: how
+    often the argmax mode is already the nearest one, and ``valid_fraction`` (no gradient)."""
+    valid = valid.reshape(dist.mode_logits.shape[:-1]).to(expert_plan.dtype)
+    count = valid.sum().clamp(min=1.0)
     nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
-    mode_ce = F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten())
+    mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten(), reduction="none")
+               * valid.flatten()).sum() / count
     refined = nearest if cfg.refined_mode == "nearest" else dist.mode_logits.detach().argmax(-1)
-    plan_l1 = (dist.mean_plan(refined) - expert_plan).abs().mean()
+    plan_l1 = ((dist.mean_plan(refined) - expert_plan).abs().mean((-2, -1)) * valid).sum() / count
+    chose = (dist.mode_logits.argmax(-1) == nearest).to(valid.dtype)
     return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
-            "chose_nearest": (dist.mode_logits.argmax(-1) == nearest).float().mean()}
+            "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean()}
 
 
 def guidance_weight(cfg: GuidanceConfig, iteration: int, iterations: int) -> float:
