@@ -577,3 +577,23 @@ def test_a_crash_ends_the_substeps_and_their_callbacks(highway):
     finally:
         u.remove_substep_callback(callback)
     assert u.vehicle.crashed and seen == [1, 2, 3, 4] and u.steps == 4
+
+
+@pytest.mark.parametrize("max_speed, valid", [(45.0, True), (1.0, False)])
+def test_the_expert_plan_label_says_whether_the_env_would_take_it_as_a_plan(max_speed, valid):
+    """Off its route PDM-Closed's plan can leap back tens of metres; the label carries the env's own verdict on
+    it (``plan_problems``, the check ``validate_plan`` raises or clips by), here made to fail by a speed limit
+    below the scenario's traffic."""
+    env = gym.make(env_id("highway"), config={"expert_plan_label": True, "compute_labels": False, "cameras": None,
+                                              "plan": {"max_speed": max_speed}})
+    u = env.unwrapped
+    assert u.label_shapes() == {"expert_plan": ((PLAN_STEPS, 3), np.float32), "expert_plan_valid": ((), np.bool_)}
+    _, info = env.reset(seed=0)
+    for _ in range(2):
+        assert info["expert_plan_valid"].dtype == np.bool_ and bool(info["expert_plan_valid"]) is valid
+        assert (u.plan_problems(info["expert_plan"].astype(np.float64)) == []) is valid
+        *_, info = env.step(constant_velocity(0.5))
+    reversing = constant_velocity(0.0)
+    reversing[:, 0] = -5.0
+    assert u.plan_problems(reversing)[-1] == "x -5.0 m reverses beyond plan.max_backward=2.0"
+    env.close()

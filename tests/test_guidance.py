@@ -16,7 +16,7 @@ from test_ppo import TINY, assert_same_policy
 
 from policies.veteranad_actor.distribution import AnchoredModeRefinement, nearest_modes
 from policies.veteranad_actor.keys import PLAN_KEY, PLAN_STORED
-from rl_veteranad.common.checkpoint import load_checkpoint
+from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.train import ppo
 from rl_veteranad.train.config import GuidanceConfig, PPOConfig
@@ -24,6 +24,7 @@ from rl_veteranad.train.ppo_dagger import LabelledStates
 from rl_veteranad.train.ppo_objective import expert_guidance, guidance_weight
 
 DELTA_MAX = torch.tensor([1.0, 0.5, 0.05])
+VALID = torch.ones(4, dtype=torch.bool)  # every label a plan
 
 
 def guidance_config(**fields) -> GuidanceConfig:
@@ -51,7 +52,8 @@ def test_the_guidance_loss_is_the_nearest_modes_cross_entropy_and_refined_l1():
     plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
     logits, loc = torch.randn(4, plans.shape[1]), 0.3 * torch.randn(plans.shape)
     expert = plans[:, 3] + torch.tensor([0.4, 0.2, 0.01])  # within delta_max of mode 3
-    out = expert_guidance(distribution(logits, loc, plans), expert, guidance_config(mode_weight=2.0, plan_weight=0.5))
+    out = expert_guidance(distribution(logits, loc, plans), expert, VALID,
+                          guidance_config(mode_weight=2.0, plan_weight=0.5))
     ce = torch.nn.functional.cross_entropy(logits, torch.full((4,), 3))
     l1 = (plans[:, 3] + DELTA_MAX * torch.tanh(loc[:, 3]) - expert).abs().mean()
     assert out["mode_ce"] == pytest.approx(float(ce)) and out["plan_l1"] == pytest.approx(float(l1))
@@ -59,13 +61,34 @@ def test_the_guidance_loss_is_the_nearest_modes_cross_entropy_and_refined_l1():
     assert out["chose_nearest"] == pytest.approx(float((logits.argmax(-1) == 3).float().mean()))
 
 
+def test_frames_whose_label_is_no_plan_count_nothing():
+    torch.manual_seed(2)
+    plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
+    logits = torch.randn(4, plans.shape[1], requires_grad=True)
+    loc = (0.3 * torch.randn(plans.shape)).requires_grad_()
+    expert = plans[:, 3] + torch.tensor([0.4, 0.2, 0.01])
+    expert[1:3, :, 0] -= 40.0  # off its route, PDM-Closed's plan leaps back: the env marks it no plan
+    valid = torch.tensor([True, False, False, True])
+    config = guidance_config()
+    out = expert_guidance(distribution(logits, loc, plans), expert, valid, config)
+    kept = expert_guidance(distribution(logits[valid], loc[valid], plans[valid]), expert[valid], valid[valid], config)
+    for name in ("total", "mode_ce", "plan_l1", "chose_nearest"):
+        assert float(out[name]) == pytest.approx(float(kept[name])), name
+    assert float(out["valid_fraction"]) == pytest.approx(0.5)
+    out["total"].backward()
+    assert torch.equal(logits.grad[~valid], torch.zeros_like(logits.grad[~valid]))
+    assert torch.equal(loc.grad[~valid], torch.zeros_like(loc.grad[~valid])) and loc.grad[valid].abs().sum() > 0
+    none = expert_guidance(distribution(logits, loc, plans), expert, torch.zeros(4, dtype=torch.bool), config)
+    assert none["total"] == 0.0 and none["valid_fraction"] == 0.0
+
+
 def test_the_driven_mode_variant_refines_the_argmax_mode_toward_the_expert_and_keeps_the_nearest_modes_ce():
     plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
     logits, loc = torch.randn(4, plans.shape[1]), 0.3 * torch.randn(plans.shape)
     logits[:, 5] += 10.0  # the policy drives mode 5; the expert plan lies near mode 3
     expert = plans[:, 3] + torch.tensor([0.4, 0.2, 0.01])
-    nearest = expert_guidance(distribution(logits, loc, plans), expert, guidance_config())
-    driven = expert_guidance(distribution(logits, loc, plans), expert, guidance_config(refined_mode="driven"))
+    nearest = expert_guidance(distribution(logits, loc, plans), expert, VALID, guidance_config())
+    driven = expert_guidance(distribution(logits, loc, plans), expert, VALID, guidance_config(refined_mode="driven"))
     assert driven["mode_ce"] == nearest["mode_ce"]  # the cross-entropy still names the nearest mode
     l1 = (plans[:, 5] + DELTA_MAX * torch.tanh(loc[:, 5]) - expert).abs().mean()
     assert driven["plan_l1"] == pytest.approx(float(l1)) and driven["plan_l1"] > nearest["plan_l1"]
@@ -83,13 +106,13 @@ def test_descending_the_guidance_loss_picks_the_expert_mode_and_refines_toward_t
     loc = torch.zeros(plans.shape, requires_grad=True)
     expert = plans[:, 7] + torch.tensor([0.6, -0.3, 0.02])
     config = guidance_config(mode_weight=mode_weight, plan_weight=plan_weight)
-    start = expert_guidance(distribution(logits, loc, plans), expert, config)
+    start = expert_guidance(distribution(logits, loc, plans), expert, VALID.repeat(2), config)
     optimizer = torch.optim.Adam([logits, loc], lr=0.05)
     for _ in range(40):
         optimizer.zero_grad()
-        expert_guidance(distribution(logits, loc, plans), expert, config)["total"].backward()
+        expert_guidance(distribution(logits, loc, plans), expert, VALID.repeat(2), config)["total"].backward()
         optimizer.step()
-    end = expert_guidance(distribution(logits, loc, plans), expert, config)
+    end = expert_guidance(distribution(logits, loc, plans), expert, VALID.repeat(2), config)
     if mode_weight:
         assert end["chose_nearest"] == 1.0 and torch.softmax(logits, -1)[:, 7].min() > 0.5
     else:
@@ -154,6 +177,7 @@ def labelled_frames(first: float, frames: int = 4) -> TensorDict:
     stored = {name: number[..., *(None,) * len(shapes[name])].expand(2, frames // 2, *shapes[name]).clone()
               for name in PLAN_STORED}
     return TensorDict({PLAN_KEY: stored, "expert_plan": number[..., None, None].expand(2, frames // 2, 8, 3).clone(),
+                       "expert_plan_valid": torch.ones(2, frames // 2, dtype=torch.bool),
                        "other": torch.zeros(2, frames // 2)}, batch_size=[2, frames // 2])
 
 
@@ -179,6 +203,16 @@ def test_the_aggregate_keeps_the_newest_iterations_on_disk_and_reopens_as_the_ru
     assert len(LabelledStates.open(tmp_path, capacity=8, start_iteration=3)) == 8
     one = LabelledStates.open(tmp_path, capacity=2, start_iteration=3)  # a smaller aggregate keeps the newest whole
     assert sorted(one.parts) == [2] and not (tmp_path / "iteration_00001.pt").exists()
+    # a file written before the label's validity was kept is refused, not fitted on as if every label were a plan
+    old = tmp_path / "old"
+    LabelledStates(old, capacity=8).add(0, labelled_frames(first=0).exclude("expert_plan_valid").update(
+        {"expert_plan_valid": torch.ones(2, 2, dtype=torch.bool)}))
+    stored = torch.load(old / "iteration_00000.pt", weights_only=True)
+    del stored["expert_plan_valid"]
+    torch.save(stored, old / "iteration_00000.pt")
+    with pytest.raises(CheckpointError, match=re.escape("lacks ['expert_plan_valid'] (written before the label's "
+                                                        "validity was kept): start the run afresh in a new run_dir")):
+        LabelledStates.open(old, capacity=8, start_iteration=1)
 
 
 DAGGER = [*TINY, "iterations=3", "eval.perception_episodes=0", "optim.train=heads", "guidance.coef=1",
