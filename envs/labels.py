@@ -2,7 +2,8 @@
 
 ``TrajectoryDrivingEnv`` calls these with its current state: the ``agents`` rows of its observation, and the
 ``bev_semantics`` and ``agent_boxes`` it puts in ``info`` (``label_shapes``), beside the cameras' ``depth``, which
-the ray caster gives with the images.  A box row is
+the ray caster gives with the images; with ``expert_plan_label``, PDM-Closed's plan from the state and whether
+the env would take it as a plan (``expert_plan_valid``).  A box row is
 ``AGENT_FIELDS``: ego-frame centre, heading, length, width, velocity and a valid flag (0 for padding).
 """
 
