@@ -82,6 +82,33 @@ def test_frames_whose_label_is_no_plan_count_nothing():
     assert none["total"] == 0.0 and none["valid_fraction"] == 0.0
 
 
+def test_an_expert_plan_beyond_the_refinements_reach_pulls_it_to_the_edge_and_no_further():
+    """Past delta_max the L1 would push the pre-tanh mean on without end, where the log-prob of a sampled
+    refinement (which inverts tanh) is lost; the target is the expert plan moved into 0.95 x delta_max."""
+    plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
+    logits = torch.zeros(4, plans.shape[1])
+    logits[:, 2] = 5.0  # the driven mode
+    loc = torch.zeros(plans.shape, requires_grad=True)
+    expert = plans[:, 2] + torch.tensor([30.0, -10.0, 1.0])  # far past delta_max on every coordinate
+    config = guidance_config(mode_weight=0.0, refined_mode="driven")
+    optimizer = torch.optim.Adam([loc], lr=0.2)
+    for _ in range(300):
+        optimizer.zero_grad()
+        expert_guidance(distribution(logits, loc, plans), expert, VALID, config)["total"].backward()
+        optimizer.step()
+    reached = DELTA_MAX * torch.tanh(loc[:, 2].detach())
+    torch.testing.assert_close(reached, (0.95 * DELTA_MAX * torch.tensor([1.0, -1.0, 1.0])).expand_as(reached),
+                               atol=0.01, rtol=0.0)
+    assert loc.detach().abs().max() < 2.5  # atanh(0.95) = 1.83: the log-prob of its samples stays exact
+    dist = distribution(logits, loc.detach(), plans)
+    u = loc.detach()[:, 2] + 0.3 * torch.randn_like(loc[:, 2])  # a draw at sigma 0.3, as the distribution draws
+    packed = torch.cat([torch.full((4, 1), 2.0), (DELTA_MAX * torch.tanh(u)).flatten(1)], dim=-1)
+    expected = (torch.distributions.Normal(loc.detach()[:, 2], 0.3).log_prob(u)
+                - torch.log(DELTA_MAX * (1 - torch.tanh(u) ** 2))).sum((-2, -1)) + dist.categorical.log_prob(
+        torch.full((4,), 2))
+    torch.testing.assert_close(dist.log_prob(packed), expected, atol=1e-3, rtol=1e-4)
+
+
 def test_the_driven_mode_variant_refines_the_argmax_mode_toward_the_expert_and_keeps_the_nearest_modes_ce():
     plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
     logits, loc = torch.randn(4, plans.shape[1]), 0.3 * torch.randn(plans.shape)
@@ -90,7 +117,9 @@ def test_the_driven_mode_variant_refines_the_argmax_mode_toward_the_expert_and_k
     nearest = expert_guidance(distribution(logits, loc, plans), expert, VALID, guidance_config())
     driven = expert_guidance(distribution(logits, loc, plans), expert, VALID, guidance_config(refined_mode="driven"))
     assert driven["mode_ce"] == nearest["mode_ce"]  # the cross-entropy still names the nearest mode
-    l1 = (plans[:, 5] + DELTA_MAX * torch.tanh(loc[:, 5]) - expert).abs().mean()
+    # mode 5 lies farther from the expert plan than its refinement reaches: the L1 pulls to the edge of its reach
+    target = plans[:, 5] + (expert - plans[:, 5]).clamp(-0.95 * DELTA_MAX, 0.95 * DELTA_MAX)
+    l1 = (plans[:, 5] + DELTA_MAX * torch.tanh(loc[:, 5]) - target).abs().mean()
     assert driven["plan_l1"] == pytest.approx(float(l1)) and driven["plan_l1"] > nearest["plan_l1"]
     with pytest.raises(ConfigError, match=r"guidance.refined_mode"):
         load_config(PPOConfig, "ppo.yaml", overrides=["guidance.refined_mode=best"])

@@ -112,6 +112,10 @@ class AnchoredModeRefinement(Distribution):
     def mode(self):
         return self.deterministic_sample
 
+    def mode_plan(self, mode: torch.Tensor) -> torch.Tensor:
+        """Mode k's P_f (..., T, 3), before any refinement."""
+        return self._gather(self.mode_plans, mode)
+
     def mean_plan(self, mode: torch.Tensor | None = None) -> torch.Tensor:
         """Mode k's plan with the mean refinement, P_f[k] + delta_max tanh(mu_k) (..., T, 3), differentiable in P_f
         and mu (``deterministic_sample`` detaches the refinement): what a BC regularization (the argmax mode, the

@@ -1,0 +1,21 @@
+# DAgger's aggregate fitting a refinement that reads F_BEV around the ego (optim.train=heads,
+# actor.refinement_bev=64, guidance.ppo=false, guidance.mode_weight=0, guidance.refined_mode=driven, labels that are
+# no plan left out), and the same with the PPO objective on, beside the imitation model (test seeds
+# 2000000-2000049, 50 per scenario); rebuilt by
+#   .venv/bin/python benchmarks/results_table.py results/issue31_dagger_window/results.yaml
+# The imitation row was evaluated at 53443b5 (results/issue31_ppo250k/test50), the others at the revisions their
+# report.md names, all on this host. Each row is one training seed: the intervals are over the test episodes alone.
+tables:
+  - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, 16,384 env steps, one training seed, on the 50 test seeds per scenario"
+    per_scenario: true
+    rows:
+      - name: VeteranAD imitation
+        closed_seeds:
+          - [results/issue31_ppo250k/test50, results/issue14_default_pretrain/imitation.pt]
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+      - name: imitation + DAgger only, heads + F_BEV window, 16 iterations, seed 0, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50, results/issue31_dagger_window/dagger_s0/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_s0/last.pt
