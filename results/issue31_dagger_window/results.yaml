@@ -4,7 +4,9 @@
 # 2000000-2000049, 50 per scenario); rebuilt by
 #   .venv/bin/python benchmarks/results_table.py results/issue31_dagger_window/results.yaml
 # The imitation row was evaluated at 53443b5 (results/issue31_ppo250k/test50), the others at the revisions their
-# report.md names, all on this host. Each row is one training seed: the intervals are over the test episodes alone.
+# report.md names, all on this host, each as its run directory's checkpoint before it was released (the released
+# file holds the same weights without the training state; its manifest names the run). Each row is one training
+# seed: the intervals are over the test episodes alone.
 tables:
   - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, 16,384 env steps, one training seed, on the 50 test seeds per scenario"
     per_scenario: true
@@ -15,7 +17,7 @@ tables:
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
       - name: imitation + DAgger only, heads + F_BEV window, 16 iterations, seed 0, last.pt
         closed_seeds:
-          - [results/issue31_dagger_window/test50, results/issue31_dagger_window/dagger_s0/last.pt]
+          - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/dagger_s0/last.pt
