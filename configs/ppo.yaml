@@ -115,7 +115,9 @@ guidance:                     # on-policy expert guidance (DAgger's idea in the 
   coef: 0.0                   # 0: off (no labels are computed)
   final_fraction: 1.0         # the weight decays linearly to coef x this over the iterations (DAPG decays its own)
   mode_weight: 1.0            # cross-entropy of the mode logits toward the mode nearest the expert plan
-  plan_weight: 1.0            # L1 [m, m, rad] of a mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it
+  plan_weight: 1.0            # L1 [m, m, rad] of a mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it,
+                              # moved into 0.95 x delta_max of P_f[k] (what the refinement can reach); frames whose
+                              # label is no plan (env expert_plan_valid false) count in neither term
   refined_mode: nearest       # the mode that L1 pulls: nearest (the one nearest the expert plan, the imitation's
                               # winner-takes-all) | driven (the argmax mode: the plan the policy executes, refined
                               # toward the expert within delta_max)
