@@ -83,9 +83,17 @@ def test_every_shipped_checkpoint_matches_its_manifest(checkpoint):
     assert manifest["env_steps"] > 0 and manifest["wall_s"] > 0
 
 
+def window_bytes(checkpoint: Path) -> int:
+    """The float32 bytes of a checkpoint's F_BEV window embedding (actor.refinement_bev; 1.3 MB at width 64)."""
+    state = load_checkpoint(checkpoint).get("actor_state", {})
+    return 4 * sum(value.numel() for name, value in state.items() if name.startswith("ego_bev."))
+
+
 def test_the_shipped_checkpoints_are_small():
-    # the tiny model ships at about 2.1 MB a checkpoint (26 of them are 53 MB); one with its training state (the
-    # optimizer's moments, the reference policy) is twice that or more, and a paper-config model hundreds of MB
+    # the tiny model ships at about 2.1 MB a checkpoint (26 of them are 53 MB), more the window embedding of a
+    # refinement that reads F_BEV; one with its training state (the optimizer's moments, the reference policy) is
+    # twice that or more, and a paper-config model hundreds of MB
     sizes = {str(p.relative_to(ROOT)): p.stat().st_size for p in SHIPPED}
-    assert len(sizes) >= 7 and {name: size for name, size in sizes.items() if size > 2.5 * 2**20} == {}
+    allowed = {str(p.relative_to(ROOT)): 2.5 * 2**20 + window_bytes(p) for p in SHIPPED}
+    assert len(sizes) >= 7 and {name: size for name, size in sizes.items() if size > allowed[name]} == {}
     assert sum(sizes.values()) < 64 * 2**20
