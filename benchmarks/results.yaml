@@ -64,3 +64,15 @@ tables:
         closed_seeds:
           - [results/issue31_progress_reward/test50, results/issue31_progress_reward/heads_s0/best.pt]
         improvement_over: VeteranAD imitation
+      - name: imitation + DAgger only, heads + F_BEV window (actor.refinement_bev=64), 16 iterations, seed 0 (last.pt)
+        closed_seeds:
+          - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_s0/last.pt
+      - name: the same with the PPO objective on and the L1 toward the reachable target, seed 0 (best.pt, iteration 16)
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_ppo_dagger, /tmp/runs/ppo_dagger_reach_s0/best.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/ppo_dagger_s0/best.pt

@@ -8,7 +8,7 @@
 # file holds the same weights without the training state; its manifest names the run). Each row is one training
 # seed: the intervals are over the test episodes alone.
 tables:
-  - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, 16,384 env steps, one training seed, on the 50 test seeds per scenario"
+  - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, without and with the PPO objective, 16,384 env steps, one training seed each, on the 50 test seeds per scenario"
     per_scenario: true
     rows:
       - name: VeteranAD imitation
@@ -21,3 +21,9 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/dagger_s0/last.pt
+      - name: the same with the PPO objective on (guidance.ppo=true) and the L1 toward the reachable target, seed 0, best.pt (iteration 16, the last)
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_ppo_dagger, /tmp/runs/ppo_dagger_reach_s0/best.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/ppo_dagger_s0/best.pt
