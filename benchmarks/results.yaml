@@ -76,3 +76,8 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/ppo_dagger_s0/best.pt
+      - name: imitation + DAgger only, heads + F_BEV window, seeds 0 and 1 pooled (seed 1 with the L1 toward the reachable target)
+        closed_seeds:
+          - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]
+          - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
+        improvement_over: VeteranAD imitation

@@ -8,7 +8,7 @@
 # file holds the same weights without the training state; its manifest names the run). Each row is one training
 # seed: the intervals are over the test episodes alone.
 tables:
-  - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, without and with the PPO objective, 16,384 env steps, one training seed each, on the 50 test seeds per scenario"
+  - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, without and with the PPO objective, 16,384 env steps, one training seed a row but the pooled one, on the 50 test seeds per scenario"
     per_scenario: true
     rows:
       - name: VeteranAD imitation
@@ -27,3 +27,14 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/ppo_dagger_s0/best.pt
+      - name: DAgger only again with the L1 toward the reachable target, seed 1, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_reach_s1/last.pt
+      - name: DAgger only, seeds 0 (raw target) and 1 (reachable target) pooled
+        closed_seeds:
+          - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]
+          - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
+        improvement_over: VeteranAD imitation
