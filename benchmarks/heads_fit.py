@@ -44,9 +44,8 @@ def scores(heads, cfg: PPOConfig, frames: TensorDict) -> dict[str, float]:
     for chunk in frames.split(1024):
         dist = heads.get_dist(chunk)
         expert = chunk[EXPERT_PLAN_KEY]
-        index = nearest_modes(dist.mode_plans, expert)[:, None, None, None].expand(-1, 1, *expert.shape[-2:])
-        nearest = dist.mode_plans.gather(-3, index).squeeze(-3)
-        reachable = nearest + (expert - nearest).clamp(-dist.delta_max, dist.delta_max)
+        closest = nearest_modes(dist.mode_plans, expert)
+        nearest, reachable = dist.mode_plan(closest), dist.reachable(closest, expert)
         terms = expert_guidance(dist, expert, chunk[EXPERT_PLAN_VALID_KEY], cfg.guidance) | {
             "unrefined_l1": (nearest - expert).abs().mean(), "floor_l1": (reachable - expert).abs().mean()}
         for name, value in terms.items():
@@ -92,8 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         if step == args.steps:
             break
         minibatch = fit[torch.randint(len(fit), (args.minibatch,), generator=generator)]
-        loss = expert_guidance(heads.get_dist(minibatch), minibatch[EXPERT_PLAN_KEY], minibatch[EXPERT_PLAN_VALID_KEY],
-                               cfg.guidance)["total"]
+        loss = expert_guidance(heads.get_dist(minibatch), minibatch[EXPERT_PLAN_KEY],
+                               minibatch[EXPERT_PLAN_VALID_KEY], cfg.guidance)["total"]
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(parameters, 1.0)

@@ -43,10 +43,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.linalg import LinAlgWarning
-from torch import nn
 from sklearn.linear_model import RidgeCV
-from sklearn.model_selection import GroupKFold
 from sklearn.metrics import r2_score
+from sklearn.model_selection import GroupKFold
+from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -56,8 +56,8 @@ from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noq
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
 from policies.experts import PDMClosedPolicy  # noqa: E402
 from policies.veteranad_actor.actor import EgoBEV, ego_window, run_planner  # noqa: E402
-from rl_veteranad.model.heads import MLP  # noqa: E402
 from policies.veteranad_actor.distribution import nearest_modes  # noqa: E402
+from rl_veteranad.model.heads import MLP  # noqa: E402
 
 # what is probed (pose_errors' order): name -> its unit
 TARGETS = {"lateral offset": "m", "heading error": "rad", "route heading 20 m ahead": "rad"}
@@ -81,8 +81,8 @@ def pose_errors(env) -> np.ndarray:
 
 
 class RecordingPolicy(CheckpointPolicy):
-    """The checkpoint's deterministic policy, also keeping each step's features, the simulator's pose errors and
-    the plans of PLANS."""
+    """The checkpoint's deterministic policy, also keeping each step's features (with each mode's Q_traj and P_f and
+    the driven mode), the simulator's pose errors and the plans of PLANS."""
 
     def __init__(self, path: str):
         super().__init__(path)
@@ -107,7 +107,9 @@ class RecordingPolicy(CheckpointPolicy):
         self.rows.append({"scene_feature": out["scene_feature"][0].numpy(),
                           "F_BEV around the ego": out["F_BEV"][0][:, self.bev_window[0], self.bev_window[1]]
                           .flatten().numpy(),
-                          "pose": pose_errors(env), **plans})
+                          # each mode's Q_traj and P_f and the driven one, for benchmarks/refinement_yardstick.py
+                          "Q_traj": out["features"][0].numpy(), "P_f": out["trajectories"][0].numpy(),
+                          "chosen": np.array(modes.chosen), "pose": pose_errors(env), **plans})
         return driven
 
 

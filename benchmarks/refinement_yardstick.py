@@ -37,24 +37,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pose_probe  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
-from policies.veteranad_actor.actor import EgoBEV, ResidualHead, run_planner  # noqa: E402
+from policies.veteranad_actor.actor import EgoBEV, ResidualHead  # noqa: E402
 from rl_veteranad.common.checkpoint import load_checkpoint  # noqa: E402
 
 RECORDED = ("Q_traj", "P_f", "chosen", "F_BEV around the ego", "expert plan")
 YARDSTICK_DELTA_MAX = (2.0, 2.0, 0.2)
 YARDSTICK_STEPS = (160, 2000)
-
-
-class ModesRecordingPolicy(pose_probe.RecordingPolicy):
-    """pose_probe's recording, with each mode's Q_traj and P_f and the argmax mode of every step."""
-
-    @torch.no_grad()
-    def act(self, observation: dict, env=None) -> np.ndarray:
-        out = run_planner(self.model, *(torch.as_tensor(np.asarray(observation[k]))[None] for k in self.keys))
-        plan = super().act(observation, env)
-        self.rows[-1] |= {"Q_traj": out["features"][0].numpy(), "P_f": out["trajectories"][0].numpy(),
-                          "chosen": np.array(self.last_modes.chosen)}
-        return plan
 
 
 def record(init: str, scenarios: list[str], episodes: int, steps: Path | None) -> dict[str, np.ndarray]:
@@ -63,7 +51,6 @@ def record(init: str, scenarios: list[str], episodes: int, steps: Path | None) -
         if missing := sorted({*RECORDED, "index", "episode"} - set(stored)):
             raise SystemExit(f"error: --steps {steps} lacks {missing}: delete it, and the drive records it again")
         return stored
-    pose_probe.RecordingPolicy = ModesRecordingPolicy  # drive() builds the recording policy by this name
     recorded, index, episode = pose_probe.drive(init, scenarios, episodes)
     out = {k: recorded[k] for k in RECORDED} | {"index": index, "episode": episode}
     if steps is not None:
@@ -71,9 +58,20 @@ def record(init: str, scenarios: list[str], episodes: int, steps: Path | None) -
     return out
 
 
-def correction_r2(refined: torch.Tensor, driven: torch.Tensor, expert: torch.Tensor, rows: np.ndarray) -> list[float]:
-    return [r2_score((expert - driven)[rows, w, 1].numpy(), (refined - driven)[rows, w, 1].numpy())
-            for w in pose_probe.HORIZON_WAYPOINTS.values()]
+def refined_plans(ego: EgoBEV, head: ResidualHead, bound: torch.Tensor, queries: torch.Tensor, window: torch.Tensor,
+                  driven: torch.Tensor) -> torch.Tensor:
+    """The driven modes refined as the actor refines them: P_f + delta_max tanh(mu), mu from the mode's Q_traj and
+    the embedded window (flat, as pose_probe records it)."""
+    return driven + bound * torch.tanh(head(torch.cat([queries, ego.embed(window)], -1)))
+
+
+def table_row(label: str, scenario: str, refined: torch.Tensor, driven: torch.Tensor, expert: torch.Tensor,
+              rows: np.ndarray) -> str:
+    """R^2 of the refinement's lateral correction against the expert's at each horizon, and how far it moves."""
+    r2 = [r2_score((expert - driven)[rows, w, 1].numpy(), (refined - driven)[rows, w, 1].numpy())
+          for w in pose_probe.HORIZON_WAYPOINTS.values()]
+    moved = (refined - driven)[rows].abs().mean((0, 1))
+    return f"| {label} | {scenario} | {' / '.join(f'{v:.2f}' for v in r2)} | {moved[1]:.2f} / {moved[0]:.2f} |"
 
 
 def main() -> None:
@@ -99,29 +97,25 @@ def main() -> None:
     torch.manual_seed(0)
     ego, head = EgoBEV(cfg, 64), ResidualHead(cfg.channels + 64, 64, tuple(driven.shape[-2:]))
     bound = torch.tensor(YARDSTICK_DELTA_MAX)
-    refine = lambda rows: driven[rows] + bound * torch.tanh(head(torch.cat([queries[rows], ego.embed(window[rows])], -1)))  # noqa: E731
     optimizer = torch.optim.Adam([*ego.parameters(), *head.parameters()], lr=1e-3)
     fitted, rng = np.flatnonzero(~held_out), np.random.default_rng(0)
     snapshots = {}
     for step in range(1, max(YARDSTICK_STEPS) + 1):
         rows = torch.as_tensor(rng.choice(fitted, 128))
-        loss = (refine(rows) - expert[rows]).abs().mean()
+        loss = (refined_plans(ego, head, bound, queries[rows], window[rows], driven[rows]) - expert[rows]).abs().mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         if step in YARDSTICK_STEPS:
             with torch.no_grad():
-                snapshots[step] = refine(torch.as_tensor(steps))
+                snapshots[step] = refined_plans(ego, head, bound, queries, window, driven)
     print(f"{args.init}: {len(steps)} steps of {args.episodes} val episodes per scenario\n\n"
           f"| refinement | scenario | R^2 of the lateral correction at {horizons} | mean abs delta y / x [m] |\n"
           "|---|---|---:|---:|")
     rows_of = {name: (scenario_of == number) for number, name in enumerate(args.scenarios)}
     for step, refined in snapshots.items():
         for name, rows in rows_of.items():
-            r2 = correction_r2(refined, driven, expert, rows & held_out)
-            moved = (refined - driven)[rows & held_out].abs().mean((0, 1))
-            print(f"| yardstick, {step} steps (held out) | {name} | {' / '.join(f'{v:.2f}' for v in r2)} | "
-                  f"{moved[1]:.2f} / {moved[0]:.2f} |")
+            print(table_row(f"yardstick, {step} steps (held out)", name, refined, driven, expert, rows & held_out))
     for path in args.checkpoints:
         checkpoint = load_checkpoint(path, kind="ppo")
         state, actor = checkpoint["actor_state"], checkpoint["config"]["actor"]
@@ -134,12 +128,10 @@ def main() -> None:
         for module, prefix in ((trained_ego, "ego_bev."), (trained_head, "refinement.")):
             module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
         with torch.no_grad():
-            refined = driven + torch.tensor(actor["delta_max"]) * torch.tanh(
-                trained_head(torch.cat([queries, trained_ego.embed(window)], -1)))
+            refined = refined_plans(trained_ego, trained_head, torch.tensor(actor["delta_max"]), queries, window,
+                                    driven)
         for name, rows in rows_of.items():
-            r2 = correction_r2(refined, driven, expert, rows)
-            moved = (refined - driven)[rows].abs().mean((0, 1))
-            print(f"| {path} | {name} | {' / '.join(f'{v:.2f}' for v in r2)} | {moved[1]:.2f} / {moved[0]:.2f} |")
+            print(table_row(path, name, refined, driven, expert, rows))
 
 
 if __name__ == "__main__":

@@ -13,9 +13,9 @@ it was trained with (the ``actor`` section of its saved ``config``); ``actor_con
 
 After each ``act``, ``last_modes`` holds what the plan was chosen from (for the episode videos' pictures and the
 oracles): the M modes P_f (M, T, 3), the index of the chosen one and every mode's mean refined plan;
-``last_perception`` what a VeteranAD planner perceived in the same forward pass: its detected agent boxes (validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle,
-on its model config's ``bev`` grid (None for AgentsMLP, which perceives nothing).  Both are None before the first
-``act`` of an episode.
+``last_perception`` what a VeteranAD planner perceived in the same forward pass: its detected agent boxes
+(validity above DETECTION_THRESHOLD) and the BEV cells it classed vehicle, on its model config's ``bev`` grid
+(None for AgentsMLP, which perceives nothing).  Both are None before the first ``act`` of an episode.
 
 VeteranAD takes one camera rig (model config ``cameras``); ``check_observation_space`` refuses an env whose
 observation does not carry it (e.g. env config ``cameras: null``) with one message naming both rigs.  AgentsMLP

@@ -116,6 +116,13 @@ class AnchoredModeRefinement(Distribution):
         """Mode k's P_f (..., T, 3), before any refinement."""
         return self._gather(self.mode_plans, mode)
 
+    def reachable(self, mode: torch.Tensor, plan: torch.Tensor, share: float = 1.0) -> torch.Tensor:
+        """``plan`` (..., T, 3) moved into the reach of mode k's refinement: within share x delta_max of its P_f
+        (detached) on every coordinate; where it already lies within reach, the plan itself."""
+        planned = self.mode_plan(mode).detach()
+        reach = share * self.delta_max
+        return planned + (plan - planned).clamp(-reach, reach)
+
     def mean_plan(self, mode: torch.Tensor | None = None) -> torch.Tensor:
         """Mode k's plan with the mean refinement, P_f[k] + delta_max tanh(mu_k) (..., T, 3), differentiable in P_f
         and mu (``deterministic_sample`` detaches the refinement): what a BC regularization (the argmax mode, the

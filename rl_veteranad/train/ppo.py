@@ -79,7 +79,13 @@ from rl_veteranad.common.cli import (
 from rl_veteranad.common.config import ConfigError
 from rl_veteranad.common.files import replacing, write_atomic
 from rl_veteranad.train.config import PPOConfig
-from rl_veteranad.train.ppo_collectors import EXPERT_PLAN_KEY, EXPERT_PLAN_VALID_KEY, check_env_overrides, check_ray_installed, reseed
+from rl_veteranad.train.ppo_collectors import (
+    EXPERT_PLAN_KEY,
+    EXPERT_PLAN_VALID_KEY,
+    check_env_overrides,
+    check_ray_installed,
+    reseed,
+)
 from rl_veteranad.train.ppo_dagger import AGGREGATE_DIR, LabelledStates, fit_heads
 from rl_veteranad.train.ppo_faults import Collection, WorkersLost
 from rl_veteranad.train.ppo_objective import (

@@ -30,7 +30,7 @@ from rl_veteranad.train.config import PPOConfig
 # per-step infos the training envs report (make_torchrl_env info_keys): the PDMS sub-scores and the infractions
 INFO_KEYS = [*STEP_SCORES, "collision", "at_fault_collision", "off_road", "route_completed"]
 EXPERT_PLAN_KEY = "expert_plan"  # the env's label (expert_plan_label): PDM-Closed's plan from the frame's state
-EXPERT_PLAN_VALID_KEY = "expert_plan_valid"  # the env's: whether that plan is one it would take (DrivingEnv.plan_problems)
+EXPERT_PLAN_VALID_KEY = "expert_plan_valid"  # the env's: whether it would take that plan (DrivingEnv.plan_problems)
 ENV_SEED_STRIDE = 1000  # iteration i's envs start their episodes from seed + ENV_SEED_STRIDE * i (reseed)
 
 

@@ -4,10 +4,11 @@ DAgger (Ross, Gordon and Bagnell 2011) trains the policy on every state it has v
 the expert, not on the latest batch alone.  Here the training envs label each visited state with PDM-Closed's plan
 from it (EXPERT_PLAN_KEY); ``LabelledStates`` keeps every iteration's frames (what the heads read: the frozen
 planner's stored outputs, F_BEV's window around the ego among them for a refinement that reads it, with that
-label), the newest ``guidance.aggregate_frames`` of them, one file per iteration under ``<run_dir>/dagger/`` so that ``--resume`` finds the aggregate the run had; and after each PPO
-update ``fit_heads`` takes ``guidance.fit_steps`` Adam steps of the expert-guidance loss
-(``ppo_objective.expert_guidance``: the nearest mode's cross-entropy and the L1 of its refined plan) on
-minibatches drawn from the whole aggregate.  The fit's Adam is fresh every iteration (DAgger refits on the
+label and its validity), the newest ``guidance.aggregate_frames`` of them, one file per iteration under
+``<run_dir>/dagger/`` so that ``--resume`` finds the aggregate the run had; and after each PPO update
+``fit_heads`` takes ``guidance.fit_steps`` Adam steps of the expert-guidance loss (``ppo_objective.expert_guidance``:
+the nearest mode's cross-entropy and the L1 of a mode's refined plan) on minibatches drawn from the whole
+aggregate.  The fit's Adam is fresh every iteration (DAgger refits on the
 aggregate each round) and its draws are seeded by the run's seed and the iteration, so a resumed run repeats an
 uninterrupted one.  With ``guidance.ppo=false`` the loop is DAgger proper on the heads.
 """
@@ -53,8 +54,8 @@ class LabelledStates:
             if iteration < start_iteration:
                 stored = torch.load(path, map_location="cpu", weights_only=True)
                 if missing := [key for key in LABELLED if key not in stored]:
-                    raise CheckpointError(f"{path} lacks {missing} (written before the label's validity was kept): "
-                                     "start the run afresh in a new run_dir")
+                    raise CheckpointError(f"{path} lacks {missing} (written before the label's validity was "
+                                          "kept): start the run afresh in a new run_dir")
                 states.parts[iteration] = TensorDict(stored, batch_size=[len(stored[EXPERT_PLAN_KEY])])
         states._drop_oldest()
         return states

@@ -71,41 +71,34 @@ def regularization(kind: str, loss: RegularizedClipPPOLoss, minibatch: TensorDic
     return (loss.last_dist.mean_plan() - minibatch["frozen_plan"]).abs().mean()
 
 
-def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, valid: torch.Tensor,
-                    cfg: GuidanceConfig) -> dict[str, torch.Tensor]:
-    """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
-    on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
-    toward the mode nearest each expert plan (``nearest_modes``) and the L1 of a mode's mean refined plan to the
-    expert plan moved into that mode's reach (``reachable_target``; guidance.refined_mode: that nearest mode, or
-    the argmax mode the policy drives), weighted by
-    guidance.mode_weight and guidance.plan_weight into ``total``; each the mean over the frames whose label is
-    ``valid`` (EXPERT_PLAN_VALID_KEY: a plan the env would take), zero where none is.  ``chose_nearest``: how
-    often the argmax mode is already the nearest one, and ``valid_fraction`` (no gradient)."""
-    valid = valid.reshape(dist.mode_logits.shape[:-1]).to(expert_plan.dtype)
-    count = valid.sum().clamp(min=1.0)
-    nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
-    mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten(), reduction="none")
-               * valid.flatten()).sum() / count
-    refined = nearest if cfg.refined_mode == "nearest" else dist.mode_logits.detach().argmax(-1)
-    plan_l1 = ((dist.mean_plan(refined) - reachable_target(dist, refined, expert_plan)).abs().mean((-2, -1))
-               * valid).sum() / count
-    chose = (dist.mode_logits.argmax(-1) == nearest).to(valid.dtype)
-    return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
-            "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean()}
-
-
 # the share of delta_max the guidance's L1 pulls a refinement to at most: past the bound it would push the
 # pre-tanh mean mu on without end (a DAgger fit reached mu = 34), where tanh rounds to 1, so that the log-prob of
 # a sampled refinement, which inverts tanh, is lost and PPO's ratio turns non-finite; atanh(0.95) = 1.8
 GUIDANCE_REACH = 0.95
 
 
-def reachable_target(dist: AnchoredModeRefinement, mode: torch.Tensor, expert_plan: torch.Tensor) -> torch.Tensor:
-    """The expert plan moved into the reach of ``mode``'s refinement: within GUIDANCE_REACH x delta_max of its P_f
-    (detached; the planning, where it trains, still follows the expert as its P_f moves)."""
-    planned = dist.mode_plan(mode).detach()
-    reach = GUIDANCE_REACH * dist.delta_max
-    return planned + (expert_plan - planned).clamp(-reach, reach)
+def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, valid: torch.Tensor,
+                    cfg: GuidanceConfig) -> dict[str, torch.Tensor]:
+    """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
+    on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
+    toward the mode nearest each expert plan (``nearest_modes``) and the L1 of a mode's mean refined plan to the
+    expert plan moved into GUIDANCE_REACH x delta_max of that mode (guidance.refined_mode: the nearest mode, or the
+    argmax mode the policy drives), weighted by guidance.mode_weight and guidance.plan_weight into ``total``; each
+    the mean over the frames whose label is ``valid`` (EXPERT_PLAN_VALID_KEY: a plan the env would take), zero
+    where none is.  ``chose_nearest``: how often the argmax mode is already the nearest one, and
+    ``valid_fraction`` (no gradient)."""
+    valid = valid.reshape(dist.mode_logits.shape[:-1]).to(expert_plan.dtype)
+    count = valid.sum().clamp(min=1.0)
+    nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
+    mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten(), reduction="none")
+               * valid.flatten()).sum() / count
+    refined = nearest if cfg.refined_mode == "nearest" else dist.mode_logits.detach().argmax(-1)
+    target = dist.reachable(refined, expert_plan, GUIDANCE_REACH)  # P_f detached: the planning still follows it
+    plan_l1 = ((dist.mean_plan(refined) - target).abs().mean((-2, -1)) * valid).sum() / count
+    chose = (dist.mode_logits.argmax(-1) == nearest).to(valid.dtype)
+    return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
+            "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean()}
+
 
 
 def guidance_weight(cfg: GuidanceConfig, iteration: int, iterations: int) -> float:
