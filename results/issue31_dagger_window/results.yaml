@@ -33,8 +33,15 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/dagger_reach_s1/last.pt
-      - name: DAgger only, seeds 0 (raw target) and 1 (reachable target) pooled
+      - name: DAgger only with the L1 toward the reachable target, seed 2, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_dagger_s2, /tmp/runs/dagger_reach_s2/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_reach_s2/last.pt
+      - name: DAgger only, seeds 0 (raw target), 1 and 2 (reachable target) pooled
         closed_seeds:
           - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]
           - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
+          - [results/issue31_dagger_window/test50_dagger_s2, /tmp/runs/dagger_reach_s2/last.pt]
         improvement_over: VeteranAD imitation
