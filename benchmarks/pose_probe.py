@@ -56,6 +56,7 @@ from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noq
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
 from policies.experts import PDMClosedPolicy  # noqa: E402
 from policies.veteranad_actor.actor import EgoBEV, ego_window, run_planner  # noqa: E402
+from policies.veteranad_actor.config import ActorConfig  # noqa: E402
 from policies.veteranad_actor.distribution import nearest_modes  # noqa: E402
 from rl_veteranad.model.heads import MLP  # noqa: E402
 
@@ -67,6 +68,7 @@ PLANS = {"expert plan": "PDM-Closed's plan from the state", "driven plan": "the 
          "nearest mode P_f": "the mode nearest the expert plan, bare",
          "nearest mode refined": "that mode with the checkpoint's mean refinement"}
 HORIZON_WAYPOINTS = {"1 s": 1, "2 s": 3, "4 s": 7}  # at policy_frequency 2 Hz, waypoint i is at 0.5 (i + 1) s
+WINDOW = ActorConfig().refinement_window  # [m] the F_BEV cells recorded: actor.refinement_window's default
 
 
 def pose_errors(env) -> np.ndarray:
@@ -86,7 +88,7 @@ class RecordingPolicy(CheckpointPolicy):
 
     def __init__(self, path: str):
         super().__init__(path)
-        self.bev_window = ego_window(self.model.cfg.bev)  # the cells actor.refinement_bev reads
+        self.bev_window = ego_window(self.model.cfg.bev, WINDOW)
         self.expert = PDMClosedPolicy()
         self.rows: list[dict[str, np.ndarray]] = []
 
@@ -204,7 +206,7 @@ def print_window_network_fit(recorded: dict[str, np.ndarray], scenario_of: np.nd
     torch.manual_seed(0)
     window = torch.as_tensor(recorded["F_BEV around the ego"]).float()
     correction = torch.as_tensor(recorded["expert plan"][..., 1] - recorded["driven plan"][..., 1]).float()
-    network = nn.Sequential(EgoBEV(model_cfg, 64).embed, MLP(64, 64, correction.shape[-1], activation=nn.GELU))
+    network = nn.Sequential(EgoBEV(model_cfg, 64, WINDOW).embed, MLP(64, 64, correction.shape[-1], activation=nn.GELU))
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
     fit = np.flatnonzero(~held_out)
     scores = {}

@@ -6,9 +6,9 @@ imitation's own states, beside an offline fit of the same head.
 
 Drives ``--episodes`` val episodes per scenario with the ``--init`` checkpoint (the planner that an
 ``optim.train=heads`` run freezes; argmax mode, no refinement) and records at every step each mode's Q_traj and
-P_f, the argmax mode, F_BEV's cells around the ego (``actor.EGO_WINDOW``) and PDM-Closed's plan from the state
-(``benchmarks/pose_probe.py``'s recording).  The target is the correction the driven mode needs: the expert's
-y minus the argmax mode's P_f y, at 1, 2 and 4 s.  Then:
+P_f, the argmax mode, F_BEV's cells around the ego (``actor.refinement_window``'s default) and PDM-Closed's plan
+from the state (``benchmarks/pose_probe.py``'s recording).  The target is the correction the driven mode needs:
+the expert's y minus the argmax mode's P_f y, at 1, 2 and 4 s.  Then:
 
 1. the yardstick: a fresh refinement head as the actor builds it (``actor.refinement_bev=64`` beside the mode's
    Q_traj, last layer zero, ``delta_max`` tanh bound [2, 2, 0.2]) fitted by Adam (lr 1e-3, 128 steps a
@@ -95,7 +95,7 @@ def main() -> None:
     horizons = " / ".join(pose_probe.HORIZON_WAYPOINTS)
 
     torch.manual_seed(0)
-    ego, head = EgoBEV(cfg, 64), ResidualHead(cfg.channels + 64, 64, tuple(driven.shape[-2:]))
+    ego, head = EgoBEV(cfg, 64, pose_probe.WINDOW), ResidualHead(cfg.channels + 64, 64, tuple(driven.shape[-2:]))
     bound = torch.tensor(YARDSTICK_DELTA_MAX)
     optimizer = torch.optim.Adam([*ego.parameters(), *head.parameters()], lr=1e-3)
     fitted, rng = np.flatnonzero(~held_out), np.random.default_rng(0)
@@ -122,7 +122,11 @@ def main() -> None:
         if not actor.get("refinement_bev"):
             raise SystemExit(f"error: {path}'s refinement reads no F_BEV window (actor.refinement_bev=0): pass "
                              "checkpoints of runs with actor.refinement_bev > 0")
-        trained_ego = EgoBEV(cfg, actor["refinement_bev"])
+        window = actor.get("refinement_window", pose_probe.WINDOW)
+        if window != pose_probe.WINDOW:
+            raise SystemExit(f"error: {path}'s refinement reads F_BEV's window {window} m, the recorded steps hold "
+                             f"{pose_probe.WINDOW} m (pose_probe.py): score checkpoints of that window")
+        trained_ego = EgoBEV(cfg, actor["refinement_bev"], window)
         trained_head = ResidualHead(cfg.channels + actor["refinement_bev"], actor["refinement_hidden"],
                                     tuple(driven.shape[-2:]))
         for module, prefix in ((trained_ego, "ego_bev."), (trained_head, "refinement.")):

@@ -16,9 +16,11 @@ actor:                        # packed action (mode k, refinement delta): plan =
   mode_residual_hidden: 64    # the residual added to each mode's logit, an MLP on its Q_traj (0: one linear layer);
                               # its output layer starts at 0, so the initial policy is the planner's
   refinement_bev: 0           # 0: the refinement reads each mode's Q_traj alone.  > 0: also F_BEV's cells around the
-                              # ego (4 m behind, 16 m ahead, 8 m to each side: actor.EGO_WINDOW), embedded to this
-                              # width, beside every mode's Q_traj (with optim.train=heads the collectors store the
-                              # window, 20 KB a frame, beside the planner's outputs)
+                              # ego (actor.refinement_window), embedded to this width, beside every mode's Q_traj
+                              # (with optim.train=heads the collectors store the window beside the planner's outputs,
+                              # 20 KB a frame at the default window)
+  refinement_window: [4.0, 16.0, 8.0]  # [m] those cells: behind the ego, ahead of it, to either side (inside F_BEV's
+                              # grid; where the pose probe reads the lateral offset to the lane)
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

@@ -371,25 +371,30 @@ def test_resuming_a_last_pt_from_before_eval_best_by_is_refused(straight, tmp_pa
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("train", [["optim.train=planning"],  # on the stored scenes
-                                   ["optim.train=heads", "guidance.aggregate_frames=64", "guidance.fit_steps=4"]])
+@pytest.mark.parametrize("train, window, cells", [
+    (["optim.train=planning"], [4.0, 16.0, 8.0], (10, 8)),  # on the stored scenes, the default window
+    (["optim.train=heads", "guidance.aggregate_frames=64", "guidance.fit_steps=4"], [2.0, 24.0, 12.0], (13, 12))])
 def test_a_refinement_that_reads_f_bev_trains_on_what_is_stored_and_drives_from_its_checkpoint(tiny_checkpoint,
-                                                                                                tmp_path, train):
-    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "actor.refinement_bev=8", "guidance.coef=1"]
+                                                                                                tmp_path, train,
+                                                                                                window, cells):
+    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "actor.refinement_bev=8", "guidance.coef=1",
+             f"actor.refinement_window={window}"]
     assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra, *train]) == 0
     last = load_checkpoint(tmp_path / "last.pt")
-    assert last["config"]["actor"]["refinement_bev"] == 8
+    assert last["config"]["actor"]["refinement_bev"] == 8 and last["config"]["actor"]["refinement_window"] == window
     ego_bev = {k: v for k, v in last["actor_state"].items() if k.startswith("ego_bev.")}
-    fresh = {k: v for k, v in heads_state(actor_params(make_actor(make_model(), ActorConfig(refinement_bev=8))))
-             .items() if k.startswith("ego_bev.")}
-    assert ego_bev.keys() == fresh.keys() and ego_bev["ego_bev.embed.1.weight"].shape == (8, 64 * 10 * 8)
+    fresh_config = ActorConfig(refinement_bev=8, refinement_window=window)
+    fresh = {k: v for k, v in heads_state(actor_params(make_actor(make_model(), fresh_config))).items()
+             if k.startswith("ego_bev.")}
+    assert ego_bev.keys() == fresh.keys() and ego_bev["ego_bev.embed.1.weight"].shape == (8, 64 * cells[0] * cells[1])
     # the expert's guidance reaches the window's embedding through the refinement it feeds
     assert not torch.equal(ego_bev["ego_bev.embed.1.weight"], fresh["ego_bev.embed.1.weight"])
     assert last["actor_state"]["refinement.out.weight"].abs().sum() > 0
-    assert CheckpointPolicy(tmp_path / "last.pt").actor_config.refinement_bev == 8
+    policy = CheckpointPolicy(tmp_path / "last.pt")
+    assert policy.actor_config.refinement_bev == 8 and policy.actor_config.refinement_window == window
     if "optim.train=heads" in train:  # DAgger's aggregate keeps the window the refinement read with each frame
         stored = torch.load(tmp_path / "dagger" / "iteration_00000.pt", weights_only=True)
-        assert stored[PLAN_KEY][EGO_WINDOW_KEY].shape == (16, 64, 10, 8)
+        assert stored[PLAN_KEY][EGO_WINDOW_KEY].shape == (16, 64, *cells)
 
 
 def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):

@@ -39,6 +39,7 @@ from policies.veteranad_actor.keys import (
 )
 from policies.veteranad_actor.stored_inputs import add_scenes, stored_input_actor, storing_actor
 from rl_veteranad.common.checkpoint import CheckpointError
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model import VeteranAD
 from rl_veteranad.model.perception import SCENE_STORED
 
@@ -340,7 +341,8 @@ def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_
     plain, bev = make_actor(model), make_actor(model, ActorConfig(refinement_bev=8))
     params = actor_params(bev)
     assert params.reads_bev and not actor_params(plain).reads_bev
-    rows, columns = ego_window(model.cfg.bev)  # 4 m behind to 16 m ahead, 8 m to either side, at 2 m cells
+    # actor.refinement_window's default: 4 m behind to 16 m ahead, 8 m to either side, at 2 m cells
+    rows, columns = ego_window(model.cfg.bev, ActorConfig().refinement_window)
     bev_grid = model.cfg.bev
     assert (rows.stop - rows.start, columns.stop - columns.start) == (10, 8)
     assert rows.start * bev_grid.resolution + bev_grid.x_min == -4.0
@@ -365,6 +367,27 @@ def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_
         torch.testing.assert_close(bev.get_dist(obs.clone()).delta_loc, refinement, atol=1e-5, rtol=1e-5)
 
 
+def test_the_refinement_window_is_configurable_inside_f_bevs_grid_and_refused_past_it():
+    model = make_model()
+    params = actor_params(make_actor(model, ActorConfig(refinement_bev=8, refinement_window=[2.0, 32.0, 16.0])))
+    bev_grid = model.cfg.bev
+    assert (params.ego_bev.rows.start * bev_grid.resolution + bev_grid.x_min,
+            params.ego_bev.rows.stop * bev_grid.resolution + bev_grid.x_min) == (-2.0, 32.0)
+    assert (params.ego_bev.columns.start * bev_grid.resolution + bev_grid.y_min,
+            params.ego_bev.columns.stop * bev_grid.resolution + bev_grid.y_min) == (-16.0, 16.0)
+    with torch.no_grad():
+        out = run_planner(model, *(make_obs(2)[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
+                                                            "ego_status")), with_scene=True)
+    assert params.with_ego_window(out)[EGO_WINDOW_KEY].shape == (2, model.cfg.channels, 17, 16)
+    assert params.ego_bev.embed[1].in_features == model.cfg.channels * 17 * 16
+    with pytest.raises(ValueError, match=r"actor.refinement_window=\[4.0, 100.0, 8.0\] reaches past F_BEV's grid "
+                                         r"\(x -32.0 to 96.0 m, y -32.0 to 32.0 m\): choose a window inside it"):
+        make_actor(model, ActorConfig(refinement_bev=8, refinement_window=[4.0, 100.0, 8.0]))
+    for window in ([4.0, 16.0], [-1.0, 16.0, 8.0], [4.0, 16.0, 0.0]):
+        with pytest.raises(ConfigError, match=r"actor.refinement_window must be \[behind, ahead, side\] in metres"):
+            ActorConfig(refinement_window=window)
+
+
 def test_a_bev_refinement_on_stored_scenes_or_stored_planner_outputs_is_the_policy_on_the_cameras(ppo_setup):
     model, _, _, batch = ppo_setup
     actor = make_actor(model, ActorConfig(refinement_bev=8))
@@ -387,7 +410,7 @@ def test_a_bev_refinement_on_stored_scenes_or_stored_planner_outputs_is_the_poli
     # the heads-only collector stores F_BEV's window around the ego beside the planner's outputs, and the heads
     # on them replay the same policy
     collected = collect_eight_merge_frames(storing_actor(actor, PLAN_KEY))
-    rows, columns = ego_window(model.cfg.bev)
+    rows, columns = ego_window(model.cfg.bev, ActorConfig().refinement_window)
     assert collected[PLAN_KEY, EGO_WINDOW_KEY].shape[-3:] == (model.cfg.channels, rows.stop - rows.start,
                                                              columns.stop - columns.start)
     with torch.no_grad():

@@ -40,27 +40,26 @@ class ResidualHead(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features).view(*features.shape[:-1], *self.shape)
 
-# [m] F_BEV's cells the refinement reads with actor.refinement_bev: behind the ego, ahead of it, to either side.
-# Where a lane lies relative to the ego, and so how far a plan must bend back to it: the pose probe
-# (benchmarks/pose_probe.py) reads the lateral offset to the lane from these cells, not from Q_traj.
-EGO_WINDOW = {"behind": 4.0, "ahead": 16.0, "side": 8.0}
-
-
-def ego_window(bev) -> tuple[slice, slice]:
-    """The (x, y) index slices of EGO_WINDOW on the F_BEV grid of the model config's ``bev`` (x_min, y_min,
-    resolution), the ego at the frame's origin."""
+def ego_window(bev, window: list[float]) -> tuple[slice, slice]:
+    """The (x, y) index slices on the F_BEV grid of the model config's ``bev`` (x_min, y_min, resolution) of
+    ``window`` (actor.refinement_window: metres behind the ego, ahead of it, to either side), the ego at the
+    frame's origin.  A window past the grid is refused."""
+    behind, ahead, side = window
+    if -behind < bev.x_min or ahead > bev.x_max or -side < bev.y_min or side > bev.y_max:
+        raise ValueError(f"actor.refinement_window={list(window)} reaches past F_BEV's grid (x {bev.x_min} to "
+                         f"{bev.x_max} m, y {bev.y_min} to {bev.y_max} m): choose a window inside it")
     cell = lambda metres, low: int(round((metres - low) / bev.resolution))  # noqa: E731
-    return (slice(cell(-EGO_WINDOW["behind"], bev.x_min), cell(EGO_WINDOW["ahead"], bev.x_min)),
-            slice(cell(-EGO_WINDOW["side"], bev.y_min), cell(EGO_WINDOW["side"], bev.y_min)))
+    return (slice(cell(-behind, bev.x_min), cell(ahead, bev.x_min)),
+            slice(cell(-side, bev.y_min), cell(side, bev.y_min)))
 
 
 class EgoBEV(nn.Module):
-    """F_BEV's EGO_WINDOW cells (``window``: (..., C, X, Y) -> (..., C, x, y)), flattened and embedded
-    (..., width): what the refinement reads of where the ego is on its road, beside each mode's Q_traj."""
+    """F_BEV's cells in ``window`` around the ego (``window``: (..., C, X, Y) -> (..., C, x, y)), flattened and
+    embedded (..., width): what the refinement reads of where the ego is on its road, beside each mode's Q_traj."""
 
-    def __init__(self, model_cfg, width: int):
+    def __init__(self, model_cfg, width: int, window: list[float]):
         super().__init__()
-        self.rows, self.columns = ego_window(model_cfg.bev)
+        self.rows, self.columns = ego_window(model_cfg.bev, window)
         cells = (self.rows.stop - self.rows.start) * (self.columns.stop - self.columns.start)
         inputs = model_cfg.channels * cells
         self.embed = nn.Sequential(nn.LayerNorm(inputs), nn.Linear(inputs, width), nn.GELU())
@@ -113,7 +112,8 @@ class ActorParams(nn.Module):
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
         # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
         self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
-        self.ego_bev = EgoBEV(model.cfg, config.refinement_bev) if config.refinement_bev else None
+        self.ego_bev = (EgoBEV(model.cfg, config.refinement_bev, config.refinement_window) if config.refinement_bev
+                        else None)
 
     @property
     def reads_bev(self) -> bool:

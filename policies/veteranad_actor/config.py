@@ -17,7 +17,11 @@ class ActorConfig:
     refinement_hidden: int = 64              # hidden width of the refinement head (0: a single linear layer)
     mode_residual_hidden: int = 64           # hidden width of the residual on the mode logits (0: one linear layer)
     refinement_bev: int = 0                  # 0: the refinement reads Q_traj alone; > 0: also F_BEV's cells around
-                                             # the ego (actor.EGO_WINDOW), embedded to this width
+                                             # the ego (actor.refinement_window), embedded to this width
+    # [m] those cells: behind the ego, ahead of it, to either side.  Where a lane lies relative to the ego, and so
+    # how far a plan must bend back to it: the pose probe (benchmarks/pose_probe.py) reads the lateral offset to
+    # the lane from these cells, not from Q_traj
+    refinement_window: list[float] = field(default_factory=lambda: [4.0, 16.0, 8.0])
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
@@ -29,6 +33,10 @@ class ActorConfig:
             self.delta_max = [float(self.delta_max)] * 3
         if len(self.delta_max) != 3 or not all(d > 0 for d in self.delta_max):
             raise ConfigError(f"actor.delta_max must be 3 positive bounds (x, y, heading), got {self.delta_max}")
+        behind, ahead, side = self.refinement_window if len(self.refinement_window) == 3 else (0, 0, 0)
+        if not (behind >= 0 and ahead > 0 and side > 0):
+            raise ConfigError("actor.refinement_window must be [behind, ahead, side] in metres, behind >= 0 and the "
+                              f"others > 0, got {self.refinement_window}")
         for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")

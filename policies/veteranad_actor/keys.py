@@ -20,8 +20,8 @@ PLAN_KEY = "planner"  # a batch's stored planner outputs (storing_actor), read b
 
 PLAN_STORED = ("trajectories", "scores", "features", "scene_feature")  # P_f, S_f, Q_traj and the scene feature
 
-EGO_WINDOW_KEY = "ego_window"  # F_BEV's cells around the ego (actor.EGO_WINDOW), what a refinement with
-# actor.refinement_bev reads: stored beside PLAN_STORED for it (20 KB a frame of the tiny model's)
+EGO_WINDOW_KEY = "ego_window"  # F_BEV's cells around the ego (actor.refinement_window), what a refinement with
+# actor.refinement_bev reads: stored beside PLAN_STORED for it (20 KB a frame of the tiny model's at the default window)
 
 MODE_RESIDUAL = "mode_residual"  # ActorParams' residual on the mode logits, absent from checkpoints before it
 
