@@ -45,3 +45,9 @@ tables:
           - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
           - [results/issue31_dagger_window/test50_dagger_s2, /tmp/runs/dagger_reach_s2/last.pt]
         improvement_over: VeteranAD imitation
+      - name: DAgger only with the mode cross-entropy on (guidance.mode_weight=1), reachable target, seed 0, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_dagger_ce_s0, /tmp/runs/dagger_ce_s0/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_ce_s0/last.pt
