@@ -1,22 +1,24 @@
 """python -m rl_veteranad.demo (``make demo``, ``make reproduce``, ``make demo QUICK=1``): what RL fine-tuning does.
 
-    python -m rl_veteranad.demo               # about 16 min: the shipped checkpoints, then a short fine-tuning of its own
+    python -m rl_veteranad.demo               # about 16 min: the shipped checkpoints, then a fine-tuning of its own
     python -m rl_veteranad.demo --reproduce   # the full chain from nothing at the default budgets (~1.5 h)
     python -m rl_veteranad.demo --quick       # the chain from nothing at a toy budget (~6 min)
 
 The demo (runs/demo/report.md) starts from what the repository ships (README "Shipped checkpoints"):
 
-1. ``python -m rl_veteranad.eval.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <imitation + PPO>
-   --episodes 5 --video 1 --film <imitation> --film <imitation + PPO> --plots``: the expert, the imitation model
-   and its PPO fine-tuning on the same test seeds, each checkpoint's first seed filmed;
-2. ``python -m rl_veteranad.train.ppo --init <imitation> iterations=12 ...`` (``Demo.ppo``, the short-run recipe): a
-   fine-tuning run of its own from the shipped imitation model, validated on val seeds before its first update
-   and every 4 iterations;
+1. ``python -m rl_veteranad.eval.evaluate --policy pdm-closed --checkpoint <imitation> --checkpoint <fine-tuned>
+   --episodes 5 --video 1 --film <imitation> --film <fine-tuned> --plots``: the expert, the imitation model and
+   its shipped fine-tuning (``FINE_TUNED``, a run of the demo's recipe at the full budget of its results row) on
+   the same test seeds, each checkpoint's first seed filmed;
+2. ``python -m rl_veteranad.train.ppo --init <imitation> iterations=8 ...`` (``Demo.ppo``, the chosen recipe at the
+   demo's budget, ``Demo.label``): a fine-tuning run of its own from the shipped imitation model, validated on
+   val seeds before its first update and every 4 iterations;
 3. ``veteranad evaluate --checkpoint runs/demo/ppo/best.pt --episodes 5``: that run on the same test seeds.
 
-The report's first line says whether the demo's own PPO beat the imitation model on the test seeds, with 95 %
+The report's first line says whether the demo's own run beat the imitation model on the test seeds, with 95 %
 intervals; its second, on val; then the test table,
-the same seed driven by imitation and by imitation + PPO side by side (GIFs), the plots and each stage's wall time.
+the same seed driven by imitation and by the fine-tuning side by side (GIFs), the plots and each stage's wall
+time.
 --reproduce and --quick chain ``veteranad pretrain`` -> ``ppo`` -> ``evaluate`` from nothing.
 A stage whose outputs exist is reused: a finished run (its ``metrics.json``) is skipped, an interrupted one
 (``last.pt`` only) is resumed with ``--resume``, an evaluation whose ``metrics.json`` exists is kept.
@@ -43,7 +45,7 @@ from rl_veteranad.common.tables import pipe_table
 from rl_veteranad.train.ppo_val import val_rank
 
 IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
-FINE_TUNED = Path("results/issue15_ppo/penalty0/best.pt")
+FINE_TUNED = Path("results/issue31_dagger_window/dagger_s0/last.pt")
 EXPERT = "pdm-closed"
 
 
@@ -53,17 +55,23 @@ class Demo:
 
     root: str = "runs/demo"
     evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
-    # the short-run recipe (docs/experiments.md "PPO in 12 iterations"): less exploration noise than
-    # configs/ppo.yaml's, and a KL pull scaled to it (the KL of a mean shift grows as 1 / sigma^2), so the first
-    # updates already move the deterministic policy the val and test drive.  No val perception: configs/ppo.yaml's
-    # optim.frozen keeps the perception as imitation left it, so it would measure the same at every val (and the
-    # report shows none)
-    ppo: list[str] = field(default_factory=lambda: ["iterations=12", "eval.every=4", "actor.init_sigma=0.1",
-                                                    "actor.temperature=0.5", "regularization.coef=0.01",
-                                                    "eval.perception_episodes=0"])
-    # measured in the two fresh-clone runs after issue 16's speed changes (a PPO iteration about 60 s): the PPO
-    # stage took 12.6-12.8 min
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "ppo": 13, "fine-tuned": 1})
+    # what the report calls the fine-tuning (the shipped one and the demo's own run)
+    label: str = "imitation + DAgger"
+    # the chosen recipe (docs/training.md "DAgger on the heads with the window-reading refinement"): the heads
+    # fitted on DAgger's aggregate of the policy's own states labelled by PDM-Closed, at half its results row's
+    # 16 iterations.  best.pt by val PDMS: the default eval.best_by ranks val's at-fault collisions first, which
+    # 12 val episodes cannot tell apart from imitation's.  No val perception: the perception is frozen, so it
+    # would measure the same at every val
+    ppo: list[str] = field(default_factory=lambda: [
+        "iterations=8", "eval.every=4", "eval.best_by=pdms", "eval.perception_episodes=0", "actor.init_sigma=0.1",
+        "actor.temperature=0.5", "regularization.kind=none", "optim.train=heads", "collector.envs_per_scenario=2",
+        "env.reward.form=progress", "actor.delta_max=[2.0,2.0,0.2]", "actor.refinement_bev=64",
+        "optim.critic_warmup_iterations=0", "guidance.coef=1", "guidance.final_fraction=1", "guidance.ppo=false",
+        "guidance.refined_mode=driven", "guidance.mode_weight=0", "guidance.aggregate_frames=30000",
+        "guidance.fit_steps=250"])
+    # the shipped evaluation and the fine-tuned one as measured after issue 16; the fine-tuning from the three
+    # 16-iteration DAgger runs of issue 31 (36-43 min with their val, about 1 min an iteration alone)
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "fine-tuning": 12, "fine-tuned": 1})
 
 
 @dataclass
@@ -161,36 +169,38 @@ def interval(estimate: Estimate, digits: int) -> str:
     return f"{estimate.point:.{digits}f} [{estimate.low:.{digits}f}, {estimate.high:.{digits}f}]"
 
 
-def verdict_on_test_seeds(imitation: list[EpisodeRecord], fine_tuned: list[EpisodeRecord], steps: int) -> str:
-    """The report's first line: the demo's PPO against imitation on the same test episodes, SR and DS with their
-    95 % intervals over those episodes (one training seed each: envs.intervals) and P(SR improvement).  It says
-    "beat" only where both of its intervals lie above imitation's, "worse" only where both lie below."""
+def verdict_on_test_seeds(imitation: list[EpisodeRecord], fine_tuned: list[EpisodeRecord], steps: int,
+                          label: str) -> str:
+    """The report's first line: the demo's fine-tuning (``label``) against imitation on the same test episodes, SR
+    and DS with their 95 % intervals over those episodes (one training seed each: envs.intervals) and P(SR
+    improvement).  It says "beat" only where both of its intervals lie above imitation's, "worse" only where both
+    lie below."""
     own, base = (interval_estimates([records])[OVERALL] for records in (fine_tuned, imitation))
     improvement = probability_of_improvement([fine_tuned], [imitation], "sr")
     above = all(own[key].mean.low > base[key].mean.high for key in ("sr", "ds"))
     below = all(own[key].mean.high < base[key].mean.low for key in ("sr", "ds"))
     verdict = ("beat the imitation model" if above else "did worse than the imitation model" if below else
                "is within the spread of the imitation model")
-    return (f"On {len(fine_tuned)} test episodes, PPO at the demo's budget ({steps:,} env steps) {verdict}: SR "
+    return (f"On {len(fine_tuned)} test episodes, {label} at the demo's budget ({steps:,} env steps) {verdict}: SR "
             f"{interval(own['sr'].mean, 2)} against {interval(base['sr'].mean, 2)}, DS {interval(own['ds'].mean, 3)} "
             f"against {interval(base['ds'].mean, 3)} (95 % intervals over the test episodes), P(SR improvement) "
             f"{interval(improvement, 2)}.")
 
 
-def val_verdict(history: dict, steps: int, best_by: str) -> str:
-    """The report's second line: did the run's PPO beat its initial (imitation) policy on val closed-loop PDMS
-    and at-fault collisions?  Its fine-tuned candidate is the later val ranked first in the run's
+def val_verdict(history: dict, steps: int, best_by: str, label: str) -> str:
+    """The report's second line: did the run's fine-tuning (``label``) beat its initial (imitation) policy on val
+    closed-loop PDMS and at-fault collisions?  Its fine-tuned candidate is the later val ranked first in the run's
     ``eval.best_by`` order, the one its best.pt holds unless the initial policy ranks above it."""
     initial, *later = history["val"]
     if not later:
-        return "The demo's PPO run has no validation after its first update; nothing to compare."
+        return f"The demo's {label} run has no validation after its first update; nothing to compare."
     best = max(later, key=lambda v: val_rank(v, best_by))
     fine_tuned_kept = val_rank(best, best_by) > val_rank(initial, best_by)
     figures = (f"val closed-loop PDMS {initial['pdms']:.3f} -> {best['pdms']:.3f} (iteration {best['iteration']}), "
                f"at-fault {initial['at_fault_collision_rate']:.0%} -> {best['at_fault_collision_rate']:.0%}")
     if best["pdms"] > initial["pdms"] and best["at_fault_collision_rate"] <= initial["at_fault_collision_rate"]:
-        return f"PPO at the demo's budget ({steps:,} env steps) beat the imitation model on val: {figures}."
-    return (f"PPO at the demo's budget ({steps:,} env steps) did NOT beat the imitation model on val "
+        return f"{label} at the demo's budget ({steps:,} env steps) beat the imitation model on val: {figures}."
+    return (f"{label} at the demo's budget ({steps:,} env steps) did NOT beat the imitation model on val "
             f"({figures}), so its best.pt is {'a fine-tuned' if fine_tuned_kept else 'the imitation'} policy.")
 
 
@@ -207,14 +217,14 @@ def score_table(rows: dict[str, dict], scenarios: list[str]) -> list[str]:
                       lines)
 
 
-def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
+def write_report(root: Path, minutes: dict[str, float | None], label: str) -> Path:
     shipped, own = aggregates_of(root / "shipped"), aggregates_of(root / "fine_tuned")
     history = json.loads((root / "ppo" / "history.json").read_text())
     best_by = yaml.safe_load((root / "ppo" / "config.yaml").read_text())["eval"]["best_by"]
     steps = history["train"][-1]["frames"] if history["train"] else 0
     rows = {"PDM-Closed-style expert (privileged)": shipped[EXPERT], f"imitation (`{IMITATION}`)":
-            shipped[str(IMITATION)], f"imitation + PPO, shipped (`{FINE_TUNED}`)": shipped[str(FINE_TUNED)],
-            f"imitation + PPO, this demo ({steps:,} steps, `{root / 'ppo' / 'best.pt'}`)":
+            shipped[str(IMITATION)], f"{label}, shipped (`{FINE_TUNED}`)": shipped[str(FINE_TUNED)],
+            f"{label}, this demo ({steps:,} steps, `{root / 'ppo' / 'best.pt'}`)":
             next(iter(own.values()))}
     scenarios = [s for s in shipped[EXPERT] if s != "overall"]
     episodes = shipped[EXPERT]["overall"]["episodes"]
@@ -227,16 +237,17 @@ def write_report(root: Path, minutes: dict[str, float | None]) -> Path:
         if imitation and fine_tuned:
             gif_rows.append([scenario, f"![]({imitation[0].relative_to(root)})",
                              f"![]({fine_tuned[0].relative_to(root)})"])
-    test = verdict_on_test_seeds(episodes_of(root / "shipped", str(IMITATION)), episodes_of(root / "fine_tuned"), steps)
+    test = verdict_on_test_seeds(episodes_of(root / "shipped", str(IMITATION)), episodes_of(root / "fine_tuned"), steps,
+                                 label)
     lines = [test,
-             val_verdict(history, steps, best_by), "", "# rl-veteranad demo", "",
+             val_verdict(history, steps, best_by, label), "", "# rl-veteranad demo", "",
              f"## Test seeds ({episodes // len(scenarios)} per scenario, the same for every policy)", "",
              *score_table(rows, scenarios), "",
-             "## The same seed, imitation (left) and imitation + PPO (right)", "",
-             *(pipe_table(["scenario", "imitation", "imitation + PPO"], gif_rows, left=3) if gif_rows
+             f"## The same seed, imitation (left) and {label} (right)", "",
+             *(pipe_table(["scenario", "imitation", label], gif_rows, left=3) if gif_rows
                else ["(no videos)"]),
              "", "## Plots", "", "![closed-loop comparison](shipped/plots/comparison.png)", "",
-             "![the demo's PPO run](ppo/learning_curve.png)", "",
+             "![the demo's fine-tuning run](ppo/learning_curve.png)", "",
              "## Wall time per stage", "",
              *pipe_table(["stage", "minutes"], [[stage, "reused" if m is None else f"{m:.1f}"]
                                                 for stage, m in minutes.items()]), ""]
@@ -259,10 +270,10 @@ def shipped_demo(demo: Demo) -> Path:
              "--video", "1", "--film", str(IMITATION), "--film", str(FINE_TUNED), "--plots"]),
         "fine-tune the imitation model": training_stage("fine-tune the imitation model", "rl_veteranad.train.ppo",
                                                         root / "ppo", ["--init", str(IMITATION), *demo.ppo]),
-        "evaluate the demo's PPO": evaluation_stage("evaluate the demo's PPO", root / "fine_tuned",
+        "evaluate the demo's run": evaluation_stage("evaluate the demo's run", root / "fine_tuned",
                                                     ["--checkpoint", str(root / "ppo" / "best.pt"), *demo.evaluate]),
     }
-    return write_report(root, minutes)
+    return write_report(root, minutes, demo.label)
 
 
 def chain_from_nothing(recipe: Recipe) -> Path:

@@ -46,8 +46,8 @@ def recorded(tmp_path, monkeypatch):
     monkeypatch.setattr(demo, "DEMO", dataclasses.replace(demo.DEMO, root=str(root)))
     calls = []
     val = [val_entry(0, 0.70, 0.05), val_entry(4, 0.72, 0.05), val_entry(8, 0.71, 0.0)]
-    # the test seeds each checkpoint completes (5 per scenario), by its policy label's end: the demo's PPO completes
-    # every episode, imitation and the shipped PPO the first of each scenario only
+    # the test seeds each checkpoint completes (5 per scenario), by its policy label's end: the demo's run completes
+    # every episode, imitation and the shipped fine-tuning the first of each scenario only
     completes = {"best.pt": range(5), "imitation.pt": range(1)}
 
     def fake_run(stage, command):
@@ -84,47 +84,49 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     root, calls, *_ = recorded
     assert demo.main([]) == 0
     assert [stage for stage, _ in calls] == ["evaluate the shipped checkpoints", "fine-tune the imitation model",
-                                             "evaluate the demo's PPO"]
+                                             "evaluate the demo's run"]
     shipped, ppo, own = (command for _, command in calls)
     checkpoints = [shipped[i + 1] for i, arg in enumerate(shipped) if arg == "--checkpoint"]
     assert checkpoints == [str(demo.IMITATION), str(demo.FINE_TUNED)] and "--video" in shipped
     # the report shows the two checkpoints' films side by side: the expert is not filmed
     assert [shipped[i + 1] for i, arg in enumerate(shipped) if arg == "--film"] == checkpoints
-    assert ppo[:4] == ["-m", "rl_veteranad.train.ppo", "--init", str(demo.IMITATION)] and "iterations=12" in ppo
+    assert ppo[:4] == ["-m", "rl_veteranad.train.ppo", "--init", str(demo.IMITATION)]
+    assert "iterations=8" in ppo and "guidance.ppo=false" in ppo  # Demo.ppo: the chosen recipe at its budget
     assert ppo[-1] == f"run_dir={root / 'ppo'}"
     assert own[own.index("--checkpoint") + 1] == str(root / "ppo" / "best.pt")
     report = (root / "report.md").read_text().splitlines()
     # every test episode a success against one in five: both intervals lie above imitation's, and every episode
-    # of the demo's PPO does at least as well (P = 1 - 0.5 x the 4 of 20 tied)
-    assert report[0] == ("On 20 test episodes, PPO at the demo's budget (12,288 env steps) beat the imitation model: "
-                         "SR 1.00 [1.00, 1.00] against 0.20 [0.05, 0.40], DS 1.000 [1.000, 1.000] against 0.467 "
-                         "[0.367, 0.600] (95 % intervals over the test episodes), P(SR improvement) 0.90 [0.80, "
-                         "0.97].")
+    # of the demo's run does at least as well (P = 1 - 0.5 x the 4 of 20 tied)
+    assert report[0] == ("On 20 test episodes, imitation + DAgger at the demo's budget (12,288 env steps) beat the "
+                         "imitation model: SR 1.00 [1.00, 1.00] against 0.20 [0.05, 0.40], DS 1.000 [1.000, 1.000] "
+                         "against 0.467 [0.367, 0.600] (95 % intervals over the test episodes), P(SR improvement) "
+                         "0.90 [0.80, 0.97].")
     # then val: iteration 8 ranks first (fewest at-fault collisions, then PDMS) and beats the initial policy on
     # both; iteration 4's higher PDMS came with the initial policy's collisions
-    assert report[1] == ("PPO at the demo's budget (12,288 env steps) beat the imitation model on val: val "
-                         "closed-loop PDMS 0.700 -> 0.710 (iteration 8), at-fault 5% -> 0%.")
+    assert report[1] == ("imitation + DAgger at the demo's budget (12,288 env steps) beat the imitation model on "
+                         "val: val closed-loop PDMS 0.700 -> 0.710 (iteration 8), at-fault 5% -> 0%.")
     assert any(line.startswith("| PDM-Closed-style expert (privileged) | 0.820 |") for line in report)
-    assert any(line.startswith("| imitation + PPO, this demo (12,288 steps") for line in report)
+    assert any(line.startswith("| imitation + DAgger, this demo (12,288 steps") for line in report)
     gif_row = next(line for line in report if line.startswith("| roundabout | ![]("))
-    assert "imitation.pt_roundabout_2000000.gif" in gif_row and "best.pt_roundabout_2000000.gif" in gif_row
+    shipped_film = f"{demo.FINE_TUNED.parent.name}_{demo.FINE_TUNED.name}_roundabout_2000000.gif"
+    assert "imitation.pt_roundabout_2000000.gif" in gif_row and shipped_film in gif_row
     out = capsys.readouterr().out
-    assert "about 17 min" in out.splitlines()[0]  # Demo.minutes, announced first
+    assert "about 16 min" in out.splitlines()[0]  # Demo.minutes, announced first
 
 
 def test_a_demo_whose_ppo_did_not_beat_imitation_says_so_first(recorded):
     root, calls, val, completes = recorded
-    completes["best.pt"] = range(1)  # the demo's PPO completes the same test episodes as imitation
+    completes["best.pt"] = range(1)  # the demo's run completes the same test episodes as imitation
     val[1:] = [val_entry(4, 0.69, 0.0), val_entry(8, 0.72, 0.10)]  # fewer collisions at a lower PDMS, and the reverse
     demo.main([])
     test, first = (root / "report.md").read_text().splitlines()[:2]
-    assert test == ("On 20 test episodes, PPO at the demo's budget (12,288 env steps) is within the spread of the "
-                    "imitation model: SR 0.20 [0.05, 0.40] against 0.20 [0.05, 0.40], DS 0.467 [0.367, 0.600] against "
-                    "0.467 [0.367, 0.600] (95 % intervals over the test episodes), P(SR improvement) 0.50 [0.50, "
-                    "0.50].")
-    assert first == ("PPO at the demo's budget (12,288 env steps) did NOT beat the imitation model on val (val "
-                     "closed-loop PDMS 0.700 -> 0.690 (iteration 4), at-fault 5% -> 0%), so its best.pt is a "
-                     "fine-tuned policy.")
+    assert test == ("On 20 test episodes, imitation + DAgger at the demo's budget (12,288 env steps) is within the "
+                    "spread of the imitation model: SR 0.20 [0.05, 0.40] against 0.20 [0.05, 0.40], DS 0.467 [0.367, "
+                    "0.600] against 0.467 [0.367, 0.600] (95 % intervals over the test episodes), P(SR improvement) "
+                    "0.50 [0.50, 0.50].")
+    assert first == ("imitation + DAgger at the demo's budget (12,288 env steps) did NOT beat the imitation model on "
+                     "val (val closed-loop PDMS 0.700 -> 0.690 (iteration 4), at-fault 5% -> 0%), so its best.pt is "
+                     "a fine-tuned policy.")
     val[1:] = [val_entry(4, 0.69, 0.10), val_entry(8, 0.72, 0.10)]  # every later val collided more
     (root / "ppo" / "history.json").write_text(json.dumps({"train": [{"frames": 12288}], "val": val}))
     demo.main([])  # the stages reused, the report written again
@@ -139,7 +141,7 @@ def test_finished_stages_are_reused_and_an_interrupted_one_resumes(recorded):
     calls.clear()
     demo.main([])  # everything exists
     assert calls == []
-    (root / "ppo" / "metrics.json").unlink()  # PPO interrupted: last.pt without metrics.json
+    (root / "ppo" / "metrics.json").unlink()  # the fine-tuning interrupted: last.pt without metrics.json
     demo.main([])
     assert [stage for stage, _ in calls] == ["fine-tune the imitation model"]
     assert calls[0][1][:3] == ["-m", "rl_veteranad.train.ppo", "--resume"]
