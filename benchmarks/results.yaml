@@ -76,8 +76,15 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/ppo_dagger_s0/best.pt
-      - name: imitation + DAgger only, heads + F_BEV window, seeds 0 and 1 pooled (seed 1 with the L1 toward the reachable target)
+      - name: PPO + DAgger at a tenth of the actor's step (optim.lr=1e-5), seed 0 (last.pt)
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_ppo_dagger_lr1e5, /tmp/runs/ppo_dagger_lr1e5_s0/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/ppo_dagger_lr1e5_s0/last.pt
+      - name: imitation + DAgger only, heads + F_BEV window, seeds 0, 1 and 2 pooled (seeds 1 and 2 with the L1 toward the reachable target)
         closed_seeds:
           - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]
           - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
+          - [results/issue31_dagger_window/test50_dagger_s2, /tmp/runs/dagger_reach_s2/last.pt]
         improvement_over: VeteranAD imitation

@@ -51,3 +51,9 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/dagger_ce_s0/last.pt
+      - name: PPO + DAgger at a tenth of the actor's step (guidance.ppo=true, optim.lr=1e-5), reachable target, seed 0, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_ppo_dagger_lr1e5, /tmp/runs/ppo_dagger_lr1e5_s0/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/ppo_dagger_lr1e5_s0/last.pt
