@@ -14,11 +14,15 @@ so that each closed-loop gap is one part's:
 - ``oracle-refine``: that mode moved toward the expert plan, each waypoint coordinate (x [m], y [m], heading [rad])
   by at most ``bounds`` (expert - mode clipped to [-bounds, bounds]): a perfect refinement of that reach.  Its gain
   over oracle-mode is what a refinement bounded so could add; what it still lacks against PDM-Closed is the
-  generator's (no mode comes within reach of the plan the expert drives).
+  generator's (no mode comes within reach of the plan the expert drives);
+- ``oracle-driven-refine``: the checkpoint's own argmax mode (the one it drives), moved toward the expert plan so:
+  a perfect refinement of the mode the scorer picked, what ``guidance.refined_mode: driven`` trains toward.  Its
+  gap to oracle-refine is what the scorer's choice costs a refinement of that reach.
 
 Oracles read the simulator through ``env`` (the unwrapped TrajectoryDrivingEnv), so they drive closed loop only,
 never on stored frames, and their planning latency includes the expert's.  Their specs (``oracle-mode:<path>``,
-``oracle-choice:<path>``, ``oracle-refine[@DX,DY,DHEADING]:<path>``) are parsed in policies.registry.
+``oracle-choice:<path>``, ``oracle-refine[@DX,DY,DHEADING]:<path>``, ``oracle-driven-refine[@DX,DY,DHEADING]:<path>``)
+are parsed in policies.registry.
 """
 
 from __future__ import annotations
@@ -43,18 +47,23 @@ LEARNED_REFINEMENT = "learned"  # OraclePolicy's refine_bounds for the checkpoin
 
 
 class OraclePolicy:
-    """A checkpoint policy that drives its mode nearest the PDM-Closed plan, refined toward that plan within
-    ``refine_bounds`` (x [m], y [m], heading [rad]; None: unrefined; LEARNED_REFINEMENT: the checkpoint's own mean
-    refinement of that mode).  Privileged: ``act`` reads ``env``.
+    """A checkpoint policy that drives its mode nearest the PDM-Closed plan (``mode`` "nearest"; "driven": its own
+    argmax mode), refined toward that plan within ``refine_bounds`` (x [m], y [m], heading [rad]; None: unrefined;
+    LEARNED_REFINEMENT: the checkpoint's own mean refinement of that mode).  Privileged: ``act`` reads ``env``.
 
     ``reset``, ``check_observation_space``, ``model`` and ``last_perception`` are the wrapped policy's, so
     rl_veteranad.eval.evaluate checks and films it as that checkpoint; ``last_modes`` names the mode the oracle chose.
     """
 
-    def __init__(self, policy: CheckpointPolicy, refine_bounds: Sequence[float] | str | None = None):
+    def __init__(self, policy: CheckpointPolicy, refine_bounds: Sequence[float] | str | None = None,
+                 mode: str = "nearest"):
         if isinstance(refine_bounds, str) and refine_bounds != LEARNED_REFINEMENT:
             raise ValueError(f"refine_bounds '{refine_bounds}': pass (x, y, heading) bounds, None (unrefined) or "
                              f"'{LEARNED_REFINEMENT}' (the checkpoint's own refinement)")
+        if mode not in ("nearest", "driven"):
+            raise ValueError(f"mode '{mode}': pass nearest (the mode nearest the expert plan) or driven (the "
+                             "checkpoint's argmax mode)")
+        self.mode = mode
         self.policy = policy
         self.refine_bounds = (refine_bounds if refine_bounds is None or isinstance(refine_bounds, str)
                               else np.asarray(refine_bounds, dtype=np.float32))
@@ -82,7 +91,8 @@ class OraclePolicy:
         self.policy.act(observation, env)  # its plan is not driven: the forward pass gives the modes and perception
         modes = self.policy.last_modes
         expert_plan = self.expert.act(observation, env)
-        chosen = int(nearest_modes(torch.from_numpy(modes.plans), torch.from_numpy(expert_plan)))
+        chosen = (modes.chosen if self.mode == "driven" else
+                  int(nearest_modes(torch.from_numpy(modes.plans), torch.from_numpy(expert_plan))))
         self.last_modes = modes._replace(chosen=chosen)
         if self.refine_bounds is None:
             return modes.plans[chosen].copy()

@@ -1,6 +1,6 @@
 """Policies by spec, for the command lines: a built-in name, ``checkpoint:<path>`` of a trained planner, or an
 oracle on a checkpoint's modes (policies.oracles): ``oracle-mode:<path>``, ``oracle-choice:<path>``,
-``oracle-refine[@DX,DY,DHEADING]:<path>``.
+``oracle-refine[@DX,DY,DHEADING]:<path>``, ``oracle-driven-refine[@DX,DY,DHEADING]:<path>``.
 """
 
 from __future__ import annotations
@@ -21,19 +21,20 @@ BUILTIN_POLICIES = {
 }
 CHECKPOINT_PREFIX = "checkpoint:"
 ORACLE_PREFIX = "oracle"
-ORACLE_VARIANTS = ("oracle-mode", "oracle-choice", "oracle-refine")
+ORACLE_VARIANTS = ("oracle-mode", "oracle-choice", "oracle-refine", "oracle-driven-refine")
 UNBOUNDED_ORACLES = {"oracle-mode": "it does not refine", "oracle-choice": "it refines as the checkpoint learned"}
 ORACLE_FORMS = ("oracle-mode:<checkpoint path>, oracle-choice:<checkpoint path> (the nearest mode with the "
                 "checkpoint's own refinement), oracle-refine:<checkpoint path> (within the checkpoint's actor "
                 "delta_max) or oracle-refine@DX,DY,DHEADING:<checkpoint path> (within DX m, DY m, DHEADING rad, "
-                "e.g. oracle-refine@2,2,0.2:runs/pretrain/best.pt)")
+                "e.g. oracle-refine@2,2,0.2:runs/pretrain/best.pt), oracle-driven-refine[@DX,DY,DHEADING]:<checkpoint "
+                "path> (the checkpoint's argmax mode refined so)")
 # '@' and ',' are no glob characters (brackets are: zsh refuses an unmatched one), and a path may hold '@' or ':'
 ORACLE_SPEC = re.compile(r"(?P<variant>[^@:]*)(?:@(?P<bounds>[^:]*))?(?::(?P<path>.*))?", re.DOTALL)
 
 
 class OracleSpec(NamedTuple):
     variant: str  # one of ORACLE_VARIANTS
-    bounds: tuple[float, float, float] | None  # oracle-refine's, in m, m, rad; None: the checkpoint's delta_max
+    bounds: tuple[float, float, float] | None  # the refining oracles', in m, m, rad; None: the checkpoint's delta_max
     path: str  # the checkpoint
 
 
@@ -83,7 +84,8 @@ def make_policy(spec: str):
             return OraclePolicy(policy)
         if oracle.variant == "oracle-choice":
             return OraclePolicy(policy, LEARNED_REFINEMENT)
-        return OraclePolicy(policy, policy.actor_config.delta_max if oracle.bounds is None else oracle.bounds)
+        return OraclePolicy(policy, policy.actor_config.delta_max if oracle.bounds is None else oracle.bounds,
+                            mode="driven" if oracle.variant == "oracle-driven-refine" else "nearest")
     if spec not in BUILTIN_POLICIES:
         raise ValueError(f"unknown policy '{spec}'; built-in policies are {sorted(BUILTIN_POLICIES)}, the others "
                          f"checkpoint:<path> or an oracle: {ORACLE_FORMS}")

@@ -34,6 +34,7 @@ PRETRAIN_DELTA_MAX = [1.0, 0.5, 0.05]  # policies.veteranad_actor.config.ActorCo
     ("oracle-refine:runs/a.pt", OracleSpec("oracle-refine", None, "runs/a.pt")),
     ("oracle-refine@2,2,0.2:runs/a.pt", OracleSpec("oracle-refine", (2.0, 2.0, 0.2), "runs/a.pt")),
     ("oracle-refine@0,1e6,0.5:x@y:z.pt", OracleSpec("oracle-refine", (0.0, 1e6, 0.5), "x@y:z.pt")),
+    ("oracle-driven-refine@2,2,0.2:runs/a.pt", OracleSpec("oracle-driven-refine", (2.0, 2.0, 0.2), "runs/a.pt")),
 ])
 def test_oracle_specs_parse_into_variant_bounds_and_path(spec, parts):
     assert parse_oracle_spec(spec) == parts
@@ -41,7 +42,7 @@ def test_oracle_specs_parse_into_variant_bounds_and_path(spec, parts):
 
 @pytest.mark.parametrize(("spec", "problem"), [
     ("oracle-best:a.pt", "unknown oracle 'oracle-best' (the oracles are ['oracle-mode', 'oracle-choice', "
-                         "'oracle-refine'])"),
+                         "'oracle-refine', 'oracle-driven-refine'])"),
     ("oracle-mode", "it names no checkpoint"),
     ("oracle-refine@1,1,1:", "it names no checkpoint"),
     ("oracle-mode@1,1,1:a.pt", "oracle-mode takes no bounds, since it does not refine"),
@@ -141,6 +142,18 @@ def test_oracle_plans_are_the_mode_nearest_the_expert_and_its_bounded_refinement
     np.testing.assert_allclose(np.abs(plan - modes[nearest])[beyond], np.broadcast_to(bounds32, gap.shape)[beyond],
                                rtol=1e-5)
 
+    # the driven variant refines the checkpoint's own argmax mode instead, by the same rule
+    driven = checkpoint.last_modes.chosen
+    policy = make_policy(f"oracle-driven-refine@{','.join(repr(float(b)) for b in bounds)}:{tiny_checkpoint}")
+    policy.reset(state)
+    plan = policy.act(observation, state)
+    assert policy.last_modes.chosen == driven
+    driven_gap = np.abs(expert - modes[driven])
+    reach = driven_gap < 0.999 * bounds32
+    assert reach.sum() >= 3 and (~reach).sum() >= 3
+    np.testing.assert_array_equal(plan[reach], expert[reach])
+    np.testing.assert_allclose(np.abs(plan - modes[driven])[~reach],
+                               np.broadcast_to(bounds32, driven_gap.shape)[~reach], rtol=1e-5)
     np.testing.assert_array_equal(plan_of(f"oracle-refine@1e6,1e6,1e6:{tiny_checkpoint}"), expert)
     # a pretrain checkpoint's refinement is zero: its own refinement of the nearest mode is that mode
     np.testing.assert_array_equal(plan_of(f"oracle-choice:{tiny_checkpoint}"), modes[nearest])

@@ -8,8 +8,9 @@ A policy spec is a built-in policy name or ``checkpoint:<path>`` (what ``--check
 its path.  ``oracle-mode:<path>``, ``oracle-choice:<path>`` and ``oracle-refine[@DX,DY,DHEADING]:<path>``
 (policies.oracles, closed loop only) drive that checkpoint's mode nearest the privileged PDM-Closed plan:
 unrefined, with the checkpoint's own refinement, or moved toward the expert plan within the bounds (default: the
-checkpoint's actor delta_max), shown by their whole spec: upper bounds that split a checkpoint's failure between
-scorer, refinement and generator.  Each checkpoint is loaded once in the main process
+checkpoint's actor delta_max); ``oracle-driven-refine[@DX,DY,DHEADING]:<path>`` moves the checkpoint's own argmax
+mode so.  They are shown by their whole spec: upper bounds that split a checkpoint's failure between scorer,
+refinement and generator.  Each checkpoint is loaded once in the main process
 and checked against every scenario's camera rig before any episode runs.
 
 Every (policy, scenario, seed) of the seed split (``test`` by default) is one
@@ -105,7 +106,8 @@ def build_parser(defaults: EvalConfig) -> argparse.ArgumentParser:
     )
     parser.add_argument("--policy", action="append", dest="policies", metavar="NAME",
                         help=f"policy to evaluate, one of {sorted(BUILTIN_POLICIES)}, checkpoint:PATH, "
-                             "oracle-mode:PATH, oracle-choice:PATH or oracle-refine[@DX,DY,DHEADING]:PATH; "
+                             "oracle-mode:PATH, oracle-choice:PATH, oracle-refine[@DX,DY,DHEADING]:PATH or "
+                             "oracle-driven-refine[@DX,DY,DHEADING]:PATH; "
                              "repeat to compare several")
     parser.add_argument("--checkpoint", action="append", dest="policies", metavar="PATH",
                         type=lambda path: CHECKPOINT_PREFIX + path,
