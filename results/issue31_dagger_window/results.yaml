@@ -57,3 +57,9 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/ppo_dagger_lr1e5_s0/last.pt
+      - name: DAgger only with a wider window (actor.refinement_window=[4, 32, 12] m), reachable target, seed 0, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_dagger_wide_s0, /tmp/runs/dagger_wide_s0/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_wide_s0/last.pt
