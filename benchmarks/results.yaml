@@ -64,6 +64,8 @@ tables:
         closed_seeds:
           - [results/issue31_progress_reward/test50, results/issue31_progress_reward/heads_s0/best.pt]
         improvement_over: VeteranAD imitation
+      - name: "oracle-driven-refine@2,2,0.2 on the imitation model (privileged: its argmax mode moved toward PDM-Closed's plan within the recipe's bounds, the perfect refinement DAgger's fit aims at)"
+        closed: [results/issue31_dagger_window/test50_oracle_driven, "oracle-driven-refine@2,2,0.2:results/issue14_default_pretrain/imitation.pt"]
       - name: imitation + DAgger only, heads + F_BEV window (actor.refinement_bev=64), 16 iterations, seed 0 (last.pt)
         closed_seeds:
           - [results/issue31_dagger_window/test50, /tmp/runs/dagger_heads_valid_s0/last.pt]

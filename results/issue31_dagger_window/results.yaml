@@ -11,6 +11,8 @@ tables:
   - title: "DAgger on the heads with a refinement that reads F_BEV around the ego, without and with the PPO objective, 16,384 env steps, one training seed a row but the pooled one, on the 50 test seeds per scenario"
     per_scenario: true
     rows:
+      - name: "oracle-driven-refine@2,2,0.2 on the imitation model (privileged: its argmax mode moved toward PDM-Closed's plan within the recipe's bounds, the perfect refinement DAgger's fit aims at)"
+        closed: [results/issue31_dagger_window/test50_oracle_driven, "oracle-driven-refine@2,2,0.2:results/issue14_default_pretrain/imitation.pt"]
       - name: VeteranAD imitation
         closed_seeds:
           - [results/issue31_ppo250k/test50, results/issue14_default_pretrain/imitation.pt]
