@@ -69,9 +69,8 @@ class Demo:
         "optim.critic_warmup_iterations=0", "guidance.coef=1", "guidance.final_fraction=1", "guidance.ppo=false",
         "guidance.refined_mode=driven", "guidance.mode_weight=0", "guidance.aggregate_frames=30000",
         "guidance.fit_steps=250"])
-    # the shipped evaluation and the fine-tuned one as measured after issue 16; the fine-tuning from the three
-    # 16-iteration DAgger runs of issue 31 (36-43 min with their val, about 1 min an iteration alone)
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 3, "fine-tuning": 12, "fine-tuned": 1})
+    # measured on a fresh clone of d32f109 (make demo: 3.6 / 11.2 / 1.0 min, 15.8 in all)
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 4, "fine-tuning": 11, "fine-tuned": 1})
 
 
 @dataclass
