@@ -65,3 +65,14 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_window/dagger_wide_s0/last.pt
+      - name: DAgger only with the wider window, seed 1, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_dagger_wide_s1, /tmp/runs/dagger_wide_s1/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_window/dagger_wide_s1/last.pt
+      - name: DAgger only with the wider window, seeds 0 and 1 pooled
+        closed_seeds:
+          - [results/issue31_dagger_window/test50_dagger_wide_s0, /tmp/runs/dagger_wide_s0/last.pt]
+          - [results/issue31_dagger_window/test50_dagger_wide_s1, /tmp/runs/dagger_wide_s1/last.pt]
+        improvement_over: VeteranAD imitation
