@@ -25,9 +25,9 @@ ORACLE_VARIANTS = ("oracle-mode", "oracle-choice", "oracle-refine", "oracle-driv
 UNBOUNDED_ORACLES = {"oracle-mode": "it does not refine", "oracle-choice": "it refines as the checkpoint learned"}
 ORACLE_FORMS = ("oracle-mode:<checkpoint path>, oracle-choice:<checkpoint path> (the nearest mode with the "
                 "checkpoint's own refinement), oracle-refine:<checkpoint path> (within the checkpoint's actor "
-                "delta_max) or oracle-refine@DX,DY,DHEADING:<checkpoint path> (within DX m, DY m, DHEADING rad, "
-                "e.g. oracle-refine@2,2,0.2:runs/pretrain/best.pt), oracle-driven-refine[@DX,DY,DHEADING]:<checkpoint "
-                "path> (the checkpoint's argmax mode refined so)")
+                "delta_max), oracle-refine@DX,DY,DHEADING:<checkpoint path> (within DX m, DY m, DHEADING rad, "
+                "e.g. oracle-refine@2,2,0.2:runs/pretrain/best.pt) or oracle-driven-refine[@DX,DY,DHEADING]:"
+                "<checkpoint path> (the checkpoint's argmax mode refined so)")
 # '@' and ',' are no glob characters (brackets are: zsh refuses an unmatched one), and a path may hold '@' or ':'
 ORACLE_SPEC = re.compile(r"(?P<variant>[^@:]*)(?:@(?P<bounds>[^:]*))?(?::(?P<path>.*))?", re.DOTALL)
 

@@ -57,7 +57,7 @@ class Demo:
     evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
     # what the report calls the fine-tuning (the shipped one and the demo's own run)
     label: str = "imitation + DAgger"
-    # the chosen recipe (docs/training.md "DAgger on the heads with the window-reading refinement"): the heads
+    # the chosen recipe (docs/training.md "DAgger on the heads with a refinement that reads F_BEV"): the heads
     # fitted on DAgger's aggregate of the policy's own states labelled by PDM-Closed, at half its results row's
     # 16 iterations.  best.pt by val PDMS: the default eval.best_by ranks val's at-fault collisions first, which
     # 12 val episodes cannot tell apart from imitation's.  No val perception: the perception is frozen, so it
