@@ -7,6 +7,7 @@ Everything here is test-only: random weights, hand-made anchors and records, nev
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
 import signal
 import subprocess
@@ -31,6 +32,18 @@ from rl_veteranad.model import VeteranAD
 torch.set_num_threads(1)  # the tiny models' tests time one learner thread, as on the two-core machines
 RIG = load_rig("tiny")  # the default camera rig (configs/env/cameras/tiny.yaml), the tiny model's
 T, M = 8, 20  # plan steps and modes of the tiny model
+
+
+def load_benchmark(name: str):
+    """The script benchmarks/<name>.py as a module (the benchmarks are scripts, not a package; those that import a
+    sibling find it on the path)."""
+    folder = REPO_ROOT / "benchmarks"
+    if str(folder) not in sys.path:
+        sys.path.insert(0, str(folder))
+    spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def plausible_anchors(modes: int = M, steps: int = T, seed: int = 0) -> torch.Tensor:

@@ -10,7 +10,7 @@ import signal
 
 import pytest
 import torch
-from helpers import plausible_anchors
+from helpers import load_benchmark, plausible_anchors
 from tensordict import TensorDict
 from test_ppo import TINY, assert_same_policy
 
@@ -280,3 +280,19 @@ def test_dagger_fits_the_heads_on_every_labelled_state_so_far_and_resumes_as_the
     monkeypatch.setattr(ppo, "batch_statistics", statistics)
     assert ppo.main(["--resume", f"run_dir={cut}", *DAGGER]) == 0
     assert_same_policy(load_checkpoint(cut / "last.pt"), end)
+
+
+def test_the_heads_fit_benchmark_lays_an_iterations_frames_env_by_env_in_the_collectors_order():
+    """benchmarks/heads_fit.py tells each stored frame's scenario from the run's collector layout: the workers'
+    [envs, steps] batches one after another, each worker's envs as ppo_collectors.worker_scenarios deals them."""
+    heads_fit = load_benchmark("heads_fit")
+    cfg = load_config(PPOConfig, "ppo.yaml", overrides=["collector.workers=2", "collector.envs_per_scenario=2"])
+    scenarios = heads_fit.frame_scenarios(cfg, 1024)
+    assert scenarios.shape == (1024,)
+    blocks = scenarios.reshape(4, 256)  # two envs of 128 steps each
+    assert (blocks == blocks[:, :1]).all()
+    assert [cfg.scenarios[i] for i in blocks[:, 0].tolist()] == ["highway", "roundabout", "merge", "intersection"]
+    one_worker = load_config(PPOConfig, "ppo.yaml", overrides=["collector.workers=1"])
+    assert heads_fit.frame_scenarios(one_worker, 8).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    with pytest.raises(ValueError, match="1020 frames does not split over the run's 8 envs"):
+        heads_fit.frame_scenarios(cfg, 1020)

@@ -2,14 +2,13 @@
 probability of improvement; the multi-seed rows of benchmarks/results_table.py and benchmarks/seed_curves.py."""
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-from helpers import record
+from helpers import load_benchmark, record
 from rliable import metrics as rliable_metrics
 
 from envs import intervals
@@ -19,13 +18,6 @@ from envs.metrics import summarize
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ("highway", "merge", "roundabout", "intersection")
 REPS = 1000  # enough for these few episodes, and fast
-
-
-def load_benchmark(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def run(successes, seeds_per_scene: int = 5, **fields) -> list:

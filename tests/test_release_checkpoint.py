@@ -1,22 +1,17 @@
 """benchmarks/release_checkpoint.py: shipped checkpoints without training state, each with its manifest; and every
 checkpoint shipped under results/ matches its manifest."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from helpers import make_model
+from helpers import load_benchmark, make_model
 
 from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))  # release_checkpoint imports results_table beside it
-spec = importlib.util.spec_from_file_location("release_checkpoint", ROOT / "benchmarks" / "release_checkpoint.py")
-release_checkpoint = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(release_checkpoint)
+release_checkpoint = load_benchmark("release_checkpoint")
 
 MANIFEST_KEYS = {"checkpoint", "kind", "planner", "command", "git_revision", "env_steps", "wall_s", "machine",
                  "bytes", "sha256"}

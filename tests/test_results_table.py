@@ -1,16 +1,13 @@
 """benchmarks/results_table.py: the results tables of the README and docs/ from eval runs and training runs on disk."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import torch
 import yaml
+from helpers import load_benchmark
 
-spec = importlib.util.spec_from_file_location(
-    "results_table", Path(__file__).resolve().parents[1] / "benchmarks" / "results_table.py")
-results_table = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(results_table)
+results_table = load_benchmark("results_table")
 
 SCENES = ("highway", "merge", "roundabout", "intersection")
 
@@ -112,10 +109,7 @@ def test_a_policy_the_eval_run_lacks_is_named_as_missing(tmp_path):
 def test_ppo_curves_plots_runs_and_refuses_a_directory_without_history(tmp_path):
     import pytest
 
-    curves_spec = importlib.util.spec_from_file_location(
-        "ppo_curves", Path(__file__).resolve().parents[1] / "benchmarks" / "ppo_curves.py")
-    ppo_curves = importlib.util.module_from_spec(curves_spec)
-    curves_spec.loader.exec_module(ppo_curves)
+    ppo_curves = load_benchmark("ppo_curves")
     for name, scale in (("a", 1.0), ("b", 2.0)):
         (tmp_path / name).mkdir()
         train = [{"frames": 1024 * i, "episode_return": scale * i, "dac": 0.9} for i in (1, 2, 3)]

@@ -92,13 +92,19 @@ def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, val
     nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
     mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), nearest.flatten(), reduction="none")
                * valid.flatten()).sum() / count
-    refined = nearest if cfg.refined_mode == "nearest" else dist.mode_logits.detach().argmax(-1)
+    refined = refined_modes(dist, nearest, cfg)
     target = dist.reachable(refined, expert_plan, GUIDANCE_REACH)  # P_f detached: the planning still follows it
     plan_l1 = ((dist.mean_plan(refined) - target).abs().mean((-2, -1)) * valid).sum() / count
     chose = (dist.mode_logits.argmax(-1) == nearest).to(valid.dtype)
     return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
             "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean()}
 
+
+
+def refined_modes(dist: AnchoredModeRefinement, nearest: torch.Tensor, cfg: GuidanceConfig) -> torch.Tensor:
+    """The mode whose refined plan the guidance's L1 pulls, per frame (guidance.refined_mode): ``nearest`` (the
+    mode nearest the expert plan, ``nearest_modes``) or the argmax mode the policy drives."""
+    return nearest if cfg.refined_mode == "nearest" else dist.mode_logits.detach().argmax(-1)
 
 
 def guidance_weight(cfg: GuidanceConfig, iteration: int, iterations: int) -> float:
