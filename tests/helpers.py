@@ -37,7 +37,7 @@ T, M = 8, 20  # plan steps and modes of the tiny model
 def load_benchmark(name: str):
     """The script benchmarks/<name>.py as a module (the benchmarks are scripts, not a package; those that import a
     sibling find it on the path)."""
-    folder = REPO_ROOT / "benchmarks"
+    folder = Path(__file__).resolve().parents[1] / "benchmarks"  # this checkout's, wherever the package installed from
     if str(folder) not in sys.path:
         sys.path.insert(0, str(folder))
     spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
