@@ -76,3 +76,7 @@ tables:
           - [results/issue31_dagger_window/test50_dagger_wide_s0, /tmp/runs/dagger_wide_s0/last.pt]
           - [results/issue31_dagger_window/test50_dagger_wide_s1, /tmp/runs/dagger_wide_s1/last.pt]
         improvement_over: VeteranAD imitation
+      - name: "DAgger only, seed 0, the 250k-step run (guidance.aggregate_frames=100000) at iteration 69 (70,656 env steps; a copy of its last.pt, not released: the run goes on)"
+        closed_seeds:
+          - [results/issue31_dagger250k/test50_it69, /tmp/runs/dagger250k_snap/last.pt]
+        improvement_over: VeteranAD imitation
