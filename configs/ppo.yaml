@@ -21,6 +21,8 @@ actor:                        # packed action (mode k, refinement delta): plan =
                               # 20 KB a frame at the default window)
   refinement_window: [4.0, 16.0, 8.0]  # [m] those cells: behind the ego, ahead of it, to either side (inside F_BEV's
                               # grid; where the pose probe reads the lateral offset to the lane)
+  refinement_status: 0        # > 0: the refinement also reads the ego status (speed, acceleration, yaw rate, the
+                              # driving command), embedded to this width: the planner's modes barely answer the command
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

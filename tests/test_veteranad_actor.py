@@ -30,6 +30,7 @@ from policies.veteranad_actor.critic import add_next_scene_features, make_actor_
 from policies.veteranad_actor.distribution import ActionError, AnchoredModeRefinement
 from policies.veteranad_actor.keys import (
     ACTION_KEY,
+    EGO_STATUS_KEY,
     EGO_WINDOW_KEY,
     LOG_PROB_KEY,
     PACKED_KEY,
@@ -353,13 +354,13 @@ def test_a_bev_refinement_reads_the_cells_around_the_ego_only_and_starts_at_the_
         params.refinement.out.weight.normal_(std=0.5)
         out = run_planner(model, *(obs[k] for k in ("images", "camera_intrinsics", "camera_to_ego", "ego_status")),
                           with_scene=True)
-        refinement = params.distribution_params(params.with_ego_window(out))[2]
+        refinement = params.distribution_params(params.with_head_inputs(out))[2]
         inside, outside = out["F_BEV"].clone(), out["F_BEV"].clone()
         inside[..., rows.start + 2, columns.start + 3] += 1.0
         outside[..., rows.stop, :] += 1.0  # the row just ahead of the window, and everything beside it
         outside[..., :, columns.stop:] += 1.0
-        moved = params.distribution_params(params.with_ego_window(out | {"F_BEV": inside}))[2]
-        unmoved = params.distribution_params(params.with_ego_window(out | {"F_BEV": outside}))[2]
+        moved = params.distribution_params(params.with_head_inputs(out | {"F_BEV": inside}))[2]
+        unmoved = params.distribution_params(params.with_head_inputs(out | {"F_BEV": outside}))[2]
         # every mode reads the same window: each one's refinement moves
         assert ((moved - refinement).abs().amax(dim=(-2, -1)) > 1e-3).all()
         assert torch.equal(unmoved, refinement)
@@ -378,7 +379,7 @@ def test_the_refinement_window_is_configurable_inside_f_bevs_grid_and_refused_pa
     with torch.no_grad():
         out = run_planner(model, *(make_obs(2)[k] for k in ("images", "camera_intrinsics", "camera_to_ego",
                                                             "ego_status")), with_scene=True)
-    assert params.with_ego_window(out)[EGO_WINDOW_KEY].shape == (2, model.cfg.channels, 17, 16)
+    assert params.with_head_inputs(out)[EGO_WINDOW_KEY].shape == (2, model.cfg.channels, 17, 16)
     assert params.ego_bev.embed[1].in_features == model.cfg.channels * 17 * 16
     with pytest.raises(ValueError, match=r"actor.refinement_window=\[4.0, 100.0, 8.0\] reaches past F_BEV's grid "
                                          r"\(x -32.0 to 96.0 m, y -32.0 to 32.0 m\): choose a window inside it"):
@@ -418,6 +419,48 @@ def test_a_bev_refinement_on_stored_scenes_or_stored_planner_outputs_is_the_poli
     torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
                                rtol=1e-4)
 
+
+
+def test_a_status_refinement_answers_the_command_and_replays_on_stored_inputs(ppo_setup, tmp_path, tiny_checkpoint):
+    """actor.refinement_status: the refinement reads the observed ego status (the driving command among it) beside
+    Q_traj and the window; it starts at the planner's policy, moves with the command, is stored with the planner's
+    outputs and replays on them and on stored scenes, and a checkpoint of it drives as the actor it saved."""
+    from policies.checkpoint_policy import CheckpointPolicy
+    from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
+
+    model, _, _, batch = ppo_setup
+    config = ActorConfig(refinement_bev=8, refinement_status=8)
+    actor = make_actor(model, config)
+    params = actor_params(actor)
+    assert params.reads_status and not actor_params(make_actor(model)).reads_status
+    assert params.plan_stored == (*PLAN_STORED, EGO_WINDOW_KEY, EGO_STATUS_KEY)
+    with torch.no_grad():
+        assert actor.get_dist(batch.clone()).delta_loc.abs().amax() == 0  # the last layer is zero
+        params.refinement.out.weight.normal_(std=0.5)
+        turned = batch.clone()
+        turned["ego_status"][..., 3:] = torch.tensor([1.0, 0.0, 0.0])  # every frame told to turn left
+        straight = batch.clone()
+        straight["ego_status"][..., 3:] = torch.tensor([0.0, 1.0, 0.0])
+        moved = actor.get_dist(turned).delta_loc - actor.get_dist(straight).delta_loc
+    assert moved.abs().amax() > 0.01
+    collected = collect_eight_merge_frames(storing_actor(actor, PLAN_KEY))
+    torch.testing.assert_close(collected[PLAN_KEY, EGO_STATUS_KEY], collected["ego_status"])
+    with torch.no_grad():
+        replayed = stored_input_actor(actor, PLAN_KEY).get_dist(collected.select(PLAN_KEY).clone())
+        scenes = batch.clone()
+        add_scenes(scenes, actor)
+        on_scenes = stored_input_actor(actor, SCENE_KEY).get_dist(
+            scenes.exclude("images", "camera_intrinsics", "camera_to_ego").clone())
+        on_cameras = actor.get_dist(batch.clone())
+    torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
+                               rtol=1e-4)
+    torch.testing.assert_close(on_scenes.delta_loc, on_cameras.delta_loc, atol=1e-5, rtol=1e-5)
+    path = tmp_path / "status.pt"
+    save_checkpoint(path, {**load_checkpoint(tiny_checkpoint), "kind": "ppo", "critic_state": {},
+                           "actor_state": heads_state(actor_params(make_actor(make_model(), config))),
+                           "config": {"actor": {"refinement_bev": 8, "refinement_status": 8}}})
+    policy = CheckpointPolicy(path)
+    assert policy.actor_config.refinement_status == 8 and actor_params(policy.actor).reads_status
 
 def test_a_bev_refinement_checkpoint_drives_as_the_actor_it_saved(tmp_path, tiny_checkpoint):
     from policies.checkpoint_policy import CheckpointPolicy

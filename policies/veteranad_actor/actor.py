@@ -14,6 +14,7 @@ from policies.veteranad_actor.distribution import AnchoredModeRefinement
 from policies.veteranad_actor.keys import (
     ACTION_KEY,
     DIST_KEYS,
+    EGO_STATUS_KEY,
     EGO_WINDOW_KEY,
     FEATURE_KEY,
     LOG_PROB_KEY,
@@ -75,6 +76,10 @@ def observation_keys(model: nn.Module) -> list[str]:
     """The observation keys a planner reads (rl_veteranad/model/planners.py), in its forward's argument order."""
     return list(model.observation_shapes)
 
+def observation_status(model: nn.Module, observations: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """The ego status among a planner's observations (``observation_keys(model)`` order)."""
+    return observations[observation_keys(model).index(EGO_STATUS_KEY)]
+
 def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool = False,
                 compiled: bool = False) -> dict[str, torch.Tensor]:
     """A planner on its observations (``observation_keys(model)`` order) with any leading batch shape (none,
@@ -107,13 +112,16 @@ class ActorParams(nn.Module):
         if config.refinement_bev and not hasattr(model.cfg, "bev"):
             raise ValueError(f"actor.refinement_bev={config.refinement_bev} reads F_BEV, which this planner "
                              f"({type(model).__name__}) does not make: set actor.refinement_bev=0")
-        self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev, config.refinement_hidden,
-                                       (steps, 3))
+        self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev + config.refinement_status,
+                                       config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
         # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
         self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
         self.ego_bev = (EgoBEV(model.cfg, config.refinement_bev, config.refinement_window) if config.refinement_bev
                         else None)
+        status = model.observation_shapes[EGO_STATUS_KEY][-1]
+        self.ego_status = (nn.Sequential(nn.Linear(status, config.refinement_status), nn.GELU())
+                           if config.refinement_status else None)
 
     @property
     def reads_bev(self) -> bool:
@@ -121,18 +129,29 @@ class ActorParams(nn.Module):
         return self.ego_bev is not None
 
     @property
+    def reads_status(self) -> bool:
+        """Whether distribution_params reads the ego status beside the planner's outputs (actor.refinement_status)."""
+        return self.ego_status is not None
+
+    @property
     def plan_stored(self) -> tuple[str, ...]:
         """The planner outputs distribution_params reads, as stored planner outputs hold them (PLAN_KEY):
-        PLAN_STORED, and F_BEV's window around the ego (EGO_WINDOW_KEY) if ``reads_bev``."""
-        return PLAN_STORED + ((EGO_WINDOW_KEY,) if self.reads_bev else ())
+        PLAN_STORED, F_BEV's window around the ego (EGO_WINDOW_KEY) if ``reads_bev``, the ego status if
+        ``reads_status``."""
+        return PLAN_STORED + ((EGO_WINDOW_KEY,) if self.reads_bev else ()) + ((EGO_STATUS_KEY,) if self.reads_status
+                                                                             else ())
 
-    def with_ego_window(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """A planner's outputs with F_BEV's window around the ego (EGO_WINDOW_KEY) beside them if ``reads_bev``."""
-        return out | {EGO_WINDOW_KEY: self.ego_bev.window(out["F_BEV"])} if self.reads_bev else out
+    def with_head_inputs(self, out: dict[str, torch.Tensor], ego_status: torch.Tensor | None = None
+                         ) -> dict[str, torch.Tensor]:
+        """A planner's outputs with what the heads read beside them: F_BEV's window around the ego (EGO_WINDOW_KEY)
+        if ``reads_bev``, the observed ``ego_status`` if ``reads_status``."""
+        out = out | {EGO_WINDOW_KEY: self.ego_bev.window(out["F_BEV"])} if self.reads_bev else out
+        return out | {EGO_STATUS_KEY: ego_status} if self.reads_status else out
 
     def forward(self, *observations):
-        return self.distribution_params(self.with_ego_window(run_planner(
-            self.model, *observations, with_scene=self.reads_bev, compiled=self.compiled)))
+        return self.distribution_params(self.with_head_inputs(run_planner(
+            self.model, *observations, with_scene=self.reads_bev, compiled=self.compiled),
+            observation_status(self.model, observations)))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """The planner's outputs (``plan_stored`` at least) -> DIST_KEYS, the scene feature and the
@@ -140,10 +159,11 @@ class ActorParams(nn.Module):
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         logits = out["scores"] / self.temperature + self.mode_residual(out["features"])
         refinement_input = out["features"]
-        if self.reads_bev:  # the same window beside every mode's query
-            ego = self.ego_bev(out[EGO_WINDOW_KEY])
-            refinement_input = torch.cat([refinement_input, ego[..., None, :].expand(
-                refinement_input.shape[:-1] + ego.shape[-1:])], dim=-1)
+        # the same window and status beside every mode's query
+        for embedded in ((self.ego_bev(out[EGO_WINDOW_KEY]),) if self.reads_bev else ()) + (
+                (self.ego_status(out[EGO_STATUS_KEY]),) if self.reads_status else ()):
+            refinement_input = torch.cat([refinement_input, embedded[..., None, :].expand(
+                refinement_input.shape[:-1] + embedded.shape[-1:])], dim=-1)
         return (logits, out["trajectories"], self.refinement(refinement_input), scale,
                 out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 

@@ -22,6 +22,10 @@ class ActorConfig:
     # how far a plan must bend back to it: the pose probe (benchmarks/pose_probe.py) reads the lateral offset to
     # the lane from these cells, not from Q_traj
     refinement_window: list[float] = field(default_factory=lambda: [4.0, 16.0, 8.0])
+    # > 0: the refinement also reads the ego status (speed, acceleration, yaw rate, the driving command), embedded to
+    # this width.  The planner's modes barely answer the command (a left-turn command moves them by centimetres), so
+    # without it the heads cannot tell a roundabout's exits or an intersection's turns apart
+    refinement_status: int = 0
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
@@ -37,7 +41,7 @@ class ActorConfig:
         if not (behind >= 0 and ahead > 0 and side > 0):
             raise ConfigError("actor.refinement_window must be [behind, ahead, side] in metres, behind >= 0 and the "
                               f"others > 0, got {self.refinement_window}")
-        for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev"):
+        for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev", "refinement_status"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
 

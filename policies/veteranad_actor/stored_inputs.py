@@ -8,7 +8,14 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
-from policies.veteranad_actor.actor import ActorParams, actor_params, observation_keys, probabilistic_actor, run_planner
+from policies.veteranad_actor.actor import (
+    ActorParams,
+    actor_params,
+    observation_keys,
+    observation_status,
+    probabilistic_actor,
+    run_planner,
+)
 from policies.veteranad_actor.keys import SCENE_KEY
 from rl_veteranad.model.perception import SCENE_STORED, Scene
 
@@ -27,8 +34,8 @@ class StoredScenePlanning(nn.Module):
         tensors = {name: x.reshape((-1,) + x.shape[len(lead):]) for name, x in zip(SCENE_STORED, stored)}
         cams = model.cfg.cameras
         scene = Scene.from_stored(tensors, (cams.height, cams.width))
-        out = self.params.with_ego_window(model.plan(scene, ego_status.reshape(-1, ego_status.shape[-1]))
-                                          | {"F_BEV": scene.F_BEV})
+        flat_status = ego_status.reshape(-1, ego_status.shape[-1])
+        out = self.params.with_head_inputs(model.plan(scene, flat_status) | {"F_BEV": scene.F_BEV}, flat_status)
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
 
 class StoredPlanHeads(nn.Module):
@@ -52,16 +59,17 @@ class StoringParams(nn.Module):
         self.params, self.key = params, key
 
     def forward(self, *observations):
-        out = self.params.with_ego_window(run_planner(
+        out = self.params.with_head_inputs(run_planner(
             self.params.model, *observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev,
-            compiled=self.params.compiled))
+            compiled=self.params.compiled), observation_status(self.params.model, observations))
         return (*self.params.distribution_params(out),
                 *(out[name].detach() for name in stored_names(self.params, self.key)))
 
 
 def stored_names(params: ActorParams, key: str) -> tuple[str, ...]:
     """What is stored under ``key``: the Scene's tensors (SCENE_KEY), or the planner outputs the heads read
-    (PLAN_KEY: ``ActorParams.plan_stored``, with F_BEV's window around the ego for a refinement that reads it)."""
+    (PLAN_KEY: ``ActorParams.plan_stored``, with F_BEV's window around the ego and the ego status for a refinement
+    that reads them)."""
     return SCENE_STORED if key == SCENE_KEY else params.plan_stored
 
 def storing_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActor:
