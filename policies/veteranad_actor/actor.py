@@ -119,8 +119,8 @@ class ActorParams(nn.Module):
         self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
         self.ego_bev = (EgoBEV(model.cfg, config.refinement_bev, config.refinement_window) if config.refinement_bev
                         else None)
-        status = model.observation_shapes[EGO_STATUS_KEY][-1]
-        self.ego_status = (nn.Sequential(nn.Linear(status, config.refinement_status), nn.GELU())
+        self.ego_status = (nn.Sequential(nn.Linear(model.observation_shapes[EGO_STATUS_KEY][-1],
+                                                   config.refinement_status), nn.GELU())
                            if config.refinement_status else None)
 
     @property
@@ -151,7 +151,7 @@ class ActorParams(nn.Module):
     def forward(self, *observations):
         return self.distribution_params(self.with_head_inputs(run_planner(
             self.model, *observations, with_scene=self.reads_bev, compiled=self.compiled),
-            observation_status(self.model, observations)))
+            observation_status(self.model, observations) if self.reads_status else None))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """The planner's outputs (``plan_stored`` at least) -> DIST_KEYS, the scene feature and the

@@ -61,7 +61,8 @@ class StoringParams(nn.Module):
     def forward(self, *observations):
         out = self.params.with_head_inputs(run_planner(
             self.params.model, *observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev,
-            compiled=self.params.compiled), observation_status(self.params.model, observations))
+            compiled=self.params.compiled),
+            observation_status(self.params.model, observations) if self.params.reads_status else None)
         return (*self.params.distribution_params(out),
                 *(out[name].detach() for name in stored_names(self.params, self.key)))
 
