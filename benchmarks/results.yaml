@@ -90,8 +90,9 @@ tables:
           - [results/issue31_dagger_window/test50_dagger_s1, /tmp/runs/dagger_reach_s1/last.pt]
           - [results/issue31_dagger_window/test50_dagger_s2, /tmp/runs/dagger_reach_s2/last.pt]
         improvement_over: VeteranAD imitation
-      - name: imitation + DAgger only, heads + F_BEV window + the ego status (actor.refinement_status=16), 16 iterations, seeds 0 and 1 pooled (last.pt)
+      - name: imitation + DAgger only, heads + F_BEV window + the ego status (actor.refinement_status=16), 16 iterations, seeds 0, 1 and 2 pooled (last.pt)
         closed_seeds:
           - [results/issue31_dagger_status/test50_status_s0, /tmp/runs/dagger_status_s0/last.pt]
           - [results/issue31_dagger_status/test50_status_s1, /tmp/runs/dagger_status_s1/last.pt]
+          - [results/issue31_dagger_status/test50_status_s2, /tmp/runs/dagger_status_s2/last.pt]
         improvement_over: VeteranAD imitation

@@ -32,8 +32,15 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_dagger_status/dagger_status_s1/last.pt
-      - name: DAgger only with the ego status, seeds 0 and 1 pooled
+      - name: DAgger only with the ego status, seed 2, last.pt
+        closed_seeds:
+          - [results/issue31_dagger_status/test50_status_s2, /tmp/runs/dagger_status_s2/last.pt]
+        improvement_over: VeteranAD imitation
+        pretrain: results/issue14_default_pretrain/pretrain_metrics.json
+        ppo: results/issue31_dagger_status/dagger_status_s2/last.pt
+      - name: DAgger only with the ego status, seeds 0, 1 and 2 pooled
         closed_seeds:
           - [results/issue31_dagger_status/test50_status_s0, /tmp/runs/dagger_status_s0/last.pt]
           - [results/issue31_dagger_status/test50_status_s1, /tmp/runs/dagger_status_s1/last.pt]
+          - [results/issue31_dagger_status/test50_status_s2, /tmp/runs/dagger_status_s2/last.pt]
         improvement_over: VeteranAD imitation
