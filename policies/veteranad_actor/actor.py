@@ -148,10 +148,14 @@ class ActorParams(nn.Module):
         out = out | {EGO_WINDOW_KEY: self.ego_bev.window(out["F_BEV"])} if self.reads_bev else out
         return out | {EGO_STATUS_KEY: ego_status} if self.reads_status else out
 
+    def planned(self, observations: tuple[torch.Tensor, ...], with_scene: bool) -> dict[str, torch.Tensor]:
+        """The planner's outputs on ``observations`` (``run_planner``; ``with_scene``: the Scene's tensors too), with
+        what the heads read beside them (``with_head_inputs``)."""
+        out = run_planner(self.model, *observations, with_scene=with_scene, compiled=self.compiled)
+        return self.with_head_inputs(out, observation_status(self.model, observations) if self.reads_status else None)
+
     def forward(self, *observations):
-        return self.distribution_params(self.with_head_inputs(run_planner(
-            self.model, *observations, with_scene=self.reads_bev, compiled=self.compiled),
-            observation_status(self.model, observations) if self.reads_status else None))
+        return self.distribution_params(self.planned(observations, with_scene=self.reads_bev))
 
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """The planner's outputs (``plan_stored`` at least) -> DIST_KEYS, the scene feature and the

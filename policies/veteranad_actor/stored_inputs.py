@@ -8,14 +8,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
-from policies.veteranad_actor.actor import (
-    ActorParams,
-    actor_params,
-    observation_keys,
-    observation_status,
-    probabilistic_actor,
-    run_planner,
-)
+from policies.veteranad_actor.actor import ActorParams, actor_params, observation_keys, probabilistic_actor
 from policies.veteranad_actor.keys import SCENE_KEY
 from rl_veteranad.model.perception import SCENE_STORED, Scene
 
@@ -59,10 +52,7 @@ class StoringParams(nn.Module):
         self.params, self.key = params, key
 
     def forward(self, *observations):
-        out = self.params.with_head_inputs(run_planner(
-            self.params.model, *observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev,
-            compiled=self.params.compiled),
-            observation_status(self.params.model, observations) if self.params.reads_status else None)
+        out = self.params.planned(observations, with_scene=self.key == SCENE_KEY or self.params.reads_bev)
         return (*self.params.distribution_params(out),
                 *(out[name].detach() for name in stored_names(self.params, self.key)))
 
