@@ -45,7 +45,7 @@ from rl_veteranad.common.tables import pipe_table
 from rl_veteranad.train.ppo_val import val_rank
 
 IMITATION = Path("results/issue14_default_pretrain/imitation.pt")
-FINE_TUNED = Path("results/issue31_dagger_window/dagger_s0/last.pt")
+FINE_TUNED = Path("results/issue31_dagger_status/dagger_status_s0/last.pt")
 EXPERT = "pdm-closed"
 
 
@@ -57,18 +57,18 @@ class Demo:
     evaluate: list[str] = field(default_factory=lambda: ["--episodes", "5", "--workers", "2"])
     # what the report calls the fine-tuning (the shipped one and the demo's own run)
     label: str = "imitation + DAgger"
-    # the chosen recipe (docs/training.md "DAgger on the heads with a refinement that reads F_BEV"): the heads
-    # fitted on DAgger's aggregate of the policy's own states labelled by PDM-Closed, at half its results row's
-    # 16 iterations.  best.pt by val PDMS: the default eval.best_by ranks val's at-fault collisions first, which
-    # 12 val episodes cannot tell apart from imitation's.  No val perception: the perception is frozen, so it
-    # would measure the same at every val
+    # the chosen recipe (docs/training.md "DAgger on the heads with a refinement that reads F_BEV", with the ego
+    # status beside the window): the heads fitted on DAgger's aggregate of the policy's own states labelled by
+    # PDM-Closed, at half its results row's 16 iterations.  best.pt by val PDMS: the default eval.best_by ranks
+    # val's at-fault collisions first, which 12 val episodes cannot tell apart from imitation's.  No val
+    # perception: the perception is frozen, so it would measure the same at every val
     ppo: list[str] = field(default_factory=lambda: [
         "iterations=8", "eval.every=4", "eval.best_by=pdms", "eval.perception_episodes=0", "actor.init_sigma=0.1",
         "actor.temperature=0.5", "regularization.kind=none", "optim.train=heads", "collector.envs_per_scenario=2",
         "env.reward.form=progress", "actor.delta_max=[2.0,2.0,0.2]", "actor.refinement_bev=64",
-        "optim.critic_warmup_iterations=0", "guidance.coef=1", "guidance.final_fraction=1", "guidance.ppo=false",
-        "guidance.refined_mode=driven", "guidance.mode_weight=0", "guidance.aggregate_frames=30000",
-        "guidance.fit_steps=250"])
+        "actor.refinement_status=16", "optim.critic_warmup_iterations=0", "guidance.coef=1",
+        "guidance.final_fraction=1", "guidance.ppo=false", "guidance.refined_mode=driven", "guidance.mode_weight=0",
+        "guidance.aggregate_frames=30000", "guidance.fit_steps=250"])
     # measured on a fresh clone of d32f109 (make demo: 3.6 / 11.2 / 1.0 min, 15.8 in all)
     minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 4, "fine-tuning": 11, "fine-tuned": 1})
 
