@@ -23,6 +23,8 @@ actor:                        # packed action (mode k, refinement delta): plan =
                               # grid; where the pose probe reads the lateral offset to the lane)
   refinement_status: 0        # > 0: the refinement also reads the ego status (speed, acceleration, yaw rate, the
                               # driving command), embedded to this width: the planner's modes barely answer the command
+  mode_residual_status: 0     # > 0: the residual on the mode logits also reads it (its own embedding, this width): the
+                              # planner's scores pick a roundabout's wrong exit against a left-turn command
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

@@ -23,7 +23,7 @@ from torchrl.objectives.value import GAE
 
 import envs  # noqa: F401
 from envs.torchrl_env import make_torchrl_env
-from policies.veteranad_actor.actor import actor_params, ego_window, make_actor, run_planner
+from policies.veteranad_actor.actor import actor_params, ego_window, make_actor, observation_keys, run_planner
 from policies.veteranad_actor.checkpoint_state import heads_state, load_heads_state
 from policies.veteranad_actor.config import ActorConfig, load_policy_config, CriticConfig
 from policies.veteranad_actor.critic import add_next_scene_features, make_actor_critic, make_critic
@@ -461,6 +461,35 @@ def test_a_status_refinement_answers_the_command_and_replays_on_stored_inputs(pp
                            "config": {"actor": {"refinement_bev": 8, "refinement_status": 8}}})
     policy = CheckpointPolicy(path)
     assert policy.actor_config.refinement_status == 8 and actor_params(policy.actor).reads_status
+
+def test_a_status_mode_residual_answers_the_command_and_replays_on_stored_inputs(ppo_setup):
+    """actor.mode_residual_status: the residual on the mode logits reads the ego status on its own embedding (the
+    refinement need not); it starts at the planner's scores, a left-turn command moves the logits and not the
+    refinement, and the status is stored with the planner's outputs, where the logits replay."""
+    model, _, _, batch = ppo_setup
+    actor = make_actor(model, ActorConfig(temperature=0.5, mode_residual_status=8))
+    params = actor_params(actor)
+    assert params.reads_status and params.ego_status is None
+    assert params.plan_stored == (*PLAN_STORED, EGO_STATUS_KEY)
+    assert params.mode_residual.net[0].in_features == model.cfg.channels + 8
+    with torch.no_grad():
+        planned = params.planned(tuple(batch[k] for k in observation_keys(model)), with_scene=False)
+        torch.testing.assert_close(actor.get_dist(batch.clone()).mode_logits, planned["scores"] / 0.5)
+        params.mode_residual.out.weight.normal_(std=0.5)
+        turned = batch.clone()
+        turned["ego_status"][..., 3:] = torch.tensor([1.0, 0.0, 0.0])  # every frame told to turn left
+        straight = batch.clone()
+        straight["ego_status"][..., 3:] = torch.tensor([0.0, 1.0, 0.0])
+        left, ahead = actor.get_dist(turned), actor.get_dist(straight)
+    assert (left.mode_logits - ahead.mode_logits).abs().amax() > 0.01
+    assert torch.equal(left.delta_loc, ahead.delta_loc)
+    collected = collect_eight_merge_frames(storing_actor(actor, PLAN_KEY))
+    torch.testing.assert_close(collected[PLAN_KEY, EGO_STATUS_KEY], collected["ego_status"])
+    with torch.no_grad():
+        replayed = stored_input_actor(actor, PLAN_KEY).get_dist(collected.select(PLAN_KEY).clone())
+    torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
+                               rtol=1e-4)
+
 
 def test_a_bev_refinement_checkpoint_drives_as_the_actor_it_saved(tmp_path, tiny_checkpoint):
     from policies.checkpoint_policy import CheckpointPolicy

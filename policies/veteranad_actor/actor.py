@@ -72,6 +72,19 @@ class EgoBEV(nn.Module):
         return self.embed(window.flatten(-3))
 
 
+def status_embedding(model: nn.Module, width: int) -> nn.Module | None:
+    """The observed ego status (speed, acceleration, yaw rate, command) -> (..., width); None for width 0."""
+    return (nn.Sequential(nn.Linear(model.observation_shapes[EGO_STATUS_KEY][-1], width), nn.GELU()) if width
+            else None)
+
+
+def beside_every_mode(features: torch.Tensor, embedded: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """Each mode's Q_traj (..., M, C) with the same scene-wide embeddings (..., W_i) beside it:
+    (..., M, C + sum W_i)."""
+    return torch.cat([features, *(e[..., None, :].expand(features.shape[:-1] + e.shape[-1:]) for e in embedded)],
+                     dim=-1)
+
+
 def observation_keys(model: nn.Module) -> list[str]:
     """The observation keys a planner reads (rl_veteranad/model/planners.py), in its forward's argument order."""
     return list(model.observation_shapes)
@@ -116,12 +129,12 @@ class ActorParams(nn.Module):
                                        config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
         # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
-        self.mode_residual = ResidualHead(model.cfg.channels, config.mode_residual_hidden, ())
+        self.mode_residual = ResidualHead(model.cfg.channels + config.mode_residual_status,
+                                          config.mode_residual_hidden, ())
         self.ego_bev = (EgoBEV(model.cfg, config.refinement_bev, config.refinement_window) if config.refinement_bev
                         else None)
-        self.ego_status = (nn.Sequential(nn.Linear(model.observation_shapes[EGO_STATUS_KEY][-1],
-                                                   config.refinement_status), nn.GELU())
-                           if config.refinement_status else None)
+        self.ego_status = status_embedding(model, config.refinement_status)
+        self.mode_status = status_embedding(model, config.mode_residual_status)
 
     @property
     def reads_bev(self) -> bool:
@@ -130,8 +143,9 @@ class ActorParams(nn.Module):
 
     @property
     def reads_status(self) -> bool:
-        """Whether distribution_params reads the ego status beside the planner's outputs (actor.refinement_status)."""
-        return self.ego_status is not None
+        """Whether distribution_params reads the ego status beside the planner's outputs (actor.refinement_status,
+        actor.mode_residual_status)."""
+        return self.ego_status is not None or self.mode_status is not None
 
     @property
     def plan_stored(self) -> tuple[str, ...]:
@@ -161,15 +175,12 @@ class ActorParams(nn.Module):
         """The planner's outputs (``plan_stored`` at least) -> DIST_KEYS, the scene feature and the
         perception_keys outputs."""
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
-        logits = out["scores"] / self.temperature + self.mode_residual(out["features"])
-        refinement_input = out["features"]
-        # the same window and status beside every mode's query
-        for embedded in ((self.ego_bev(out[EGO_WINDOW_KEY]),) if self.reads_bev else ()) + (
-                (self.ego_status(out[EGO_STATUS_KEY]),) if self.reads_status else ()):
-            refinement_input = torch.cat([refinement_input, embedded[..., None, :].expand(
-                refinement_input.shape[:-1] + embedded.shape[-1:])], dim=-1)
-        return (logits, out["trajectories"], self.refinement(refinement_input), scale,
-                out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
+        mode_inputs = (self.mode_status(out[EGO_STATUS_KEY]),) if self.mode_status is not None else ()
+        logits = out["scores"] / self.temperature + self.mode_residual(beside_every_mode(out["features"], mode_inputs))
+        refinement_inputs = ((self.ego_bev(out[EGO_WINDOW_KEY]),) if self.reads_bev else ()) + (
+            (self.ego_status(out[EGO_STATUS_KEY]),) if self.ego_status is not None else ())
+        return (logits, out["trajectories"], self.refinement(beside_every_mode(out["features"], refinement_inputs)),
+                scale, out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 
 def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_perception: bool = False
                ) -> ProbabilisticActor:

@@ -26,6 +26,11 @@ class ActorConfig:
     # this width.  The planner's modes barely answer the command (a left-turn command moves them by centimetres), so
     # without it the heads cannot tell a roundabout's exits or an intersection's turns apart
     refinement_status: int = 0
+    # > 0: the residual on the mode logits also reads the ego status, embedded (on its own) to this width.  The
+    # planner's scores pick a right-turn anchor at a roundabout exit the route does not take while the command says
+    # left, a switch the refinement's few metres cannot undo; a mode choice that reads the command can learn not to
+    # (with guidance.mode_weight > 0)
+    mode_residual_status: int = 0
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
@@ -41,7 +46,8 @@ class ActorConfig:
         if not (behind >= 0 and ahead > 0 and side > 0):
             raise ConfigError("actor.refinement_window must be [behind, ahead, side] in metres, behind >= 0 and the "
                               f"others > 0, got {self.refinement_window}")
-        for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev", "refinement_status"):
+        for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev", "refinement_status",
+                     "mode_residual_status"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
 
