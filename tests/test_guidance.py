@@ -28,7 +28,8 @@ VALID = torch.ones(4, dtype=torch.bool)  # every label a plan
 
 
 def guidance_config(**fields) -> GuidanceConfig:
-    return GuidanceConfig(**({"coef": 1.0, "final_fraction": 1.0, "mode_weight": 1.0, "plan_weight": 1.0,
+    return GuidanceConfig(**({"coef": 1.0, "final_fraction": 1.0, "mode_weight": 1.0, "mode_target": "nearest",
+                              "plan_weight": 1.0,
                               "refined_mode": "nearest", "ppo": True, "aggregate_frames": 0, "fit_steps": 1,
                               "fit_minibatch_size": 1, "fit_lr": 1e-3, "fit_max_grad_norm": 1.0} | fields))
 
@@ -59,6 +60,31 @@ def test_the_guidance_loss_is_the_nearest_modes_cross_entropy_and_refined_l1():
     assert out["mode_ce"] == pytest.approx(float(ce)) and out["plan_l1"] == pytest.approx(float(l1))
     assert out["total"] == pytest.approx(2.0 * float(ce) + 0.5 * float(l1))
     assert out["chose_nearest"] == pytest.approx(float((logits.argmax(-1) == 3).float().mean()))
+
+
+def test_the_lateral_reach_target_credits_every_mode_the_refinement_can_bring_across_onto_the_expert_path():
+    """guidance.mode_target=lateral_reach: minus the log of the summed probability of the modes within 0.95 x
+    delta_max across of the expert plan at every waypoint, whatever their speed; where none is, the nearest across."""
+    plans = torch.zeros(2, 4, 8, 3)
+    plans[..., 0] = torch.arange(1, 9) * torch.tensor([2.0, 4.0, 4.0, 6.0])[:, None]  # four speeds along x
+    plans[:, 2, :, 1] = torch.linspace(0.5, 4.0, 8)  # mode 2 bends 4 m to the left, the others go straight
+    plans[:, 3, :, 1] = torch.linspace(-0.1, -0.8, 8)  # mode 3 drifts 0.8 m to the right
+    expert = plans[:, 1].clone()  # straight on at mode 1's speed ...
+    expert[1, :, 1] = torch.linspace(1.0, 9.0, 8)  # ... and, on frame 1, a turn left no mode reaches across
+    logits = torch.tensor([[0.0, 1.0, 2.0, -1.0], [3.0, 0.0, 1.0, 0.0]])
+    out = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), expert, torch.ones(2, dtype=torch.bool),
+                          guidance_config(mode_target="lateral_reach", plan_weight=0.0))
+    p = logits.softmax(-1)
+    # frame 0: modes 0 and 1 lie within 0.95 x 0.5 m across at every waypoint (mode 3 strays 0.8 m, mode 2 4 m);
+    # frame 1: none does, mode 2 comes nearest across
+    ce = -(torch.log(p[0, [0, 1]].sum()) + torch.log(p[1, 2])) / 2
+    assert float(out["mode_ce"]) == pytest.approx(float(ce), rel=1e-5)
+    assert float(out["chose_nearest"]) == pytest.approx(0.0)  # frame 0 drives mode 2, frame 1 mode 0
+    nearest = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), expert,
+                              torch.ones(2, dtype=torch.bool), guidance_config(plan_weight=0.0))
+    assert float(nearest["mode_ce"]) > float(out["mode_ce"])  # one mode credited on frame 0 instead of two
+    with pytest.raises(ConfigError, match=r"guidance.mode_target"):
+        load_config(PPOConfig, "ppo.yaml", overrides=["guidance.mode_target=speed"])
 
 
 def test_frames_whose_label_is_no_plan_count_nothing():
