@@ -63,7 +63,7 @@ def test_the_guidance_loss_is_the_nearest_modes_cross_entropy_and_refined_l1():
 
 
 def test_the_lateral_reach_target_credits_every_mode_the_refinement_can_bring_across_onto_the_expert_path():
-    """guidance.mode_target=lateral_reach: minus the log of the summed probability of the modes within 0.95 x
+    """guidance.mode_target=lateral_reach: the cross-entropy toward the most probable of the modes within 0.95 x
     delta_max across of the expert plan at every waypoint, whatever their speed; where none is, the nearest across."""
     plans = torch.zeros(2, 4, 8, 3)
     plans[..., 0] = torch.arange(1, 9) * torch.tensor([2.0, 4.0, 4.0, 6.0])[:, None]  # four speeds along x
@@ -77,12 +77,20 @@ def test_the_lateral_reach_target_credits_every_mode_the_refinement_can_bring_ac
     p = logits.softmax(-1)
     # frame 0: modes 0 and 1 lie within 0.95 x 0.5 m across at every waypoint (mode 3 strays 0.8 m, mode 2 4 m);
     # frame 1: none does, mode 2 comes nearest across
-    ce = -(torch.log(p[0, [0, 1]].sum()) + torch.log(p[1, 2])) / 2
+    # frame 0: of modes 0 and 1 the policy ranks mode 1 first; frame 1: mode 2 alone
+    ce = -(torch.log(p[0, 1]) + torch.log(p[1, 2])) / 2
     assert float(out["mode_ce"]) == pytest.approx(float(ce), rel=1e-5)
     assert float(out["chose_nearest"]) == pytest.approx(0.0)  # frame 0 drives mode 2, frame 1 mode 0
-    nearest = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), expert,
+    slower = expert.clone()
+    slower[0, :, 0] = plans[0, 0, :, 0]  # frame 0's expert at mode 0's speed: the nearest mode is mode 0
+    nearest = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), slower,
                               torch.ones(2, dtype=torch.bool), guidance_config(plan_weight=0.0))
-    assert float(nearest["mode_ce"]) > float(out["mode_ce"])  # one mode credited on frame 0 instead of two
+    across = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), slower,
+                             torch.ones(2, dtype=torch.bool), guidance_config(mode_target="lateral_reach",
+                                                                               plan_weight=0.0))
+    # nearest credits the expert's speed (mode 0), lateral_reach the policy's own pick among the straight modes
+    assert float(nearest["mode_ce"]) == pytest.approx(float(-(torch.log(p[0, 0]) + torch.log(p[1, 2])) / 2), rel=1e-5)
+    assert float(across["mode_ce"]) == pytest.approx(float(ce), rel=1e-5)
     with pytest.raises(ConfigError, match=r"guidance.mode_target"):
         load_config(PPOConfig, "ppo.yaml", overrides=["guidance.mode_target=speed"])
 

@@ -81,8 +81,8 @@ def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, val
                     cfg: GuidanceConfig) -> dict[str, torch.Tensor]:
     """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
     on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
-    toward the modes each expert plan labels (``mode_targets``: the nearest one, or every mode within the
-    refinement's reach across) and the L1 of a mode's mean refined plan to the expert plan moved into
+    toward the most probable of the modes each expert plan labels (``mode_targets``: the nearest one, or every mode
+    within the refinement's reach across) and the L1 of a mode's mean refined plan to the expert plan moved into
     GUIDANCE_REACH x delta_max of that mode (guidance.refined_mode: the nearest mode, or the argmax mode the policy
     drives), weighted by guidance.mode_weight and guidance.plan_weight into ``total``; each the mean over the frames
     whose label is ``valid`` (EXPERT_PLAN_VALID_KEY: a plan the env would take), zero where none is.
@@ -92,9 +92,10 @@ def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, val
     count = valid.sum().clamp(min=1.0)
     nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
     targets = mode_targets(dist, expert_plan, nearest, cfg)
-    log_p = dist.mode_logits.log_softmax(-1)
-    # minus the log of the targets' summed probability: the cross-entropy toward the nearest mode where it is the one
-    mode_ce = (-(log_p.masked_fill(~targets, float("-inf")).logsumexp(-1)) * valid).sum() / count
+    # toward the most probable of the targets (the nearest mode where it is the one)
+    credited = dist.mode_logits.detach().masked_fill(~targets, float("-inf")).argmax(-1)
+    mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), credited.flatten(), reduction="none")
+               * valid.flatten()).sum() / count
     refined = refined_modes(dist, nearest, cfg)
     target = dist.reachable(refined, expert_plan, GUIDANCE_REACH)  # P_f detached: the planning still follows it
     plan_l1 = ((dist.mean_plan(refined) - target).abs().mean((-2, -1)) * valid).sum() / count
@@ -108,8 +109,10 @@ def mode_targets(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, neares
     """The modes the guidance's cross-entropy credits, a mask (..., M) (guidance.mode_target): ``nearest`` (the mode
     nearest the expert plan) alone, or (lateral_reach) every mode whose P_f lies within GUIDANCE_REACH x delta_max
     of the expert plan across (y) at every waypoint, the modes the refinement can bring onto the expert's path;
-    where none does, those nearest across (the least largest |y| gap).  The planner's scores choose among them, so
-    the cross-entropy does not teach the mode choice the expert's speed."""
+    where none does, those nearest across (the least largest |y| gap).  The cross-entropy credits the one the policy
+    already ranks first among them, so it teaches the mode choice where to go and leaves its speed to the planner's
+    scores: the nearest mode by (x, y) taught the expert's speed, and the mode choice then drove into the cars ahead
+    on the highway (docs/experiments.md, "The mode choice reads the ego status")."""
     if cfg.mode_target == "nearest":
         return F.one_hot(nearest, dist.mode_logits.shape[-1]).bool()
     across = (dist.mode_plans.detach()[..., 1] - expert_plan[..., None, :, 1]).abs().amax(-1)  # (..., M)
