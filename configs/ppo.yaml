@@ -121,9 +121,9 @@ guidance:                     # on-policy expert guidance (DAgger's idea in the 
   coef: 0.0                   # 0: off (no labels are computed)
   final_fraction: 1.0         # the weight decays linearly to coef x this over the iterations (DAPG decays its own)
   mode_weight: 1.0            # cross-entropy of the mode logits toward the mode nearest the expert plan
-  mode_target: nearest        # nearest (that one mode) | lateral_reach (of the modes whose path lies within the
-                              # refinement's reach across of the expert's, or the nearest across where none does, the
-                              # one the policy ranks first: the mode choice is taught where to go, not how fast)
+  mode_target: nearest        # nearest (that mode everywhere) | out_of_reach (that mode only where the driven mode
+                              # strays across from the expert plan past 0.95 x delta_max, the driven mode itself
+                              # elsewhere: the mode choice is taught where to go, not the expert's speed)
   plan_weight: 1.0            # L1 [m, m, rad] of a mode's mean refined plan (P_f[k] + delta_max tanh(mu_k)) to it,
                               # moved into 0.95 x delta_max of P_f[k] (what the refinement can reach); frames whose
                               # label is no plan (env expert_plan_valid false) count in neither term

@@ -62,37 +62,30 @@ def test_the_guidance_loss_is_the_nearest_modes_cross_entropy_and_refined_l1():
     assert out["chose_nearest"] == pytest.approx(float((logits.argmax(-1) == 3).float().mean()))
 
 
-def test_the_lateral_reach_target_credits_every_mode_the_refinement_can_bring_across_onto_the_expert_path():
-    """guidance.mode_target=lateral_reach: the cross-entropy toward the most probable of the modes within 0.95 x
-    delta_max across of the expert plan at every waypoint, whatever their speed; where none is, the nearest across."""
+def test_the_out_of_reach_target_moves_the_mode_choice_only_where_the_driven_mode_goes_astray_across():
+    """guidance.mode_target=out_of_reach: the cross-entropy toward the nearest mode where the argmax mode strays
+    across from the expert plan by more than 0.95 x delta_max at some waypoint, toward the argmax mode itself where
+    it does not, however far along (the expert's speed is not taught)."""
     plans = torch.zeros(2, 4, 8, 3)
     plans[..., 0] = torch.arange(1, 9) * torch.tensor([2.0, 4.0, 4.0, 6.0])[:, None]  # four speeds along x
     plans[:, 2, :, 1] = torch.linspace(0.5, 4.0, 8)  # mode 2 bends 4 m to the left, the others go straight
-    plans[:, 3, :, 1] = torch.linspace(-0.1, -0.8, 8)  # mode 3 drifts 0.8 m to the right
     expert = plans[:, 1].clone()  # straight on at mode 1's speed ...
-    expert[1, :, 1] = torch.linspace(1.0, 9.0, 8)  # ... and, on frame 1, a turn left no mode reaches across
-    logits = torch.tensor([[0.0, 1.0, 2.0, -1.0], [3.0, 0.0, 1.0, 0.0]])
-    out = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), expert, torch.ones(2, dtype=torch.bool),
-                          guidance_config(mode_target="lateral_reach", plan_weight=0.0))
-    p = logits.softmax(-1)
-    # frame 0: modes 0 and 1 lie within 0.95 x 0.5 m across at every waypoint (mode 3 strays 0.8 m, mode 2 4 m);
-    # frame 1: none does, mode 2 comes nearest across
-    # frame 0: of modes 0 and 1 the policy ranks mode 1 first; frame 1: mode 2 alone
-    ce = -(torch.log(p[0, 1]) + torch.log(p[1, 2])) / 2
-    assert float(out["mode_ce"]) == pytest.approx(float(ce), rel=1e-5)
-    assert float(out["chose_nearest"]) == pytest.approx(0.0)  # frame 0 drives mode 2, frame 1 mode 0
-    slower = expert.clone()
-    slower[0, :, 0] = plans[0, 0, :, 0]  # frame 0's expert at mode 0's speed: the nearest mode is mode 0
-    nearest = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), slower,
-                              torch.ones(2, dtype=torch.bool), guidance_config(plan_weight=0.0))
-    across = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), slower,
-                             torch.ones(2, dtype=torch.bool), guidance_config(mode_target="lateral_reach",
-                                                                               plan_weight=0.0))
-    # nearest credits the expert's speed (mode 0), lateral_reach the policy's own pick among the straight modes
-    assert float(nearest["mode_ce"]) == pytest.approx(float(-(torch.log(p[0, 0]) + torch.log(p[1, 2])) / 2), rel=1e-5)
-    assert float(across["mode_ce"]) == pytest.approx(float(ce), rel=1e-5)
+    expert[1, :, 1] = torch.linspace(0.5, 4.0, 8)  # ... and, on frame 1, mode 2's turn left
+    logits = torch.tensor([[2.0, 1.0, 0.0, -1.0], [0.0, 1.0, 0.0, 3.0]])  # the policy drives modes 0 and 3
+    valid = torch.ones(2, dtype=torch.bool)
+    config = guidance_config(mode_target="out_of_reach", plan_weight=0.0)
+    out = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), expert, valid, config)
+    log_p = logits.log_softmax(-1)
+    # frame 0: mode 0 goes straight as the expert does, only slower: kept; frame 1: mode 3 goes straight where the
+    # expert turns 4 m across, past 0.95 x 0.5 m: the nearest mode, 2
+    assert float(out["mode_ce"]) == pytest.approx(float(-(log_p[0, 0] + log_p[1, 2]) / 2), rel=1e-5)
+    assert float(out["chose_nearest"]) == pytest.approx(0.5)
+    nearest = expert_guidance(distribution(logits, torch.zeros_like(plans), plans), expert, valid,
+                              guidance_config(plan_weight=0.0))
+    # the default credits the expert's speed on frame 0 too (mode 1)
+    assert float(nearest["mode_ce"]) == pytest.approx(float(-(log_p[0, 1] + log_p[1, 2]) / 2), rel=1e-5)
     with pytest.raises(ConfigError, match=r"guidance.mode_target"):
-        load_config(PPOConfig, "ppo.yaml", overrides=["guidance.mode_target=speed"])
+        load_config(PPOConfig, "ppo.yaml", overrides=["guidance.mode_target=lateral_reach"])
 
 
 def test_frames_whose_label_is_no_plan_count_nothing():

@@ -81,44 +81,41 @@ def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, val
                     cfg: GuidanceConfig) -> dict[str, torch.Tensor]:
     """The imitation loss toward the expert plans of a minibatch's own states (DAgger's labels, in the PPO update),
     on the current distribution (``loss.last_dist`` after ``loss(minibatch)``): the cross-entropy of the mode logits
-    toward the most probable of the modes each expert plan labels (``mode_targets``: the nearest one, or every mode
-    within the refinement's reach across) and the L1 of a mode's mean refined plan to the expert plan moved into
+    toward the mode each expert plan labels (``mode_targets``: the nearest one, or that one only where the driven
+    mode goes astray across) and the L1 of a mode's mean refined plan to the expert plan moved into
     GUIDANCE_REACH x delta_max of that mode (guidance.refined_mode: the nearest mode, or the argmax mode the policy
     drives), weighted by guidance.mode_weight and guidance.plan_weight into ``total``; each the mean over the frames
     whose label is ``valid`` (EXPERT_PLAN_VALID_KEY: a plan the env would take), zero where none is.
-    ``chose_nearest``: how often the argmax mode is already one of the targets, and ``valid_fraction`` (no
+    ``chose_nearest``: how often the argmax mode is already the credited one, and ``valid_fraction`` (no
     gradient)."""
     valid = valid.reshape(dist.mode_logits.shape[:-1]).to(expert_plan.dtype)
     count = valid.sum().clamp(min=1.0)
     nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
-    targets = mode_targets(dist, expert_plan, nearest, cfg)
-    # toward the most probable of the targets (the nearest mode where it is the one)
-    credited = dist.mode_logits.detach().masked_fill(~targets, float("-inf")).argmax(-1)
+    credited = mode_targets(dist, expert_plan, nearest, cfg)
     mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), credited.flatten(), reduction="none")
                * valid.flatten()).sum() / count
     refined = refined_modes(dist, nearest, cfg)
     target = dist.reachable(refined, expert_plan, GUIDANCE_REACH)  # P_f detached: the planning still follows it
     plan_l1 = ((dist.mean_plan(refined) - target).abs().mean((-2, -1)) * valid).sum() / count
-    chose = targets.gather(-1, dist.mode_logits.argmax(-1, keepdim=True))[..., 0].to(valid.dtype)
+    chose = (dist.mode_logits.argmax(-1) == credited).to(valid.dtype)
     return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
             "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean()}
 
 
 def mode_targets(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, nearest: torch.Tensor,
                  cfg: GuidanceConfig) -> torch.Tensor:
-    """The modes the guidance's cross-entropy credits, a mask (..., M) (guidance.mode_target): ``nearest`` (the mode
-    nearest the expert plan) alone, or (lateral_reach) every mode whose P_f lies within GUIDANCE_REACH x delta_max
-    of the expert plan across (y) at every waypoint, the modes the refinement can bring onto the expert's path;
-    where none does, those nearest across (the least largest |y| gap).  The cross-entropy credits the one the policy
-    already ranks first among them, so it teaches the mode choice where to go and leaves its speed to the planner's
-    scores: the nearest mode by (x, y) taught the expert's speed, and the mode choice then drove into the cars ahead
-    on the highway (docs/experiments.md, "The mode choice reads the ego status")."""
+    """The mode the guidance's cross-entropy credits, per frame (guidance.mode_target): ``nearest`` (the mode nearest
+    the expert plan), or (out_of_reach) that mode only where the argmax mode's P_f strays from the expert plan across
+    (y) by more than GUIDANCE_REACH x delta_max at some waypoint, past what its refinement can bring back, and the
+    argmax mode itself where it does not.  The cross-entropy toward the nearest mode everywhere taught the mode
+    choice the expert's speed, and it then drove into the cars ahead on the highway (docs/experiments.md, "The mode
+    choice reads the ego status"); this one changes the choice only where it goes the wrong way."""
     if cfg.mode_target == "nearest":
-        return F.one_hot(nearest, dist.mode_logits.shape[-1]).bool()
-    across = (dist.mode_plans.detach()[..., 1] - expert_plan[..., None, :, 1]).abs().amax(-1)  # (..., M)
-    reach = GUIDANCE_REACH * dist.delta_max[..., 1].amin()
-    return across <= torch.maximum(across.amin(-1, keepdim=True), reach)
-
+        return nearest
+    driven = dist.mode_logits.detach().argmax(-1)
+    plan = dist.mode_plan(driven).detach()
+    astray = ((plan[..., 1] - expert_plan[..., 1]).abs() > GUIDANCE_REACH * dist.delta_max[..., 1]).any(-1)
+    return torch.where(astray, nearest, driven)
 
 
 def refined_modes(dist: AnchoredModeRefinement, nearest: torch.Tensor, cfg: GuidanceConfig) -> torch.Tensor:
