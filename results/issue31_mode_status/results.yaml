@@ -4,7 +4,7 @@
 #   .venv/bin/python benchmarks/results_table.py results/issue31_mode_status/results.yaml
 # Each new row is one training seed, evaluated as its run directory's last.pt; the intervals of a one-seed row are
 # over the test episodes alone.  nearest_s0: 14d3f32 (guidance.mode_target=nearest, the mode nearest the expert plan);
-# out_of_reach_s0: d89187d.
+# nearest_s1: the same code (stopped at iteration 5 and resumed with --resume); out_of_reach_s0: d89187d.
 tables:
   - title: "The mode choice reads the ego status: DAgger on the heads, 16 iterations (16,384 env steps), on the 50 test seeds per scenario"
     per_scenario: true
@@ -25,6 +25,15 @@ tables:
         improvement_over: VeteranAD imitation
         pretrain: results/issue14_default_pretrain/pretrain_metrics.json
         ppo: results/issue31_mode_status/nearest_s0/last.pt
+      - name: the same (mode_target=nearest), seed 1, last.pt
+        closed_seeds:
+          - [results/issue31_mode_status/test50_nearest_s1, /tmp/runs/modestatus_s1/last.pt]
+        improvement_over: VeteranAD imitation
+      - name: the same (mode_target=nearest), seeds 0 and 1 pooled
+        closed_seeds:
+          - [results/issue31_mode_status/test50_nearest_s0, /tmp/runs/modestatus_s0/last.pt]
+          - [results/issue31_mode_status/test50_nearest_s1, /tmp/runs/modestatus_s1/last.pt]
+        improvement_over: VeteranAD imitation
       - name: the same with the cross-entropy toward the nearest mode only where the driven mode strays across past its reach (mode_target=out_of_reach), seed 0, last.pt
         closed_seeds:
           - [results/issue31_mode_status/test50_out_of_reach_s0, /tmp/runs/modereach_s0/last.pt]
