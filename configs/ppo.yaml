@@ -120,7 +120,7 @@ guidance:                     # on-policy expert guidance (DAgger's idea in the 
                               # step), and the update adds coef x the imitation loss toward it on the batch's states
   coef: 0.0                   # 0: off (no labels are computed)
   final_fraction: 1.0         # the weight decays linearly to coef x this over the iterations (DAPG decays its own)
-  mode_weight: 1.0            # cross-entropy of the mode logits toward the mode nearest the expert plan
+  mode_weight: 1.0            # cross-entropy of the mode logits toward the mode mode_target names
   mode_target: nearest        # nearest (that mode everywhere) | out_of_reach (that mode only where the driven mode
                               # strays across from the expert plan past 0.95 x delta_max, the driven mode itself
                               # elsewhere: the mode choice is taught where to go, not the expert's speed)

@@ -23,7 +23,8 @@ PLAN_STORED = ("trajectories", "scores", "features", "scene_feature")  # P_f, S_
 EGO_WINDOW_KEY = "ego_window"  # F_BEV's cells around the ego (actor.refinement_window), what a refinement with
 # actor.refinement_bev reads: stored beside PLAN_STORED for it (20 KB a frame of the tiny model's at the default window)
 
-EGO_STATUS_KEY = "ego_status"  # the observed ego status, what a refinement with actor.refinement_status reads
+EGO_STATUS_KEY = "ego_status"  # the observed ego status, what the refinement (actor.refinement_status) and the mode
+# residual (actor.mode_residual_status) read beside the planner's outputs
 
 MODE_RESIDUAL = "mode_residual"  # ActorParams' residual on the mode logits, absent from checkpoints before it
 

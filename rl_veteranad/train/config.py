@@ -169,7 +169,7 @@ class AuxConfig:
 class GuidanceConfig:
     coef: float                    # weight of the imitation loss toward the expert plan of each visited state (0: off)
     final_fraction: float          # the weight decays linearly to coef * final_fraction over the iterations (DAPG)
-    mode_weight: float             # cross-entropy of the mode logits toward the mode nearest the expert plan
+    mode_weight: float             # cross-entropy of the mode logits toward the mode that mode_target names
     mode_target: Literal["nearest", "out_of_reach"]  # the mode that cross-entropy credits: the nearest one |
                                    # that one where the driven mode strays across past its refinement's reach, else it
     plan_weight: float             # L1 [m, m, rad] of a mode's mean refined plan to the expert plan
