@@ -25,6 +25,8 @@ actor:                        # packed action (mode k, refinement delta): plan =
                               # driving command), embedded to this width: the planner's modes barely answer the command
   mode_residual_status: 0     # > 0: the residual on the mode logits also reads it (its own embedding, this width): the
                               # planner's scores pick a roundabout's wrong exit against a left-turn command
+  mode_residual_bev: 0        # > 0: the residual on the mode logits also reads F_BEV's cells in refinement_window (its
+                              # own embedding, this width): the car ahead and the lanes beside, which the status lacks
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

@@ -79,9 +79,10 @@ def test_every_shipped_checkpoint_matches_its_manifest(checkpoint):
 
 
 def window_bytes(checkpoint: Path) -> int:
-    """The float32 bytes of a checkpoint's F_BEV window embedding (actor.refinement_bev; 1.3 MB at width 64)."""
+    """The float32 bytes of a checkpoint's F_BEV window embeddings (actor.refinement_bev, actor.mode_residual_bev;
+    1.3 MB at width 64)."""
     state = load_checkpoint(checkpoint).get("actor_state", {})
-    return 4 * sum(value.numel() for name, value in state.items() if name.startswith("ego_bev."))
+    return 4 * sum(value.numel() for name, value in state.items() if name.startswith(("ego_bev.", "mode_bev.")))
 
 
 def test_the_shipped_checkpoints_are_small():

@@ -491,6 +491,33 @@ def test_a_status_mode_residual_answers_the_command_and_replays_on_stored_inputs
                                rtol=1e-4)
 
 
+def test_a_bev_mode_residual_reads_the_window_and_replays_on_stored_inputs(ppo_setup):
+    """actor.mode_residual_bev: the residual on the mode logits reads F_BEV's window around the ego on its own
+    embedding; it starts at the planner's scores, a changed window moves the logits, and the
+    window is stored with the planner's outputs (once, for both heads), where the logits replay."""
+    model, _, _, batch = ppo_setup
+    actor = make_actor(model, ActorConfig(temperature=0.5, mode_residual_bev=8, refinement_bev=4))
+    params = actor_params(actor)
+    assert params.reads_bev and not params.reads_status and params.plan_stored == (*PLAN_STORED, EGO_WINDOW_KEY)
+    assert params.mode_residual.net[0].in_features == model.cfg.channels + 8
+    assert params.refinement.net[0].in_features == model.cfg.channels + 4
+    with torch.no_grad():
+        planned = params.planned(tuple(batch[k] for k in observation_keys(model)), with_scene=True)
+        torch.testing.assert_close(params.distribution_params(planned)[0], planned["scores"] / 0.5)
+        params.mode_residual.out.weight.normal_(std=0.5)
+        params.refinement.out.weight.normal_(std=0.5)
+        before = params.distribution_params(planned)
+        moved = params.distribution_params(planned | {EGO_WINDOW_KEY: planned[EGO_WINDOW_KEY].flip(-1)})
+    assert (moved[0] - before[0]).abs().amax() > 0.01
+    moved_alone = actor_params(make_actor(model, ActorConfig(mode_residual_bev=8)))
+    assert moved_alone.ego_bev is None and moved_alone.reads_bev
+    collected = collect_eight_merge_frames(storing_actor(actor, PLAN_KEY))
+    with torch.no_grad():
+        replayed = stored_input_actor(actor, PLAN_KEY).get_dist(collected.select(PLAN_KEY).clone())
+    torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
+                               rtol=1e-4)
+
+
 def test_a_bev_refinement_checkpoint_drives_as_the_actor_it_saved(tmp_path, tiny_checkpoint):
     from policies.checkpoint_policy import CheckpointPolicy
     from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
@@ -519,6 +546,9 @@ def test_a_planner_without_f_bev_refuses_a_bev_refinement():
     with pytest.raises(ValueError, match=r"actor.refinement_bev=8 reads F_BEV, which this planner \(AgentsMLP\) "
                                          r"does not make: set actor.refinement_bev=0"):
         make_actor(model, ActorConfig(refinement_bev=8))
+    with pytest.raises(ValueError, match=r"actor.mode_residual_bev=8 reads F_BEV, which this planner \(AgentsMLP\) "
+                                         r"does not make: set actor.mode_residual_bev=0"):
+        make_actor(model, ActorConfig(mode_residual_bev=8))
 
 
 @pytest.mark.slow

@@ -122,24 +122,28 @@ class ActorParams(nn.Module):
         self.temperature = config.temperature
         self.compiled = config.compile
         steps = model.anchors.shape[-2]
-        if config.refinement_bev and not hasattr(model.cfg, "bev"):
-            raise ValueError(f"actor.refinement_bev={config.refinement_bev} reads F_BEV, which this planner "
-                             f"({type(model).__name__}) does not make: set actor.refinement_bev=0")
+        for name in ("refinement_bev", "mode_residual_bev"):
+            if getattr(config, name) and not hasattr(model.cfg, "bev"):
+                raise ValueError(f"actor.{name}={getattr(config, name)} reads F_BEV, which this planner "
+                                 f"({type(model).__name__}) does not make: set actor.{name}=0")
         self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev + config.refinement_status,
                                        config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
         # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
-        self.mode_residual = ResidualHead(model.cfg.channels + config.mode_residual_status,
+        self.mode_residual = ResidualHead(model.cfg.channels + config.mode_residual_bev + config.mode_residual_status,
                                           config.mode_residual_hidden, ())
         self.ego_bev = (EgoBEV(model.cfg, config.refinement_bev, config.refinement_window) if config.refinement_bev
                         else None)
         self.ego_status = status_embedding(model, config.refinement_status)
         self.mode_status = status_embedding(model, config.mode_residual_status)
+        self.mode_bev = (EgoBEV(model.cfg, config.mode_residual_bev, config.refinement_window)
+                         if config.mode_residual_bev else None)
 
     @property
     def reads_bev(self) -> bool:
-        """Whether distribution_params reads the planner's F_BEV beside PLAN_STORED (actor.refinement_bev)."""
-        return self.ego_bev is not None
+        """Whether distribution_params reads the planner's F_BEV beside PLAN_STORED (actor.refinement_bev,
+        actor.mode_residual_bev: the same window)."""
+        return self.ego_bev is not None or self.mode_bev is not None
 
     @property
     def reads_status(self) -> bool:
@@ -159,7 +163,7 @@ class ActorParams(nn.Module):
                          ) -> dict[str, torch.Tensor]:
         """A planner's outputs with what the heads read beside them: F_BEV's window around the ego (EGO_WINDOW_KEY)
         if ``reads_bev``, the observed ``ego_status`` if ``reads_status``."""
-        out = out | {EGO_WINDOW_KEY: self.ego_bev.window(out["F_BEV"])} if self.reads_bev else out
+        out = out | {EGO_WINDOW_KEY: (self.ego_bev or self.mode_bev).window(out["F_BEV"])} if self.reads_bev else out
         return out | {EGO_STATUS_KEY: ego_status} if self.reads_status else out
 
     def planned(self, observations: tuple[torch.Tensor, ...], with_scene: bool) -> dict[str, torch.Tensor]:
@@ -171,14 +175,21 @@ class ActorParams(nn.Module):
     def forward(self, *observations):
         return self.distribution_params(self.planned(observations, with_scene=self.reads_bev))
 
+    @staticmethod
+    def embedded(out: dict[str, torch.Tensor], bev: nn.Module | None, status: nn.Module | None
+                 ) -> tuple[torch.Tensor, ...]:
+        """A head's scene-wide inputs beside Q_traj: the window around the ego and the ego status, embedded by
+        ``bev`` and ``status`` (either may be None: not read)."""
+        return (((bev(out[EGO_WINDOW_KEY]),) if bev is not None else ())
+                + ((status(out[EGO_STATUS_KEY]),) if status is not None else ()))
+
     def distribution_params(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """The planner's outputs (``plan_stored`` at least) -> DIST_KEYS, the scene feature and the
         perception_keys outputs."""
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
-        mode_inputs = (self.mode_status(out[EGO_STATUS_KEY]),) if self.mode_status is not None else ()
-        logits = out["scores"] / self.temperature + self.mode_residual(beside_every_mode(out["features"], mode_inputs))
-        refinement_inputs = ((self.ego_bev(out[EGO_WINDOW_KEY]),) if self.reads_bev else ()) + (
-            (self.ego_status(out[EGO_STATUS_KEY]),) if self.ego_status is not None else ())
+        logits = out["scores"] / self.temperature + self.mode_residual(
+            beside_every_mode(out["features"], self.embedded(out, self.mode_bev, self.mode_status)))
+        refinement_inputs = self.embedded(out, self.ego_bev, self.ego_status)
         return (logits, out["trajectories"], self.refinement(beside_every_mode(out["features"], refinement_inputs)),
                 scale, out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 

@@ -31,6 +31,10 @@ class ActorConfig:
     # left, a switch the refinement's few metres cannot undo; a mode choice that reads the command can learn not to
     # (with guidance.mode_weight > 0)
     mode_residual_status: int = 0
+    # > 0: the residual on the mode logits also reads F_BEV's cells in actor.refinement_window, on its own embedding
+    # of this width.  Trained toward the expert's mode on the status alone, it chose faster modes on the highway and
+    # collided twice as often: the window shows it the car ahead and the lanes beside
+    mode_residual_bev: int = 0
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
@@ -47,7 +51,7 @@ class ActorConfig:
             raise ConfigError("actor.refinement_window must be [behind, ahead, side] in metres, behind >= 0 and the "
                               f"others > 0, got {self.refinement_window}")
         for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev", "refinement_status",
-                     "mode_residual_status"):
+                     "mode_residual_status", "mode_residual_bev"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
 
