@@ -75,6 +75,7 @@ Adaptations to highway-env:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -417,7 +418,8 @@ def ego_progress(
     n_proposals = len(ego)
     multiplier = np.ones(n_proposals) if multiplier is None else np.asarray(multiplier, dtype=np.float64)
     if multiplier.shape != (n_proposals,):
-        raise ValueError(f"multiplier must hold one NC x DAC per proposal, shape ({n_proposals},), got {multiplier.shape}")
+        raise ValueError(f"multiplier must hold one NC x DAC per proposal, shape ({n_proposals},), "
+                         f"got {multiplier.shape}")
     if reference_progress is not None and not np.isfinite(reference_progress):
         raise ValueError(f"reference_progress must be a finite distance in metres or None, got {reference_progress}")
     s, _ = route.project(ego[:, [0, -1], :2])
@@ -474,7 +476,17 @@ def _time_derivative(values: np.ndarray, config: PDMConfig) -> np.ndarray:
     window = min(config.savgol_window, n if n % 2 else n - 1)
     if window < config.savgol_polyorder + 2:
         return np.gradient(values, config.dt, axis=-1)
-    return savgol_filter(values, window, config.savgol_polyorder, deriv=1, delta=config.dt, axis=-1)
+    return values @ _savgol_derivative(n, window, config.savgol_polyorder, config.dt)
+
+
+@lru_cache(maxsize=64)
+def _savgol_derivative(n: int, window: int, polyorder: int, dt: float) -> np.ndarray:
+    """scipy's Savitzky-Golay first derivative of an n-state signal (its edges fitted, mode interp) as the (n, n)
+    matrix M with filter(values) = values @ M: the filter is linear, and a call of it cost a tenth of a step of
+    the intersection's training env (two per PDM score, a score per proposal set and executed segment)."""
+    matrix = savgol_filter(np.eye(n), window, polyorder, deriv=1, delta=dt, axis=-1)
+    matrix.flags.writeable = False
+    return matrix
 
 
 def comfort(ego: np.ndarray, config: PDMConfig = DEFAULT_CONFIG) -> np.ndarray:

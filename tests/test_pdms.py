@@ -24,6 +24,7 @@ from envs.pdms import (
     no_at_fault_collisions,
     pdm_score,
     time_to_collision_within_bound,
+    _time_derivative,
 )
 from envs.road_map import RoadMap, Route
 
@@ -234,6 +235,20 @@ def test_comfort_works_for_short_segments(states):
     cruising = drive(100.0, 0.0, 20.0, states=states)
     braking = drive(100.0, 0.0, 30.0, accel=-6.0, states=states)
     np.testing.assert_array_equal(comfort(np.stack([cruising, braking])), [1.0, 0.0])
+
+
+
+@pytest.mark.parametrize("states", [5, 15, 16, 41])
+def test_the_comfort_derivative_is_scipys_savitzky_golay_filter(states):
+    """C's derivatives come from a cached matrix (the filter is linear); they must be scipy's filter, its fitted
+    edges included, on any leading shape."""
+    from scipy.signal import savgol_filter
+
+    config = PDMConfig()
+    values = np.random.default_rng(states).normal(scale=10.0, size=(2, 3, states))
+    window = min(config.savgol_window, states if states % 2 else states - 1)
+    expected = savgol_filter(values, window, config.savgol_polyorder, deriv=1, delta=DT, axis=-1)
+    np.testing.assert_allclose(_time_derivative(values, config), expected, rtol=0, atol=1e-9)
 
 
 # ----------------------------------------------------------------- TTC
