@@ -211,6 +211,9 @@ class RoadMap:
         return cache[cells]
 
 
+CANDIDATES = 4  # segments Route.project measures exactly, the nearest by a cheaper bound
+
+
 class Route:
     """A route centerline: a polyline through the lanes the ego must follow."""
 
@@ -264,17 +267,32 @@ class Route:
         """
         pts = np.asarray(xy, dtype=np.float64)
         flat = pts.reshape(-1, 2)
-        rel = flat[:, None, :] - self.xy[None, :-1, :]
-        t = np.clip(np.einsum("nsk,sk->ns", rel, self.seg_dir), 0.0, self.seg_len[None, :])
-        foot = self.xy[None, :-1, :] + t[..., None] * self.seg_dir[None]
-        dist = np.linalg.norm(flat[:, None, :] - foot, axis=-1)
-        if near_s is not None:
-            outside = (self.s[1:] < near_s + window[0]) | (self.s[:-1] > near_s + window[1])
-            dist = np.where(outside[None, :], np.inf, dist)
-        k = np.argmin(dist, axis=1)
+        outside = ((self.s[1:] < near_s + window[0]) | (self.s[:-1] > near_s + window[1]) if near_s is not None
+                   else np.zeros(len(self.seg_len), dtype=bool))
+        # PDM-Closed projects every forecast agent state onto each candidate path (most of a highway plan): the
+        # few nearest segments first, by squared distances from (point, segment) products, |rel - t dir|^2 =
+        # |rel|^2 - t (2 rel.dir - t), with no (points, segments, 2) array; then on those alone the distances
+        # as before, whose first minimum wins as it did among all (their order kept): the same result to the bit
+        # unless more than CANDIDATES segments lie within the products' rounding (1e-9 m^2) of the nearest
+        candidates = np.arange(len(self.seg_len))[None, :]
+        if len(self.seg_len) > CANDIDATES:
+            origin = self.xy[0]  # coordinates about it keep the cancellation in |rel|^2 small
+            points, starts = flat - origin, self.xy[:-1] - origin
+            along = points @ self.seg_dir.T - np.einsum("sk,sk->s", starts, self.seg_dir)[None, :]
+            t = np.clip(along, 0.0, self.seg_len[None, :])
+            squared = ((points * points).sum(axis=1)[:, None] - 2.0 * points @ starts.T
+                       + (starts * starts).sum(axis=1)[None, :] - t * (2.0 * along - t))
+            squared = np.where(outside[None, :], np.inf, squared)
+            candidates = np.sort(np.argpartition(squared, CANDIDATES - 1, axis=1)[:, :CANDIDATES], axis=1)
+        rel = flat[:, None, :] - self.xy[candidates]
+        direction = self.seg_dir[candidates]
+        t = np.clip(np.einsum("nsk,nsk->ns", rel, direction), 0.0, self.seg_len[candidates])
+        foot = self.xy[candidates] + t[..., None] * direction
+        dist = np.where(outside[candidates], np.inf, np.linalg.norm(flat[:, None, :] - foot, axis=-1))
+        best = np.argmin(dist, axis=1)
         n = np.arange(len(flat))
-        s = self.s[k] + t[n, k]
-        return s.reshape(pts.shape[:-1]), dist[n, k].reshape(pts.shape[:-1])
+        k = np.broadcast_to(candidates, dist.shape)[n, best]
+        return (self.s[k] + t[n, best]).reshape(pts.shape[:-1]), dist[n, best].reshape(pts.shape[:-1])
 
     def heading_change(self, s: float, ahead: float) -> float:
         """Signed heading change (world frame) between s and s + ahead."""

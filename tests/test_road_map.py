@@ -111,6 +111,39 @@ def test_route_project_polyline_and_window():
     assert u.heading_change(50.0, 60.0) == pytest.approx(-np.pi)  # a U-turn, wrapped to [-pi, pi)
 
 
+
+def every_segment_projection(route: Route, xy: np.ndarray, near_s=None, window=(-30.0, 200.0)):
+    """Route.project by measuring every segment: the first nearest foot."""
+    rel = xy[:, None, :] - route.xy[None, :-1]
+    t = np.clip(np.einsum("nsk,sk->ns", rel, route.seg_dir), 0.0, route.seg_len)
+    dist = np.linalg.norm(xy[:, None, :] - (route.xy[None, :-1] + t[..., None] * route.seg_dir), axis=-1)
+    if near_s is not None:
+        dist[:, (route.s[1:] < near_s + window[0]) | (route.s[:-1] > near_s + window[1])] = np.inf
+    k = dist.argmin(axis=1)
+    n = np.arange(len(xy))
+    return route.s[k] + t[n, k], dist[n, k]
+
+
+def test_route_project_on_long_curved_routes_is_the_nearest_of_every_segment():
+    # a roundabout's loop of 1 m chords twice round (a route that passes itself) and a 2 km straight one far from
+    # the origin; points on the centreline, beside it and far from it
+    angle = np.arange(0.0, 4 * np.pi, 1.0 / 30.0)
+    loop = Route(np.stack([1000.0 + 30.0 * np.cos(angle), -500.0 + 30.0 * np.sin(angle)], axis=1),
+                 np.full(len(angle), 10.0))
+    line = Route(np.stack([np.linspace(-3000.0, -1000.0, 2001), np.full(2001, 40.0)], axis=1), np.full(2001, 30.0))
+    rng = np.random.default_rng(0)
+    for route in (loop, line):
+        on = route.xy[rng.integers(len(route.xy), size=200)]
+        xy = np.concatenate([on, on + rng.normal(scale=3.0, size=on.shape), on + rng.normal(scale=60.0, size=on.shape)])
+        for near_s in (None, 150.0, route.length - 50.0):
+            s, d = route.project(xy, near_s=near_s)
+            expected_s, expected_d = every_segment_projection(route, xy, near_s)
+            np.testing.assert_array_equal(s, expected_s)
+            np.testing.assert_array_equal(d, expected_d)
+    # the window keeps the first lap's points on the second lap, one lap (60 pi m) on
+    lap = loop.project(loop.xy[:50], near_s=loop.length / 2 + 25.0)[0] - loop.s[:50]
+    assert len(loop.seg_len) > 300 and np.abs(lap - 60.0 * np.pi).max() < 0.05
+
 def test_lane_path_follows_and_reports_running_out(straight):
     network, _ = straight
     xy, heading, ran_out = lane_path(network, ("0", "1", 1), start_s=20.0, length=50.0)
