@@ -3,8 +3,10 @@
 One table, all rows measured in this run (timings are ratios, never asserts):
 
 - each ``veteranad/*`` scenario driven by the constant-velocity policy: bare,
-  with labels (BEV semantics + agent boxes in ``info``), and with labels and
-  the tiny camera rig (the default); highway rows also as a ratio to raw;
+  with labels (BEV semantics + agent boxes in ``info``), with labels and
+  the tiny camera rig (the default), and with the cameras and the expert's
+  label (``expert_plan_label``: PDM-Closed's plan from every state, as the
+  DAgger recipe trains); highway rows also as a ratio to raw;
 - raw highway-env ``highway-fast-v0`` configured with the same lanes, vehicles,
   density, ego spacing, duration and 10 Hz simulation, ``policy_frequency=2`` so
   one step covers the same 0.5 s, ``ContinuousAction`` and its default
@@ -66,11 +68,13 @@ def time_env(env: gym.Env, act: Callable, reset_hook: Callable, steps: int, warm
     return {"steps_per_s": steps / wall, "resets": resets, "wall": wall}
 
 
-# what each row of ours turns on: no extras, labels, labels + the tiny camera rig (the default)
+# what each row of ours turns on: no extras, labels, labels + the tiny camera rig (the default), and the DAgger
+# recipe's training env (the cameras and PDM-Closed's plan from every state, no BEV labels)
 VARIANTS = {
     "bare": {"compute_labels": False, "cameras": None},
     "labels": {"compute_labels": True, "cameras": None},
     "labels+cameras": {"compute_labels": True, "cameras": "tiny"},
+    "cameras+expert": {"compute_labels": False, "expert_plan_label": True, "cameras": "tiny"},
 }
 
 
@@ -104,6 +108,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="timed policy steps per row")
     parser.add_argument("--warmup", type=int, default=20, help="untimed policy steps per row first")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
+                        help="which rows of ours to measure")
     args = parser.parse_args()
     # gymnasium's passive checker on raw highway-env warns that consecutive infos share an object
     warnings.filterwarnings("ignore", message=".*share an object.*")
@@ -115,7 +121,8 @@ def main() -> None:
     raw = time_env(*raw_highway(), args.steps, args.warmup, args.seed)
     rows.append(("highway-env highway-fast-v0 (same traffic, zero action)", raw, None))
     for scenario in SCENARIOS:
-        for variant, overrides in VARIANTS.items():
+        for variant in args.variants:
+            overrides = VARIANTS[variant]
             r = time_env(*ours(scenario, overrides), args.steps, args.warmup, args.seed)
             ratio = r["steps_per_s"] / raw["steps_per_s"] if scenario == "highway" else None
             rows.append((f"veteranad/{scenario}-v0 constant-velocity {variant}", r, ratio))
