@@ -5,6 +5,7 @@ defaults in --help, and the one console script over them all (rl_veteranad.comma
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import errno
 import importlib
 import json
@@ -185,6 +186,29 @@ def test_one_process_at_a_time_writes_a_run_directory(tmp_path, capsys):
     run = RunDirectory(tmp_path, True, parser, config)
     run.start(config, "rl_veteranad.train.ppo", ["--resume"], init="a.pt")
     assert RunDirectory(tmp_path, True, parser, config).path == tmp_path  # this process again: it holds the lock
+
+
+def test_a_resume_takes_the_keys_added_since_its_run_started_at_their_defaults(tmp_path, capsys):
+    """A run whose config.yaml predates a key (a new switch, off by default) resumes; one that would turn it on
+    is refused, and so is a saved key the config no longer has."""
+    @dataclasses.dataclass
+    class Recipe:
+        run_dir: str = ""
+        lr: float = 1e-4
+        new_switch: int = 0
+
+    parser = argparse.ArgumentParser(prog="veteranad ppo")
+    (tmp_path / "last.pt").write_bytes(b"a run")
+    (tmp_path / "config.yaml").write_text(f"run_dir: {tmp_path}\nlr: 0.0001\n")
+    assert RunDirectory(tmp_path, True, parser, Recipe(run_dir=str(tmp_path))).path == tmp_path
+    for changed, message in ((Recipe(run_dir=str(tmp_path), new_switch=5), "(new_switch: 0 -> 5)"),
+                             (Recipe(run_dir=str(tmp_path)), "(new_switch: <absent> -> 0; old_switch: 1 -> <absent>)")):
+        if "old_switch" in message:  # the saved config no longer loads: compared as saved
+            (tmp_path / "config.yaml").write_text(f"run_dir: {tmp_path}\nlr: 0.0001\nold_switch: 1\n")
+        with pytest.raises(SystemExit):
+            RunDirectory(tmp_path, True, parser, changed)
+        error = capsys.readouterr().err
+        assert f"--resume with another config than the run in {tmp_path} started with {message}" in error
 
 
 def test_a_resume_goes_on_with_the_config_its_run_started_with(tmp_path, capsys):

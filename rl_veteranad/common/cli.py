@@ -4,6 +4,7 @@ provenance, logs), Ctrl-C / SIGTERM handling, non-finite steps and refused write
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import errno
 import functools
 import json
@@ -150,6 +151,18 @@ def resolve_device(name: str, key: str, parser: argparse.ArgumentParser) -> torc
     return torch.device(name)
 
 
+def with_added_defaults(saved: dict, config: Any) -> dict:
+    """A run's saved config with the keys added to ``config``'s class since the run started at their defaults, as
+    loading it gives them (a new key defaults to what the code did before it); as saved when ``config`` is no
+    dataclass or the saved config no longer loads (a key since removed: the comparison names it)."""
+    if not dataclasses.is_dataclass(config):
+        return saved
+    try:
+        return as_plain_data(load_config(type(config), saved))
+    except ConfigError:
+        return saved
+
+
 class RunDirectory:
     """A training run's directory: ``last.pt`` / ``best.pt``, ``config.yaml``, ``run.json`` (command, git revision,
     provenance), CSV and TensorBoard logs.  A directory that holds a run is refused unless resuming, and a resume
@@ -172,8 +185,9 @@ class RunDirectory:
                          "for a new one")
         saved = self.path / "config.yaml"
         if resume and saved.exists():
+            started = with_added_defaults(yaml.safe_load(saved.read_text()), config)
             changed = [f"{key}: {old!r} -> {new!r}"
-                       for key, old, new in differences(yaml.safe_load(saved.read_text()), as_plain_data(config))
+                       for key, old, new in differences(started, as_plain_data(config))
                        if not any(key == k or key.startswith(k + ".") for k in ("run_dir", *may_change))]
             if changed:
                 parser.error(f"--resume with another config than the run in {self.path} started with "
