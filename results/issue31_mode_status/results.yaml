@@ -4,7 +4,8 @@
 #   .venv/bin/python benchmarks/results_table.py results/issue31_mode_status/results.yaml
 # Each new row is one training seed, evaluated as its run directory's last.pt; the intervals of a one-seed row are
 # over the test episodes alone.  nearest_s0: 14d3f32 (guidance.mode_target=nearest, the mode nearest the expert plan);
-# nearest_s1: the same code (stopped at iteration 5 and resumed with --resume); out_of_reach_s0: d89187d.
+# nearest_s1: the same code (stopped at iteration 5 and resumed with --resume); out_of_reach_s0: d89187d;
+# mode_bev_s0 (F_BEV's window in the mode residual too): fcb9a17.
 tables:
   - title: "The mode choice reads the ego status: DAgger on the heads, 16 iterations (16,384 env steps), on the 50 test seeds per scenario"
     per_scenario: true
@@ -37,4 +38,8 @@ tables:
       - name: the same with the cross-entropy toward the nearest mode only where the driven mode strays across past its reach (mode_target=out_of_reach), seed 0, last.pt
         closed_seeds:
           - [results/issue31_mode_status/test50_out_of_reach_s0, /tmp/runs/modereach_s0/last.pt]
+        improvement_over: VeteranAD imitation
+      - name: the nearest target with F_BEV's window in the mode residual too (actor.mode_residual_bev=64), seed 0, last.pt
+        closed_seeds:
+          - [results/issue31_mode_status/test50_mode_bev_s0, /tmp/runs/modebev_s0/last.pt]
         improvement_over: VeteranAD imitation
