@@ -29,7 +29,7 @@ VALID = torch.ones(4, dtype=torch.bool)  # every label a plan
 
 def guidance_config(**fields) -> GuidanceConfig:
     return GuidanceConfig(**({"coef": 1.0, "final_fraction": 1.0, "mode_weight": 1.0, "mode_target": "nearest",
-                              "plan_weight": 1.0,
+                              "plan_weight": 1.0, "brake_weight": 1.0,
                               "refined_mode": "nearest", "ppo": True, "aggregate_frames": 0, "fit_steps": 1,
                               "fit_minibatch_size": 1, "fit_lr": 1e-3, "fit_max_grad_norm": 1.0} | fields))
 
@@ -135,6 +135,34 @@ def test_an_expert_plan_beyond_the_refinements_reach_pulls_it_to_the_edge_and_no
         torch.full((4,), 2))
     torch.testing.assert_close(dist.log_prob(packed), expected, atol=1e-3, rtol=1e-4)
 
+
+
+def test_the_frames_where_the_expert_brakes_beyond_reach_weigh_brake_weight():
+    """guidance.brake_weight: a frame whose expert stops where the driven mode drives on (its 4 s waypoint under
+    half the mode's and past the refinement's reach) weighs brake_weight in both terms' weighted means; an expert a
+    little slower than the mode, or near it, weighs 1."""
+    import torch.nn.functional as F
+
+    plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
+    logits, loc = torch.randn(4, plans.shape[1]), 0.3 * torch.randn(plans.shape)
+    logits[:, 2] += 10.0  # the policy drives mode 2
+    driven = plans[:, 2]
+    assert float(driven[0, -1, 0]) > 4.0  # it drives ahead
+    expert = driven + torch.tensor([0.2, 0.1, 0.01])
+    expert[0] = 0.0  # a stop
+    expert[1, :, 0] = 0.9 * driven[1, :, 0]  # a little slower
+    dist = distribution(logits, loc, plans)
+    target = dist.reachable(torch.full((4,), 2), expert, 0.95)
+    l1 = (driven + DELTA_MAX * torch.tanh(loc[:, 2]) - target).abs().mean((-2, -1))
+    ce = F.cross_entropy(logits, nearest_modes(plans, expert), reduction="none")
+    for weight in (1.0, 3.0):
+        out = expert_guidance(dist, expert, VALID, guidance_config(refined_mode="driven", brake_weight=weight))
+        weights = torch.tensor([weight, 1.0, 1.0, 1.0])
+        assert float(out["plan_l1"]) == pytest.approx(float((weights * l1).sum() / weights.sum()), rel=1e-5)
+        assert float(out["mode_ce"]) == pytest.approx(float((weights * ce).sum() / weights.sum()), rel=1e-5)
+        assert float(out["braking_fraction"]) == pytest.approx(0.25)
+    with pytest.raises(ConfigError, match=r"guidance.brake_weight"):
+        guidance_config(brake_weight=-1.0)
 
 def test_the_driven_mode_variant_refines_the_argmax_mode_toward_the_expert_and_keeps_the_nearest_modes_ce():
     plans = plausible_anchors()[None].repeat(4, 1, 1, 1)

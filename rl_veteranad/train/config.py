@@ -175,6 +175,8 @@ class GuidanceConfig:
     plan_weight: float             # L1 [m, m, rad] of a mode's mean refined plan to the expert plan
     refined_mode: Literal["nearest", "driven"]  # which mode's plan that L1 pulls: the one nearest the expert plan
                                    # (the imitation's winner-takes-all) | the argmax mode, the one the policy drives
+    brake_weight: float            # weight of the frames where the expert brakes beyond that mode's reach (its
+                                   # 4 s waypoint under half the mode's, and more than the reach short), the others 1
     ppo: bool                      # false: no clipped surrogate and no entropy bonus: the loop is DAgger
     aggregate_frames: int          # 0: the loss joins each PPO minibatch; > 0: DAgger's aggregate of this many
                                    # newest labelled frames, fitted after each update (ppo_dagger)
@@ -185,7 +187,8 @@ class GuidanceConfig:
 
     def __post_init__(self):
         at_least(0, **{"guidance.coef": self.coef, "guidance.mode_weight": self.mode_weight,
-                        "guidance.plan_weight": self.plan_weight, "guidance.aggregate_frames": self.aggregate_frames})
+                        "guidance.plan_weight": self.plan_weight, "guidance.aggregate_frames": self.aggregate_frames,
+                        "guidance.brake_weight": self.brake_weight})
         at_least(1, **{"guidance.fit_steps": self.fit_steps, "guidance.fit_minibatch_size": self.fit_minibatch_size})
         positive = {"guidance.fit_lr": self.fit_lr, "guidance.fit_max_grad_norm": self.fit_max_grad_norm}
         for name, value in positive.items():

@@ -89,17 +89,31 @@ def expert_guidance(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, val
     ``chose_nearest``: how often the argmax mode is already the credited one, and ``valid_fraction`` (no
     gradient)."""
     valid = valid.reshape(dist.mode_logits.shape[:-1]).to(expert_plan.dtype)
-    count = valid.sum().clamp(min=1.0)
     nearest = nearest_modes(dist.mode_plans.detach(), expert_plan)
     credited = mode_targets(dist, expert_plan, nearest, cfg)
-    mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), credited.flatten(), reduction="none")
-               * valid.flatten()).sum() / count
     refined = refined_modes(dist, nearest, cfg)
+    braking = brakes_beyond_reach(dist, refined, expert_plan)
+    weight = valid * torch.where(braking, cfg.brake_weight, 1.0).to(valid.dtype)
+    total_weight = weight.sum().clamp(min=1.0)
+    mode_ce = (F.cross_entropy(dist.mode_logits.flatten(0, -2), credited.flatten(), reduction="none")
+               * weight.flatten()).sum() / total_weight
     target = dist.reachable(refined, expert_plan, GUIDANCE_REACH)  # P_f detached: the planning still follows it
-    plan_l1 = ((dist.mean_plan(refined) - target).abs().mean((-2, -1)) * valid).sum() / count
+    plan_l1 = ((dist.mean_plan(refined) - target).abs().mean((-2, -1)) * weight).sum() / total_weight
     chose = (dist.mode_logits.argmax(-1) == credited).to(valid.dtype)
+    count = valid.sum().clamp(min=1.0)
     return {"total": cfg.mode_weight * mode_ce + cfg.plan_weight * plan_l1, "mode_ce": mode_ce, "plan_l1": plan_l1,
-            "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean()}
+            "chose_nearest": (chose * valid).sum() / count, "valid_fraction": valid.mean(),
+            "braking_fraction": (braking.to(valid.dtype) * valid).sum() / count}
+
+
+def brakes_beyond_reach(dist: AnchoredModeRefinement, mode: torch.Tensor, expert_plan: torch.Tensor) -> torch.Tensor:
+    """Per frame: whether the expert plan brakes where mode k drives on, past what its refinement can follow: the
+    expert's last waypoint under half of P_f[k]'s distance ahead (x) and more than GUIDANCE_REACH x delta_max (x)
+    short of it.  A stop at a junction that the mode would drive through; a highway expert a little slower than
+    the mode is not one."""
+    ahead = dist.mode_plan(mode).detach()[..., -1, 0]
+    expert_ahead = expert_plan[..., -1, 0]
+    return (expert_ahead < 0.5 * ahead) & (ahead - expert_ahead > GUIDANCE_REACH * dist.delta_max[..., -1, 0])
 
 
 def mode_targets(dist: AnchoredModeRefinement, expert_plan: torch.Tensor, nearest: torch.Tensor,
