@@ -136,7 +136,8 @@ guidance:                     # on-policy expert guidance (DAgger's idea in the 
                               # under half the mode's P_f and more than 0.95 x delta_max short of it: a stop at a
                               # junction the mode drives through) weigh this many times the others in both terms
                               # (a weighted mean): the status recipe's intersection collisions came after such
-                              # states, the refinement braking a fraction of what its reach allowed
+                              # states, the refinement braking a fraction of what its reach allowed (one seed at
+                              # 5 collided as often and waited more: docs/experiments.md)
   ppo: true                   # false: no clipped surrogate and no entropy bonus (the critic still learns): DAgger on
                               # the policy's own states, the baseline that says what the reward adds to the expert
   aggregate_frames: 0         # 0: the imitation loss joins each PPO minibatch, on that batch's states only.  > 0:
