@@ -195,9 +195,10 @@ class ActorParams(nn.Module):
 
 def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_perception: bool = False
                ) -> ProbabilisticActor:
-    """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action`` (the executed
-    plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration (``set_exploration_type(RANDOM)``) samples;
-    the default / DETERMINISTIC interaction takes the argmax mode with the mean refinement.
+    """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action``
+    (the executed plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration
+    (``set_exploration_type(RANDOM)``) samples; the default / DETERMINISTIC interaction takes the argmax mode with
+    the mean refinement.
 
     ``keep_perception`` also writes the planner's ``perception_keys`` outputs (VeteranAD's agent_boxes and
     bev_logits) from the same forward, for a driving policy's pictures; PPO leaves them out, since they would
