@@ -27,6 +27,7 @@ actor:                        # packed action (mode k, refinement delta): plan =
                               # planner's scores pick a roundabout's wrong exit against a left-turn command
   mode_residual_bev: 0        # > 0: the residual on the mode logits also reads F_BEV's cells in refinement_window (its
                               # own embedding, this width): the car ahead and the lanes beside, which the status lacks
+                              # (one seed with mode_weight=1: the highway collided as often; docs/experiments.md)
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

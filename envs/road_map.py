@@ -268,7 +268,7 @@ class Route:
         pts = np.asarray(xy, dtype=np.float64)
         flat = pts.reshape(-1, 2)
         outside = ((self.s[1:] < near_s + window[0]) | (self.s[:-1] > near_s + window[1]) if near_s is not None
-                   else np.zeros(len(self.seg_len), dtype=bool))
+                   else None)  # the segments the window leaves out
         # PDM-Closed projects every forecast agent state onto each candidate path (most of a highway plan): the
         # few nearest segments first, by squared distances from (point, segment) products, |rel - t dir|^2 =
         # |rel|^2 - t (2 rel.dir - t), with no (points, segments, 2) array; then on those alone the distances
@@ -282,13 +282,16 @@ class Route:
             t = np.clip(along, 0.0, self.seg_len[None, :])
             squared = ((points * points).sum(axis=1)[:, None] - 2.0 * points @ starts.T
                        + (starts * starts).sum(axis=1)[None, :] - t * (2.0 * along - t))
-            squared = np.where(outside[None, :], np.inf, squared)
+            if outside is not None:
+                squared = np.where(outside[None, :], np.inf, squared)
             candidates = np.sort(np.argpartition(squared, CANDIDATES - 1, axis=1)[:, :CANDIDATES], axis=1)
         rel = flat[:, None, :] - self.xy[candidates]
         direction = self.seg_dir[candidates]
         t = np.clip(np.einsum("nsk,nsk->ns", rel, direction), 0.0, self.seg_len[candidates])
         foot = self.xy[candidates] + t[..., None] * direction
-        dist = np.where(outside[candidates], np.inf, np.linalg.norm(flat[:, None, :] - foot, axis=-1))
+        dist = np.linalg.norm(flat[:, None, :] - foot, axis=-1)
+        if outside is not None:
+            dist = np.where(outside[candidates], np.inf, dist)
         best = np.argmin(dist, axis=1)
         n = np.arange(len(flat))
         k = np.broadcast_to(candidates, dist.shape)[n, best]

@@ -10,6 +10,7 @@ import signal
 
 import pytest
 import torch
+import torch.nn.functional as F
 from helpers import load_benchmark, plausible_anchors
 from tensordict import TensorDict
 from test_ppo import TINY, assert_same_policy
@@ -141,8 +142,6 @@ def test_the_frames_where_the_expert_brakes_beyond_reach_weigh_brake_weight():
     """guidance.brake_weight: a frame whose expert stops where the driven mode drives on (its 4 s waypoint under
     half the mode's and past the refinement's reach) weighs brake_weight in both terms' weighted means; an expert a
     little slower than the mode, or near it, weighs 1."""
-    import torch.nn.functional as F
-
     plans = plausible_anchors()[None].repeat(4, 1, 1, 1)
     logits, loc = torch.randn(4, plans.shape[1]), 0.3 * torch.randn(plans.shape)
     logits[:, 2] += 10.0  # the policy drives mode 2

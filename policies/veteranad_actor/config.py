@@ -33,7 +33,7 @@ class ActorConfig:
     mode_residual_status: int = 0
     # > 0: the residual on the mode logits also reads F_BEV's cells in actor.refinement_window, on its own embedding
     # of this width.  Trained toward the expert's mode on the status alone, it chose faster modes on the highway and
-    # collided twice as often: the window shows it the car ahead and the lanes beside
+    # collided twice as often; the window shows it the car ahead and the lanes beside (one seed: it collided as often)
     mode_residual_bev: int = 0
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
