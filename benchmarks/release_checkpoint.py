@@ -9,7 +9,13 @@ and, a ppo one, the frozen reference policy (``--resume`` needs them, evaluation
 run.json), its env steps and wall time (a ppo checkpoint's ``frames`` and the run's collect + update seconds up
 to it from history.json; a pretrain run's expert env steps and collection + training seconds from its
 metrics.json), the machine the run recorded (or ``--machine``), and the file's size and SHA-256
-(tests/test_release_checkpoint.py checks every shipped checkpoint against its manifest).  ``--run-json`` /
+(tests/test_release_checkpoint.py checks every shipped checkpoint against its manifest).
+
+A ppo checkpoint whose planner is its ``--init`` checkpoint's bit for bit (``optim.train=heads``) ships its heads
+only: ``planner_from`` names that file (relative to the release's folder, with its SHA-256) and
+``rl_veteranad.common.checkpoint.load_checkpoint`` reads the planner from it, 1.5 MB instead of 3.5 MB.  The init
+is the run.json's ``init``, relative to the repository root; release into results/ only rows whose init is
+shipped there too.  ``--run-json`` /
 ``--metrics`` / ``--history`` name the run's files where they do not sit beside the checkpoint under their usual
 names.
 """
@@ -17,8 +23,8 @@ names.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -27,17 +33,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from results_table import MissingRun, imitation_cost, ppo_cost  # noqa: E402
 
-from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+import torch  # noqa: E402
+
+from rl_veteranad.common.checkpoint import PLANNER_FROM, CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+from rl_veteranad.common.files import REPO_ROOT, file_digest  # noqa: E402
+from rl_veteranad.model.planners import checkpoint_planner, planner_class  # noqa: E402
 
 TRAINING_STATE = ("optimizer_state", "scheduler_state", "reference")  # what only --resume reads
 
 
 def manifest_path(checkpoint: Path) -> Path:
     return checkpoint.with_name(f"{checkpoint.stem}.manifest.json")
-
-
-def file_digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def training_record(kind: str, source: Path, metrics: Path, history: Path) -> dict:
@@ -49,6 +55,27 @@ def training_record(kind: str, source: Path, metrics: Path, history: Path) -> di
     frames, seconds = imitation_cost(metrics)
     return {"env_steps": frames, "wall_s": round(seconds, 1), "env_steps_are": "the expert's, in the train split",
             "wall_counts": "demonstration collection + training"}
+
+
+def frozen_planner_source(checkpoint: dict, init: str | None, out: Path) -> dict | None:
+    """``planner_from`` for a ppo checkpoint whose planner, model_state, model config (a field a config predates
+    at the value it was built with) and anchors are its init checkpoint's exactly; None (ship the planner) for any
+    other."""
+    if checkpoint["kind"] != "ppo" or not init:
+        return None
+    init_path = Path(init) if Path(init).is_absolute() else REPO_ROOT / init
+    if not init_path.is_file():
+        return None
+    planner = load_checkpoint(init_path)
+    ours, theirs = checkpoint["model_state"], planner["model_state"]
+    kind = checkpoint_planner(checkpoint)
+    if (ours.keys() != theirs.keys() or not all(torch.equal(ours[k], theirs[k]) for k in ours)
+            or not torch.equal(checkpoint["anchors"], planner["anchors"]) or checkpoint_planner(planner) != kind
+            or planner_class(kind).resolved_config(checkpoint["model_config"])
+            != planner_class(kind).resolved_config(planner["model_config"])):
+        return None
+    return {"path": Path(os.path.relpath(init_path.resolve(), out.resolve().parent)).as_posix(),
+            "sha256": file_digest(init_path)}
 
 
 def release(source: Path, out: Path, run_json: Path, metrics: Path, history: Path, machine: str | None = None
@@ -64,10 +91,15 @@ def release(source: Path, out: Path, run_json: Path, metrics: Path, history: Pat
     record = training_record(checkpoint["kind"], source, metrics, history)
     for key in (*TRAINING_STATE, "format_version"):
         checkpoint.pop(key, None)
+    planner_from = frozen_planner_source(checkpoint, run.get("init"), out)
+    if planner_from is not None:
+        checkpoint.pop("model_state")
+        checkpoint[PLANNER_FROM] = planner_from
     save_checkpoint(out, checkpoint)
     manifest = {"checkpoint": out.name, "kind": checkpoint["kind"], "planner": checkpoint.get("planner", "veteranad"),
                 "command": run["command"], "git_revision": run["git_revision"],
-                **({"init": run["init"]} if "init" in run else {}), **record,
+                **({"init": run["init"]} if "init" in run else {}),
+                **({PLANNER_FROM: planner_from["path"]} if planner_from else {}), **record,
                 "machine": run.get("machine") or machine or "not recorded by the run (pass --machine)",
                 "bytes": out.stat().st_size, "sha256": file_digest(out)}
     manifest_path(out).write_text(json.dumps(manifest, indent=2) + "\n")

@@ -8,7 +8,7 @@ import pytest
 import torch
 from helpers import load_benchmark, make_model
 
-from rl_veteranad.common.checkpoint import load_checkpoint, save_checkpoint
+from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 release_checkpoint = load_benchmark("release_checkpoint")
@@ -17,18 +17,19 @@ MANIFEST_KEYS = {"checkpoint", "kind", "planner", "command", "git_revision", "en
                  "bytes", "sha256"}
 
 
-def ppo_run(run_dir: Path) -> Path:
-    """A PPO run directory as rl_veteranad.train.ppo leaves it: best.pt at 2048 frames, run.json, history.json."""
+def ppo_run(run_dir: Path, init: str = "x.pt", planner_seed: int = 0) -> Path:
+    """A PPO run directory as rl_veteranad.train.ppo leaves it: best.pt at 2048 frames, run.json, history.json;
+    its planner make_model(planner_seed)."""
     run_dir.mkdir()
-    model = make_model()
+    model = make_model(planner_seed)
     save_checkpoint(run_dir / "best.pt", {
         "kind": "ppo", "planner": "veteranad", "model_config": model.config, "model_state": model.state_dict(),
         "anchors": model.anchors, "actor_state": {"log_std": torch.zeros(3)}, "frames": 2048, "iteration": 2,
         "optimizer_state": {"state": {}, "param_groups": []}, "scheduler_state": {"last_epoch": 4},
         "reference": {"init": "x.pt"}})
     (run_dir / "run.json").write_text(json.dumps({
-        "command": ["python", "-m", "rl_veteranad.train.ppo", "--init", "x.pt"], "git_revision": "abc123",
-        "machine": {"cpus": 2, "torch": torch.__version__}, "init": "x.pt"}))
+        "command": ["python", "-m", "rl_veteranad.train.ppo", "--init", init], "git_revision": "abc123",
+        "machine": {"cpus": 2, "torch": torch.__version__}, "init": init}))
     # 1024 frames at 10 fps, 1024 at 20 fps: 153.6 s up to the checkpoint; the third iteration comes after it
     history = [{"frames": 1024, "fps": 10.0}, {"frames": 2048, "fps": 20.0}, {"frames": 3072, "fps": 1.0}]
     (run_dir / "history.json").write_text(json.dumps({"train": history, "val": []}))
@@ -64,6 +65,52 @@ def test_a_run_without_its_files_is_refused_and_nothing_is_written(tmp_path, cap
     assert not out.exists() and load_checkpoint(source)["optimizer_state"] is not None
 
 
+def imitation_checkpoint(path: Path, planner_seed: int = 0) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = make_model(planner_seed)
+    save_checkpoint(path, {"kind": "pretrain", "model_config": model.config, "model_state": model.state_dict(),
+                           "anchors": model.anchors})
+    return path
+
+
+def test_a_ppo_checkpoint_with_its_init_planner_ships_its_heads_only_and_loads_whole(tmp_path):
+    init = imitation_checkpoint(tmp_path / "results" / "imitation" / "imitation.pt")
+    source = ppo_run(tmp_path / "run", init=str(init))
+    out = tmp_path / "results" / "heads" / "best.pt"
+    assert release_checkpoint.main([str(source), "--out", str(out)]) == 0
+    stored = torch.load(out, weights_only=True)
+    assert "model_state" not in stored
+    assert stored["planner_from"] == {"path": "../imitation/imitation.pt",
+                                      "sha256": release_checkpoint.file_digest(init)}
+    manifest = json.loads(out.with_name("best.manifest.json").read_text())
+    assert manifest["planner_from"] == "../imitation/imitation.pt" and manifest["bytes"] < init.stat().st_size / 10
+    released, original = load_checkpoint(out, kind="ppo"), load_checkpoint(source)
+    assert "planner_from" not in released and released["model_state"].keys() == original["model_state"].keys()
+    for name, value in original["model_state"].items():
+        assert torch.equal(released["model_state"][name], value), name
+    assert torch.equal(released["actor_state"]["log_std"], torch.zeros(3)) and released["frames"] == 2048
+
+    imitation_checkpoint(init, planner_seed=1)  # the planner file changed after the release
+    with pytest.raises(CheckpointError, match="is not the file it was released against"):
+        load_checkpoint(out)
+    init.unlink()
+    with pytest.raises(CheckpointError, match=r"keeps its heads only: its frozen planner is read from .*imitation\.pt "
+                                              r"\(planner_from\), which does not exist"):
+        load_checkpoint(out)
+
+
+def test_a_ppo_checkpoint_whose_planner_trained_ships_its_planner(tmp_path):
+    init = imitation_checkpoint(tmp_path / "imitation.pt")
+    source = ppo_run(tmp_path / "run", init=str(init), planner_seed=1)
+    out = tmp_path / "shipped" / "best.pt"
+    assert release_checkpoint.main([str(source), "--out", str(out)]) == 0
+    stored = torch.load(out, weights_only=True)
+    assert "planner_from" not in stored and "planner_from" not in json.loads(
+        out.with_name("best.manifest.json").read_text())
+    for name, value in load_checkpoint(source)["model_state"].items():
+        assert torch.equal(stored["model_state"][name], value), name
+
+
 SHIPPED = sorted(ROOT.glob("results/**/*.pt"))
 
 
@@ -74,6 +121,8 @@ def test_every_shipped_checkpoint_matches_its_manifest(checkpoint):
     assert manifest["bytes"] == checkpoint.stat().st_size
     assert manifest["sha256"] == release_checkpoint.file_digest(checkpoint)
     loaded = load_checkpoint(checkpoint, kind=manifest["kind"])  # weights only, as rl_veteranad.eval.evaluate reads it
+    if "planner_from" in manifest:  # its planner is read from another shipped checkpoint
+        assert (checkpoint.parent / manifest["planner_from"]).resolve() in SHIPPED
     assert not {"optimizer_state", "scheduler_state", "reference"} & set(loaded)
     assert manifest["env_steps"] > 0 and manifest["wall_s"] > 0
 
@@ -87,9 +136,10 @@ def window_bytes(checkpoint: Path) -> int:
 
 def test_the_shipped_checkpoints_are_small():
     # the tiny model ships at about 2.1 MB a checkpoint, more the window embedding of a refinement that reads F_BEV
-    # (3.5 MB in all); one with its training state (the optimizer's moments, the reference policy) is twice that or
-    # more, and a paper-config model hundreds of MB.  The total keeps a clone small: the issue 31 rows at three
-    # training seeds took it past 64 MiB
+    # (3.5 MB in all), a heads-only one (planner_from) at 0.1 MB plus that window; one with its training state (the
+    # optimizer's moments, the reference policy) is twice that or more, and a paper-config model hundreds of MB.
+    # The total keeps a clone small: the issue 31 rows at three training seeds took it to 95 MiB before their
+    # frozen planners were shared (63 MiB)
     sizes = {str(p.relative_to(ROOT)): p.stat().st_size for p in SHIPPED}
     allowed = {str(p.relative_to(ROOT)): 2.5 * 2**20 + window_bytes(p) for p in SHIPPED}
     assert len(sizes) >= 7 and {name: size for name, size in sizes.items() if size > allowed[name]} == {}

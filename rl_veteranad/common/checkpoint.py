@@ -5,6 +5,12 @@ written atomically (``common.files.replacing``: a crash or a refused write
 leaves the previous file intact, and the latter is one WriteError) and read
 with ``torch.load(weights_only=True)``, which refuses anything that would run
 code.  Every read error is one message that names the file and what to do.
+
+A released ppo checkpoint whose planner stayed frozen (``optim.train=heads``) may keep its heads only: instead of
+``model_state`` it names, in ``planner_from``, the checkpoint the planner is bit for bit (its path relative to the
+checkpoint's folder and its SHA-256; benchmarks/release_checkpoint.py writes it).  ``load_checkpoint`` reads the
+planner from there, so every reader sees a whole checkpoint; the shipped ppo rows share one imitation planner
+instead of carrying 2 MB copies of it.
 """
 
 from __future__ import annotations
@@ -17,10 +23,11 @@ from typing import Any
 import torch
 
 from rl_veteranad.common.config import ABSENT, differences
-from rl_veteranad.common.files import replacing
+from rl_veteranad.common.files import file_digest, replacing
 
 FORMAT_VERSION = 1
 REQUIRED_KEYS = ("format_version", "kind", "model_config", "model_state", "anchors")
+PLANNER_FROM = "planner_from"  # a heads-only checkpoint: {"path": relative to its folder, "sha256": hex}
 
 
 class CheckpointError(ValueError):
@@ -28,10 +35,12 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | Path, checkpoint: dict[str, Any]) -> None:
-    """Write ``checkpoint`` (which must hold REQUIRED_KEYS but format_version) to ``path`` atomically."""
+    """Write ``checkpoint`` (which must hold REQUIRED_KEYS but format_version, a heads-only one ``planner_from``
+    for ``model_state``) to ``path`` atomically."""
     path = Path(path)
     checkpoint = {"format_version": FORMAT_VERSION, **checkpoint}
-    missing = [k for k in REQUIRED_KEYS if k not in checkpoint]
+    provided = {*checkpoint, "model_state"} if PLANNER_FROM in checkpoint else set(checkpoint)
+    missing = [k for k in REQUIRED_KEYS if k not in provided]
     if missing:
         raise CheckpointError(f"refusing to write a checkpoint without {missing}")
     with replacing(path) as temporary, open(temporary, "wb") as f:
@@ -52,6 +61,8 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]
         raise CheckpointError(f"checkpoint {path} cannot be read ({type(error).__name__}: {str(error)[:200]}); "
                               "it is truncated, corrupt or not a checkpoint of this project: use another file "
                               "or retrain") from error
+    if isinstance(checkpoint, dict) and PLANNER_FROM in checkpoint:
+        checkpoint = with_frozen_planner(path, checkpoint)
     lacking = [k for k in REQUIRED_KEYS if not isinstance(checkpoint, dict) or k not in checkpoint]
     if lacking:
         raise CheckpointError(f"{path} is not a rl-veteranad checkpoint (it lacks {lacking})")
@@ -61,6 +72,24 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]
     if kind is not None and checkpoint["kind"] != kind:
         raise CheckpointError(f"checkpoint {path} is a '{checkpoint['kind']}' checkpoint, expected '{kind}'")
     return checkpoint
+
+
+def with_frozen_planner(path: Path, checkpoint: dict[str, Any]) -> dict[str, Any]:
+    """A heads-only checkpoint made whole: the model_state of the checkpoint its ``planner_from`` names, refused
+    where that file is missing or changed since the release (which checked its planner, config and anchors)."""
+    source = checkpoint[PLANNER_FROM]
+    planner_path = path.parent / source["path"]
+    if not planner_path.is_file():
+        raise CheckpointError(f"checkpoint {path} keeps its heads only: its frozen planner is read from "
+                              f"{planner_path} (planner_from), which does not exist; keep the checkpoint in the "
+                              "results/ tree it was released into, or release it again from its run")
+    if file_digest(planner_path) != source["sha256"]:
+        raise CheckpointError(f"checkpoint {path} keeps its heads only, and {planner_path}, where its frozen planner "
+                              "is read from, is not the file it was released against (its SHA-256 differs); "
+                              "restore that file from git or release the checkpoint again from its run")
+    planner = load_checkpoint(planner_path)
+    whole = {key: value for key, value in checkpoint.items() if key != PLANNER_FROM}
+    return {**whole, "model_state": planner["model_state"]}
 
 
 def check_matches(checkpoint: dict[str, Any], model_config: dict, anchors: torch.Tensor, where: str) -> None:

@@ -1,5 +1,5 @@
-"""Files every stage writes: atomic writes that fail with one clear error, and the git revision and machine a run
-records.
+"""Files every stage writes: atomic writes that fail with one clear error, and the git revision, the machine and
+the file digests a run or a release records.
 
 Every file a run writes goes to a temporary name beside its place and is renamed over it once complete
 (``os.replace``), so an interrupted or failed write leaves the previous file or the new one, never half.  A write
@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import hashlib
 import os
 import platform
 import re
@@ -136,6 +137,11 @@ def git_revision() -> str:
                               cwd=REPO_ROOT).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def file_digest(path: Path) -> str:
+    """The SHA-256 of a file's bytes, as hex."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def machine_description() -> dict[str, str | int | None]:
