@@ -2,7 +2,8 @@
 # mode's reach weighing 5 in the DAgger fit (guidance.brake_weight=5; 7-8 % of the aggregate's frames), beside the
 # imitation model and the status recipe (test seeds 2000000-2000049, 50 per scenario); rebuilt by
 #   .venv/bin/python benchmarks/results_table.py results/issue31_brake_weight/results.yaml
-# One training seed at eaebcb8, evaluated as its run directory's last.pt (not released); its intervals are over
+# One training seed at eaebcb8, evaluated as its run directory's last.pt (released since as brake5_s0/last.pt,
+# heads only: the same weights); its intervals are over
 # the test episodes alone.  A second seed was stopped at its start for the 250k run.
 tables:
   - title: "The DAgger fit weighing the expert's stops (guidance.brake_weight=5), the status recipe, 16 iterations (16,384 env steps), on the 50 test seeds per scenario"

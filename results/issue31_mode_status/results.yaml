@@ -5,7 +5,8 @@
 # Each new row is one training seed, evaluated as its run directory's last.pt; the intervals of a one-seed row are
 # over the test episodes alone.  nearest_s0: 14d3f32 (guidance.mode_target=nearest, the mode nearest the expert plan);
 # nearest_s1: the same code (stopped at iteration 5 and resumed with --resume); out_of_reach_s0: d89187d;
-# mode_bev_s0 (F_BEV's window in the mode residual too): fcb9a17.
+# mode_bev_s0 (F_BEV's window in the mode residual too): fcb9a17.  nearest_s0/ and mode_bev_s0/ hold the released
+# last.pt (the same weights, heads only).
 tables:
   - title: "The mode choice reads the ego status: DAgger on the heads, 16 iterations (16,384 env steps), on the 50 test seeds per scenario"
     per_scenario: true

@@ -3,8 +3,8 @@
 # (guidance.ppo=true, optim.lr=1e-5, the actor's step a tenth of the fit's), beside the imitation model and the
 # status recipe without it (test seeds 2000000-2000049, 50 per scenario); rebuilt by
 #   .venv/bin/python benchmarks/results_table.py results/issue31_ppo_status/results.yaml
-# Each PPO row is one training seed, evaluated as its run directory's last.pt (not released: the shipped
-# checkpoints' budget is spent; the runs' config, history and metrics are here); the intervals of a one-seed row
+# Each PPO row is one training seed, evaluated as its run directory's last.pt (released since as
+# ppo_status_s*/last.pt, heads only: the same weights); the intervals of a one-seed row
 # are over the test episodes alone.  Seed 0 trained at 1e0455e (its worktree moved to ed7bc9f during iteration 16,
 # whose val then failed; resumed at fcb9a17 from iteration 15, the same behaviour to the bit), seeds 1 and 2 at
 # 8d5ade2 and fcb9a17.
