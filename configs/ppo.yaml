@@ -28,6 +28,10 @@ actor:                        # packed action (mode k, refinement delta): plan =
   mode_residual_bev: 0        # > 0: the residual on the mode logits also reads F_BEV's cells in refinement_window (its
                               # own embedding, this width): the car ahead and the lanes beside, which the status lacks
                               # (one seed with mode_weight=1: the highway collided as often; docs/experiments.md)
+  refinement_agents: 0        # > 0: the refinement also reads a set of agent boxes, each row embedded and the rows
+                              # max-pooled to this width: the crossing traffic the window in front may not show
+  refinement_agents_from: detected  # detected: the planner's agent boxes (weighed by their validity) | privileged:
+                              # the env's true agents, a diagnosis of whether the perception is the gap
   compile: false              # the collectors and val episodes plan with torch.compile's VeteranAD planning (minutes
                               # to compile cold in each worker process, seconds from inductor's disk cache; outputs
                               # within 1e-5 of eager) | false: eager

@@ -37,7 +37,7 @@ from envs.labels import BEV_CLASSES
 from rl_veteranad.model.config import BEVConfig
 from rl_veteranad.model.heads import DETECTION_THRESHOLD
 from rl_veteranad.model.planners import checkpoint_planner, planner_from_checkpoint
-from policies.veteranad_actor.actor import actor_params, make_actor, observation_keys
+from policies.veteranad_actor.actor import actor_params, make_actor
 from policies.veteranad_actor.checkpoint_state import load_heads_state
 from policies.veteranad_actor.config import ActorConfig, load_policy_config
 from policies.veteranad_actor.keys import ACTION_KEY, PACKED_KEY
@@ -76,7 +76,7 @@ class ActorPolicy:
     def __init__(self, actor):
         self.actor = actor
         params = actor_params(actor)
-        self.keys = observation_keys(params.model)
+        self.keys = params.input_keys
         # the grid of the planner's BEV cells, if the actor keeps its perception
         self.perception_grid: BEVConfig | None = params.model.cfg.bev if params.perception_keys else None
         self.last_modes: PlannedModes | None = None

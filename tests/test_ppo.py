@@ -21,7 +21,7 @@ from policies.checkpoint_policy import CheckpointPolicy
 from policies.veteranad_actor.actor import actor_params, make_actor
 from policies.veteranad_actor.checkpoint_state import heads_state
 from policies.veteranad_actor.config import ActorConfig
-from policies.veteranad_actor.keys import EGO_WINDOW_KEY, PLAN_KEY
+from policies.veteranad_actor.keys import EGO_WINDOW_KEY, HEAD_AGENTS_KEY, PLAN_KEY
 from rl_veteranad.common.checkpoint import load_checkpoint
 from rl_veteranad.common.config import ConfigError, load_config
 from rl_veteranad.train import ppo, ppo_collectors, ppo_faults, ppo_val
@@ -395,6 +395,29 @@ def test_a_refinement_that_reads_f_bev_trains_on_what_is_stored_and_drives_from_
     if "optim.train=heads" in train:  # DAgger's aggregate keeps the window the refinement read with each frame
         stored = torch.load(tmp_path / "dagger" / "iteration_00000.pt", weights_only=True)
         assert stored[PLAN_KEY][EGO_WINDOW_KEY].shape == (16, 64, *cells)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agents_from", ["detected", "privileged"])
+def test_an_agents_refinement_trains_on_dagger_s_stored_boxes_and_drives_from_its_checkpoint(tiny_checkpoint,
+                                                                                              tmp_path, agents_from):
+    extra = ["iterations=1", "optim.critic_warmup_iterations=0", "optim.train=heads", "guidance.coef=1",
+             "guidance.aggregate_frames=64", "guidance.fit_steps=4", "actor.refinement_agents=8",
+             f"actor.refinement_agents_from={agents_from}"]
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={tmp_path}", *TINY, *extra]) == 0
+    last = load_checkpoint(tmp_path / "last.pt")
+    assert last["config"]["actor"]["refinement_agents_from"] == agents_from
+    fresh = heads_state(actor_params(make_actor(make_model(), ActorConfig(refinement_agents=8,
+                                                                          refinement_agents_from=agents_from))))
+    embedding = "agent_set.embed.0.weight"
+    assert last["actor_state"][embedding].shape == fresh[embedding].shape == (8, 8)
+    assert not torch.equal(last["actor_state"][embedding], fresh[embedding])  # the guidance reached the agent set
+    stored = torch.load(tmp_path / "dagger" / "iteration_00000.pt", weights_only=True)
+    rows = make_model().cfg.agents.queries if agents_from == "detected" else 16  # the env config's agents_max
+    assert stored[PLAN_KEY][HEAD_AGENTS_KEY].shape == (16, rows, 8)
+    policy = CheckpointPolicy(tmp_path / "last.pt")
+    assert policy.actor_config.refinement_agents == 8 and policy.keys[-1] == (
+        "agents" if agents_from == "privileged" else "ego_status")
 
 
 def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):

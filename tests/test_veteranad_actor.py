@@ -23,7 +23,14 @@ from torchrl.objectives.value import GAE
 
 import envs  # noqa: F401
 from envs.torchrl_env import make_torchrl_env
-from policies.veteranad_actor.actor import actor_params, ego_window, make_actor, observation_keys, run_planner
+from policies.veteranad_actor.actor import (
+    AgentSet,
+    actor_params,
+    ego_window,
+    make_actor,
+    observation_keys,
+    run_planner,
+)
 from policies.veteranad_actor.checkpoint_state import heads_state, load_heads_state
 from policies.veteranad_actor.config import ActorConfig, load_policy_config, CriticConfig
 from policies.veteranad_actor.critic import add_next_scene_features, make_actor_critic, make_critic
@@ -32,6 +39,7 @@ from policies.veteranad_actor.keys import (
     ACTION_KEY,
     EGO_STATUS_KEY,
     EGO_WINDOW_KEY,
+    HEAD_AGENTS_KEY,
     LOG_PROB_KEY,
     PACKED_KEY,
     PLAN_KEY,
@@ -549,6 +557,78 @@ def test_a_planner_without_f_bev_refuses_a_bev_refinement():
     with pytest.raises(ValueError, match=r"actor.mode_residual_bev=8 reads F_BEV, which this planner \(AgentsMLP\) "
                                          r"does not make: set actor.mode_residual_bev=0"):
         make_actor(model, ActorConfig(mode_residual_bev=8))
+
+
+def test_the_agent_set_ignores_the_rows_order_and_the_empty_rows_and_answers_a_moved_agent():
+    torch.manual_seed(0)
+    agent_set = AgentSet(16)
+    with torch.no_grad():
+        agent_set.embed[-2].bias.fill_(0.1)  # some rows' embeddings then stay positive, as a trained one's
+    boxes = torch.zeros(2, 6, 8)
+    boxes[:, :3] = torch.tensor([[12.0, 3.5, 1.5, 4.5, 1.8, 0.5, -8.0, 1.0], [-6.0, 0.0, 0.0, 4.5, 1.8, 20.0, 0.0, 1.0],
+                                 [30.0, -7.0, -3.0, 4.5, 1.8, -15.0, 1.0, 0.9]])
+    boxes[1, 3] = torch.tensor([5.0, 5.0, 0.0, 4.5, 1.8, 0.0, 0.0, 0.0])  # an empty row that holds numbers
+    with torch.no_grad():
+        pooled = agent_set(boxes)
+        shuffled = agent_set(boxes[:, [2, 0, 5, 1, 4, 3]])
+        moved = boxes.clone()
+        moved[:, 0, :2] = torch.tensor([4.0, -3.5])  # the crossing car now right in front, on the other side
+        answered = agent_set(moved)
+        nobody = agent_set(torch.zeros(1, 6, 8))
+    assert pooled.shape == (2, 16)
+    torch.testing.assert_close(shuffled, pooled)
+    torch.testing.assert_close(pooled[1], pooled[0])  # the row with validity 0 counts for nothing
+    assert (answered - pooled).abs().amax() > 1e-3 and pooled.abs().amax() > 0
+    assert torch.equal(nobody, torch.zeros(1, 16))
+
+
+@pytest.mark.parametrize("agents_from", ["detected", "privileged"])
+def test_an_agents_refinement_reads_its_boxes_and_replays_on_stored_inputs(ppo_setup, agents_from):
+    """actor.refinement_agents: the refinement reads a set of agent boxes (the planner's detections, or the env's
+    true agents: an input key of its own); it starts at the planner's plan, moved agents move the refinement and not
+    the mode logits, and the boxes are stored with the planner's outputs, where the policy replays."""
+    model, _, _, batch = ppo_setup
+    actor = make_actor(model, ActorConfig(refinement_agents=8, refinement_agents_from=agents_from))
+    params = actor_params(actor)
+    assert params.plan_stored == (*PLAN_STORED, HEAD_AGENTS_KEY) and not params.reads_status
+    assert params.input_keys == observation_keys(model) + (["agents"] if agents_from == "privileged" else [])
+    assert params.refinement.net[0].in_features == model.cfg.channels + 8
+    observations = tuple(batch[k] for k in params.input_keys)
+    with torch.no_grad():
+        planned = params.planned(observations, with_scene=False)
+        expected = planned["agent_boxes"] if agents_from == "detected" else batch["agents"]
+        assert torch.equal(planned[HEAD_AGENTS_KEY], expected) and expected.shape[-1] == 8
+        assert torch.equal(params.distribution_params(planned)[2], torch.zeros(8, M, T, 3))
+        params.refinement.out.weight.normal_(std=0.5)
+        params.agent_set.embed[-2].bias.fill_(0.1)
+        before = params.distribution_params(planned)
+        boxes = planned[HEAD_AGENTS_KEY].clone()
+        boxes[..., 0] += 10.0  # every agent 10 m further ahead
+        boxes[..., 7] = 1.0
+        after = params.distribution_params(planned | {HEAD_AGENTS_KEY: boxes})
+    assert (after[2] - before[2]).abs().amax() > 1e-3 and torch.equal(after[0], before[0])
+    collected = collect_eight_merge_frames(storing_actor(actor, PLAN_KEY))
+    if agents_from == "privileged":
+        torch.testing.assert_close(collected[PLAN_KEY, HEAD_AGENTS_KEY], collected["agents"])
+    with torch.no_grad():
+        replayed = stored_input_actor(actor, PLAN_KEY).get_dist(collected.select(PLAN_KEY).clone())
+    torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
+                               rtol=1e-4)
+    with pytest.raises(ValueError, match="reads agent boxes that the stored scenes do not keep: train such a "
+                                         "refinement with optim.train=heads"):
+        stored_input_actor(actor, SCENE_KEY)
+
+
+def test_a_planner_that_detects_nothing_refuses_a_detected_agents_refinement_and_takes_the_true_agents():
+    from rl_veteranad.model.planners import build_planner
+
+    model = build_planner("agents_mlp", plausible_anchors())
+    with pytest.raises(ValueError, match=r"actor.refinement_agents=8 with refinement_agents_from=detected reads the "
+                                         r"planner's agent boxes, which AgentsMLP does not detect: set "
+                                         r"actor.refinement_agents_from=privileged or actor.refinement_agents=0"):
+        make_actor(model, ActorConfig(refinement_agents=8))
+    params = actor_params(make_actor(model, ActorConfig(refinement_agents=8, refinement_agents_from="privileged")))
+    assert params.input_keys == observation_keys(model)  # it reads the true agents already
 
 
 @pytest.mark.slow

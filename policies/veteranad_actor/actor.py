@@ -17,9 +17,11 @@ from policies.veteranad_actor.keys import (
     EGO_STATUS_KEY,
     EGO_WINDOW_KEY,
     FEATURE_KEY,
+    HEAD_AGENTS_KEY,
     LOG_PROB_KEY,
     PACKED_KEY,
     PLAN_STORED,
+    TRUE_AGENTS_KEY,
 )
 from rl_veteranad.model.heads import MLP
 
@@ -72,6 +74,28 @@ class EgoBEV(nn.Module):
         return self.embed(window.flatten(-3))
 
 
+# [m, m, -, -, m, m, m/s, m/s] an agent row's x, y, cos and sin of its heading, length, width, vx, vy, brought to
+# about one
+AGENT_SCALE = (10.0, 10.0, 1.0, 1.0, 5.0, 2.0, 10.0, 10.0)
+
+
+class AgentSet(nn.Module):
+    """Agent boxes (..., N, 8), rows as the env's agent_boxes (x, y, heading, length, width, vx, vy, validity in
+    [0, 1]) -> (..., width): each row embedded, weighed by its validity and max-pooled over the rows (PointNet's
+    symmetric function), so neither the rows' order nor the empty ones count; no agent at all gives 0.  What the
+    refinement reads of the traffic it may have to yield to."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.register_buffer("scale", torch.tensor(AGENT_SCALE), persistent=False)
+        self.embed = nn.Sequential(nn.Linear(len(AGENT_SCALE), width), nn.GELU(), nn.Linear(width, width), nn.ReLU())
+
+    def forward(self, boxes: torch.Tensor) -> torch.Tensor:
+        heading = boxes[..., 2:3]
+        fields = torch.cat([boxes[..., :2], heading.cos(), heading.sin(), boxes[..., 3:7]], dim=-1) / self.scale
+        return (self.embed(fields) * boxes[..., 7:8]).amax(dim=-2)
+
+
 def status_embedding(model: nn.Module, width: int) -> nn.Module | None:
     """The observed ego status (speed, acceleration, yaw rate, command) -> (..., width); None for width 0."""
     return (nn.Sequential(nn.Linear(model.observation_shapes[EGO_STATUS_KEY][-1], width), nn.GELU()) if width
@@ -88,10 +112,6 @@ def beside_every_mode(features: torch.Tensor, embedded: tuple[torch.Tensor, ...]
 def observation_keys(model: nn.Module) -> list[str]:
     """The observation keys a planner reads (rl_veteranad/model/planners.py), in its forward's argument order."""
     return list(model.observation_shapes)
-
-def observation_status(model: nn.Module, observations: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    """The ego status among a planner's observations (``observation_keys(model)`` order)."""
-    return observations[observation_keys(model).index(EGO_STATUS_KEY)]
 
 def run_planner(model: nn.Module, *observations: torch.Tensor, with_scene: bool = False,
                 compiled: bool = False) -> dict[str, torch.Tensor]:
@@ -126,8 +146,13 @@ class ActorParams(nn.Module):
             if getattr(config, name) and not hasattr(model.cfg, "bev"):
                 raise ValueError(f"actor.{name}={getattr(config, name)} reads F_BEV, which this planner "
                                  f"({type(model).__name__}) does not make: set actor.{name}=0")
-        self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev + config.refinement_status,
-                                       config.refinement_hidden, (steps, 3))
+        self.agents_from = config.refinement_agents_from if config.refinement_agents else None
+        if self.agents_from == "detected" and "agent_boxes" not in model.perception_keys:
+            raise ValueError(f"actor.refinement_agents={config.refinement_agents} with refinement_agents_from="
+                             f"detected reads the planner's agent boxes, which {type(model).__name__} does not "
+                             "detect: set actor.refinement_agents_from=privileged or actor.refinement_agents=0")
+        self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev + config.refinement_status
+                                       + config.refinement_agents, config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
         # registered last: its parameters come after those of checkpoints saved before it (MODE_RESIDUAL)
         self.mode_residual = ResidualHead(model.cfg.channels + config.mode_residual_bev + config.mode_residual_status,
@@ -138,6 +163,7 @@ class ActorParams(nn.Module):
         self.mode_status = status_embedding(model, config.mode_residual_status)
         self.mode_bev = (EgoBEV(model.cfg, config.mode_residual_bev, config.refinement_window)
                          if config.mode_residual_bev else None)
+        self.agent_set = AgentSet(config.refinement_agents) if config.refinement_agents else None
 
     @property
     def reads_bev(self) -> bool:
@@ -155,22 +181,36 @@ class ActorParams(nn.Module):
     def plan_stored(self) -> tuple[str, ...]:
         """The planner outputs distribution_params reads, as stored planner outputs hold them (PLAN_KEY):
         PLAN_STORED, F_BEV's window around the ego (EGO_WINDOW_KEY) if ``reads_bev``, the ego status if
-        ``reads_status``."""
-        return PLAN_STORED + ((EGO_WINDOW_KEY,) if self.reads_bev else ()) + ((EGO_STATUS_KEY,) if self.reads_status
-                                                                             else ())
+        ``reads_status``, the agent boxes the refinement reads (HEAD_AGENTS_KEY) if ``actor.refinement_agents``."""
+        return (PLAN_STORED + ((EGO_WINDOW_KEY,) if self.reads_bev else ())
+                + ((EGO_STATUS_KEY,) if self.reads_status else ()) + ((HEAD_AGENTS_KEY,) if self.agents_from else ()))
 
-    def with_head_inputs(self, out: dict[str, torch.Tensor], ego_status: torch.Tensor | None = None
+    @property
+    def input_keys(self) -> list[str]:
+        """The observation keys the actor reads: the planner's (``observation_keys``), then the true agents if the
+        refinement reads them (``actor.refinement_agents_from: privileged``) and the planner does not."""
+        keys = observation_keys(self.model)
+        return keys + ([TRUE_AGENTS_KEY] if self.agents_from == "privileged" and TRUE_AGENTS_KEY not in keys else [])
+
+    def with_head_inputs(self, out: dict[str, torch.Tensor], observed: dict[str, torch.Tensor] | None = None
                          ) -> dict[str, torch.Tensor]:
         """A planner's outputs with what the heads read beside them: F_BEV's window around the ego (EGO_WINDOW_KEY)
-        if ``reads_bev``, the observed ``ego_status`` if ``reads_status``."""
+        if ``reads_bev``, the ``observed`` ego status if ``reads_status``, and the agent boxes the refinement reads
+        (HEAD_AGENTS_KEY: the planner's detections, or the observed true agents) if ``actor.refinement_agents``."""
         out = out | {EGO_WINDOW_KEY: (self.ego_bev or self.mode_bev).window(out["F_BEV"])} if self.reads_bev else out
-        return out | {EGO_STATUS_KEY: ego_status} if self.reads_status else out
+        out = out | {EGO_STATUS_KEY: observed[EGO_STATUS_KEY]} if self.reads_status else out
+        if self.agents_from is None:
+            return out
+        agents = out["agent_boxes"].detach() if self.agents_from == "detected" else observed[TRUE_AGENTS_KEY]
+        return out | {HEAD_AGENTS_KEY: agents}
 
     def planned(self, observations: tuple[torch.Tensor, ...], with_scene: bool) -> dict[str, torch.Tensor]:
-        """The planner's outputs on ``observations`` (``run_planner``; ``with_scene``: the Scene's tensors too), with
-        what the heads read beside them (``with_head_inputs``)."""
-        out = run_planner(self.model, *observations, with_scene=with_scene, compiled=self.compiled)
-        return self.with_head_inputs(out, observation_status(self.model, observations) if self.reads_status else None)
+        """The planner's outputs on ``observations`` (``input_keys`` order; ``run_planner``; ``with_scene``: the
+        Scene's tensors too), with what the heads read beside them (``with_head_inputs``)."""
+        planner_keys = observation_keys(self.model)
+        out = run_planner(self.model, *observations[:len(planner_keys)], with_scene=with_scene,
+                          compiled=self.compiled)
+        return self.with_head_inputs(out, dict(zip(self.input_keys, observations)))
 
     def forward(self, *observations):
         return self.distribution_params(self.planned(observations, with_scene=self.reads_bev))
@@ -189,7 +229,8 @@ class ActorParams(nn.Module):
         scale = self.log_std.exp().expand(out["scores"].shape[:-1] + self.log_std.shape)
         logits = out["scores"] / self.temperature + self.mode_residual(
             beside_every_mode(out["features"], self.embedded(out, self.mode_bev, self.mode_status)))
-        refinement_inputs = self.embedded(out, self.ego_bev, self.ego_status)
+        refinement_inputs = self.embedded(out, self.ego_bev, self.ego_status) + (
+            (self.agent_set(out[HEAD_AGENTS_KEY]),) if self.agent_set is not None else ())
         return (logits, out["trajectories"], self.refinement(beside_every_mode(out["features"], refinement_inputs)),
                 scale, out["scene_feature"].detach(), *(out[k].detach() for k in self.perception_keys))
 
@@ -205,7 +246,8 @@ def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_percept
     fill every collected frame."""
     config = config or ActorConfig()
     perception_keys = tuple(model.perception_keys) if keep_perception else ()
-    return probabilistic_actor(ActorParams(model, config, perception_keys), observation_keys(model), perception_keys,
+    params = ActorParams(model, config, perception_keys)
+    return probabilistic_actor(params, params.input_keys, perception_keys,
                                {"delta_max": torch.tensor(config.delta_max), "with_plan": True})
 
 def probabilistic_actor(params: nn.Module, in_keys: list, written: tuple, distribution_kwargs: dict

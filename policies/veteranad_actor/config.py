@@ -35,6 +35,14 @@ class ActorConfig:
     # of this width.  Trained toward the expert's mode on the status alone, it chose faster modes on the highway and
     # collided twice as often; the window shows it the car ahead and the lanes beside (one seed: it collided as often)
     mode_residual_bev: int = 0
+    # > 0: the refinement also reads a set of agent boxes (actor.refinement_agents_from), each row embedded and the
+    # rows max-pooled to this width.  Before its intersection collisions the status recipe's refinement barely
+    # brakes where the expert stops for crossing traffic, which the F_BEV window in front of the ego may not show
+    refinement_agents: int = 0
+    # detected: the planner's own agent boxes (its agent decoder; each weighed by its validity probability), a
+    # deployable input | privileged: the env's privileged ``agents`` observation, a diagnosis (if the refinement yields
+    # with the true agents and not with the detected ones, the perception is the gap), not a camera-only policy
+    refinement_agents_from: Literal["detected", "privileged"] = "detected"
     compile: bool = False                    # plan with VeteranAD.compiled_planning where no gradient is taken
 
     def __post_init__(self):
@@ -51,7 +59,7 @@ class ActorConfig:
             raise ConfigError("actor.refinement_window must be [behind, ahead, side] in metres, behind >= 0 and the "
                               f"others > 0, got {self.refinement_window}")
         for name in ("refinement_hidden", "mode_residual_hidden", "refinement_bev", "refinement_status",
-                     "mode_residual_status", "mode_residual_bev"):
+                     "mode_residual_status", "mode_residual_bev", "refinement_agents"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"actor.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -26,9 +26,16 @@ EGO_WINDOW_KEY = "ego_window"  # F_BEV's cells around the ego (actor.refinement_
 EGO_STATUS_KEY = "ego_status"  # the observed ego status, what the refinement (actor.refinement_status) and the mode
 # residual (actor.mode_residual_status) read beside the planner's outputs
 
+HEAD_AGENTS_KEY = "head_agents"  # the agent boxes (..., N, 8) the refinement reads (actor.refinement_agents): the
+# planner's detections or the env's true agents, stored beside PLAN_STORED for it
+
+TRUE_AGENTS_KEY = "agents"  # the env's observation of the true agents (envs.labels.AGENT_FIELDS rows)
+
 MODE_RESIDUAL = "mode_residual"  # ActorParams' residual on the mode logits, absent from checkpoints before it
 
-PRIVILEGED_KEYS = ("agents", "ego_status", "privileged_state")  # the env's true state, for the critic only
+# the env's true state, for the critic (the true agents also for a diagnostic refinement: refinement_agents_from
+# privileged)
+PRIVILEGED_KEYS = (TRUE_AGENTS_KEY, "ego_status", "privileged_state")
 
 CRITIC_INPUTS = {"scene_feature": (FEATURE_KEY,), "privileged": PRIVILEGED_KEYS,
                  "both": (*PRIVILEGED_KEYS, FEATURE_KEY)}

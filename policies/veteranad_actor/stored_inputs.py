@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from policies.veteranad_actor.actor import ActorParams, actor_params, observation_keys, probabilistic_actor
-from policies.veteranad_actor.keys import SCENE_KEY
+from policies.veteranad_actor.keys import EGO_STATUS_KEY, SCENE_KEY
 from rl_veteranad.model.perception import SCENE_STORED, Scene
 
 
@@ -19,6 +19,9 @@ class StoredScenePlanning(nn.Module):
 
     def __init__(self, params: ActorParams):
         super().__init__()
+        if params.agents_from is not None:
+            raise ValueError("actor.refinement_agents reads agent boxes that the stored scenes do not keep: train "
+                             "such a refinement with optim.train=heads, or set actor.refinement_agents=0")
         self.params = params
 
     def forward(self, ego_status: torch.Tensor, *stored: torch.Tensor):
@@ -28,7 +31,8 @@ class StoredScenePlanning(nn.Module):
         cams = model.cfg.cameras
         scene = Scene.from_stored(tensors, (cams.height, cams.width))
         flat_status = ego_status.reshape(-1, ego_status.shape[-1])
-        out = self.params.with_head_inputs(model.plan(scene, flat_status) | {"F_BEV": scene.F_BEV}, flat_status)
+        out = self.params.with_head_inputs(model.plan(scene, flat_status) | {"F_BEV": scene.F_BEV},
+                                           {EGO_STATUS_KEY: flat_status})
         return self.params.distribution_params({k: v.reshape(lead + v.shape[1:]) for k, v in out.items()})
 
 class StoredPlanHeads(nn.Module):
@@ -68,7 +72,7 @@ def storing_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActor:
     (SCENE_KEY: as ``add_scenes`` would, 640 KB a frame of the tiny model; PLAN_KEY: 7 KB, 27 KB with F_BEV's
     window)."""
     params = actor_params(actor)
-    return probabilistic_actor(StoringParams(params, key), observation_keys(params.model),
+    return probabilistic_actor(StoringParams(params, key), params.input_keys,
                                (*params.perception_keys, *((key, name) for name in stored_names(params, key))),
                                actor.module[-1].distribution_kwargs)
 
