@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile --durations=20
 
-# the shipped checkpoints beside the expert, then a short fine-tuning of its own: runs/demo/report.md (about 16 min);
+# the shipped checkpoints beside the expert, then a short fine-tuning of its own: runs/demo/report.md (about 10 min);
 # QUICK=1: pretrain -> PPO -> evaluate from nothing at a toy budget under runs/demo_quick (a few minutes)
 demo: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m rl_veteranad.demo $(if $(QUICK),--quick)

@@ -69,8 +69,8 @@ class Demo:
         "actor.refinement_status=16", "optim.critic_warmup_iterations=0", "guidance.coef=1",
         "guidance.final_fraction=1", "guidance.ppo=false", "guidance.refined_mode=driven", "guidance.mode_weight=0",
         "guidance.aggregate_frames=30000", "guidance.fit_steps=250"])
-    # measured on a fresh clone of d32f109 (make demo: 3.6 / 11.2 / 1.0 min, 15.8 in all)
-    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 4, "fine-tuning": 11, "fine-tuned": 1})
+    # measured on a fresh clone of a05b4bb (make demo: 2.2 / 6.9 / 0.6 min, 9.8 in all)
+    minutes: dict[str, int] = field(default_factory=lambda: {"shipped": 2, "fine-tuning": 7, "fine-tuned": 1})
 
 
 @dataclass

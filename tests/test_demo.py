@@ -111,7 +111,7 @@ def test_the_demo_evaluates_the_shipped_checkpoints_fine_tunes_and_reports(recor
     shipped_film = f"{demo.FINE_TUNED.parent.name}_{demo.FINE_TUNED.name}_roundabout_2000000.gif"
     assert "imitation.pt_roundabout_2000000.gif" in gif_row and shipped_film in gif_row
     out = capsys.readouterr().out
-    assert "about 16 min" in out.splitlines()[0]  # Demo.minutes, announced first
+    assert "about 10 min" in out.splitlines()[0]  # Demo.minutes, announced first
 
 
 def test_a_demo_whose_ppo_did_not_beat_imitation_says_so_first(recorded):
