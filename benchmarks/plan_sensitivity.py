@@ -28,7 +28,7 @@ import envs  # noqa: E402,F401  (registers the veteranad/* scenarios)
 from envs.driving_env import EGO_STATUS_FIELDS  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
-from policies.veteranad_actor.actor import run_planner  # noqa: E402
+from policies.veteranad_actor.actor import observation_keys, run_planner  # noqa: E402
 
 SPEED, YAW_RATE = EGO_STATUS_FIELDS.index("speed"), EGO_STATUS_FIELDS.index("yaw_rate")
 COMMAND_LEFT = EGO_STATUS_FIELDS.index("command_left")
@@ -61,7 +61,7 @@ def with_ego_status(observation: dict, *, add: tuple[int, float] | None = None, 
 
 @torch.no_grad()
 def modes(policy: CheckpointPolicy, observation: dict) -> np.ndarray:
-    inputs = (torch.as_tensor(np.asarray(observation[k]))[None] for k in policy.keys)
+    inputs = (torch.as_tensor(np.asarray(observation[k]))[None] for k in observation_keys(policy.model))
     return run_planner(policy.model, *inputs)["trajectories"][0].numpy()
 
 

@@ -55,7 +55,7 @@ from envs.rollout import EpisodeRunner, EpisodeTask  # noqa: E402
 from envs.scenarios import SCENARIOS, resolve_env_configs, scenario_seeds  # noqa: E402
 from policies.checkpoint_policy import CheckpointPolicy  # noqa: E402
 from policies.experts import PDMClosedPolicy  # noqa: E402
-from policies.veteranad_actor.actor import EgoBEV, ego_window, run_planner  # noqa: E402
+from policies.veteranad_actor.actor import EgoBEV, ego_window, observation_keys, run_planner  # noqa: E402
 from policies.veteranad_actor.config import ActorConfig  # noqa: E402
 from policies.veteranad_actor.distribution import nearest_modes  # noqa: E402
 from rl_veteranad.model.heads import MLP  # noqa: E402
@@ -98,8 +98,8 @@ class RecordingPolicy(CheckpointPolicy):
 
     @torch.no_grad()
     def act(self, observation: dict, env=None) -> np.ndarray:
-        out = run_planner(self.model, *(torch.as_tensor(np.asarray(observation[k]))[None] for k in self.keys),
-                          with_scene=True)
+        out = run_planner(self.model, *(torch.as_tensor(np.asarray(observation[k]))[None]
+                                        for k in observation_keys(self.model)), with_scene=True)
         expert_plan = self.expert.act(observation, env)
         driven = super().act(observation, env)
         modes = self.last_modes

@@ -9,15 +9,15 @@ and, a ppo one, the frozen reference policy (``--resume`` needs them, evaluation
 run.json), its env steps and wall time (a ppo checkpoint's ``frames`` and the run's collect + update seconds up
 to it from history.json; a pretrain run's expert env steps and collection + training seconds from its
 metrics.json), the machine the run recorded (or ``--machine``), and the file's size and SHA-256
-(tests/test_release_checkpoint.py checks every shipped checkpoint against its manifest).
-
-A ppo checkpoint whose planner is its ``--init`` checkpoint's bit for bit (``optim.train=heads``) ships its heads
-only: ``planner_from`` names that file (relative to the release's folder, with its SHA-256) and
-``rl_veteranad.common.checkpoint.load_checkpoint`` reads the planner from it, 1.5 MB instead of 3.5 MB.  The init
-is the run.json's ``init``, relative to the repository root; release into results/ only rows whose init is
-shipped there too.  ``--run-json`` /
+(tests/test_release_checkpoint.py checks every shipped checkpoint against its manifest).  ``--run-json`` /
 ``--metrics`` / ``--history`` name the run's files where they do not sit beside the checkpoint under their usual
 names.
+
+A ppo checkpoint whose planner is its ``--init`` checkpoint's bit for bit (``optim.train=heads``) ships its heads
+only where that init is shipped in the same ``results`` tree: ``planner_from`` names it (relative to the release's
+folder, with its SHA-256) and ``rl_veteranad.common.checkpoint.load_checkpoint`` reads the planner from it, 1.5 MB
+instead of 3.5 MB.  The init is the run.json's ``init``, relative to the repository root.  A release over a
+checkpoint that shipped ones name in their ``planner_from`` is refused.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import torch  # noqa: E402
 
 from rl_veteranad.common.checkpoint import PLANNER_FROM, CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from rl_veteranad.common.files import REPO_ROOT, file_digest  # noqa: E402
-from rl_veteranad.model.planners import checkpoint_planner, planner_class  # noqa: E402
+from rl_veteranad.model.planners import check_planner_matches, planner_from_checkpoint  # noqa: E402
 
 TRAINING_STATE = ("optimizer_state", "scheduler_state", "reference")  # what only --resume reads
 
@@ -57,31 +57,54 @@ def training_record(kind: str, source: Path, metrics: Path, history: Path) -> di
             "wall_counts": "demonstration collection + training"}
 
 
+def shipped_tree(path: Path) -> Path | None:
+    """The ``results`` folder a release lies in (its nearest ancestor of that name), or None."""
+    return next((folder for folder in path.resolve().parents if folder.name == "results"), None)
+
+
 def frozen_planner_source(checkpoint: dict, init: str | None, out: Path) -> dict | None:
-    """``planner_from`` for a ppo checkpoint whose planner, model_state, model config (a field a config predates
-    at the value it was built with) and anchors are its init checkpoint's exactly; None (ship the planner) for any
-    other."""
+    """``planner_from`` for a ppo checkpoint whose planner (its model_state bit for bit, its planner, model config
+    and anchors: ``check_planner_matches``) is its init checkpoint's, the init shipped in the same results tree
+    as ``out``; None (ship the planner) for any other."""
     if checkpoint["kind"] != "ppo" or not init:
         return None
-    init_path = Path(init) if Path(init).is_absolute() else REPO_ROOT / init
-    if not init_path.is_file():
+    init_path = (Path(init) if Path(init).is_absolute() else REPO_ROOT / init).resolve()
+    tree = shipped_tree(out)
+    if not init_path.is_file() or tree is None or tree not in init_path.parents:
         return None
     planner = load_checkpoint(init_path)
     ours, theirs = checkpoint["model_state"], planner["model_state"]
-    kind = checkpoint_planner(checkpoint)
-    if (ours.keys() != theirs.keys() or not all(torch.equal(ours[k], theirs[k]) for k in ours)
-            or not torch.equal(checkpoint["anchors"], planner["anchors"]) or checkpoint_planner(planner) != kind
-            or planner_class(kind).resolved_config(checkpoint["model_config"])
-            != planner_class(kind).resolved_config(planner["model_config"])):
+    if ours.keys() != theirs.keys() or not all(torch.equal(ours[k], theirs[k]) for k in ours):
         return None
-    return {"path": Path(os.path.relpath(init_path.resolve(), out.resolve().parent)).as_posix(),
+    try:
+        check_planner_matches(planner, planner_from_checkpoint(checkpoint), str(init_path))
+    except CheckpointError:
+        return None
+    return {"path": Path(os.path.relpath(init_path, out.resolve().parent)).as_posix(),
             "sha256": file_digest(init_path)}
+
+
+def planner_dependants(out: Path) -> list[Path]:
+    """The shipped manifests in ``out``'s results tree whose ``planner_from`` is ``out``: releasing over it
+    would change the file they were checked against."""
+    tree = shipped_tree(out)
+    if tree is None or not out.exists():
+        return []
+    target = out.resolve()
+    return [manifest for manifest in sorted(tree.glob("**/*.manifest.json"))
+            if (planner := json.loads(manifest.read_text()).get(PLANNER_FROM))
+            and (manifest.parent / planner).resolve() == target]
 
 
 def release(source: Path, out: Path, run_json: Path, metrics: Path, history: Path, machine: str | None = None
             ) -> dict:
     """Write the released checkpoint to ``out`` and its manifest beside it; returns the manifest.  ``machine``:
     where the run trained, for a run.json that does not record it."""
+    dependants = planner_dependants(out)
+    if dependants:
+        raise CheckpointError(f"{out} is the frozen planner of {len(dependants)} shipped checkpoints (their "
+                              f"planner_from, e.g. {dependants[0]}): releasing over it would break them; release "
+                              "to another path")
     checkpoint = load_checkpoint(source)
     if checkpoint["kind"] not in ("pretrain", "ppo"):
         raise CheckpointError(f"{source} is a '{checkpoint['kind']}' checkpoint; release pretrain or ppo ones")

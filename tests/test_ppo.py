@@ -420,6 +420,15 @@ def test_an_agents_refinement_trains_on_dagger_s_stored_boxes_and_drives_from_it
         "agents" if agents_from == "privileged" else "ego_status")
 
 
+def test_an_agents_refinement_on_cached_scenes_is_refused_before_the_run_starts(tiny_checkpoint, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert ppo.main(["--init", str(tiny_checkpoint), f"run_dir={run_dir}", *TINY, "optim.train=planning",
+                     "optim.cache_perception=true", "actor.refinement_agents=8"]) == 2
+    assert ("error: actor.refinement_agents reads agent boxes that the stored scenes (optim.cache_perception) do not "
+            "keep: set optim.train=heads") in capsys.readouterr().err
+    assert not (run_dir / "run.json").exists()
+
+
 def test_bc_regularization_and_frozen_encoder(tiny_checkpoint, tmp_path, monkeypatch):
     updates = []  # per update: the regularization the update added, and the same L1 worked out here
 

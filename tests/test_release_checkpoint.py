@@ -99,10 +99,28 @@ def test_a_ppo_checkpoint_with_its_init_planner_ships_its_heads_only_and_loads_w
         load_checkpoint(out)
 
 
+def test_a_released_planner_is_not_released_over_and_a_malformed_planner_from_is_refused(tmp_path):
+    init = imitation_checkpoint(tmp_path / "results" / "imitation" / "imitation.pt")
+    out = tmp_path / "results" / "heads" / "best.pt"
+    assert release_checkpoint.main([str(ppo_run(tmp_path / "run", init=str(init))), "--out", str(out)]) == 0
+    other_run = ppo_run(tmp_path / "other", init=str(init))
+    before = release_checkpoint.file_digest(init)
+    with pytest.raises(CheckpointError, match=r"imitation\.pt is the frozen planner of 1 shipped checkpoints \(their "
+                                              r"planner_from, e\.g\. .*best\.manifest\.json\): releasing over it"):
+        release_checkpoint.release(other_run, init, tmp_path / "other" / "run.json", tmp_path / "none.json",
+                                   tmp_path / "other" / "history.json")
+    assert release_checkpoint.file_digest(init) == before
+    stored = torch.load(out, weights_only=True)
+    save_checkpoint(out, {**stored, "planner_from": "../imitation/imitation.pt"})
+    with pytest.raises(CheckpointError, match=r"its planner_from \(\.\./imitation/imitation\.pt\) is not "
+                                              r"\{'path': \.\.\., 'sha256': \.\.\.\}"):
+        load_checkpoint(out)
+
+
 def test_a_ppo_checkpoint_whose_planner_trained_ships_its_planner(tmp_path):
-    init = imitation_checkpoint(tmp_path / "imitation.pt")
+    init = imitation_checkpoint(tmp_path / "results" / "imitation.pt")
     source = ppo_run(tmp_path / "run", init=str(init), planner_seed=1)
-    out = tmp_path / "shipped" / "best.pt"
+    out = tmp_path / "results" / "shipped" / "best.pt"
     assert release_checkpoint.main([str(source), "--out", str(out)]) == 0
     stored = torch.load(out, weights_only=True)
     assert "planner_from" not in stored and "planner_from" not in json.loads(

@@ -614,8 +614,9 @@ def test_an_agents_refinement_reads_its_boxes_and_replays_on_stored_inputs(ppo_s
         replayed = stored_input_actor(actor, PLAN_KEY).get_dist(collected.select(PLAN_KEY).clone())
     torch.testing.assert_close(replayed.log_prob(collected[PACKED_KEY]), collected[LOG_PROB_KEY], atol=1e-4,
                                rtol=1e-4)
-    with pytest.raises(ValueError, match="reads agent boxes that the stored scenes do not keep: train such a "
-                                         "refinement with optim.train=heads"):
+    with pytest.raises(ConfigError, match=r"reads agent boxes that the stored scenes \(optim.cache_perception\) do "
+                                          r"not keep: set optim.train=heads .*optim.cache_perception=false, or "
+                                          r"actor.refinement_agents=0"):
         stored_input_actor(actor, SCENE_KEY)
 
 

@@ -3,8 +3,9 @@
 Its modules: keys, config, distribution, actor, stored_inputs, critic, checkpoint_state.
 
 The planner is VeteranAD or any other of rl_veteranad/model/planners.py (AgentsMLP on the privileged ``agents``): the
-actor reads the planner's own ``observation_shapes`` keys and its forward's scores, trajectories, features and
-scene_feature, so one actor, critic and PPO loop serve them all.
+actor reads the planner's own ``observation_shapes`` keys (and the true ``agents`` for the diagnostic refinement of
+``actor.refinement_agents_from: privileged``) and its forward's scores, trajectories, features and scene_feature,
+so one actor, critic and PPO loop serve them all.
 
 Action semantics.  VeteranAD gives M refined trajectories P_f (B, M, T, 3) and their logits S_f (B, M).  The
 actor samples
@@ -39,8 +40,8 @@ Critic (``make_critic``, ``critic.inputs``): a ``ValueOperator``, one of
 - ``privileged``: an asymmetric critic (Pinto et al. 2018; CaRL's "value measurements") on what the simulator
   knows and the cameras do not: the true ``agents`` table, ``ego_status`` and ``privileged_state`` (the route
   ahead in the ego frame, route progress, time left, the last step's sub-scores; env config
-  ``privileged_state: true``).  The actor stays camera-only; the critic is needed in training only, where the
-  env has the state anyway, and it needs no trunk pass for the "next" values.
+  ``privileged_state: true``).  The actor stays camera-only (but for that diagnostic refinement); the critic is
+  needed in training only, where the env has the state anyway, and it needs no trunk pass for the "next" values.
 - ``both``: the privileged inputs and the scene feature.
 
 Stored inputs (``storing_actor`` / ``stored_input_actor``): the collectors' actor can write, beside its action,

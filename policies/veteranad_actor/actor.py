@@ -23,6 +23,7 @@ from policies.veteranad_actor.keys import (
     PLAN_STORED,
     TRUE_AGENTS_KEY,
 )
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model.heads import MLP
 
 
@@ -144,11 +145,11 @@ class ActorParams(nn.Module):
         steps = model.anchors.shape[-2]
         for name in ("refinement_bev", "mode_residual_bev"):
             if getattr(config, name) and not hasattr(model.cfg, "bev"):
-                raise ValueError(f"actor.{name}={getattr(config, name)} reads F_BEV, which this planner "
+                raise ConfigError(f"actor.{name}={getattr(config, name)} reads F_BEV, which this planner "
                                  f"({type(model).__name__}) does not make: set actor.{name}=0")
         self.agents_from = config.refinement_agents_from if config.refinement_agents else None
         if self.agents_from == "detected" and "agent_boxes" not in model.perception_keys:
-            raise ValueError(f"actor.refinement_agents={config.refinement_agents} with refinement_agents_from="
+            raise ConfigError(f"actor.refinement_agents={config.refinement_agents} with refinement_agents_from="
                              f"detected reads the planner's agent boxes, which {type(model).__name__} does not "
                              "detect: set actor.refinement_agents_from=privileged or actor.refinement_agents=0")
         self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev + config.refinement_status
@@ -236,7 +237,8 @@ class ActorParams(nn.Module):
 
 def make_actor(model: nn.Module, config: ActorConfig | None = None, keep_perception: bool = False
                ) -> ProbabilisticActor:
-    """The ProbabilisticActor: the planner's observation keys -> ``packed_action`` (stored for PPO), ``action``
+    """The ProbabilisticActor: the observation keys it reads (``ActorParams.input_keys``: the planner's, and the
+    true agents for a refinement that reads them) -> ``packed_action`` (stored for PPO), ``action``
     (the executed plan, (…, 8, 3) ego frame) and ``sample_log_prob``.  Exploration
     (``set_exploration_type(RANDOM)``) samples; the default / DETERMINISTIC interaction takes the argmax mode with
     the mean refinement.

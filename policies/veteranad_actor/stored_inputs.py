@@ -10,7 +10,13 @@ from torchrl.modules import ProbabilisticActor
 
 from policies.veteranad_actor.actor import ActorParams, actor_params, observation_keys, probabilistic_actor
 from policies.veteranad_actor.keys import EGO_STATUS_KEY, SCENE_KEY
+from rl_veteranad.common.config import ConfigError
 from rl_veteranad.model.perception import SCENE_STORED, Scene
+
+STORED_SCENES_LACK_AGENTS = (
+    "actor.refinement_agents reads agent boxes that the stored scenes (optim.cache_perception) do not keep: set "
+    "optim.train=heads (the planner's outputs are stored with the boxes), optim.cache_perception=false, or "
+    "actor.refinement_agents=0")
 
 
 class StoredScenePlanning(nn.Module):
@@ -20,8 +26,7 @@ class StoredScenePlanning(nn.Module):
     def __init__(self, params: ActorParams):
         super().__init__()
         if params.agents_from is not None:
-            raise ValueError("actor.refinement_agents reads agent boxes that the stored scenes do not keep: train "
-                             "such a refinement with optim.train=heads, or set actor.refinement_agents=0")
+            raise ConfigError(STORED_SCENES_LACK_AGENTS)
         self.params = params
 
     def forward(self, ego_status: torch.Tensor, *stored: torch.Tensor):
@@ -63,8 +68,8 @@ class StoringParams(nn.Module):
 
 def stored_names(params: ActorParams, key: str) -> tuple[str, ...]:
     """What is stored under ``key``: the Scene's tensors (SCENE_KEY), or the planner outputs the heads read
-    (PLAN_KEY: ``ActorParams.plan_stored``, with F_BEV's window around the ego and the ego status for a refinement
-    that reads them)."""
+    (PLAN_KEY: ``ActorParams.plan_stored``, with F_BEV's window around the ego, the ego status and the agent boxes
+    (N x 8 floats) for heads that read them)."""
     return SCENE_STORED if key == SCENE_KEY else params.plan_stored
 
 def storing_actor(actor: ProbabilisticActor, key: str) -> ProbabilisticActor:

@@ -78,6 +78,9 @@ def with_frozen_planner(path: Path, checkpoint: dict[str, Any]) -> dict[str, Any
     """A heads-only checkpoint made whole: the model_state of the checkpoint its ``planner_from`` names, refused
     where that file is missing or changed since the release (which checked its planner, config and anchors)."""
     source = checkpoint[PLANNER_FROM]
+    if not (isinstance(source, dict) and all(isinstance(source.get(k), str) for k in ("path", "sha256"))):
+        raise CheckpointError(f"checkpoint {path}: its planner_from ({str(source)[:100]}) is not "
+                              "{'path': ..., 'sha256': ...}; release it again from its run")
     planner_path = path.parent / source["path"]
     if not planner_path.is_file():
         raise CheckpointError(f"checkpoint {path} keeps its heads only: its frozen planner is read from "

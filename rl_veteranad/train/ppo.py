@@ -102,6 +102,7 @@ from rl_veteranad.train.ppo_optimizer import epochs_at, make_optimizer, paramete
 from rl_veteranad.train.ppo_policy import (
     Actors,
     check_aux,
+    check_stored_scenes,
     freeze,
     make_actors,
     make_policy_for_resume,
@@ -308,6 +309,7 @@ def build_policy(cfg: PPOConfig, args: argparse.Namespace, run: RunDirectory):
             model, actor, critic = make_policy_from_init(cfg, args.init)
         reference_weights = reference_state(args.init, model, actor, critic)
     check_aux(cfg, model)
+    check_stored_scenes(cfg, model)
     return model, actor, critic, reference_weights, resumed
 
 

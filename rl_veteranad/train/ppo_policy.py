@@ -21,7 +21,7 @@ from policies.veteranad_actor.actor import actor_params
 from policies.veteranad_actor.checkpoint_state import load_policy_state, policy_state
 from policies.veteranad_actor.critic import make_actor_critic
 from policies.veteranad_actor.keys import PLAN_KEY, SCENE_KEY
-from policies.veteranad_actor.stored_inputs import stored_input_actor, storing_actor
+from policies.veteranad_actor.stored_inputs import STORED_SCENES_LACK_AGENTS, stored_input_actor, storing_actor
 from rl_veteranad.common.checkpoint import CheckpointError, load_checkpoint
 from rl_veteranad.common.config import ConfigError, as_plain_data
 from rl_veteranad.data.anchors import AnchorsError, read_anchors
@@ -104,6 +104,12 @@ def check_aux(cfg: PPOConfig, model: nn.Module) -> None:
     if cfg.aux.coef > 0 and not hasattr(model, "perceive"):
         raise ConfigError(f"aux.coef={cfg.aux.coef} trains a perception on the rollouts' labels, but the "
                           f"{model.planner} planner perceives nothing: set aux.coef=0")
+
+
+def check_stored_scenes(cfg: PPOConfig, model: nn.Module) -> None:
+    """Refuse a refinement that reads agent boxes on a learner that reads stored scenes, which do not keep them."""
+    if cfg.actor.refinement_agents and stored_inputs(cfg, model) == SCENE_KEY:
+        raise ConfigError(STORED_SCENES_LACK_AGENTS)
 
 
 def freeze(cfg: PPOConfig, model: nn.Module) -> None:
