@@ -146,12 +146,12 @@ class ActorParams(nn.Module):
         for name in ("refinement_bev", "mode_residual_bev"):
             if getattr(config, name) and not hasattr(model.cfg, "bev"):
                 raise ConfigError(f"actor.{name}={getattr(config, name)} reads F_BEV, which this planner "
-                                 f"({type(model).__name__}) does not make: set actor.{name}=0")
+                                  f"({type(model).__name__}) does not make: set actor.{name}=0")
         self.agents_from = config.refinement_agents_from if config.refinement_agents else None
         if self.agents_from == "detected" and "agent_boxes" not in model.perception_keys:
             raise ConfigError(f"actor.refinement_agents={config.refinement_agents} with refinement_agents_from="
-                             f"detected reads the planner's agent boxes, which {type(model).__name__} does not "
-                             "detect: set actor.refinement_agents_from=privileged or actor.refinement_agents=0")
+                              f"detected reads the planner's agent boxes, which {type(model).__name__} does not "
+                              "detect: set actor.refinement_agents_from=privileged or actor.refinement_agents=0")
         self.refinement = ResidualHead(model.cfg.channels + config.refinement_bev + config.refinement_status
                                        + config.refinement_agents, config.refinement_hidden, (steps, 3))
         self.log_std = nn.Parameter(torch.full((steps, 3), math.log(config.init_sigma)))
